@@ -1,0 +1,305 @@
+"""Typed run configuration loaded from YAML.
+
+Every section is a frozen dataclass; the loader walks the YAML mapping against
+the dataclass fields so that an unknown key, a missing required key or a value
+of the wrong type fails with the dotted path of the offending key, before any
+JAX compilation happens.
+"""
+from __future__ import annotations
+
+import dataclasses
+import types
+import typing
+from pathlib import Path
+from typing import Any, Literal, get_args, get_origin
+
+import yaml
+
+
+class ConfigError(ValueError):
+    """A config value is unknown, missing or of the wrong type; the message names the key."""
+
+
+ENV_NAMES = ("overcooked_v2", "overcooked", "smax", "matrix_game")
+ALGO_NAMES = ("dec_adqn", "iql", "vdn", "qmix", "qplex")
+OVERCOOKED_V2_LAYOUTS = ("cramped_room", "asymm_advantages", "coord_ring", "forced_coord", "counter_circuit")
+OVERCOOKED_V1_LAYOUTS = ("cramped_room", "asymm_advantages", "coord_ring", "forced_coord", "counter_circuit")
+SMAX_MAPS = (
+    "3s_vs_5z", "2s3z", "3s5z_vs_3s6z", "3s5z", "6h_vs_8z",
+    "smacv2_5_units", "smacv2_10_units", "5m_vs_6m", "10m_vs_11m", "3m",
+)
+
+
+@dataclasses.dataclass(frozen=True)
+class EnvConfig:
+    name: str = "overcooked_v2"
+    # OvercookedV2 / Overcooked v1
+    layout: str = "cramped_room"
+    agent_view_size: int = 2
+    max_steps: int = 400
+    # Shaped reward weight falls linearly from 1 to 0 over this many env steps; 0 disables shaping.
+    rew_shaping_horizon: float = 2.5e6
+    # SMAX
+    map: str = "3m"
+    reward_scale: float = 1.0
+    # Appendix D ablations of the SMACv2 maps.
+    fix_unit_types: bool = False
+    fix_start_positions: bool = False
+    # Matrix game: payoff[u_0][u_1], one step, two agents.
+    payoff: tuple[tuple[float, ...], ...] = ()
+
+
+@dataclasses.dataclass(frozen=True)
+class NetworkConfig:
+    hidden: int = 512
+    # Output channels of each of the two 3x3 convolutions of the image embedder.
+    conv_channels: int = 32
+    # Width of U's joint streams; 0 means num_agents * hidden (what the paper's 3073 implies).
+    critic_width: int = 0
+    # The paper's text feeds the action embedding into U's RNN; its parameter count says it is
+    # concatenated after it. False reproduces the count.
+    action_into_rnn: bool = False
+    # Hidden width of U's second mixer layer (SMAX uses a two-layer mixer); 0 means one layer.
+    mixer_hidden: int = -1  # -1: by environment (OvercookedV2: 0, SMAX: hidden)
+
+
+@dataclasses.dataclass(frozen=True)
+class AlgoConfig:
+    name: str = "dec_adqn"
+    # Dec-ADQN: where pi_hat(tau') comes from.
+    greedy_from: Literal["online", "target"] = "online"
+    # Dec-ADQN, Remark 2: regress Q_i to stop-gradient U(tau, s, u) instead of y.
+    variance_reduced: bool = False
+    # Baselines: select the next action with the online agent, evaluate it with the target.
+    double_q: bool = True
+    # QMIX
+    mixer_embed_dim: int = 64
+    hypernet_hidden: int = 256
+    mixer_init_scale: float = 0.001
+    # QPLEX
+    qplex_heads: int = 4
+    qplex_embed_dim: int = 64
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    total_timesteps: int = 5_000_000
+    num_envs: int = 16
+    # Env steps per rollout; each env's rollout becomes one stored sequence.
+    num_steps: int = 32
+    # Steps replayed before the loss at the start of each sequence (R2D2 burn-in).
+    burn_in: int = 0
+    buffer_size: int = 10_000
+    batch_size: int = 128
+    eps_start: float = 1.0
+    eps_finish: float = 0.05
+    # Fraction of all updates over which epsilon decays linearly.
+    eps_decay: float = 0.1
+    learning_starts: int = 1000
+    max_grad_norm: float = 1.0
+    target_update_interval: int = 10
+    tau: float = 1.0
+    num_epochs: int = 4
+    lr: float = 7e-5
+    lr_linear_decay: bool = True
+    optimizer: Literal["adam", "radam"] = "adam"
+    adam_eps: float = 1e-8
+    gamma: float = 0.99
+    seed: int = 0
+    # Greedy test episodes every this many env steps (0 disables).
+    test_interval: int = 50_000
+    test_episodes: int = 16
+    log_interval: int = 10_000
+
+
+@dataclasses.dataclass(frozen=True)
+class RunConfig:
+    name: str = "run"
+    run_dir: str = "runs"
+    progress_bar: bool = True
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    env: EnvConfig = EnvConfig()
+    network: NetworkConfig = NetworkConfig()
+    algo: AlgoConfig = AlgoConfig()
+    train: TrainConfig = TrainConfig()
+    run: RunConfig = RunConfig()
+    # Sections owned by the distributed services; kept as plain mappings so that the core
+    # does not depend on them, validated by the services that read them.
+    services: dict = dataclasses.field(default_factory=dict)
+
+
+def _type_name(tp: Any) -> str:
+    return getattr(tp, "__name__", str(tp))
+
+
+def _coerce(value: Any, tp: Any, path: str) -> Any:
+    origin = get_origin(tp)
+    if dataclasses.is_dataclass(tp):
+        if not isinstance(value, dict):
+            raise ConfigError(f"{path}: expected a mapping, got {type(value).__name__}")
+        return _build(tp, value, path)
+    if origin is Literal:
+        choices = get_args(tp)
+        if value not in choices:
+            raise ConfigError(f"{path}: {value!r} is not one of {list(choices)}")
+        return value
+    if origin in (typing.Union, types.UnionType):
+        for arg in get_args(tp):
+            try:
+                return _coerce(value, arg, path)
+            except ConfigError:
+                continue
+        raise ConfigError(f"{path}: {value!r} matches none of {get_args(tp)}")
+    if origin is tuple:
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"{path}: expected a list, got {type(value).__name__}")
+        args = get_args(tp)
+        inner = args[0] if args else Any
+        return tuple(_coerce(v, inner, f"{path}[{i}]") for i, v in enumerate(value))
+    if tp is Any or tp is dict:
+        if tp is dict and not isinstance(value, dict):
+            raise ConfigError(f"{path}: expected a mapping, got {type(value).__name__}")
+        return value
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{path}: expected true/false, got {value!r}")
+        return value
+    if tp is int:
+        # YAML reads 1e6 as a float; accept integral floats for step counts.
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or float(value) != int(value):
+            raise ConfigError(f"{path}: expected an integer, got {value!r}")
+        return int(value)
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            if isinstance(value, str):
+                try:
+                    return float(value)  # YAML 1.1 reads "5e-4" (no dot) as a string
+                except ValueError:
+                    pass
+            raise ConfigError(f"{path}: expected a number, got {value!r}")
+        return float(value)
+    if tp is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{path}: expected a string, got {value!r}")
+        return value
+    raise ConfigError(f"{path}: unsupported type {_type_name(tp)}")
+
+
+def _build(cls: type, data: dict, path: str = "") -> Any:
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - names)
+    if unknown:
+        where = f"{path}." if path else ""
+        raise ConfigError(
+            f"unknown key {where}{unknown[0]} (valid keys{' of ' + path if path else ''}: {sorted(names)})"
+        )
+    kwargs = {}
+    for name, value in data.items():
+        kwargs[name] = _coerce(value, hints[name], f"{path}.{name}" if path else name)
+    obj = cls(**kwargs)
+    return obj
+
+
+def validate(cfg: Config) -> Config:
+    """Cross-field checks that need more than one key; every message names a key."""
+    e, t, a = cfg.env, cfg.train, cfg.algo
+    if e.name not in ENV_NAMES:
+        raise ConfigError(f"env.name: unknown environment {e.name!r}; valid choices: {list(ENV_NAMES)}")
+    if e.name == "overcooked_v2" and e.layout not in OVERCOOKED_V2_LAYOUTS:
+        raise ConfigError(f"env.layout: unknown layout {e.layout!r}; valid choices: {list(OVERCOOKED_V2_LAYOUTS)}")
+    if e.name == "overcooked" and e.layout not in OVERCOOKED_V1_LAYOUTS:
+        raise ConfigError(f"env.layout: unknown layout {e.layout!r}; valid choices: {list(OVERCOOKED_V1_LAYOUTS)}")
+    if e.name == "smax" and e.map not in SMAX_MAPS:
+        raise ConfigError(f"env.map: unknown map {e.map!r}; valid choices: {list(SMAX_MAPS)}")
+    if e.name == "smax" and (e.fix_unit_types or e.fix_start_positions) and not e.map.startswith("smacv2"):
+        raise ConfigError("env.fix_unit_types/fix_start_positions: only the smacv2_* maps are randomised")
+    if e.name == "matrix_game":
+        if len(e.payoff) == 0 or len({len(r) for r in e.payoff}) != 1 or len(e.payoff[0]) == 0:
+            raise ConfigError("env.payoff: expected a non-empty rectangular table payoff[u_0][u_1]")
+    if a.name not in ALGO_NAMES:
+        raise ConfigError(f"algo.name: unknown algorithm {a.name!r}; valid choices: {list(ALGO_NAMES)}")
+    for key in ("num_envs", "num_steps", "buffer_size", "batch_size", "num_epochs", "target_update_interval"):
+        if getattr(t, key) < 1:
+            raise ConfigError(f"train.{key}: must be >= 1, got {getattr(t, key)}")
+    if t.burn_in < 0 or t.burn_in >= t.num_steps:
+        raise ConfigError(f"train.burn_in: must be in [0, num_steps), got {t.burn_in}")
+    if not 0.0 < t.gamma <= 1.0:
+        raise ConfigError(f"train.gamma: must be in (0, 1], got {t.gamma}")
+    if not 0.0 < t.tau <= 1.0:
+        raise ConfigError(f"train.tau: must be in (0, 1], got {t.tau}")
+    if t.lr <= 0:
+        raise ConfigError(f"train.lr: must be > 0, got {t.lr}")
+    if cfg.network.hidden < 1:
+        raise ConfigError(f"network.hidden: must be >= 1, got {cfg.network.hidden}")
+    return cfg
+
+
+def from_dict(data: dict) -> Config:
+    if not isinstance(data, dict):
+        raise ConfigError(f"config: expected a mapping at the top level, got {type(data).__name__}")
+    return validate(_build(Config, data))
+
+
+def _deep_merge(base: dict, over: dict) -> dict:
+    out = dict(base)
+    for k, v in over.items():
+        if isinstance(v, dict) and isinstance(out.get(k), dict):
+            out[k] = _deep_merge(out[k], v)
+        else:
+            out[k] = v
+    return out
+
+
+def load_yaml_dict(path: str | Path) -> dict:
+    """Read a YAML config, following `base:` (a path relative to the file) for presets."""
+    path = Path(path)
+    if not path.exists():
+        raise ConfigError(f"config file {path} does not exist")
+    try:
+        data = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{path}: not valid YAML: {exc}") from exc
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: expected a mapping at the top level")
+    base = data.pop("base", None)
+    if base is not None:
+        data = _deep_merge(load_yaml_dict(path.parent / base), data)
+    return data
+
+
+def parse_override(text: str) -> dict:
+    """`train.lr=1e-3` -> {"train": {"lr": 0.001}} (the value is parsed as YAML)."""
+    if "=" not in text:
+        raise ConfigError(f"override {text!r}: expected KEY=VALUE, e.g. train.lr=1e-3")
+    key, raw = text.split("=", 1)
+    value = yaml.safe_load(raw)
+    out: dict = {}
+    cur = out
+    parts = key.strip().split(".")
+    for p in parts[:-1]:
+        cur = cur.setdefault(p, {})
+    cur[parts[-1]] = value
+    return out
+
+
+def load(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> Config:
+    data = load_yaml_dict(path)
+    for ov in overrides:
+        data = _deep_merge(data, parse_override(ov))
+    return from_dict(data)
+
+
+def to_dict(cfg: Config) -> dict:
+    return dataclasses.asdict(cfg)
+
+
+def replace(cfg: Config, **sections: dict) -> Config:
+    """Return cfg with some fields of some sections replaced, validated again."""
+    data = to_dict(cfg)
+    for sec, vals in sections.items():
+        data = _deep_merge(data, {sec: vals})
+    return from_dict(data)

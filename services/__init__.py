@@ -1,0 +1,1 @@
+"""The distributed system around decadqn_core: replay, actors, learner, evaluator, launchers."""
