@@ -61,6 +61,8 @@ class NetworkConfig:
     action_into_rnn: bool = False
     # Hidden width of U's second mixer layer (SMAX uses a two-layer mixer); 0 means one layer.
     mixer_hidden: int = -1  # -1: by environment (OvercookedV2: 0, SMAX: hidden)
+    # One parameter set for all agents instead of one per agent.
+    share_agent_params: bool = False
 
 
 @dataclasses.dataclass(frozen=True)

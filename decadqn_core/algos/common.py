@@ -1,0 +1,102 @@
+"""What every loss shares: the batch in time-major form, the TD mask, burn-in, masked means.
+
+A batch is the sequence contract of DESIGN.md stacked on a leading batch axis ([B, T, ...]).
+Losses see it time-major ([T, B, ...]). The TD target at step t uses step t+1 of the same
+sequence, so the last step of a sequence only ever serves as a successor.
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+
+from decadqn_core.config import Config
+from decadqn_core.envs.base import EnvSpec
+from decadqn_core.networks.agent import AgentNetwork
+
+TIME_FIELDS = ("obs", "state", "action", "avail", "reward", "terminated", "truncated", "first", "valid")
+NEG_INF = -1e9
+
+
+@dataclasses.dataclass(frozen=True)
+class Model:
+    """Everything a loss needs that is not a parameter: networks, config, env spec."""
+
+    agent: AgentNetwork
+    critic: Any  # flax module or None
+    cfg: Config
+    spec: EnvSpec
+
+    @property
+    def burn_in(self) -> int:
+        return self.cfg.train.burn_in
+
+    @property
+    def gamma(self) -> float:
+        return self.cfg.train.gamma
+
+
+# loss(model, params, target_params, batch_time_major) -> (scalar loss, metrics dict)
+LossFn = Callable[[Model, dict, dict, dict], tuple[jax.Array, dict]]
+
+
+def time_major(batch: dict) -> dict:
+    return {k: (jnp.swapaxes(v, 0, 1) if k in TIME_FIELDS else v) for k, v in batch.items()}
+
+
+def window(tm: dict, burn_in: int) -> dict:
+    """The part of the time fields after burn-in (the steps that carry a loss)."""
+    return {k: (v[burn_in:] if k in TIME_FIELDS else v) for k, v in tm.items()}
+
+
+def td_mask(w: dict) -> jax.Array:
+    """[T'-1, B]: step t has a TD target iff t and t+1 are real steps and t did not end by
+    truncation alone — after a time limit the successor in the sequence is the reset
+    observation, so bootstrapping from it would cross the episode boundary."""
+    valid = w["valid"]
+    trunc_only = w["truncated"] & ~w["terminated"]
+    return (valid[:-1] & valid[1:] & ~trunc_only[:-1]).astype(jnp.float32)
+
+
+def masked_mean(x, mask):
+    return jnp.sum(x * mask) / jnp.maximum(jnp.sum(mask), 1.0)
+
+
+def agent_q(model: Model, agent_params, tm: dict) -> jax.Array:
+    """Q-values [T', B, N, A] over the post-burn-in window; burn-in steps only warm the carry."""
+    b = model.burn_in
+    h = tm["h0_agents"]
+    if b > 0:
+        h, _ = model.agent.apply(agent_params, h, tm["obs"][:b], tm["first"][:b])
+        h = jax.lax.stop_gradient(h)
+    _, q = model.agent.apply(agent_params, h, tm["obs"][b:], tm["first"][b:])
+    return q
+
+
+def take(q, action):
+    """q [..., A], action [...] -> q at the action."""
+    return jnp.take_along_axis(q, action[..., None].astype(jnp.int32), -1)[..., 0]
+
+
+def greedy(q, avail):
+    return jnp.argmax(jnp.where(avail, q, NEG_INF), -1).astype(jnp.int32)
+
+
+def max_avail(q, avail):
+    return jnp.max(jnp.where(avail, q, NEG_INF), -1)
+
+
+def bellman_target(w: dict, next_value, gamma: float):
+    """y_t = r_t + gamma (1 - terminated_t) V_{t+1}, for t in [0, T'-1)."""
+    not_term = 1.0 - w["terminated"][:-1].astype(jnp.float32)
+    return w["reward"][:-1] + gamma * not_term * next_value[1:]
+
+
+def per_agent_metrics(y, q_sel, mask):
+    """Mean squared residual of each Q_i against y: at the projection this is the empirical
+    conditional variance of y given agent i's information."""
+    res = (y[..., None] - q_sel[:-1]) ** 2
+    m = mask[..., None]
+    return jnp.sum(res * m, (0, 1)) / jnp.maximum(jnp.sum(mask), 1.0)

@@ -1,0 +1,80 @@
+"""Dec-ADQN (paper Eq. 3-4).
+
+U is trained by TD toward y = r + gamma (1 - terminal) U_target(tau', s', pi_hat(tau')) with
+pi_hat the masked greedy joint action of the decentralized Q_i (online by default, target
+optionally); every Q_i regresses to the same stop-gradient y, or to stop-gradient
+U(tau, s, u) in Remark 2's variance-reduced variant. U and the Q_i have separate optimizers
+and gradient clips (see optim.py): their losses only meet through the stopped target.
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from decadqn_core.algos import common as C
+from decadqn_core.networks.critic import CriticU
+
+
+def build_critic(spec, cfg):
+    n = cfg.network
+    width = n.critic_width or spec.num_agents * n.hidden
+    mixer_hidden = n.mixer_hidden
+    if mixer_hidden < 0:
+        mixer_hidden = n.hidden if spec.name == "smax" else 0
+    return CriticU(
+        obs_kind=spec.obs_kind, state_kind=spec.state_kind, hidden=n.hidden,
+        conv_channels=n.conv_channels, width=width, num_agents=spec.num_agents,
+        num_actions=spec.num_actions, action_into_rnn=n.action_into_rnn, mixer_hidden=mixer_hidden,
+    )
+
+
+def critic_width(critic) -> int:
+    return critic.width
+
+
+def init_critic(critic, key, spec):
+    T, B, N = 1, 1, spec.num_agents
+    return critic.init(
+        key, jnp.zeros((B, critic.width)), jnp.zeros((T, B, N, *spec.obs_shape)),
+        jnp.zeros((T, B, *spec.state_shape)), jnp.zeros((T, B, N), jnp.int32),
+        jnp.zeros((T, B, N), jnp.int32), jnp.zeros((T, B), bool),
+    )
+
+
+def critic_values(model, critic_params, tm, alt_action):
+    """(U at taken actions, U at alt_action) over the post-burn-in window, each [T', B]."""
+    b = model.burn_in
+    h = tm["h0_critic"]
+    args = lambda sl, alt: (tm["obs"][sl], tm["state"][sl], tm["action"][sl], alt, tm["first"][sl])
+    if b > 0:
+        h, _, _ = model.critic.apply(critic_params, h, *args(slice(0, b), tm["action"][:b]))
+        h = jax.lax.stop_gradient(h)
+    _, u, u_alt = model.critic.apply(critic_params, h, *args(slice(b, None), alt_action))
+    return u, u_alt
+
+
+def loss(model, params, target, tm):
+    algo = model.cfg.algo
+    w = C.window(tm, model.burn_in)
+    mask = C.td_mask(w)
+    q = C.agent_q(model, params["agent"], tm)
+    q_sel = C.take(q, w["action"])
+    q_src = q if algo.greedy_from == "online" else C.agent_q(model, target["agent"], tm)
+    pi_hat = jax.lax.stop_gradient(C.greedy(q_src, w["avail"]))
+    u, _ = critic_values(model, params["critic"], tm, w["action"])
+    _, u_next = critic_values(model, target["critic"], tm, pi_hat)
+    y = jax.lax.stop_gradient(C.bellman_target(w, u_next, model.gamma))
+    loss_u = 0.5 * C.masked_mean((y - u[:-1]) ** 2, mask)
+    q_target = jax.lax.stop_gradient(u[:-1]) if algo.variance_reduced else y
+    sq = (q_target[..., None] - q_sel[:-1]) ** 2
+    loss_q = 0.5 * jnp.sum(sq * mask[..., None], (0, 1)) / jnp.maximum(jnp.sum(mask), 1.0)
+    metrics = {
+        "loss_u": loss_u,
+        "loss_q": loss_q,
+        "residual": C.per_agent_metrics(y, q_sel, mask),
+        "q_mean": C.masked_mean(jnp.mean(q_sel[:-1], -1), mask),
+        "u_mean": C.masked_mean(u[:-1], mask),
+        "target_mean": C.masked_mean(y, mask),
+        "td_steps": jnp.sum(mask),
+    }
+    return loss_u + jnp.sum(loss_q), metrics

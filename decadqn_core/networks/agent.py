@@ -1,0 +1,67 @@
+"""The individual agent network Q_i(tau_i, .): embedder -> GRU -> Dense to Q-values.
+
+Identical for every algorithm (paper Appendix F). Per-agent parameters are stacked on a
+leading agent axis and the network is vmapped over it; see `AgentNetwork`.
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from decadqn_core.networks.layers import ResetGRU, embedder
+
+
+class AgentQ(nn.Module):
+    obs_kind: str
+    hidden: int
+    conv_channels: int
+    num_actions: int
+
+    @nn.compact
+    def __call__(self, h0, obs, first):
+        """h0 [B, H], obs [T, B, *obs], first [T, B] -> (h_T [B, H], q [T, B, A])."""
+        e = embedder(self.obs_kind, self.hidden, self.conv_channels, "obs_embedder")(obs)
+        h, out = ResetGRU(self.hidden, name="rnn")(h0, e, first)
+        q = nn.Dense(self.num_actions, name="q_head")(out)
+        return h, q
+
+
+@dataclasses.dataclass(frozen=True)
+class AgentNetwork:
+    """N agents' Q networks, independent parameters stacked on axis 0 (or one shared set)."""
+
+    module: AgentQ
+    num_agents: int
+    shared: bool = False
+
+    @property
+    def hidden(self) -> int:
+        return self.module.hidden
+
+    def init(self, key, obs_shape):
+        dummy_obs = jnp.zeros((1, 1, *obs_shape), jnp.float32)
+        dummy_h = jnp.zeros((1, self.hidden))
+        dummy_first = jnp.zeros((1, 1), bool)
+        if self.shared:
+            return self.module.init(key, dummy_h, dummy_obs, dummy_first)
+        keys = jax.random.split(key, self.num_agents)
+        return jax.vmap(lambda k: self.module.init(k, dummy_h, dummy_obs, dummy_first))(keys)
+
+    def initial_state(self, batch_shape) -> jax.Array:
+        return jnp.zeros((*batch_shape, self.num_agents, self.hidden), jnp.float32)
+
+    def apply(self, params, h0, obs, first):
+        """h0 [B, N, H], obs [T, B, N, *obs], first [T, B] -> (h_T [B, N, H], q [T, B, N, A])."""
+        h0_n = jnp.moveaxis(h0, -2, 0)
+        obs_n = jnp.moveaxis(obs, 2, 0)
+        fn = jax.vmap(self.module.apply, in_axes=(None if self.shared else 0, 0, 0, None))
+        h_n, q_n = fn(params, h0_n, obs_n, first)
+        return jnp.moveaxis(h_n, 0, -2), jnp.moveaxis(q_n, 0, 2)
+
+    def step(self, params, h, obs, first):
+        """One step for acting: h [B, N, H], obs [B, N, *obs], first [B] -> (h', q [B, N, A])."""
+        h2, q = self.apply(params, h, obs[None], first[None])
+        return h2, q[0]

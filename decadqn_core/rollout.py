@@ -1,0 +1,120 @@
+"""Stepping E vectorised environments for K steps with the agents' policy, in one jitted scan.
+
+Used by the fused trainer and by the distributed actors alike. Each step record holds what
+the sequence contract needs at time t (observation, state, mask, `first`, action) plus the
+outcome of the action (team reward with the annealed shaping bonus, terminated, truncated)
+and the agents' recurrent state before the step, so any step can start a stored sequence.
+"""
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from decadqn_core.acting import select_actions, shaping_coef
+from decadqn_core.config import Config
+from decadqn_core.envs.base import EnvAdapter, TimeStep
+from decadqn_core.networks.agent import AgentNetwork
+
+
+class Carry(NamedTuple):
+    env_state: Any
+    ts: TimeStep  # [E] current time step (its obs not yet acted on)
+    h: jax.Array  # [E, N, H] agents' recurrent state before ts
+    ep_return: jax.Array  # [E] sparse return of the running episode
+    ep_shaped: jax.Array  # [E]
+    ep_len: jax.Array  # [E]
+
+
+RECORD_FIELDS = ("obs", "state", "avail", "first", "action", "reward", "terminated", "truncated", "valid", "h")
+
+
+def init_carry(env: EnvAdapter, agent: AgentNetwork, key, num_envs: int) -> Carry:
+    env_state, ts = jax.vmap(env.reset)(jax.random.split(key, num_envs))
+    zeros = jnp.zeros((num_envs,), jnp.float32)
+    return Carry(env_state, ts, agent.initial_state((num_envs,)), zeros, zeros, jnp.zeros((num_envs,), jnp.int32))
+
+
+def make_rollout(env: EnvAdapter, agent: AgentNetwork, cfg: Config, num_steps: int):
+    """rollout(agent_params, carry, env_step, eps, key) -> (carry, records [K, E, ...], stats [K, E])."""
+
+    def one_step(agent_params, eps, carry_step, key):
+        carry, env_step = carry_step
+        k_act, k_env = jax.random.split(key)
+        ts = carry.ts
+        E = ts.first.shape[0]
+        h, action = select_actions(agent, agent_params, carry.h, ts.obs, ts.first, ts.avail, eps, k_act)
+        env_state, nts = jax.vmap(env.step)(jax.random.split(k_env, E), carry.env_state, action)
+        coef = shaping_coef(cfg, env_step)
+        reward = nts.reward + coef * nts.shaped_reward
+        done = nts.terminated | nts.truncated
+        ep_return = carry.ep_return + nts.reward
+        ep_shaped = carry.ep_shaped + nts.shaped_reward
+        ep_len = carry.ep_len + 1
+        record = {
+            "obs": ts.obs, "state": ts.state, "avail": ts.avail, "first": ts.first, "action": action,
+            "reward": reward.astype(jnp.float32), "terminated": nts.terminated, "truncated": nts.truncated,
+            "valid": jnp.ones_like(ts.first), "h": carry.h,
+        }
+        stats = {
+            "done": done, "return": ep_return, "shaped_return": ep_shaped, "won": nts.won & done,
+            "length": ep_len,
+        }
+        zero = jnp.zeros_like(ep_return)
+        new = Carry(
+            env_state, nts, h,
+            jnp.where(done, zero, ep_return), jnp.where(done, zero, ep_shaped),
+            jnp.where(done, 0, ep_len),
+        )
+        return (new, env_step + E), (record, stats)
+
+    def rollout(agent_params, carry: Carry, env_step, eps, key):
+        keys = jax.random.split(key, num_steps)
+        step = lambda c, k: one_step(agent_params, eps, c, k)
+        (carry, _), (records, stats) = jax.lax.scan(step, (carry, jnp.asarray(env_step, jnp.int32)), keys)
+        return carry, records, stats
+
+    return rollout
+
+
+def episode_summary(stats: dict) -> dict:
+    """Sums over the episodes that ended in a rollout (the host divides by `episodes`)."""
+    done = stats["done"].astype(jnp.float32)
+    return {
+        "episodes": jnp.sum(done),
+        "return_sum": jnp.sum(stats["return"] * done),
+        "shaped_return_sum": jnp.sum(stats["shaped_return"] * done),
+        "won_sum": jnp.sum(stats["won"].astype(jnp.float32)),
+        "length_sum": jnp.sum(stats["length"] * done),
+    }
+
+
+def make_evaluate(env: EnvAdapter, agent: AgentNetwork, num_envs: int):
+    """Greedy decentralized test: the first episode of each of num_envs envs, no exploration."""
+    steps = env.spec.max_steps
+
+    def evaluate(agent_params, key):
+        k_reset, k_run = jax.random.split(key)
+        carry = init_carry(env, agent, k_reset, num_envs)
+        zeros = jnp.zeros((num_envs,), jnp.float32)
+
+        def body(c, k):
+            carry, active, ret, shaped, won = c
+            k_act, k_env = jax.random.split(k)
+            ts = carry.ts
+            h, action = select_actions(agent, agent_params, carry.h, ts.obs, ts.first, ts.avail, 0.0, k_act)
+            env_state, nts = jax.vmap(env.step)(jax.random.split(k_env, num_envs), carry.env_state, action)
+            act = active.astype(jnp.float32)
+            ret = ret + act * nts.reward
+            shaped = shaped + act * nts.shaped_reward
+            won = won | (active & nts.won)
+            active = active & ~(nts.terminated | nts.truncated)
+            return (carry._replace(env_state=env_state, ts=nts, h=h), active, ret, shaped, won), None
+
+        init = (carry, jnp.ones((num_envs,), bool), zeros, zeros, jnp.zeros((num_envs,), bool))
+        (_, _, ret, shaped, won), _ = jax.lax.scan(body, init, jax.random.split(k_run, steps))
+        return {"test_return": jnp.mean(ret), "test_shaped_return": jnp.mean(shaped),
+                "test_win_rate": jnp.mean(won.astype(jnp.float32))}
+
+    return evaluate

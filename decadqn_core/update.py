@@ -1,0 +1,90 @@
+"""The one update step every mode trains with: `update(train_state, batch, key)`.
+
+The fused trainer calls it inside its jitted loop; the distributed learner calls the same
+function on batches from replay. One call is one gradient step on one batch of sequences
+([B, T, ...], the contract of DESIGN.md); target networks follow every
+`target_update_interval * num_epochs` gradient steps, i.e. every `target_update_interval`
+rollouts of the fused trainer, whichever mode counts them.
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Callable
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+import optax
+
+from decadqn_core import algos
+from decadqn_core.algos.common import Model, time_major
+from decadqn_core.config import Config
+from decadqn_core.envs.base import EnvSpec
+from decadqn_core.networks.agent import AgentNetwork, AgentQ
+from decadqn_core.optim import make_optimizer
+
+
+@flax.struct.dataclass
+class TrainState:
+    params: dict  # {"agent": ..., "critic": ...}
+    target: dict
+    opt_state: Any
+    grad_steps: jax.Array  # int32
+
+
+@dataclasses.dataclass(frozen=True)
+class Learner:
+    """The networks, the loss and the optimizer of one run: what `init` and `update` close over."""
+
+    model: Model
+    algorithm: algos.Algorithm
+    optimizer: optax.GradientTransformation
+
+    def init(self, key) -> TrainState:
+        k_agent, k_critic = jax.random.split(key)
+        spec = self.model.spec
+        params = {"agent": self.model.agent.init(k_agent, spec.obs_shape), "critic": {}}
+        if self.model.critic is not None:
+            params["critic"] = self.algorithm.init_critic(self.model.critic, k_critic, spec)
+        return TrainState(
+            params=params,
+            target=jax.tree_util.tree_map(jnp.copy, params),
+            opt_state=self.optimizer.init(params),
+            grad_steps=jnp.int32(0),
+        )
+
+    def update(self, state: TrainState, batch: dict, key) -> tuple[TrainState, dict]:
+        del key  # no stochastic part yet; kept so that every mode passes one
+        tm = time_major(batch)
+        loss_fn = lambda p: self.algorithm.loss(self.model, p, state.target, tm)
+        (loss, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
+        updates, opt_state = self.optimizer.update(grads, state.opt_state, state.params)
+        params = optax.apply_updates(state.params, updates)
+        grad_steps = state.grad_steps + 1
+        t = self.model.cfg.train
+        sync = (grad_steps % (t.target_update_interval * t.num_epochs)) == 0
+        tau = t.tau
+        target = jax.tree_util.tree_map(
+            lambda tp, p: jnp.where(sync, tau * p + (1.0 - tau) * tp, tp), state.target, params
+        )
+        metrics = dict(metrics, loss=loss, grad_norm=optax.global_norm(grads))
+        return TrainState(params, target, opt_state, grad_steps), metrics
+
+
+def build(cfg: Config, spec: EnvSpec) -> Learner:
+    algorithm = algos.get(cfg.algo.name)
+    n = cfg.network
+    agent = AgentNetwork(
+        AgentQ(spec.obs_kind, n.hidden, n.conv_channels, spec.num_actions),
+        spec.num_agents, shared=n.share_agent_params,
+    )
+    critic = algorithm.build_critic(spec, cfg) if algorithm.build_critic else None
+    model = Model(agent=agent, critic=critic, cfg=cfg, spec=spec)
+    optimizer = make_optimizer(cfg, algorithm.separate_optimizers, n.share_agent_params)
+    return Learner(model, algorithm, optimizer)
+
+
+def critic_hidden_size(learner: Learner) -> int:
+    """H_U of the contract's h0_critic (0-sized placeholder for algorithms without a recurrent critic)."""
+    critic = learner.model.critic
+    return getattr(critic, "width", 1) if critic is not None and hasattr(critic, "width") else 1
