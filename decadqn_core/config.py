@@ -169,18 +169,19 @@ def _coerce(value: Any, tp: Any, path: str) -> Any:
         if not isinstance(value, bool):
             raise ConfigError(f"{path}: expected true/false, got {value!r}")
         return value
+    if tp in (int, float) and isinstance(value, str):
+        # YAML 1.1 reads "5.0e6" (no exponent sign) as a string; take it as the number it spells.
+        try:
+            value = float(value)
+        except ValueError:
+            pass
     if tp is int:
-        # YAML reads 1e6 as a float; accept integral floats for step counts.
+        # Accept integral floats (1.0e6) for step counts.
         if isinstance(value, bool) or not isinstance(value, (int, float)) or float(value) != int(value):
             raise ConfigError(f"{path}: expected an integer, got {value!r}")
         return int(value)
     if tp is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
-            if isinstance(value, str):
-                try:
-                    return float(value)  # YAML 1.1 reads "5e-4" (no dot) as a string
-                except ValueError:
-                    pass
             raise ConfigError(f"{path}: expected a number, got {value!r}")
         return float(value)
     if tp is str:
@@ -241,8 +242,20 @@ def validate(cfg: Config) -> Config:
 
 
 def from_dict(data: dict) -> Config:
+    """Build and validate a Config. A top-level `per_algo: {ALGO: {section: {...}}}` mapping is
+    merged in for the chosen algorithm (e.g. the paper's higher Dec-ADQN learning rate)."""
     if not isinstance(data, dict):
         raise ConfigError(f"config: expected a mapping at the top level, got {type(data).__name__}")
+    data = dict(data)
+    per_algo = data.pop("per_algo", None) or {}
+    if not isinstance(per_algo, dict):
+        raise ConfigError("per_algo: expected a mapping from algorithm name to overrides")
+    for name in per_algo:
+        if name not in ALGO_NAMES:
+            raise ConfigError(f"per_algo.{name}: unknown algorithm; valid choices: {list(ALGO_NAMES)}")
+    algo = (data.get("algo") or {}).get("name", AlgoConfig.name) if isinstance(data.get("algo"), dict) else AlgoConfig.name
+    if algo in per_algo:
+        data = _deep_merge(data, per_algo[algo])
     return validate(_build(Config, data))
 
 
@@ -290,9 +303,13 @@ def parse_override(text: str) -> dict:
 
 def load(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> Config:
     data = load_yaml_dict(path)
+    explicit: dict = {}
     for ov in overrides:
-        data = _deep_merge(data, parse_override(ov))
-    return from_dict(data)
+        explicit = _deep_merge(explicit, parse_override(ov))
+    data = _deep_merge(data, explicit)
+    cfg = from_dict(data)
+    # A value given on the command line wins over the preset's per_algo block.
+    return from_dict(_deep_merge(to_dict(cfg), explicit)) if explicit else cfg
 
 
 def to_dict(cfg: Config) -> dict:

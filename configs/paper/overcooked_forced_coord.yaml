@@ -1,0 +1,5 @@
+base: overcooked_base.yaml
+run:
+  name: paper
+env:
+  layout: forced_coord

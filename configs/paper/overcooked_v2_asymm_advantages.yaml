@@ -1,0 +1,5 @@
+base: overcooked_v2_base.yaml
+run:
+  name: paper
+env:
+  layout: asymm_advantages

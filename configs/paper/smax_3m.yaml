@@ -1,0 +1,5 @@
+base: smax_base.yaml
+run:
+  name: paper
+env:
+  map: 3m

@@ -1,0 +1,17 @@
+base: ../paper/smax_3m.yaml
+run:
+  name: smoke
+network:
+  hidden: 64
+train:
+  total_timesteps: 100000
+  num_envs: 8
+  num_steps: 32
+  buffer_size: 1000
+  batch_size: 32
+  learning_starts: 2000
+  num_epochs: 2
+  lr: 1.0e-3
+  test_interval: 25000
+  test_episodes: 16
+  log_interval: 4096
