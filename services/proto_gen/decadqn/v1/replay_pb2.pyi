@@ -1,0 +1,158 @@
+from services.proto_gen.decadqn.v1 import tensor_pb2 as _tensor_pb2
+from google.protobuf.internal import containers as _containers
+from google.protobuf import descriptor as _descriptor
+from google.protobuf import message as _message
+from collections.abc import Iterable as _Iterable, Mapping as _Mapping
+from typing import ClassVar as _ClassVar, Optional as _Optional, Union as _Union
+
+DESCRIPTOR: _descriptor.FileDescriptor
+
+class FieldSpec(_message.Message):
+    __slots__ = ("name", "dtype", "shape", "low", "high")
+    NAME_FIELD_NUMBER: _ClassVar[int]
+    DTYPE_FIELD_NUMBER: _ClassVar[int]
+    SHAPE_FIELD_NUMBER: _ClassVar[int]
+    LOW_FIELD_NUMBER: _ClassVar[int]
+    HIGH_FIELD_NUMBER: _ClassVar[int]
+    name: str
+    dtype: str
+    shape: _containers.RepeatedScalarFieldContainer[int]
+    low: float
+    high: float
+    def __init__(self, name: _Optional[str] = ..., dtype: _Optional[str] = ..., shape: _Optional[_Iterable[int]] = ..., low: _Optional[float] = ..., high: _Optional[float] = ...) -> None: ...
+
+class TableSpec(_message.Message):
+    __slots__ = ("fields",)
+    FIELDS_FIELD_NUMBER: _ClassVar[int]
+    fields: _containers.RepeatedCompositeFieldContainer[FieldSpec]
+    def __init__(self, fields: _Optional[_Iterable[_Union[FieldSpec, _Mapping]]] = ...) -> None: ...
+
+class InsertRequest(_message.Message):
+    __slots__ = ("table", "fields", "spec", "timeout_ms")
+    class FieldsEntry(_message.Message):
+        __slots__ = ("key", "value")
+        KEY_FIELD_NUMBER: _ClassVar[int]
+        VALUE_FIELD_NUMBER: _ClassVar[int]
+        key: str
+        value: _tensor_pb2.Tensor
+        def __init__(self, key: _Optional[str] = ..., value: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ...) -> None: ...
+    TABLE_FIELD_NUMBER: _ClassVar[int]
+    FIELDS_FIELD_NUMBER: _ClassVar[int]
+    SPEC_FIELD_NUMBER: _ClassVar[int]
+    TIMEOUT_MS_FIELD_NUMBER: _ClassVar[int]
+    table: str
+    fields: _containers.MessageMap[str, _tensor_pb2.Tensor]
+    spec: TableSpec
+    timeout_ms: int
+    def __init__(self, table: _Optional[str] = ..., fields: _Optional[_Mapping[str, _tensor_pb2.Tensor]] = ..., spec: _Optional[_Union[TableSpec, _Mapping]] = ..., timeout_ms: _Optional[int] = ...) -> None: ...
+
+class InsertResponse(_message.Message):
+    __slots__ = ("first_key", "count", "table_size")
+    FIRST_KEY_FIELD_NUMBER: _ClassVar[int]
+    COUNT_FIELD_NUMBER: _ClassVar[int]
+    TABLE_SIZE_FIELD_NUMBER: _ClassVar[int]
+    first_key: int
+    count: int
+    table_size: int
+    def __init__(self, first_key: _Optional[int] = ..., count: _Optional[int] = ..., table_size: _Optional[int] = ...) -> None: ...
+
+class SampleRequest(_message.Message):
+    __slots__ = ("table", "batch_size", "num_batches", "timeout_ms")
+    TABLE_FIELD_NUMBER: _ClassVar[int]
+    BATCH_SIZE_FIELD_NUMBER: _ClassVar[int]
+    NUM_BATCHES_FIELD_NUMBER: _ClassVar[int]
+    TIMEOUT_MS_FIELD_NUMBER: _ClassVar[int]
+    table: str
+    batch_size: int
+    num_batches: int
+    timeout_ms: int
+    def __init__(self, table: _Optional[str] = ..., batch_size: _Optional[int] = ..., num_batches: _Optional[int] = ..., timeout_ms: _Optional[int] = ...) -> None: ...
+
+class SampleResponse(_message.Message):
+    __slots__ = ("fields", "keys", "table_size")
+    class FieldsEntry(_message.Message):
+        __slots__ = ("key", "value")
+        KEY_FIELD_NUMBER: _ClassVar[int]
+        VALUE_FIELD_NUMBER: _ClassVar[int]
+        key: str
+        value: _tensor_pb2.Tensor
+        def __init__(self, key: _Optional[str] = ..., value: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ...) -> None: ...
+    FIELDS_FIELD_NUMBER: _ClassVar[int]
+    KEYS_FIELD_NUMBER: _ClassVar[int]
+    TABLE_SIZE_FIELD_NUMBER: _ClassVar[int]
+    fields: _containers.MessageMap[str, _tensor_pb2.Tensor]
+    keys: _containers.RepeatedScalarFieldContainer[int]
+    table_size: int
+    def __init__(self, fields: _Optional[_Mapping[str, _tensor_pb2.Tensor]] = ..., keys: _Optional[_Iterable[int]] = ..., table_size: _Optional[int] = ...) -> None: ...
+
+class RateLimiterInfo(_message.Message):
+    __slots__ = ("min_size", "samples_per_insert", "error_buffer", "cursor", "min_diff", "max_diff", "insert_blocked_seconds", "sample_blocked_seconds")
+    MIN_SIZE_FIELD_NUMBER: _ClassVar[int]
+    SAMPLES_PER_INSERT_FIELD_NUMBER: _ClassVar[int]
+    ERROR_BUFFER_FIELD_NUMBER: _ClassVar[int]
+    CURSOR_FIELD_NUMBER: _ClassVar[int]
+    MIN_DIFF_FIELD_NUMBER: _ClassVar[int]
+    MAX_DIFF_FIELD_NUMBER: _ClassVar[int]
+    INSERT_BLOCKED_SECONDS_FIELD_NUMBER: _ClassVar[int]
+    SAMPLE_BLOCKED_SECONDS_FIELD_NUMBER: _ClassVar[int]
+    min_size: int
+    samples_per_insert: float
+    error_buffer: float
+    cursor: float
+    min_diff: float
+    max_diff: float
+    insert_blocked_seconds: float
+    sample_blocked_seconds: float
+    def __init__(self, min_size: _Optional[int] = ..., samples_per_insert: _Optional[float] = ..., error_buffer: _Optional[float] = ..., cursor: _Optional[float] = ..., min_diff: _Optional[float] = ..., max_diff: _Optional[float] = ..., insert_blocked_seconds: _Optional[float] = ..., sample_blocked_seconds: _Optional[float] = ...) -> None: ...
+
+class TableInfo(_message.Message):
+    __slots__ = ("name", "max_size", "size", "inserts", "samples", "inserted_bytes", "sampled_bytes", "spec", "rate_limiter", "checkpoints", "last_checkpoint_path", "first_key")
+    NAME_FIELD_NUMBER: _ClassVar[int]
+    MAX_SIZE_FIELD_NUMBER: _ClassVar[int]
+    SIZE_FIELD_NUMBER: _ClassVar[int]
+    INSERTS_FIELD_NUMBER: _ClassVar[int]
+    SAMPLES_FIELD_NUMBER: _ClassVar[int]
+    INSERTED_BYTES_FIELD_NUMBER: _ClassVar[int]
+    SAMPLED_BYTES_FIELD_NUMBER: _ClassVar[int]
+    SPEC_FIELD_NUMBER: _ClassVar[int]
+    RATE_LIMITER_FIELD_NUMBER: _ClassVar[int]
+    CHECKPOINTS_FIELD_NUMBER: _ClassVar[int]
+    LAST_CHECKPOINT_PATH_FIELD_NUMBER: _ClassVar[int]
+    FIRST_KEY_FIELD_NUMBER: _ClassVar[int]
+    name: str
+    max_size: int
+    size: int
+    inserts: int
+    samples: int
+    inserted_bytes: int
+    sampled_bytes: int
+    spec: TableSpec
+    rate_limiter: RateLimiterInfo
+    checkpoints: int
+    last_checkpoint_path: str
+    first_key: int
+    def __init__(self, name: _Optional[str] = ..., max_size: _Optional[int] = ..., size: _Optional[int] = ..., inserts: _Optional[int] = ..., samples: _Optional[int] = ..., inserted_bytes: _Optional[int] = ..., sampled_bytes: _Optional[int] = ..., spec: _Optional[_Union[TableSpec, _Mapping]] = ..., rate_limiter: _Optional[_Union[RateLimiterInfo, _Mapping]] = ..., checkpoints: _Optional[int] = ..., last_checkpoint_path: _Optional[str] = ..., first_key: _Optional[int] = ...) -> None: ...
+
+class InfoRequest(_message.Message):
+    __slots__ = ("table",)
+    TABLE_FIELD_NUMBER: _ClassVar[int]
+    table: str
+    def __init__(self, table: _Optional[str] = ...) -> None: ...
+
+class InfoResponse(_message.Message):
+    __slots__ = ("tables",)
+    TABLES_FIELD_NUMBER: _ClassVar[int]
+    tables: _containers.RepeatedCompositeFieldContainer[TableInfo]
+    def __init__(self, tables: _Optional[_Iterable[_Union[TableInfo, _Mapping]]] = ...) -> None: ...
+
+class CheckpointRequest(_message.Message):
+    __slots__ = ("table",)
+    TABLE_FIELD_NUMBER: _ClassVar[int]
+    table: str
+    def __init__(self, table: _Optional[str] = ...) -> None: ...
+
+class CheckpointResponse(_message.Message):
+    __slots__ = ("tables",)
+    TABLES_FIELD_NUMBER: _ClassVar[int]
+    tables: _containers.RepeatedCompositeFieldContainer[TableInfo]
+    def __init__(self, tables: _Optional[_Iterable[_Union[TableInfo, _Mapping]]] = ...) -> None: ...

@@ -1,0 +1,153 @@
+"""Atomic table checkpoints.
+
+Format: one npz-compatible zip per checkpoint, `<dir>/<table>/ckpt-<n>.npz` (stored, not
+compressed), holding `meta.json` (format, spec, counters, rate limiter, sampler RNG) and one
+`<field>.npy` per field of shape [size, *field.shape], oldest sequence first. `np.load`
+opens it. It is written to a temporary name, fsynced, renamed over, and the directory
+fsynced, so a crash leaves either the previous checkpoint or the new one, never a torn one.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import os
+import re
+import threading
+import time
+import zipfile
+from pathlib import Path
+
+import numpy as np
+
+from services.replay.spec import TableSpec
+from services.replay.table import Table
+from services.replay.validation import Rejection, check_arrays
+
+log = logging.getLogger(__name__)
+
+FORMAT = "decadqn-replay-checkpoint"
+VERSION = 1
+_NAME = re.compile(r"^ckpt-(\d{10})\.npz$")
+
+
+class CheckpointError(RuntimeError):
+    pass
+
+
+class Checkpointer:
+    def __init__(self, directory: str | os.PathLike, keep: int = 2):
+        if keep < 1:
+            raise ValueError(f"keep must be >= 1, got {keep}")
+        self.directory = Path(directory)
+        self.keep = keep
+        self._lock = threading.Lock()  # numbering and pruning, across tables and callers
+
+    def _table_dir(self, table: str) -> Path:
+        return self.directory / table
+
+    def list(self, table: str) -> list[Path]:
+        d = self._table_dir(table)
+        if not d.is_dir():
+            return []
+        return sorted((p for p in d.iterdir() if _NAME.match(p.name)), key=lambda p: p.name)
+
+    def save(self, table: Table) -> tuple[Path, dict]:
+        """Write a checkpoint of table; returns (path, the state it holds)."""
+        with self._lock:
+            d = self._table_dir(table.name)
+            d.mkdir(parents=True, exist_ok=True)
+            existing = self.list(table.name)
+            number = int(_NAME.match(existing[-1].name)[1]) + 1 if existing else 1
+            final = d / f"ckpt-{number:010d}.npz"
+            tmp = d / f".{final.name}.tmp-{os.getpid()}"
+            started = time.monotonic()
+            try:
+                with table.frozen() as (state, views):
+                    if state["spec"] is None:
+                        raise CheckpointError(f"table {table.name} has no spec yet: nothing to checkpoint")
+                    meta = _meta(state)
+                    with open(tmp, "wb") as f:
+                        with zipfile.ZipFile(f, "w", zipfile.ZIP_STORED, allowZip64=True) as zf:
+                            zf.writestr("meta.json", json.dumps(meta))
+                            for field in state["spec"].fields:
+                                _write_npy(zf, field.name, field.np_dtype, (state["size"], *field.shape),
+                                           views[field.name])
+                        f.flush()
+                        os.fsync(f.fileno())
+                os.replace(tmp, final)
+                _fsync_dir(d)
+            finally:
+                tmp.unlink(missing_ok=True)
+            for old in self.list(table.name)[:-self.keep]:
+                old.unlink(missing_ok=True)
+            log.info("table %s: checkpoint %s (%d sequences) in %.2fs", table.name, final,
+                     state["size"], time.monotonic() - started)
+            return final, meta
+
+    def restore_latest(self, table: Table) -> Path | None:
+        """Restore the newest readable checkpoint; an unreadable one is set aside (renamed
+        *.corrupt) and the next older tried, so a bad file cannot stop the service."""
+        for path in reversed(self.list(table.name)):
+            try:
+                meta, spec, arrays = load(path)
+            except (CheckpointError, OSError, ValueError, KeyError, zipfile.BadZipFile) as err:
+                log.error("table %s: cannot read checkpoint %s (%s); setting it aside", table.name, path, err)
+                path.rename(path.with_suffix(".npz.corrupt"))
+                continue
+            table.restore(meta, spec, arrays)
+            table.stats.last_checkpoint_path = str(path)
+            log.info("table %s: restored %s: %d sequences, %d inserts, %d samples",
+                     table.name, path, table.size, meta["inserts"], meta["samples"])
+            return path
+        return None
+
+
+def load(path: str | os.PathLike) -> tuple[dict, TableSpec, dict[str, np.ndarray]]:
+    """Read a checkpoint: (meta, spec, arrays oldest-first). Raises CheckpointError."""
+    with zipfile.ZipFile(path) as zf:
+        meta = json.loads(zf.read("meta.json"))
+        if meta.get("format") != FORMAT or meta.get("version") != VERSION:
+            raise CheckpointError(f"{path}: not a {FORMAT} v{VERSION} file ({meta.get('format')} v{meta.get('version')})")
+        spec = TableSpec.from_dicts(meta["spec"])
+        arrays = {}
+        for field in spec.fields:
+            with zf.open(f"{field.name}.npy") as f:  # zipfile checks the CRC as it reads
+                arrays[field.name] = np.lib.format.read_array(f, allow_pickle=False)
+    try:
+        count = check_arrays(spec, arrays)
+    except Rejection as err:
+        raise CheckpointError(f"{path}: {err.message}") from err
+    if count != meta["size"]:
+        raise CheckpointError(f"{path}: holds {count} sequences, meta says {meta['size']}")
+    return meta, spec, arrays
+
+
+def _meta(state: dict) -> dict:
+    stats = state["stats"]
+    return {
+        "format": FORMAT, "version": VERSION, "created_unix": time.time(),
+        "table": state["name"], "max_size": state["max_size"], "size": state["size"],
+        "inserts": state["inserts"], "samples": state["samples"],
+        "spec": state["spec"].to_dicts(),
+        "rate_limiter": {k: state["rate_limiter"][k] for k in ("min_size", "samples_per_insert", "error_buffer", "cursor")},
+        "stats": {"inserted_bytes": stats.inserted_bytes, "sampled_bytes": stats.sampled_bytes},
+        "rng": state["rng"],
+    }
+
+
+def _write_npy(zf: zipfile.ZipFile, name: str, dtype: np.dtype, shape: tuple, chunks) -> None:
+    """One .npy member streamed from several ring slices, without joining them in memory."""
+    with zf.open(f"{name}.npy", "w", force_zip64=True) as out:
+        header = {"descr": np.lib.format.dtype_to_descr(dtype), "fortran_order": False, "shape": shape}
+        np.lib.format.write_array_header_2_0(out, header)
+        for chunk in chunks:
+            if chunk.size:
+                out.write(np.ascontiguousarray(chunk).reshape(-1).view(np.uint8).data)
+
+
+def _fsync_dir(directory: Path) -> None:
+    fd = os.open(directory, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)

@@ -1,0 +1,433 @@
+"""Client of the replay service for actors, learners and tools.
+
+    with ReplayClient("127.0.0.1:50051") as replay:
+        with replay.writer() as w:             # actors: streamed, acknowledged, bounded
+            w.append(sequence)                 # dict[str, np.ndarray], one sequence
+        for batch in replay.sample(128):       # learner: prefetched dicts of [B, ...] arrays
+            ...
+
+Every unary call has a deadline and is retried with backoff on UNAVAILABLE. Streams are
+long-lived, so instead of a call deadline each request carries the time it may wait for
+the server's rate limiter (DEADLINE_EXCEEDED past it), keepalive pings detect a dead
+peer, and the waits on this side (flush, next batch) have timeouts of their own.
+
+Retried inserts are at-least-once: a request whose acknowledgement was lost with the
+connection is sent again and may be stored twice.
+"""
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from collections import deque
+from collections.abc import Iterator, Mapping, Sequence
+
+import grpc
+import numpy as np
+
+from services import grpc_common
+from services.proto_gen.decadqn.v1 import replay_pb2, replay_pb2_grpc
+from services.replay.server import DEFAULT_TABLE
+from services.replay.spec import TableSpec
+from services.replay.tensors import fill_map, from_map
+
+log = logging.getLogger(__name__)
+
+Batch = dict[str, np.ndarray]
+_END = object()
+# Extra time a waiting client allows beyond the server's own rate-limiter timeout, so the
+# server's DEADLINE_EXCEEDED (with its explanation) arrives first.
+_MARGIN_S = 5.0
+
+
+def stack(sequences: Sequence[Mapping[str, np.ndarray]]) -> Batch:
+    """Stack per-sequence dicts into one dict of [K, ...] arrays."""
+    if not sequences:
+        raise ValueError("no sequences to stack")
+    names = sequences[0].keys()
+    return {name: np.stack([np.asarray(s[name]) for s in sequences]) for name in names}
+
+
+def _as_batch(batch: Mapping[str, np.ndarray] | Sequence[Mapping[str, np.ndarray]]) -> Batch:
+    return dict(batch) if isinstance(batch, Mapping) else stack(batch)
+
+
+def _count(batch: Batch) -> int:
+    return len(next(iter(batch.values())))
+
+
+def _ms(seconds: float | None) -> int:
+    return 0 if seconds is None else max(1, int(seconds * 1000))
+
+
+class ReplayClient:
+    def __init__(
+        self,
+        target: str,
+        *,
+        table: str = DEFAULT_TABLE,
+        token: str | None = None,
+        token_file: str | None = None,
+        root_cert: str | bytes | None = None,
+        server_name: str | None = None,
+        timeout: float = 30.0,
+        retries: int = 8,
+        max_message_bytes: int = grpc_common.DEFAULT_MAX_MESSAGE_BYTES,
+    ):
+        """target "host:port". token: bearer token (else token_file, else $DECADQN_TOKEN).
+        root_cert: PEM (path or bytes) of the server's CA, enabling TLS. timeout: default
+        deadline of unary calls and the default rate-limiter wait of inserts and samples."""
+        self.target, self.table, self.timeout, self.retries = target, table, timeout, retries
+        token = token or grpc_common.load_token(token_file)
+        self._channel = grpc_common.open_channel(target, token=token, root_cert=root_cert,
+                                                 server_name=server_name, max_message_bytes=max_message_bytes)
+        self._stub = replay_pb2_grpc.ReplayServiceStub(self._channel)
+
+    # -- lifecycle -----------------------------------------------------------------
+    def close(self) -> None:
+        self._channel.close()
+
+    def __enter__(self) -> "ReplayClient":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def wait_ready(self, timeout: float | None = None) -> None:
+        """Block until the channel connects (raises grpc.FutureTimeoutError)."""
+        grpc.channel_ready_future(self._channel).result(timeout=timeout or self.timeout)
+
+    def _retry(self, call):
+        return grpc_common.with_retries(call, attempts=self.retries)
+
+    # -- unary ---------------------------------------------------------------------
+    def info(self, table: str | None = None, timeout: float | None = None) -> replay_pb2.TableInfo:
+        """Size, counters, spec and rate-limiter state of one table."""
+        request = replay_pb2.InfoRequest(table=table or self.table)
+        response = self._retry(lambda: self._stub.Info(request, timeout=timeout or self.timeout))
+        return response.tables[0]
+
+    def spec(self, table: str | None = None, timeout: float | None = None) -> TableSpec | None:
+        info = self.info(table, timeout)
+        return TableSpec.from_proto(info.spec) if info.spec.fields else None
+
+    def checkpoint(self, table: str | None = None, timeout: float | None = None) -> replay_pb2.TableInfo:
+        """Write a checkpoint now; returns the counters it holds and its path
+        (last_checkpoint_path)."""
+        request = replay_pb2.CheckpointRequest(table=table or self.table)
+        response = self._retry(lambda: self._stub.Checkpoint(request, timeout=timeout or self.timeout * 4))
+        return response.tables[0]
+
+    def insert(self, batch: Mapping[str, np.ndarray] | Sequence[Mapping[str, np.ndarray]], *,
+               spec: TableSpec | None = None, table: str | None = None,
+               timeout: float | None = None) -> np.ndarray:
+        """Store K sequences (a dict of [K, ...] arrays, or a list of per-sequence dicts)
+        all-or-nothing; returns their keys."""
+        request = make_insert_request(_as_batch(batch), table or self.table, spec, timeout or self.timeout)
+        t = timeout or self.timeout
+
+        def call():
+            (ack,) = list(self._stub.Insert(iter([request]), timeout=t + _MARGIN_S))
+            return np.arange(ack.first_key, ack.first_key + ack.count, dtype=np.int64)
+
+        return self._retry(call)
+
+    # -- streams -------------------------------------------------------------------
+    def writer(self, *, batch_sequences: int = 16, max_in_flight_bytes: int = 64 << 20,
+               spec: TableSpec | None = None, table: str | None = None,
+               timeout: float | None = None) -> "ReplayWriter":
+        """A streaming writer; see ReplayWriter."""
+        return ReplayWriter(self, table or self.table, batch_sequences, max_in_flight_bytes, spec,
+                            timeout or self.timeout)
+
+    def sample(self, batch_size: int, *, num_batches: int | None = None, prefetch: int = 2,
+               table: str | None = None, timeout: float | None = -1.0, with_keys: bool = False) -> "SampleIterator":
+        """Iterate over batches (dicts of read-only [B, ...] arrays) fetched ahead by a
+        background thread. num_batches None: until close(). timeout: how long one batch may
+        wait for the rate limiter (default: the client's timeout; None: forever, e.g. a
+        learner waiting for min_size). with_keys adds "_key" [B] int64 (field names cannot
+        start with "_")."""
+        timeout = self.timeout if timeout == -1.0 else timeout
+        return SampleIterator(self, table or self.table, batch_size, num_batches, prefetch, timeout, with_keys)
+
+    def sample_batch(self, batch_size: int, *, table: str | None = None, timeout: float | None = -1.0,
+                     with_keys: bool = False) -> Batch:
+        """One batch, synchronously."""
+        with self.sample(batch_size, num_batches=1, prefetch=1, table=table, timeout=timeout,
+                         with_keys=with_keys) as it:
+            return next(it)
+
+
+def make_insert_request(batch: Batch, table: str, spec: TableSpec | None, timeout: float | None) -> replay_pb2.InsertRequest:
+    request = replay_pb2.InsertRequest(table=table, timeout_ms=_ms(timeout))
+    fill_map(request.fields, batch)
+    if spec is not None:
+        spec.to_proto(request.spec)
+    return request
+
+
+class ReplayWriter:
+    """Streams inserts over one long-lived call, each request acknowledged by the server.
+
+    append() buffers single sequences into requests of batch_sequences; append_batch()
+    sends a stacked batch as one request. Requests sent but not yet acknowledged are
+    bounded by max_in_flight_bytes: append blocks (backpressure) until acks free room, or
+    raises TimeoutError after `timeout`. If the connection drops (UNAVAILABLE) the writer
+    reconnects with backoff and resends what was not acknowledged. Any other error (e.g.
+    INVALID_ARGUMENT for a malformed sequence) ends the stream and is raised, as a
+    grpc.RpcError, by the next append/flush/close.
+    """
+
+    def __init__(self, client: ReplayClient, table: str, batch_sequences: int, max_in_flight_bytes: int,
+                 spec: TableSpec | None, timeout: float):
+        if batch_sequences < 1:
+            raise ValueError("batch_sequences must be >= 1")
+        self._client, self.table, self.batch_sequences = client, table, batch_sequences
+        self.max_in_flight_bytes, self.timeout = max_in_flight_bytes, timeout
+        self._spec = spec  # sent once with the first request, so a spec-less table adopts it
+        self._buffer: list[Mapping[str, np.ndarray]] = []
+        self._cond = threading.Condition()
+        self._pending: deque[tuple[replay_pb2.InsertRequest, int, int]] = deque()  # request, sequences, bytes
+        self._in_flight = 0
+        self._error: BaseException | None = None
+        self._closed = False
+        self.acked_sequences = 0
+        self.acked_keys: list[tuple[int, int]] = []  # (first_key, count) per acknowledged request
+        self._queue: queue.Queue = queue.Queue()
+        self._call = None
+        self._thread = threading.Thread(target=self._run, name="replay-writer", daemon=True)
+        self._thread.start()
+
+    # -- caller side ---------------------------------------------------------------
+    def append(self, sequence: Mapping[str, np.ndarray]) -> None:
+        self._buffer.append(sequence)
+        if len(self._buffer) >= self.batch_sequences:
+            self._send_buffer()
+
+    def append_batch(self, batch: Mapping[str, np.ndarray]) -> None:
+        self._send(dict(batch))
+
+    def _send_buffer(self) -> None:
+        if self._buffer:
+            batch, self._buffer = stack(self._buffer), []
+            self._send(batch)
+
+    def _send(self, batch: Batch) -> None:
+        request = make_insert_request(batch, self.table, self._spec, self.timeout)
+        self._spec = None
+        size = request.ByteSize()
+        deadline = time.monotonic() + self.timeout + _MARGIN_S
+        with self._cond:
+            while self._error is None and self._in_flight and self._in_flight + size > self.max_in_flight_bytes:
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    raise TimeoutError(f"replay writer: {self._in_flight} bytes unacknowledged for {self.timeout}s")
+                self._cond.wait(remaining)
+            self._raise_if_failed()
+            self._pending.append((request, _count(batch), size))
+            self._in_flight += size
+            self._queue.put(request)
+
+    def flush(self, timeout: float | None = None) -> None:
+        """Send buffered sequences and wait until everything sent is acknowledged."""
+        self._send_buffer()
+        deadline = time.monotonic() + (timeout or self.timeout + _MARGIN_S)
+        with self._cond:
+            while self._pending and self._error is None:
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    raise TimeoutError(f"replay writer: {len(self._pending)} requests unacknowledged")
+                self._cond.wait(remaining)
+            self._raise_if_failed()
+
+    def close(self, timeout: float | None = None) -> None:
+        """Flush, then end the stream."""
+        if self._closed:
+            return
+        try:
+            self.flush(timeout)
+        finally:
+            self._end()
+            self._thread.join(timeout=self.timeout)
+            if self._call is not None and self._thread.is_alive():
+                self._call.cancel()
+
+    def __enter__(self) -> "ReplayWriter":
+        return self
+
+    def __exit__(self, exc_type, *exc) -> None:
+        if exc_type is None:
+            self.close()
+        else:  # don't block on acks while an exception is already on its way
+            self._end()
+            if self._call is not None:
+                self._call.cancel()
+
+    def _end(self) -> None:
+        with self._cond:  # under the lock, so a reconnect cannot swap the queue in between
+            self._closed = True
+            self._queue.put(_END)
+
+    @property
+    def in_flight_bytes(self) -> int:
+        with self._cond:
+            return self._in_flight
+
+    def _raise_if_failed(self) -> None:
+        if self._error is not None:
+            raise self._error
+
+    # -- background: one call at a time, reopened on UNAVAILABLE -------------------
+    def _requests(self, q: queue.Queue):
+        while True:
+            item = q.get()
+            if item is _END:
+                return
+            yield item
+
+    def _run(self) -> None:
+        delays = None
+        while True:
+            with self._cond:
+                if self._closed and not self._pending:
+                    return
+                # A fresh queue per call: the old call's request iterator may still hold
+                # the previous one; unacknowledged requests go first, in order.
+                q = queue.Queue()
+                for request, _, _ in self._pending:
+                    q.put(request)
+                old, self._queue = self._queue, q
+                if self._closed:
+                    q.put(_END)
+            old.put(_END)
+            # Requests queued on the old queue after the copy were also appended to
+            # _pending under the lock, so they are already in q.
+            try:
+                self._call = self._client._stub.Insert(self._requests(q))
+                for ack in self._call:
+                    with self._cond:
+                        _, count, size = self._pending.popleft()
+                        self._in_flight -= size
+                        self.acked_sequences += count
+                        self.acked_keys.append((ack.first_key, ack.count))
+                        self._cond.notify_all()
+                    delays = None
+                with self._cond:  # the call ended after our _END
+                    if self._pending:
+                        self._error = RuntimeError(f"replay writer: stream ended with {len(self._pending)} "
+                                                   "requests unacknowledged")
+                    self._cond.notify_all()
+                return
+            except grpc.RpcError as err:
+                if err.code() == grpc.StatusCode.CANCELLED and self._closed:
+                    return
+                if err.code() in grpc_common.RETRYABLE:
+                    delays = delays or iter(grpc_common.backoff_delays(self._client.retries))
+                    delay = next(delays, None)
+                    if delay is not None:
+                        log.info("replay writer: %s, reconnecting in %.2fs", err.code().name, delay)
+                        time.sleep(delay)
+                        continue
+                with self._cond:
+                    self._error = err
+                    self._cond.notify_all()
+                return
+
+
+
+class SampleIterator:
+    """Batches from one Sample stream, fetched ahead into a bounded queue by a background
+    thread (at most `prefetch` batches wait decoded; the server draws a batch only when
+    the stream has room, so prefetching takes little from the rate limiter). Reopens the
+    stream on UNAVAILABLE; any other error is raised by next()."""
+
+    def __init__(self, client: ReplayClient, table: str, batch_size: int, num_batches: int | None,
+                 prefetch: int, timeout: float | None, with_keys: bool):
+        if batch_size < 1 or prefetch < 1:
+            raise ValueError("batch_size and prefetch must be >= 1")
+        self._client, self.table, self.batch_size = client, table, batch_size
+        self._remaining = num_batches
+        self.timeout, self._with_keys = timeout, with_keys
+        self._queue: queue.Queue = queue.Queue(maxsize=prefetch)
+        self._closed = threading.Event()
+        self._call = None
+        self._finished = False
+        self._thread = threading.Thread(target=self._run, name="replay-sampler", daemon=True)
+        self._thread.start()
+
+    def __iter__(self) -> Iterator[Batch]:
+        return self
+
+    def __next__(self) -> Batch:
+        if self._finished:
+            raise StopIteration
+        wait = None if self.timeout is None else self.timeout + _MARGIN_S
+        try:
+            item = self._queue.get(timeout=wait)
+        except queue.Empty:
+            raise TimeoutError(f"replay sampler: no batch within {wait}s") from None
+        if item is _END:
+            self._finished = True
+            raise StopIteration
+        if isinstance(item, BaseException):
+            self._finished = True
+            raise item
+        return item
+
+    def close(self) -> None:
+        self._closed.set()
+        if self._call is not None:
+            self._call.cancel()
+        self._thread.join(timeout=5)
+
+    def __enter__(self) -> "SampleIterator":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def _put(self, item) -> bool:
+        while not self._closed.is_set():
+            try:
+                self._queue.put(item, timeout=0.1)
+                return True
+            except queue.Full:
+                continue
+        return False
+
+    def _run(self) -> None:
+        delays = None
+        while not self._closed.is_set():
+            if self._remaining == 0:  # the stream broke after its last batch arrived
+                self._put(_END)
+                return
+            request = replay_pb2.SampleRequest(table=self.table, batch_size=self.batch_size,
+                                               num_batches=self._remaining or 0, timeout_ms=_ms(self.timeout))
+            try:
+                self._call = self._client._stub.Sample(request)
+                if self._closed.is_set():
+                    self._call.cancel()
+                for response in self._call:
+                    batch = from_map(response.fields)
+                    if self._with_keys:
+                        batch["_key"] = np.asarray(response.keys, dtype=np.int64)
+                    if not self._put(batch):
+                        return
+                    delays = None
+                    if self._remaining is not None:
+                        self._remaining -= 1
+                self._put(_END)
+                return
+            except grpc.RpcError as err:
+                if self._closed.is_set():
+                    return
+                if err.code() in grpc_common.RETRYABLE:
+                    delays = delays or iter(grpc_common.backoff_delays(self._client.retries))
+                    delay = next(delays, None)
+                    if delay is not None:
+                        log.info("replay sampler: %s, reconnecting in %.2fs", err.code().name, delay)
+                        time.sleep(delay)
+                        continue
+                self._put(err)
+                return

@@ -1,0 +1,341 @@
+"""The replay gRPC server: tables, validation, rate limiting, auth, health, checkpoints, metrics."""
+from __future__ import annotations
+
+import logging
+import re
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+
+import grpc
+
+from services import grpc_common
+from services.proto_gen.decadqn.v1 import replay_pb2, replay_pb2_grpc
+from services.replay.checkpoint import CheckpointError, Checkpointer
+from services.replay.metrics import ReplayMetrics
+from services.replay.rate_limiter import RateLimiter
+from services.replay.spec import TableSpec
+from services.replay.table import Cancelled, SpecMismatch, Table, WaitTimeout
+from services.replay.tensors import TensorError, fill_map
+from services.replay.validation import Rejection, validate_insert
+
+log = logging.getLogger(__name__)
+
+SERVICE_NAME = "decadqn.v1.ReplayService"
+DEFAULT_TABLE = "replay"
+_TABLE_NAME = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.-]*$")  # it names a checkpoint directory
+
+
+@dataclass
+class TableConfig:
+    name: str = DEFAULT_TABLE
+    max_size: int = 10_000
+    min_size: int = 1
+    samples_per_insert: float | None = None
+    error_buffer: float | None = None
+    spec: TableSpec | None = None  # None: taken from the first insert
+    seed: int | None = None
+
+
+@dataclass
+class ServerConfig:
+    host: str = "127.0.0.1"
+    port: int = 0
+    tables: list[TableConfig] = field(default_factory=lambda: [TableConfig()])
+    token: str | None = None
+    tls_cert: str | None = None
+    tls_key: str | None = None
+    checkpoint_dir: str | None = None
+    checkpoint_interval_s: float = 0.0  # 0: only on request and at shutdown
+    checkpoint_keep: int = 2
+    metrics_port: int = 0  # 0: no metrics endpoint
+    metrics_host: str = "127.0.0.1"
+    max_message_bytes: int = grpc_common.DEFAULT_MAX_MESSAGE_BYTES
+    max_insert_sequences: int = 4096
+    max_batch_size: int = 4096
+    workers: int = 64  # every blocked or streaming call holds one
+
+
+class ReplayServicer(replay_pb2_grpc.ReplayServiceServicer):
+    def __init__(self, server: "ReplayServer"):
+        self._s = server
+
+    # -- helpers -------------------------------------------------------------------
+    def _table(self, name: str, context) -> Table:
+        table = self._s.tables.get(name or DEFAULT_TABLE)
+        if table is None:
+            self._reject(context, Rejection(grpc.StatusCode.NOT_FOUND, "unknown_table",
+                                            f"no table {name!r}; tables: {sorted(self._s.tables)}"))
+        return table
+
+    def _reject(self, context, rejection: Rejection):
+        self._s.metrics.rejected.labels(rejection.reason).inc()
+        context.abort(rejection.code, rejection.message)
+
+    @staticmethod
+    def _deadline(context, timeout_ms: int) -> float | None:
+        now = time.monotonic()
+        limits = []
+        remaining = context.time_remaining()
+        if remaining is not None:
+            limits.append(now + remaining)
+        if timeout_ms:
+            limits.append(now + timeout_ms / 1000)
+        return min(limits) if limits else None
+
+    def _wait_failed(self, context, table: Table, err: Exception):
+        if isinstance(err, WaitTimeout):
+            self._s.metrics.rejected.labels("deadline").inc()
+            context.abort(grpc.StatusCode.DEADLINE_EXCEEDED, str(err))
+        if context.is_active():  # the table closed under a live caller: tell it to retry elsewhere/later
+            context.abort(grpc.StatusCode.UNAVAILABLE, f"table {table.name}: server shutting down")
+
+    # -- RPCs ----------------------------------------------------------------------
+    def Insert(self, request_iterator, context):
+        for request in request_iterator:
+            response = self._insert_one(request, context)
+            if response is None:
+                return
+            yield response
+
+    def _insert_one(self, request: replay_pb2.InsertRequest, context) -> replay_pb2.InsertResponse | None:
+        """Validate and store one request; None when the client left while it waited."""
+        started = time.perf_counter()
+        table = self._table(request.table, context)
+        try:
+            spec = self._spec_for(table, request)
+            arrays, count = validate_insert(spec, request.fields, self._s.config.max_insert_sequences)
+            reason = table.limiter.never_admits("insert", count)
+            if reason:
+                raise Rejection(grpc.StatusCode.INVALID_ARGUMENT, "rate_limit_config", f"table {table.name}: {reason}")
+            if table.spec is None:
+                table.adopt_spec(spec)
+        except Rejection as err:
+            self._reject(context, err)
+        except SpecMismatch as err:
+            self._reject(context, Rejection(grpc.StatusCode.INVALID_ARGUMENT, "spec_mismatch", str(err)))
+        try:
+            first_key, size, waited = table.insert(arrays, count, self._deadline(context, request.timeout_ms),
+                                                   context.is_active)
+        except (WaitTimeout, Cancelled) as err:
+            self._wait_failed(context, table, err)
+            return None
+        m, name = self._s.metrics, table.name
+        m.inserted.labels(name).inc(count)
+        m.inserted_bytes.labels(name).inc(count * spec.sequence_nbytes)
+        m.size.labels(name).set(size)
+        m.cursor.labels(name).set(table.limiter.cursor)
+        m.blocked.labels(name, "insert").inc(waited)
+        m.insert_latency.labels(name).observe(time.perf_counter() - started)
+        return replay_pb2.InsertResponse(first_key=first_key, count=count, table_size=size)
+
+    @staticmethod
+    def _spec_for(table: Table, request: replay_pb2.InsertRequest) -> TableSpec:
+        """The spec to check this request against; adopted by the table only once the data passes."""
+        try:
+            if request.HasField("spec") and request.spec.fields:
+                given = TableSpec.from_proto(request.spec)
+                if table.spec is not None and given != table.spec:
+                    raise SpecMismatch(f"table {table.name}: request spec {given.to_dicts()} differs from "
+                                       f"the table's {table.spec.to_dicts()}")
+                return given
+            if table.spec is not None:
+                return table.spec
+            return TableSpec.infer(request.fields)
+        except TensorError as err:
+            raise Rejection(grpc.StatusCode.INVALID_ARGUMENT, "spec", str(err)) from err
+        except ValueError as err:
+            if isinstance(err, SpecMismatch):
+                raise
+            raise Rejection(grpc.StatusCode.INVALID_ARGUMENT, "spec", f"invalid spec in request: {err}") from err
+
+    def Sample(self, request: replay_pb2.SampleRequest, context):
+        table = self._table(request.table, context)
+        size = request.batch_size
+        limit = self._s.config.max_batch_size
+        if size == 0:
+            self._reject(context, Rejection(grpc.StatusCode.INVALID_ARGUMENT, "batch_size", "batch_size must be >= 1"))
+        if size > limit:
+            self._reject(context, Rejection(grpc.StatusCode.RESOURCE_EXHAUSTED, "too_large",
+                                            f"batch_size {size} exceeds the limit {limit}"))
+        if table.spec is not None and size * table.spec.sequence_nbytes > self._s.config.max_message_bytes:
+            self._reject(context, Rejection(
+                grpc.StatusCode.RESOURCE_EXHAUSTED, "too_large",
+                f"batch of {size} x {table.spec.sequence_nbytes} bytes exceeds the message limit "
+                f"{self._s.config.max_message_bytes}"))
+        reason = table.limiter.never_admits("sample", size)
+        if reason:
+            self._reject(context, Rejection(grpc.StatusCode.INVALID_ARGUMENT, "rate_limit_config",
+                                            f"table {table.name}: {reason}"))
+        m, name, sent = self._s.metrics, table.name, 0
+        while request.num_batches == 0 or sent < request.num_batches:
+            started = time.perf_counter()
+            try:
+                arrays, keys, table_size, waited = table.sample(size, self._deadline(context, request.timeout_ms),
+                                                                context.is_active)
+            except (WaitTimeout, Cancelled) as err:
+                self._wait_failed(context, table, err)
+                return
+            response = replay_pb2.SampleResponse(keys=keys.tolist(), table_size=table_size)
+            fill_map(response.fields, arrays)
+            m.sampled.labels(name).inc(size)
+            m.sampled_bytes.labels(name).inc(size * table.spec.sequence_nbytes)
+            m.cursor.labels(name).set(table.limiter.cursor)
+            m.blocked.labels(name, "sample").inc(waited)
+            m.sample_latency.labels(name).observe(time.perf_counter() - started)
+            yield response
+            sent += 1
+
+    def Info(self, request: replay_pb2.InfoRequest, context) -> replay_pb2.InfoResponse:
+        tables = [self._table(request.table, context)] if request.table else list(self._s.tables.values())
+        return replay_pb2.InfoResponse(tables=[table_info(t.info()) for t in tables])
+
+    def Checkpoint(self, request: replay_pb2.CheckpointRequest, context) -> replay_pb2.CheckpointResponse:
+        if self._s.checkpointer is None:
+            context.abort(grpc.StatusCode.FAILED_PRECONDITION, "server started without --checkpoint-dir")
+        tables = [self._table(request.table, context)] if request.table else list(self._s.tables.values())
+        response = replay_pb2.CheckpointResponse()
+        for table in tables:
+            try:
+                info = self._s.checkpoint_table(table)
+            except CheckpointError as err:
+                context.abort(grpc.StatusCode.FAILED_PRECONDITION, str(err))
+            except OSError as err:
+                context.abort(grpc.StatusCode.INTERNAL, f"table {table.name}: checkpoint failed: {err}")
+            response.tables.append(info)
+        return response
+
+
+def table_info(d: dict) -> replay_pb2.TableInfo:
+    lim, stats = d["rate_limiter"], d["stats"]
+    info = replay_pb2.TableInfo(
+        name=d["name"], max_size=d["max_size"], size=d["size"], inserts=d["inserts"], samples=d["samples"],
+        first_key=d["first_key"], inserted_bytes=stats.inserted_bytes, sampled_bytes=stats.sampled_bytes,
+        checkpoints=stats.checkpoints, last_checkpoint_path=stats.last_checkpoint_path,
+        rate_limiter=replay_pb2.RateLimiterInfo(
+            min_size=lim["min_size"], samples_per_insert=lim["samples_per_insert"] or 0.0,
+            error_buffer=lim["error_buffer"] or 0.0, cursor=lim["cursor"],
+            min_diff=lim["min_diff"], max_diff=lim["max_diff"],
+            insert_blocked_seconds=stats.insert_blocked_s, sample_blocked_seconds=stats.sample_blocked_s),
+    )
+    if d["spec"] is not None:
+        d["spec"].to_proto(info.spec)
+    return info
+
+
+class ReplayServer:
+    """Owns the tables and the gRPC server. start() binds and returns the port; stop()
+    drains calls and writes a final checkpoint."""
+
+    def __init__(self, config: ServerConfig):
+        self.config = config
+        grpc_common.check_bind(config.host, config.token)
+        if bool(config.tls_cert) != bool(config.tls_key):
+            raise ValueError("TLS needs both a certificate and a key")
+        self.metrics = ReplayMetrics()
+        self.tables: dict[str, Table] = {}
+        for tc in config.tables:
+            if not _TABLE_NAME.match(tc.name):
+                raise ValueError(f"table name {tc.name!r} must match {_TABLE_NAME.pattern}")
+            if tc.name in self.tables:
+                raise ValueError(f"duplicate table {tc.name!r}")
+            limiter = RateLimiter(tc.min_size, tc.samples_per_insert, tc.error_buffer)
+            self.tables[tc.name] = Table(tc.name, tc.max_size, limiter, tc.spec, tc.seed)
+        self.checkpointer = None
+        if config.checkpoint_dir:
+            self.checkpointer = Checkpointer(config.checkpoint_dir, config.checkpoint_keep)
+            for table in self.tables.values():
+                self.checkpointer.restore_latest(table)
+        self._saved_at: dict[str, tuple[int, int]] = {
+            name: (t.limiter.inserts, t.limiter.samples) for name, t in self.tables.items()}
+        for name, table in self.tables.items():
+            self.metrics.size.labels(name).set(table.size)
+            self.metrics.max_size.labels(name).set(table.max_size)
+            self.metrics.cursor.labels(name).set(table.limiter.cursor)
+        self._grpc: grpc.Server | None = None
+        self._health = None
+        self._stop = threading.Event()
+        self._ticker: threading.Thread | None = None
+        self.port: int | None = None
+        self.metrics_port: int | None = None
+
+    def start(self) -> int:
+        cfg = self.config
+        interceptors = []
+        if cfg.token:
+            interceptors.append(grpc_common.BearerTokenInterceptor(
+                cfg.token, on_reject=lambda _method: self.metrics.rejected.labels("unauthenticated").inc()))
+        self._grpc = grpc.server(
+            ThreadPoolExecutor(max_workers=cfg.workers, thread_name_prefix="replay-rpc"),
+            interceptors=interceptors, options=grpc_common.channel_options(cfg.max_message_bytes),
+            maximum_concurrent_rpcs=cfg.workers,
+        )
+        replay_pb2_grpc.add_ReplayServiceServicer_to_server(ReplayServicer(self), self._grpc)
+        self._health = grpc_common.add_health(self._grpc, [SERVICE_NAME])
+        address = grpc_common.host_port(cfg.host, cfg.port)
+        if cfg.tls_cert:
+            self.port = self._grpc.add_secure_port(address, grpc_common.server_credentials(cfg.tls_cert, cfg.tls_key))
+        else:
+            self.port = self._grpc.add_insecure_port(address)
+        if not self.port:
+            raise OSError(f"cannot bind {address}")
+        self._grpc.start()
+        if cfg.metrics_port:
+            self.metrics_port = self.metrics.serve(cfg.metrics_port, cfg.metrics_host)
+        if self.checkpointer and cfg.checkpoint_interval_s > 0:
+            self._ticker = threading.Thread(target=self._checkpoint_loop, name="replay-checkpoints", daemon=True)
+            self._ticker.start()
+        return self.port
+
+    def checkpoint_table(self, table: Table) -> replay_pb2.TableInfo:
+        started = time.monotonic()
+        path, meta = self.checkpointer.save(table)
+        self._saved_at[table.name] = (meta["inserts"], meta["samples"])
+        table.stats.checkpoints += 1
+        table.stats.last_checkpoint_path = str(path)
+        self.metrics.checkpoints.labels(table.name).inc()
+        self.metrics.checkpoint_duration.labels(table.name).observe(time.monotonic() - started)
+        self.metrics.last_checkpoint.labels(table.name).set(meta["created_unix"])
+        info = table_info(table.info())
+        # Counters as stored in the file, not as they are now (samples went on meanwhile).
+        info.size, info.inserts, info.samples = meta["size"], meta["inserts"], meta["samples"]
+        info.first_key = meta["inserts"] - meta["size"]
+        info.rate_limiter.cursor = meta["rate_limiter"]["cursor"]
+        info.inserted_bytes, info.sampled_bytes = meta["stats"]["inserted_bytes"], meta["stats"]["sampled_bytes"]
+        return info
+
+    def checkpoint_all(self, only_changed: bool = False) -> None:
+        for name, table in self.tables.items():
+            if table.spec is None:
+                continue
+            if only_changed and self._saved_at.get(name) == (table.limiter.inserts, table.limiter.samples):
+                continue
+            try:
+                self.checkpoint_table(table)
+            except (OSError, CheckpointError) as err:
+                log.error("table %s: checkpoint failed: %s", name, err)
+
+    def _checkpoint_loop(self) -> None:
+        while not self._stop.wait(self.config.checkpoint_interval_s):
+            self.checkpoint_all(only_changed=True)
+
+    def wait(self, timeout: float | None = None) -> bool:
+        return self._stop.wait(timeout)
+
+    def stop(self, grace: float = 5.0, checkpoint: bool = True) -> None:
+        """Refuse new calls, wake blocked ones, let running ones finish, then checkpoint."""
+        if self._stop.is_set():
+            return
+        self._stop.set()
+        if self._health is not None:
+            self._health.enter_graceful_shutdown()
+        for table in self.tables.values():
+            table.close()
+        if self._grpc is not None:
+            self._grpc.stop(grace).wait(grace + 1)
+        if self._ticker is not None:
+            self._ticker.join(timeout=60)
+        if checkpoint and self.checkpointer is not None:
+            self.checkpoint_all(only_changed=True)
+        self.metrics.stop()

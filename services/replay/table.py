@@ -1,0 +1,218 @@
+"""One replay table: preallocated numpy ring buffers per field, FIFO eviction, uniform
+sampling, and the rate limiter, all behind one condition variable.
+
+Keys are insert indices: the table holds keys [inserts - size, inserts), key k in slot
+k % max_size. Data moves in and out only under the lock, so a sample can never see a
+half-written sequence, and an insert is stored whole or not at all.
+"""
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Callable, Iterator, Mapping
+from contextlib import contextmanager
+from dataclasses import dataclass
+
+import numpy as np
+
+from services.replay.rate_limiter import RateLimiter
+from services.replay.spec import TableSpec
+
+_POLL_S = 0.2  # how often a blocked caller re-checks that its client is still there
+
+
+class WaitTimeout(Exception):
+    """The rate limiter did not admit the call before its deadline."""
+
+
+class Cancelled(Exception):
+    """The client went away, or the table closed, while the call was waiting."""
+
+
+class SpecMismatch(ValueError):
+    pass
+
+
+@dataclass
+class Stats:
+    inserted_bytes: int = 0
+    sampled_bytes: int = 0
+    insert_blocked_s: float = 0.0
+    sample_blocked_s: float = 0.0
+    checkpoints: int = 0
+    last_checkpoint_path: str = ""
+
+
+class Table:
+    def __init__(self, name: str, max_size: int, limiter: RateLimiter,
+                 spec: TableSpec | None = None, seed: int | None = None):
+        if max_size < 1:
+            raise ValueError(f"table {name}: max_size must be >= 1, got {max_size}")
+        if limiter.min_size > max_size:
+            raise ValueError(f"table {name}: min_size {limiter.min_size} > max_size {max_size} could never sample")
+        self.name, self.max_size, self.limiter = name, max_size, limiter
+        self.spec: TableSpec | None = None
+        self.size = 0
+        self.stats = Stats()
+        self._buffers: dict[str, np.ndarray] = {}
+        self._rng = np.random.default_rng(seed)
+        self._cond = threading.Condition()
+        self._frozen = False
+        self._closed = False
+        if spec is not None:
+            self._allocate(spec)
+
+    # -- spec ----------------------------------------------------------------------
+    def _allocate(self, spec: TableSpec) -> None:
+        # np.zeros maps untouched pages lazily: a large table costs memory as it fills.
+        self._buffers = {f.name: np.zeros((self.max_size, *f.shape), f.np_dtype) for f in spec.fields}
+        self.spec = spec
+
+    def adopt_spec(self, spec: TableSpec) -> TableSpec:
+        """Set the spec of a table created without one; check it against an existing one."""
+        with self._cond:
+            if self.spec is None:
+                self._allocate(spec)
+            elif spec != self.spec:
+                raise SpecMismatch(f"table {self.name}: spec {spec.to_dicts()} differs from the table's {self.spec.to_dicts()}")
+            return self.spec
+
+    @property
+    def first_key(self) -> int:
+        return self.limiter.inserts - self.size
+
+    # -- waiting -------------------------------------------------------------------
+    def _wait(self, ready: Callable[[], bool], deadline: float | None, is_active: Callable[[], bool] | None) -> float:
+        if ready():
+            return 0.0
+        start = time.monotonic()
+        while not ready():
+            if self._closed or (is_active is not None and not is_active()):
+                raise Cancelled(f"table {self.name}: call ended while waiting for the rate limiter")
+            step = _POLL_S
+            if deadline is not None:
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    raise WaitTimeout(self._blocked_reason())
+                step = min(step, remaining)
+            self._cond.wait(step)
+        return time.monotonic() - start
+
+    def _blocked_reason(self) -> str:
+        lim = self.limiter
+        return (f"table {self.name}: rate limiter did not admit the call before its deadline "
+                f"(size {self.size}, min_size {lim.min_size}, cursor {lim.cursor:g} in "
+                f"[{lim.min_diff:g}, {lim.max_diff:g}], checkpointing={self._frozen})")
+
+    # -- data ----------------------------------------------------------------------
+    def insert(self, arrays: Mapping[str, np.ndarray], count: int, deadline: float | None = None,
+               is_active: Callable[[], bool] | None = None) -> tuple[int, int, float]:
+        """Store `count` validated sequences; returns (first_key, size, seconds blocked)."""
+        with self._cond:
+            if self.spec is None:
+                raise SpecMismatch(f"table {self.name} has no spec yet")
+            waited = self._wait(lambda: not self._frozen and self.limiter.can_insert(count, self.size),
+                                deadline, is_active)
+            first_key = self.limiter.inserts
+            start = first_key % self.max_size
+            skip = max(0, count - self.max_size)  # a batch larger than the table keeps its tail
+            start = (start + skip) % self.max_size
+            n_first = min(count - skip, self.max_size - start)
+            for name, buf in self._buffers.items():
+                a = arrays[name]
+                buf[start:start + n_first] = a[skip:skip + n_first]
+                if skip + n_first < count:
+                    buf[:count - skip - n_first] = a[skip + n_first:]
+            self.limiter.inserts += count
+            self.size = min(self.max_size, self.size + count)
+            self.stats.inserted_bytes += count * self.spec.sequence_nbytes
+            self.stats.insert_blocked_s += waited
+            self._cond.notify_all()
+            return first_key, self.size, waited
+
+    def sample(self, batch_size: int, deadline: float | None = None,
+               is_active: Callable[[], bool] | None = None) -> tuple[dict[str, np.ndarray], np.ndarray, int, float]:
+        """Draw batch_size sequences uniformly; returns (arrays [B, ...], keys, size, seconds blocked)."""
+        with self._cond:
+            waited = self._wait(lambda: self.limiter.can_sample(batch_size, self.size), deadline, is_active)
+            if self.size >= batch_size:
+                positions = self._rng.choice(self.size, batch_size, replace=False)
+            else:
+                positions = self._rng.integers(0, self.size, batch_size)
+            keys = self.first_key + positions.astype(np.int64)
+            slots = keys % self.max_size
+            out = {name: np.take(buf, slots, axis=0) for name, buf in self._buffers.items()}
+            self.limiter.samples += batch_size
+            self.stats.sampled_bytes += batch_size * self.spec.sequence_nbytes
+            self.stats.sample_blocked_s += waited
+            self._cond.notify_all()
+            return out, keys, self.size, waited
+
+    def info(self) -> dict:
+        with self._cond:
+            return self._describe()
+
+    def _describe(self) -> dict:
+        lim = self.limiter
+        return {
+            "name": self.name, "max_size": self.max_size, "size": self.size,
+            "inserts": lim.inserts, "samples": lim.samples, "first_key": self.first_key,
+            "spec": self.spec, "rate_limiter": {**lim.config(), "cursor": lim.cursor,
+                                                 "min_diff": lim.min_diff, "max_diff": lim.max_diff},
+            "stats": Stats(**vars(self.stats)),
+        }
+
+    # -- checkpoints ---------------------------------------------------------------
+    @contextmanager
+    def frozen(self) -> Iterator[tuple[dict, dict[str, list[np.ndarray]]]]:
+        """Hold inserts off and yield (state, contents) as of now: contents per field as
+        contiguous ring slices, oldest first. Samples go on (they only read the buffers);
+        the state is the counters they had when the freeze began."""
+        with self._cond:
+            while self._frozen:
+                self._cond.wait()
+            self._frozen = True
+            state = self._describe()
+            state["rng"] = self._rng.bit_generator.state
+            start = self.first_key % self.max_size
+            head = min(self.size, self.max_size - start)
+            views = {name: [buf[start:start + head], buf[:self.size - head]] for name, buf in self._buffers.items()}
+        try:
+            yield state, views
+        finally:
+            with self._cond:
+                self._frozen = False
+                self._cond.notify_all()
+
+    def restore(self, state: Mapping, spec: TableSpec, arrays: Mapping[str, np.ndarray]) -> None:
+        """Load contents (oldest first) and counters saved by a checkpoint. A smaller
+        max_size keeps the newest sequences."""
+        with self._cond:
+            if self.limiter.inserts or self.size:
+                raise RuntimeError(f"table {self.name}: restore into a table that already holds data")
+            if self.spec is None:
+                self._allocate(spec)
+            elif spec != self.spec:
+                raise SpecMismatch(f"table {self.name}: checkpoint spec {spec.to_dicts()} differs from "
+                                   f"the configured {self.spec.to_dicts()}")
+            saved = int(state["size"])
+            inserts = int(state["inserts"])
+            keep = min(saved, self.max_size)
+            keys = np.arange(inserts - keep, inserts, dtype=np.int64)
+            slots = keys % self.max_size
+            for name, buf in self._buffers.items():
+                buf[slots] = arrays[name][saved - keep:]
+            self.size = keep
+            self.limiter.inserts, self.limiter.samples = inserts, int(state["samples"])
+            stats = state.get("stats", {})
+            self.stats.inserted_bytes = int(stats.get("inserted_bytes", 0))
+            self.stats.sampled_bytes = int(stats.get("sampled_bytes", 0))
+            if "rng" in state:
+                self._rng.bit_generator.state = state["rng"]
+            self._cond.notify_all()
+
+    def close(self) -> None:
+        """Wake every waiting caller so the server can shut down."""
+        with self._cond:
+            self._closed = True
+            self._cond.notify_all()
