@@ -98,7 +98,7 @@ class _Parser:
     def names_or_count(self, line: _Line, rest: str, what: str) -> tuple[str, ...]:
         tokens = rest.split()
         if not tokens:
-            raise self.lines.error(line, f"expected a number of {what} or a list of {what} names")
+            raise self.lines.error(line, f"expected a number of {what} or a list of {what[:-1]} names")
         if len(tokens) == 1 and _INT.match(tokens[0]):
             count = int(tokens[0])
             if count < 1:
