@@ -28,9 +28,9 @@ import numpy as np
 
 from services import grpc_common
 from services.proto_gen.decadqn.v1 import replay_pb2, replay_pb2_grpc
-from services.replay.server import DEFAULT_TABLE
+from services.replay.messages import decode_sample, encode_insert
+from services.replay.server import DEFAULT_TABLE, SERVICE_NAME
 from services.replay.spec import TableSpec
-from services.replay.tensors import fill_map, from_map
 
 log = logging.getLogger(__name__)
 
@@ -83,6 +83,12 @@ class ReplayClient:
         self._channel = grpc_common.open_channel(target, token=token, root_cert=root_cert,
                                                  server_name=server_name, max_message_bytes=max_message_bytes)
         self._stub = replay_pb2_grpc.ReplayServiceStub(self._channel)
+        # The bulk RPCs bypass the generated classes (see messages.py); same wire bytes.
+        self._insert = self._channel.stream_stream(
+            f"/{SERVICE_NAME}/Insert", response_deserializer=replay_pb2.InsertResponse.FromString)
+        self._sample = self._channel.unary_stream(
+            f"/{SERVICE_NAME}/Sample", request_serializer=replay_pb2.SampleRequest.SerializeToString,
+            response_deserializer=decode_sample)
 
     # -- lifecycle -----------------------------------------------------------------
     def close(self) -> None:
@@ -128,7 +134,7 @@ class ReplayClient:
         t = timeout or self.timeout
 
         def call():
-            (ack,) = list(self._stub.Insert(iter([request]), timeout=t + _MARGIN_S))
+            (ack,) = list(self._insert(iter([request]), timeout=t + _MARGIN_S))
             return np.arange(ack.first_key, ack.first_key + ack.count, dtype=np.int64)
 
         return self._retry(call)
@@ -159,12 +165,9 @@ class ReplayClient:
             return next(it)
 
 
-def make_insert_request(batch: Batch, table: str, spec: TableSpec | None, timeout: float | None) -> replay_pb2.InsertRequest:
-    request = replay_pb2.InsertRequest(table=table, timeout_ms=_ms(timeout))
-    fill_map(request.fields, batch)
-    if spec is not None:
-        spec.to_proto(request.spec)
-    return request
+def make_insert_request(batch: Batch, table: str, spec: TableSpec | None, timeout: float | None) -> bytes:
+    """An encoded InsertRequest (one copy of the arrays, into the message bytes)."""
+    return encode_insert(table, batch, None if spec is None else spec.to_proto(), _ms(timeout))
 
 
 class ReplayWriter:
@@ -188,7 +191,7 @@ class ReplayWriter:
         self._spec = spec  # sent once with the first request, so a spec-less table adopts it
         self._buffer: list[Mapping[str, np.ndarray]] = []
         self._cond = threading.Condition()
-        self._pending: deque[tuple[replay_pb2.InsertRequest, int, int]] = deque()  # request, sequences, bytes
+        self._pending: deque[tuple[bytes, int, int]] = deque()  # encoded request, sequences, bytes
         self._in_flight = 0
         self._error: BaseException | None = None
         self._closed = False
@@ -216,7 +219,7 @@ class ReplayWriter:
     def _send(self, batch: Batch) -> None:
         request = make_insert_request(batch, self.table, self._spec, self.timeout)
         self._spec = None
-        size = request.ByteSize()
+        size = len(request)
         deadline = time.monotonic() + self.timeout + _MARGIN_S
         with self._cond:
             while self._error is None and self._in_flight and self._in_flight + size > self.max_in_flight_bytes:
@@ -304,7 +307,7 @@ class ReplayWriter:
             # Requests queued on the old queue after the copy were also appended to
             # _pending under the lock, so they are already in q.
             try:
-                self._call = self._client._stub.Insert(self._requests(q))
+                self._call = self._client._insert(self._requests(q))
                 for ack in self._call:
                     with self._cond:
                         _, count, size = self._pending.popleft()
@@ -405,13 +408,12 @@ class SampleIterator:
             request = replay_pb2.SampleRequest(table=self.table, batch_size=self.batch_size,
                                                num_batches=self._remaining or 0, timeout_ms=_ms(self.timeout))
             try:
-                self._call = self._client._stub.Sample(request)
+                self._call = self._client._sample(request)
                 if self._closed.is_set():
                     self._call.cancel()
-                for response in self._call:
-                    batch = from_map(response.fields)
+                for batch, keys, _size in self._call:
                     if self._with_keys:
-                        batch["_key"] = np.asarray(response.keys, dtype=np.int64)
+                        batch["_key"] = keys
                     if not self._put(batch):
                         return
                     delays = None

@@ -2,22 +2,25 @@
 from __future__ import annotations
 
 import logging
+import queue
 import re
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 
 import grpc
 
 from services import grpc_common
-from services.proto_gen.decadqn.v1 import replay_pb2, replay_pb2_grpc
+from services.proto_gen.decadqn.v1 import replay_pb2
 from services.replay.checkpoint import CheckpointError, Checkpointer
 from services.replay.metrics import ReplayMetrics
 from services.replay.rate_limiter import RateLimiter
 from services.replay.spec import TableSpec
 from services.replay.table import Cancelled, SpecMismatch, Table, WaitTimeout
-from services.replay.tensors import TensorError, fill_map
+from services.replay.messages import InsertMessage, decode_insert, encode_sample
+from services.replay.tensors import TensorError
 from services.replay.validation import Rejection, validate_insert
 
 log = logging.getLogger(__name__)
@@ -57,9 +60,91 @@ class ServerConfig:
     workers: int = 64  # every blocked or streaming call holds one
 
 
-class ReplayServicer(replay_pb2_grpc.ReplayServiceServicer):
+class Malformed:
+    """Stands in for a request whose bytes did not parse, so the handler can answer
+    INVALID_ARGUMENT (a raising deserializer would make gRPC answer INTERNAL)."""
+
+    def __init__(self, error: Exception):
+        self.error = error
+
+
+_END = object()
+
+
+def _read_ahead(requests: Iterator, depth: int) -> Iterator:
+    """Receive the next requests on a thread of their own while this one stores the
+    current one: gRPC asks the transport for a message only when the iterator is advanced,
+    so without this the receive and the store would take turns."""
+    q: queue.Queue = queue.Queue(depth)
+    stopped = threading.Event()
+
+    def put(item) -> bool:
+        while not stopped.is_set():
+            try:
+                q.put(item, timeout=0.1)
+                return True
+            except queue.Full:
+                continue
+        return False
+
+    def pump() -> None:
+        try:
+            for request in requests:
+                if not put(request):
+                    return
+            put(_END)
+        except Exception as err:  # noqa: BLE001 - handed to the handler thread, which re-raises it
+            put(err)
+
+    threading.Thread(target=pump, name="replay-insert-recv", daemon=True).start()
+    try:
+        while True:
+            item = q.get()
+            if item is _END:
+                return
+            if isinstance(item, Exception):
+                raise item
+            yield item
+    finally:
+        stopped.set()
+
+
+def _safe(parse):
+    def parse_or_mark(data: bytes):
+        try:
+            return parse(data)
+        except Exception as err:  # noqa: BLE001 - any parser failure means "malformed", never a crash
+            return Malformed(err)
+    return parse_or_mark
+
+
+class ReplayServicer:
+    """The ReplayService methods. Registered by handlers() with the fast codecs of
+    messages.py for the bulk messages and the generated classes for the rest."""
+
     def __init__(self, server: "ReplayServer"):
         self._s = server
+
+    def handlers(self) -> grpc.GenericRpcHandler:
+        pb = replay_pb2
+        return grpc.method_handlers_generic_handler(SERVICE_NAME, {
+            "Insert": grpc.stream_stream_rpc_method_handler(
+                self.Insert, request_deserializer=_safe(decode_insert),
+                response_serializer=pb.InsertResponse.SerializeToString),
+            "Sample": grpc.unary_stream_rpc_method_handler(  # Sample yields encoded bytes
+                self.Sample, request_deserializer=_safe(pb.SampleRequest.FromString)),
+            "Info": grpc.unary_unary_rpc_method_handler(
+                self.Info, request_deserializer=_safe(pb.InfoRequest.FromString),
+                response_serializer=pb.InfoResponse.SerializeToString),
+            "Checkpoint": grpc.unary_unary_rpc_method_handler(
+                self.Checkpoint, request_deserializer=_safe(pb.CheckpointRequest.FromString),
+                response_serializer=pb.CheckpointResponse.SerializeToString),
+        })
+
+    def _check_parsed(self, request, context) -> None:
+        if isinstance(request, Malformed):
+            self._reject(context, Rejection(grpc.StatusCode.INVALID_ARGUMENT, "malformed",
+                                            f"request does not parse: {request.error}"))
 
     # -- helpers -------------------------------------------------------------------
     def _table(self, name: str, context) -> Table:
@@ -93,15 +178,16 @@ class ReplayServicer(replay_pb2_grpc.ReplayServiceServicer):
 
     # -- RPCs ----------------------------------------------------------------------
     def Insert(self, request_iterator, context):
-        for request in request_iterator:
+        for request in _read_ahead(request_iterator, depth=2):
             response = self._insert_one(request, context)
             if response is None:
                 return
             yield response
 
-    def _insert_one(self, request: replay_pb2.InsertRequest, context) -> replay_pb2.InsertResponse | None:
+    def _insert_one(self, request: InsertMessage, context) -> replay_pb2.InsertResponse | None:
         """Validate and store one request; None when the client left while it waited."""
         started = time.perf_counter()
+        self._check_parsed(request, context)
         table = self._table(request.table, context)
         try:
             spec = self._spec_for(table, request)
@@ -131,10 +217,10 @@ class ReplayServicer(replay_pb2_grpc.ReplayServiceServicer):
         return replay_pb2.InsertResponse(first_key=first_key, count=count, table_size=size)
 
     @staticmethod
-    def _spec_for(table: Table, request: replay_pb2.InsertRequest) -> TableSpec:
+    def _spec_for(table: Table, request: InsertMessage) -> TableSpec:
         """The spec to check this request against; adopted by the table only once the data passes."""
         try:
-            if request.HasField("spec") and request.spec.fields:
+            if request.spec is not None and request.spec.fields:
                 given = TableSpec.from_proto(request.spec)
                 if table.spec is not None and given != table.spec:
                     raise SpecMismatch(f"table {table.name}: request spec {given.to_dicts()} differs from "
@@ -151,6 +237,7 @@ class ReplayServicer(replay_pb2_grpc.ReplayServiceServicer):
             raise Rejection(grpc.StatusCode.INVALID_ARGUMENT, "spec", f"invalid spec in request: {err}") from err
 
     def Sample(self, request: replay_pb2.SampleRequest, context):
+        self._check_parsed(request, context)
         table = self._table(request.table, context)
         size = request.batch_size
         limit = self._s.config.max_batch_size
@@ -172,13 +259,11 @@ class ReplayServicer(replay_pb2_grpc.ReplayServiceServicer):
         while request.num_batches == 0 or sent < request.num_batches:
             started = time.perf_counter()
             try:
-                arrays, keys, table_size, waited = table.sample(size, self._deadline(context, request.timeout_ms),
-                                                                context.is_active)
+                response, _, _, waited = table.sample(size, self._deadline(context, request.timeout_ms),
+                                                      context.is_active, _encode_rows)
             except (WaitTimeout, Cancelled) as err:
                 self._wait_failed(context, table, err)
                 return
-            response = replay_pb2.SampleResponse(keys=keys.tolist(), table_size=table_size)
-            fill_map(response.fields, arrays)
             m.sampled.labels(name).inc(size)
             m.sampled_bytes.labels(name).inc(size * table.spec.sequence_nbytes)
             m.cursor.labels(name).set(table.limiter.cursor)
@@ -188,10 +273,12 @@ class ReplayServicer(replay_pb2_grpc.ReplayServiceServicer):
             sent += 1
 
     def Info(self, request: replay_pb2.InfoRequest, context) -> replay_pb2.InfoResponse:
+        self._check_parsed(request, context)
         tables = [self._table(request.table, context)] if request.table else list(self._s.tables.values())
         return replay_pb2.InfoResponse(tables=[table_info(t.info()) for t in tables])
 
     def Checkpoint(self, request: replay_pb2.CheckpointRequest, context) -> replay_pb2.CheckpointResponse:
+        self._check_parsed(request, context)
         if self._s.checkpointer is None:
             context.abort(grpc.StatusCode.FAILED_PRECONDITION, "server started without --checkpoint-dir")
         tables = [self._table(request.table, context)] if request.table else list(self._s.tables.values())
@@ -205,6 +292,17 @@ class ReplayServicer(replay_pb2_grpc.ReplayServiceServicer):
                 context.abort(grpc.StatusCode.INTERNAL, f"table {table.name}: checkpoint failed: {err}")
             response.tables.append(info)
         return response
+
+
+def _encode_rows(buffers, slots, keys, table_size) -> bytes:
+    """Encode a SampleResponse straight from the ring rows (runs under the table lock)."""
+    rows, batch = [], len(slots)
+    for name, buf in buffers.items():
+        per_row = buf[:1].nbytes
+        flat = memoryview(buf.reshape(-1).view("u1"))
+        chunks = [flat[s * per_row:(s + 1) * per_row] for s in slots.tolist()]
+        rows.append((name, buf.dtype.name, (batch, *buf.shape[1:]), chunks, batch * per_row))
+    return encode_sample(rows, keys, table_size)
 
 
 def table_info(d: dict) -> replay_pb2.TableInfo:
@@ -271,7 +369,7 @@ class ReplayServer:
             interceptors=interceptors, options=grpc_common.channel_options(cfg.max_message_bytes),
             maximum_concurrent_rpcs=cfg.workers,
         )
-        replay_pb2_grpc.add_ReplayServiceServicer_to_server(ReplayServicer(self), self._grpc)
+        self._grpc.add_generic_rpc_handlers((ReplayServicer(self).handlers(),))
         self._health = grpc_common.add_health(self._grpc, [SERVICE_NAME])
         address = grpc_common.host_port(cfg.host, cfg.port)
         if cfg.tls_cert:

@@ -21,6 +21,10 @@ from services.replay.spec import TableSpec
 _POLL_S = 0.2  # how often a blocked caller re-checks that its client is still there
 
 
+def _take(buffers: Mapping[str, np.ndarray], slots: np.ndarray, _keys, _size) -> dict[str, np.ndarray]:
+    return {name: np.take(buf, slots, axis=0) for name, buf in buffers.items()}
+
+
 class WaitTimeout(Exception):
     """The rate limiter did not admit the call before its deadline."""
 
@@ -64,8 +68,13 @@ class Table:
 
     # -- spec ----------------------------------------------------------------------
     def _allocate(self, spec: TableSpec) -> None:
-        # np.zeros maps untouched pages lazily: a large table costs memory as it fills.
-        self._buffers = {f.name: np.zeros((self.max_size, *f.shape), f.np_dtype) for f in spec.fields}
+        # Touch every page now: a table that does not fit in memory fails at start, not hours
+        # later, and the first pass through the ring does not pay page faults under the lock.
+        self._buffers = {}
+        for f in spec.fields:
+            buf = np.empty((self.max_size, *f.shape), f.np_dtype)
+            buf.fill(0)
+            self._buffers[f.name] = buf
         self.spec = spec
 
     def adopt_spec(self, spec: TableSpec) -> TableSpec:
@@ -130,9 +139,11 @@ class Table:
             self._cond.notify_all()
             return first_key, self.size, waited
 
-    def sample(self, batch_size: int, deadline: float | None = None,
-               is_active: Callable[[], bool] | None = None) -> tuple[dict[str, np.ndarray], np.ndarray, int, float]:
-        """Draw batch_size sequences uniformly; returns (arrays [B, ...], keys, size, seconds blocked)."""
+    def sample(self, batch_size: int, deadline: float | None = None, is_active: Callable[[], bool] | None = None,
+               gather: Callable | None = None) -> tuple[object, np.ndarray, int, float]:
+        """Draw batch_size sequences uniformly; returns (gathered, keys, size, seconds blocked).
+        gather(buffers, slots, keys, size) runs under the lock and copies the rows out (the
+        server encodes them straight into a response); by default a dict of [B, ...] arrays."""
         with self._cond:
             waited = self._wait(lambda: self.limiter.can_sample(batch_size, self.size), deadline, is_active)
             if self.size >= batch_size:
@@ -141,7 +152,7 @@ class Table:
                 positions = self._rng.integers(0, self.size, batch_size)
             keys = self.first_key + positions.astype(np.int64)
             slots = keys % self.max_size
-            out = {name: np.take(buf, slots, axis=0) for name, buf in self._buffers.items()}
+            out = (gather or _take)(self._buffers, slots, keys, self.size)
             self.limiter.samples += batch_size
             self.stats.sampled_bytes += batch_size * self.spec.sequence_nbytes
             self.stats.sample_blocked_s += waited

@@ -1,15 +1,18 @@
 """numpy <-> decadqn.v1.Tensor, the one conversion used by servers and clients alike.
 
-Decoding is zero-copy (np.frombuffer over the message's bytes), so the resulting arrays
-are read-only views; copy them if you must write.
+Two forms of the same message: generated protobuf objects (fill / to_tensor), and the
+wire level used on the hot paths, where encoding joins headers with the arrays' own
+buffers and decoding yields TensorViews over the received bytes. Either way decoding
+(from_tensor) is zero-copy np.frombuffer, so arrays are read-only views: copy to write.
 """
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 
 import numpy as np
 
 from services.proto_gen.decadqn.v1 import tensor_pb2
+from services.replay.wire import LEN, expect, fields, len_prefix, read_int64s, read_str, varint
 
 # Fixed-size little-endian numeric types: anything else (object, strings, datetimes,
 # complex) has no place in a sequence and no unambiguous byte layout.
@@ -17,6 +20,7 @@ DTYPES = frozenset({
     "bool", "uint8", "int8", "uint16", "int16", "uint32", "int32", "uint64", "int64",
     "float16", "float32", "float64",
 })
+_ALIGN = 8
 
 
 class TensorError(ValueError):
@@ -27,33 +31,37 @@ class TensorError(ValueError):
         self.reason = reason
 
 
+class TensorView:
+    """A decoded Tensor whose data is a memoryview into the message it came from. Has the
+    attributes of tensor_pb2.Tensor, so everything that reads tensors takes either."""
+
+    __slots__ = ("dtype", "shape", "data")
+
+    def __init__(self, dtype: str = "", shape: Sequence[int] = (), data=b""):
+        self.dtype, self.shape, self.data = dtype, tuple(shape), data
+
+
 def dtype_of(name: str) -> np.dtype:
     if name not in DTYPES:
         raise TensorError("dtype", f"unsupported dtype {name!r}; expected one of {sorted(DTYPES)}")
     return np.dtype(name).newbyteorder("<")
 
 
-def fill(tensor: tensor_pb2.Tensor, array: np.ndarray) -> tensor_pb2.Tensor:
+def _little_endian(array) -> np.ndarray:
     array = np.asarray(array)
     if array.dtype.name not in DTYPES:
         raise TensorError("dtype", f"cannot send dtype {array.dtype}; expected one of {sorted(DTYPES)}")
-    tensor.dtype = array.dtype.name
-    tensor.shape[:] = array.shape
-    tensor.data = array.astype(array.dtype.newbyteorder("<"), copy=False).tobytes()
-    return tensor
+    return np.ascontiguousarray(array, dtype=array.dtype.newbyteorder("<"))
 
 
-def to_tensor(array: np.ndarray) -> tensor_pb2.Tensor:
-    return fill(tensor_pb2.Tensor(), array)
-
-
-def from_tensor(tensor: tensor_pb2.Tensor, name: str = "tensor") -> np.ndarray:
+def from_tensor(tensor, name: str = "tensor") -> np.ndarray:
+    """Tensor (protobuf or TensorView) -> read-only array sharing its bytes."""
     dtype = dtype_of(tensor.dtype)
     shape = tuple(tensor.shape)
     if any(d < 0 for d in shape):
         raise TensorError("shape", f"{name}: negative dimension in shape {list(shape)}")
     expected = int(np.prod(shape, dtype=object)) * dtype.itemsize
-    data = tensor.data  # each access of a bytes field builds a new bytes object: read it once
+    data = tensor.data  # a protobuf bytes field builds a new bytes object per access: read it once
     if len(data) != expected:
         raise TensorError(
             "byte_length",
@@ -62,11 +70,93 @@ def from_tensor(tensor: tensor_pb2.Tensor, name: str = "tensor") -> np.ndarray:
     return np.frombuffer(data, dtype=dtype).reshape(shape)
 
 
+# -- generated protobuf objects ------------------------------------------------------
+def fill(tensor: tensor_pb2.Tensor, array: np.ndarray) -> tensor_pb2.Tensor:
+    array = _little_endian(array)
+    tensor.dtype = array.dtype.name
+    tensor.shape[:] = array.shape
+    tensor.data = array.tobytes()
+    return tensor
+
+
+def to_tensor(array: np.ndarray) -> tensor_pb2.Tensor:
+    return fill(tensor_pb2.Tensor(), array)
+
+
 def fill_map(tensors, arrays: Mapping[str, np.ndarray]) -> None:
-    """Write arrays into a proto map<string, Tensor> field."""
+    """Write arrays into a protobuf map<string, Tensor> field."""
     for name, array in arrays.items():
         fill(tensors[name], array)
 
 
 def from_map(tensors) -> dict[str, np.ndarray]:
     return {name: from_tensor(t, name) for name, t in tensors.items()}
+
+
+# -- wire level ----------------------------------------------------------------------
+def encode_entry(field: int, name: str, dtype: str, shape: Sequence[int], chunks: Sequence, nbytes: int,
+                 offset: int) -> tuple[list, int]:
+    """One map<string, Tensor> entry as a list of parts for bytes.join: headers, then the
+    data chunks (buffers, joined without an intermediate copy). `offset` is where the entry
+    starts in the message; padding puts the data at an aligned offset. Returns (parts,
+    offset after the entry)."""
+    key = name.encode()
+    key_part = len_prefix(1, len(key)) + key
+    dt = dtype.encode()
+    dtype_part = len_prefix(1, len(dt)) + dt
+    packed = b"".join(varint(int(d)) for d in shape)
+    shape_part = len_prefix(2, len(packed)) + packed if shape else b""
+    data_head = len_prefix(3, nbytes)
+    head = b""
+    for pad in (None, *range(_ALIGN + 1)):  # each step grows the header by one byte
+        pad_part = b"" if pad is None else len_prefix(4, pad) + bytes(pad)
+        tensor_len = len(dtype_part) + len(shape_part) + len(pad_part) + len(data_head) + nbytes
+        value_head = len_prefix(2, tensor_len)
+        entry_len = len(key_part) + len(value_head) + tensor_len
+        head = b"".join((len_prefix(field, entry_len), key_part, value_head, dtype_part, shape_part,
+                         pad_part, data_head))
+        if (offset + len(head)) % _ALIGN == 0:
+            break
+    return [head, *chunks], offset + len(head) + nbytes
+
+
+def encode_arrays(field: int, arrays: Mapping[str, np.ndarray], offset: int) -> tuple[list, int]:
+    """A map<string, Tensor> field holding arrays, as parts for bytes.join."""
+    parts = []
+    for name, array in arrays.items():
+        a = _little_endian(array)
+        entry, offset = encode_entry(field, name, a.dtype.name, a.shape, [memoryview(a.reshape(-1).view(np.uint8))],
+                                     a.nbytes, offset)
+        parts += entry
+    return parts, offset
+
+
+def decode_tensor(buf, start: int, end: int) -> TensorView:
+    t = TensorView(data=buf[start:start])
+    shape: list[int] = []
+    for number, wire_type, a, b in fields(buf, start, end):
+        if number == 1:
+            expect(number, wire_type, LEN, "Tensor.dtype")
+            t.dtype = read_str(buf, a, b, "Tensor.dtype")
+        elif number == 2:
+            shape += read_int64s(buf, wire_type, a, b)
+        elif number == 3:
+            expect(number, wire_type, LEN, "Tensor.data")
+            t.data = buf[a:b]
+        # 4 (padding) and unknown fields are skipped, as protobuf does
+    t.shape = tuple(shape)
+    return t
+
+
+def decode_entry(buf, start: int, end: int) -> tuple[str, TensorView]:
+    """One map<string, Tensor> entry; absent key/value mean "" / an empty tensor."""
+    key, value = "", TensorView(data=buf[start:start])
+    for number, wire_type, a, b in fields(buf, start, end):
+        if number == 1:
+            expect(number, wire_type, LEN, "map key")
+            key = read_str(buf, a, b, "map key")
+        elif number == 2:
+            expect(number, wire_type, LEN, "map value")
+            value = decode_tensor(buf, a, b)
+    return key, value
+

@@ -1,0 +1,100 @@
+"""Fast codecs of the two bulk messages, InsertRequest and SampleResponse (see wire.py).
+
+Byte-compatible with replay.proto: tests check both directions against the generated
+classes. Decoders accept any valid encoding (field order, packed or unpacked integers,
+unknown fields); malformed bytes raise WireError, which the server answers with
+INVALID_ARGUMENT.
+"""
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+from google.protobuf.message import DecodeError
+
+from services.proto_gen.decadqn.v1 import replay_pb2
+from services.replay.tensors import TensorView, decode_entry, encode_arrays, encode_entry, from_tensor
+from services.replay.wire import LEN, VARINT, WireError, expect, fields, len_prefix, read_int64s, read_str, tag, varint
+
+
+@dataclass
+class InsertMessage:
+    """A decoded InsertRequest; tensors are views into the received bytes."""
+    table: str = ""
+    fields: dict[str, TensorView] = field(default_factory=dict)
+    spec: replay_pb2.TableSpec | None = None
+    timeout_ms: int = 0
+
+
+def encode_insert(table: str, batch: Mapping[str, np.ndarray], spec: replay_pb2.TableSpec | None = None,
+                  timeout_ms: int = 0) -> bytes:
+    name = table.encode()
+    head = len_prefix(1, len(name)) + name if name else b""
+    parts, _ = encode_arrays(2, batch, len(head))
+    tail = []
+    if spec is not None:
+        body = spec.SerializeToString()
+        tail.append(len_prefix(3, len(body)) + body)
+    if timeout_ms:
+        tail.append(tag(4, VARINT) + varint(timeout_ms))
+    return b"".join([head, *parts, *tail])
+
+
+def decode_insert(data: bytes) -> InsertMessage:
+    buf = memoryview(data)
+    msg = InsertMessage()
+    for number, wire_type, a, b in fields(buf, 0, len(buf)):
+        if number == 1:
+            expect(number, wire_type, LEN, "InsertRequest.table")
+            msg.table = read_str(buf, a, b, "InsertRequest.table")
+        elif number == 2:
+            expect(number, wire_type, LEN, "InsertRequest.fields")
+            key, value = decode_entry(buf, a, b)
+            msg.fields[key] = value  # a repeated key replaces the earlier one, as in protobuf
+        elif number == 3:
+            expect(number, wire_type, LEN, "InsertRequest.spec")
+            if msg.spec is None:
+                msg.spec = replay_pb2.TableSpec()
+            try:  # a message field repeated on the wire merges, as in protobuf
+                msg.spec.MergeFromString(bytes(buf[a:b]))
+            except DecodeError as err:
+                raise WireError(f"InsertRequest.spec: {err}") from err
+        elif number == 4:
+            expect(number, wire_type, VARINT, "InsertRequest.timeout_ms")
+            msg.timeout_ms = a & 0xFFFFFFFF
+    return msg
+
+
+def encode_sample(rows: Sequence[tuple[str, str, tuple[int, ...], list, int]], keys: np.ndarray,
+                  table_size: int) -> bytes:
+    """A SampleResponse from per-field (name, dtype, shape, chunks, nbytes): the chunks,
+    typically one row of the ring buffer per sampled sequence, are copied once, by the join."""
+    parts, offset = [], 0
+    for name, dtype, shape, chunks, nbytes in rows:
+        entry, offset = encode_entry(1, name, dtype, shape, chunks, nbytes, offset)
+        parts += entry
+    packed = b"".join(varint(int(k)) for k in keys)
+    parts.append(len_prefix(2, len(packed)) + packed)
+    if table_size:
+        parts.append(tag(3, VARINT) + varint(table_size))
+    return b"".join(parts)
+
+
+def decode_sample(data: bytes) -> tuple[dict[str, np.ndarray], np.ndarray, int]:
+    """SampleResponse bytes -> (read-only arrays [B, ...] viewing `data`, keys, table_size)."""
+    buf = memoryview(data)
+    arrays: dict[str, np.ndarray] = {}
+    keys: list[int] = []
+    table_size = 0
+    for number, wire_type, a, b in fields(buf, 0, len(buf)):
+        if number == 1:
+            expect(number, wire_type, LEN, "SampleResponse.fields")
+            name, tensor = decode_entry(buf, a, b)
+            arrays[name] = from_tensor(tensor, name)
+        elif number == 2:
+            keys += read_int64s(buf, wire_type, a, b, signed=False)
+        elif number == 3:
+            expect(number, wire_type, VARINT, "SampleResponse.table_size")
+            table_size = a
+    return arrays, np.asarray(keys, dtype=np.int64), table_size
