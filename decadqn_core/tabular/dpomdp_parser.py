@@ -179,6 +179,12 @@ class _Parser:
 
     # ------------------------------------------------------------------ start
     def start(self) -> np.ndarray:
+        try:
+            return self._start()
+        except _OutOfRange as exc:  # a start distribution cannot be skipped, even when lenient
+            raise self.lines.error(self.lines.items[self.lines.pos - 1], str(exc)) from None
+
+    def _start(self) -> np.ndarray:
         line = self.lines.peek()
         n_s = len(self.states)
         subset = _START_SUBSET.match(line.text) if line is not None else None

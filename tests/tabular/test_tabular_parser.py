@@ -211,6 +211,14 @@ def test_start_forms(start, expected):
     np.testing.assert_allclose(parse_dpomdp(text).initial, expected)
 
 
+@pytest.mark.parametrize("start", ["start: 2", "start include: s0 5"])
+@pytest.mark.parametrize("strict", [True, False])
+def test_start_state_out_of_range_is_an_error(start, strict):
+    with pytest.raises(DpomdpSyntaxError) as err:
+        parse_dpomdp(BASE.replace("start:\nuniform\n", start + "\n"), strict=strict)
+    assert err.value.line == 5 and "state index" in err.value.message and "out of range" in err.value.message
+
+
 def test_named_agents_wildcards_and_row_forms():
     text = BASE.replace("agents: 2", "agents: alice bob") + (
         "O: * 1 : * : * 0 : 0.5\n"
