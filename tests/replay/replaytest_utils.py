@@ -1,0 +1,145 @@
+"""Helpers for the replay tests: a real server in a subprocess, and sequences that carry
+their own id and checksum so corruption and duplication can be detected."""
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+import zlib
+from pathlib import Path
+
+import numpy as np
+
+from services.replay.spec import TableSpec, overcooked_paper_spec, sequence_spec
+
+PAPER = overcooked_paper_spec()
+# The same contract with small sizes, for tests where the bytes don't matter.
+SMALL = sequence_spec(seq_len=4, num_agents=2, obs_shape=(3,), state_shape=(5,), num_actions=6,
+                      hidden=8, critic_hidden=16, obs_dtype="uint8", state_dtype="float32")
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class ServerProcess:
+    """`python -m services.replay.cli ARGS` until stop(); waits for its ready line."""
+
+    def __init__(self, *args: str, env: dict | None = None, port: int = 0, ready_timeout: float = 30.0):
+        self.port = port
+        self.args = ["--port", str(port), *args]
+        # A token in the developer's environment must not leak into servers meant to run without one.
+        inherited = {k: v for k, v in os.environ.items() if k != "DECADQN_TOKEN"}
+        self.env = {**inherited, **(env or {})}
+        self.lines: list[str] = []
+        self.proc = subprocess.Popen([sys.executable, "-m", "services.replay.cli", *self.args],
+                                     stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=self.env)
+        self._ready = threading.Event()
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
+        if not self._ready.wait(ready_timeout):
+            self.kill()
+            raise RuntimeError("replay server did not start:\n" + "".join(self.lines))
+        line = next(l for l in self.lines if l.startswith("replay serving on"))
+        self.target = line.split()[3]
+        self.port = int(self.target.rsplit(":", 1)[1])
+
+    def _read(self) -> None:
+        for line in self.proc.stdout:
+            self.lines.append(line)
+            if line.startswith("replay serving on"):
+                self._ready.set()
+
+    @property
+    def output(self) -> str:
+        return "".join(self.lines)
+
+    def stop(self, sig: int = signal.SIGTERM, timeout: float = 30.0) -> int:
+        if self.proc.poll() is None:
+            self.proc.send_signal(sig)
+        try:
+            return self.proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            raise
+
+    def kill(self) -> int:
+        return self.stop(signal.SIGKILL)
+
+    def __enter__(self) -> "ServerProcess":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self.proc.poll() is None:
+            self.kill()
+
+
+def run_cli(*args: str, env: dict | None = None, timeout: float = 30.0) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "services.replay.cli", *args], capture_output=True, text=True,
+                          env={**os.environ, **(env or {})}, timeout=timeout)
+
+
+def make_sequence(uid: int, spec: TableSpec = PAPER, seed: int | None = None) -> dict[str, np.ndarray]:
+    """A valid random sequence whose param_version is (uid << 32) | crc32(other fields)."""
+    rng = np.random.default_rng(uid if seed is None else seed)
+    seq = {}
+    for f in spec.fields:
+        if f.name == "param_version":
+            continue
+        if f.dtype == "bool":
+            seq[f.name] = rng.integers(0, 2, f.shape).astype(bool)
+        elif f.low is not None and f.high is not None:
+            seq[f.name] = rng.integers(int(f.low), int(f.high), f.shape).astype(f.dtype)
+        elif f.np_dtype.kind == "f":
+            seq[f.name] = rng.standard_normal(f.shape).astype(f.dtype)
+        else:
+            seq[f.name] = rng.integers(0, 256, f.shape).astype(f.dtype)
+    seq["param_version"] = np.int64((uid << 32) | _crc(seq))
+    return seq
+
+
+def _crc(seq) -> int:
+    crc = 0
+    for name in sorted(seq):
+        if name != "param_version":
+            crc = zlib.crc32(np.ascontiguousarray(seq[name]).tobytes(), crc)
+    return crc
+
+
+def check_batch(batch: dict[str, np.ndarray]) -> list[int]:
+    """The uids of a sampled batch; asserts every sequence's checksum."""
+    uids = []
+    for i in range(len(batch["param_version"])):
+        seq = {name: a[i] for name, a in batch.items() if not name.startswith("_")}
+        tag = int(seq["param_version"])
+        assert tag & 0xFFFFFFFF == _crc(seq), f"sequence {tag >> 32} corrupted"
+        uids.append(tag >> 32)
+    return uids
+
+
+def batch_of(uids, spec: TableSpec = PAPER) -> dict[str, np.ndarray]:
+    seqs = [make_sequence(u, spec) for u in uids]
+    return {name: np.stack([s[name] for s in seqs]) for name in seqs[0]}
+
+
+def wait_for(predicate, timeout: float = 10.0, interval: float = 0.05):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(interval)
+    raise AssertionError("condition not met in time")
+
+
+def spec_file(tmp_path: Path, spec: TableSpec) -> str:
+    import json
+    path = tmp_path / "spec.json"
+    path.write_text(json.dumps(spec.to_dicts()))
+    return str(path)

@@ -1,0 +1,106 @@
+"""Rate limiting over the wire: samplers wait below min_size and when ahead of the ratio,
+inserters when too far ahead of the samplers; both resume when the other side moves and
+get DEADLINE_EXCEEDED when their deadline passes."""
+import threading
+import time
+
+import grpc
+import pytest
+
+from replaytest_utils import SMALL, ServerProcess, batch_of, spec_file
+from services.proto_gen.decadqn.v1 import replay_pb2, replay_pb2_grpc
+from services.replay.client import ReplayClient
+
+pytestmark = pytest.mark.timeout(90)
+
+
+def _code(fn):
+    with pytest.raises(grpc.RpcError) as err:
+        fn()
+    return err.value.code()
+
+
+def _in_thread(fn):
+    result = {}
+
+    def run():
+        try:
+            result["value"] = fn()
+        except BaseException as err:  # checked by the test
+            result["error"] = err
+
+    t = threading.Thread(target=run)
+    t.start()
+    return t, result
+
+
+def test_samplers_and_inserters_block_resume_and_time_out(tmp_path):
+    # spi 2, min_size 4, error_buffer 6: cursor = 2*inserts - samples kept in [2, 14].
+    args = ("--spec", spec_file(tmp_path, SMALL), "--max-size", "100", "--min-size", "4",
+            "--samples-per-insert", "2", "--error-buffer", "6", "--log-level", "WARNING")
+    with ServerProcess(*args) as server, ReplayClient(server.target, timeout=10) as client:
+        uid = iter(range(1000))
+
+        def insert(n, timeout=10.0):
+            return client.insert(batch_of([next(uid) for _ in range(n)], SMALL), timeout=timeout)
+
+        # Below min_size: the sampler waits its full deadline.
+        started = time.monotonic()
+        assert _code(lambda: client.sample_batch(2, timeout=0.5)) == grpc.StatusCode.DEADLINE_EXCEEDED
+        assert time.monotonic() - started >= 0.45
+
+        # A blocked sampler resumes once min_size is reached.
+        t, result = _in_thread(lambda: client.sample_batch(2, timeout=10))
+        time.sleep(0.3)
+        assert t.is_alive(), "sampled below min_size"
+        insert(4)                                          # cursor 8
+        t.join(5)
+        assert not t.is_alive() and "error" not in result and len(result["value"]["action"]) == 2  # cursor 6
+
+        client.sample_batch(2)                             # cursor 4
+        client.sample_batch(2)                             # cursor 2 = min_diff
+        # Ahead of the ratio: waits for inserts, and times out.
+        assert _code(lambda: client.sample_batch(2, timeout=0.4)) == grpc.StatusCode.DEADLINE_EXCEEDED
+        t, result = _in_thread(lambda: client.sample_batch(2, timeout=10))
+        time.sleep(0.3)
+        assert t.is_alive(), "sampled ahead of the ratio"
+        insert(1)                                          # cursor 4, the waiting sample takes it to 2
+        t.join(5)
+        assert not t.is_alive() and "value" in result
+
+        insert(6)                                          # cursor 14 = max_diff
+        # Inserter ahead of the samplers: waits, times out, stores nothing.
+        assert _code(lambda: insert(1, timeout=0.4)) == grpc.StatusCode.DEADLINE_EXCEEDED
+        assert client.info().inserts == 11
+        t, result = _in_thread(lambda: insert(1))
+        time.sleep(0.3)
+        assert t.is_alive(), "inserted beyond the error buffer"
+        client.sample_batch(2)                             # cursor 12: room for one insert
+        t.join(5)
+        assert not t.is_alive() and "value" in result
+
+        info = client.info()
+        assert (info.inserts, info.samples, info.size) == (12, 10, 12)
+        assert info.rate_limiter.cursor == 14.0
+        assert (info.rate_limiter.min_diff, info.rate_limiter.max_diff) == (2.0, 14.0)
+        assert info.rate_limiter.sample_blocked_seconds > 0.3
+        assert info.rate_limiter.insert_blocked_seconds > 0.1
+
+        # A batch wider than the band could never be admitted: refused at once.
+        assert _code(lambda: client.sample_batch(13)) == grpc.StatusCode.INVALID_ARGUMENT
+
+
+def test_call_deadline_alone_bounds_the_wait(tmp_path):
+    """A plain gRPC client that sets only a call deadline gets DEADLINE_EXCEEDED on time."""
+    with ServerProcess("--spec", spec_file(tmp_path, SMALL), "--min-size", "2", "--log-level", "WARNING") as server:
+        channel = grpc.insecure_channel(server.target)
+        stub = replay_pb2_grpc.ReplayServiceStub(channel)
+        started = time.monotonic()
+        with pytest.raises(grpc.RpcError) as err:
+            list(stub.Sample(replay_pb2.SampleRequest(table="replay", batch_size=1, num_batches=1), timeout=0.5))
+        assert err.value.code() == grpc.StatusCode.DEADLINE_EXCEEDED
+        assert 0.45 <= time.monotonic() - started < 5
+        # The server is still fine and counted nothing.
+        info = stub.Info(replay_pb2.InfoRequest(), timeout=5).tables[0]
+        assert (info.size, info.samples) == (0, 0)
+        channel.close()

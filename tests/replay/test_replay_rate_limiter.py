@@ -1,0 +1,52 @@
+"""Reverb's rate limiter rules, checked on the limiter itself."""
+import pytest
+
+from services.replay.rate_limiter import RateLimiter
+
+
+def test_min_size_only_gates_sampling_on_size():
+    lim = RateLimiter(min_size=3)
+    assert not lim.can_sample(1, size=2)
+    assert lim.can_sample(100, size=3)
+    assert lim.can_insert(1_000_000, size=10)
+
+
+def test_ratio_band_blocks_both_sides():
+    # spi 2, min_size 2, error_buffer 3: cursor inserts*2 - samples must stay in [4-3, 4+3] = [1, 7].
+    lim = RateLimiter(min_size=2, samples_per_insert=2.0, error_buffer=3.0)
+    assert (lim.min_diff, lim.max_diff) == (1.0, 7.0)
+    assert lim.can_insert(2, size=0)          # reaching min_size is always allowed
+    lim.inserts = 2                           # cursor 4
+    assert lim.can_sample(3, size=2)          # 4 - 3 = 1 >= 1
+    assert not lim.can_sample(4, size=2)      # 4 - 4 = 0 < 1: sampler ahead of the ratio
+    assert lim.can_insert(1, size=2)          # 6 <= 7
+    assert not lim.can_insert(2, size=2)      # 8 > 7: inserter ahead of the ratio
+    lim.samples = 3                           # cursor 1
+    assert lim.can_insert(3, size=2)          # 8 - 3 = 5 <= 7
+    assert not lim.can_sample(1, size=2)
+
+
+def test_inserts_below_min_size_never_wait():
+    lim = RateLimiter(min_size=10, samples_per_insert=1.0, error_buffer=1.0)
+    assert lim.can_insert(10, size=0)
+    assert not lim.can_insert(12, size=0)     # 12 > max_diff 11 once past min_size
+
+
+def test_requests_larger_than_the_band_are_refused_up_front():
+    lim = RateLimiter(min_size=1, samples_per_insert=4.0, error_buffer=8.0)
+    assert lim.never_admits("sample", 16) is None
+    assert "error_buffer" in lim.never_admits("sample", 17)
+    assert lim.never_admits("insert", 4) is None
+    assert lim.never_admits("insert", 5) is not None
+    assert RateLimiter(min_size=1).never_admits("sample", 10**9) is None
+
+
+@pytest.mark.parametrize("kwargs", [
+    {"min_size": 0},
+    {"samples_per_insert": 1.0},                          # no error buffer
+    {"samples_per_insert": 4.0, "error_buffer": 2.0},     # narrower than one insert
+    {"samples_per_insert": -1.0, "error_buffer": 2.0},
+])
+def test_bad_configs_are_rejected(kwargs):
+    with pytest.raises(ValueError):
+        RateLimiter(**kwargs)
