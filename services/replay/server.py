@@ -71,10 +71,16 @@ class Malformed:
 _END = object()
 
 
-def _read_ahead(requests: Iterator, depth: int) -> Iterator:
+class ShuttingDown(Exception):
+    pass
+
+
+def _read_ahead(requests: Iterator, depth: int, stopping: threading.Event) -> Iterator:
     """Receive the next requests on a thread of their own while this one stores the
     current one: gRPC asks the transport for a message only when the iterator is advanced,
-    so without this the receive and the store would take turns."""
+    so without this the receive and the store would take turns. Raises ShuttingDown when
+    the server stops while the client is idle, so the client reconnects instead of the
+    server waiting out its grace period."""
     q: queue.Queue = queue.Queue(depth)
     stopped = threading.Event()
 
@@ -99,7 +105,12 @@ def _read_ahead(requests: Iterator, depth: int) -> Iterator:
     threading.Thread(target=pump, name="replay-insert-recv", daemon=True).start()
     try:
         while True:
-            item = q.get()
+            try:
+                item = q.get(timeout=0.2)
+            except queue.Empty:
+                if stopping.is_set():
+                    raise ShuttingDown from None
+                continue
             if item is _END:
                 return
             if isinstance(item, Exception):
@@ -178,11 +189,14 @@ class ReplayServicer:
 
     # -- RPCs ----------------------------------------------------------------------
     def Insert(self, request_iterator, context):
-        for request in _read_ahead(request_iterator, depth=2):
-            response = self._insert_one(request, context)
-            if response is None:
-                return
-            yield response
+        try:
+            for request in _read_ahead(request_iterator, 2, self._s.stopping):
+                response = self._insert_one(request, context)
+                if response is None:
+                    return
+                yield response
+        except ShuttingDown:
+            context.abort(grpc.StatusCode.UNAVAILABLE, "server shutting down")
 
     def _insert_one(self, request: InsertMessage, context) -> replay_pb2.InsertResponse | None:
         """Validate and store one request; None when the client left while it waited."""
@@ -257,6 +271,8 @@ class ReplayServicer:
                                             f"table {table.name}: {reason}"))
         m, name, sent = self._s.metrics, table.name, 0
         while request.num_batches == 0 or sent < request.num_batches:
+            if self._s.stopping.is_set():
+                context.abort(grpc.StatusCode.UNAVAILABLE, "server shutting down")
             started = time.perf_counter()
             try:
                 response, _, _, waited = table.sample(size, self._deadline(context, request.timeout_ms),
@@ -353,7 +369,7 @@ class ReplayServer:
             self.metrics.cursor.labels(name).set(table.limiter.cursor)
         self._grpc: grpc.Server | None = None
         self._health = None
-        self._stop = threading.Event()
+        self.stopping = threading.Event()
         self._ticker: threading.Thread | None = None
         self.port: int | None = None
         self.metrics_port: int | None = None
@@ -415,17 +431,18 @@ class ReplayServer:
                 log.error("table %s: checkpoint failed: %s", name, err)
 
     def _checkpoint_loop(self) -> None:
-        while not self._stop.wait(self.config.checkpoint_interval_s):
+        while not self.stopping.wait(self.config.checkpoint_interval_s):
             self.checkpoint_all(only_changed=True)
 
     def wait(self, timeout: float | None = None) -> bool:
-        return self._stop.wait(timeout)
+        return self.stopping.wait(timeout)
 
     def stop(self, grace: float = 5.0, checkpoint: bool = True) -> None:
-        """Refuse new calls, wake blocked ones, let running ones finish, then checkpoint."""
-        if self._stop.is_set():
+        """Refuse new calls, end streams and waits (UNAVAILABLE: clients reconnect), let
+        running requests finish, then checkpoint."""
+        if self.stopping.is_set():
             return
-        self._stop.set()
+        self.stopping.set()
         if self._health is not None:
             self._health.enter_graceful_shutdown()
         for table in self.tables.values():

@@ -38,7 +38,7 @@ def check_names(spec: TableSpec, names) -> None:
 def validate_insert(spec: TableSpec, tensors: Mapping, max_sequences: int) -> tuple[dict[str, np.ndarray], int]:
     """Decode and check a map<string, Tensor> of K stacked sequences; return (arrays, K)."""
     check_names(spec, tensors.keys())
-    count = None
+    count = first = None
     for f in spec.fields:
         t = tensors[f.name]
         if t.dtype != f.dtype:
@@ -47,14 +47,14 @@ def validate_insert(spec: TableSpec, tensors: Mapping, max_sequences: int) -> tu
         if len(shape) != len(f.shape) + 1 or shape[1:] != f.shape:
             raise _invalid("shape", f"field {f.name}: shape {list(shape)}, expected {_expected(f)}")
         if count is None:
-            count = shape[0]
+            count, first = shape[0], f.name
             if count > max_sequences:
                 raise Rejection(grpc.StatusCode.RESOURCE_EXHAUSTED, "too_large",
                                 f"field {f.name}: {count} sequences in one insert, the limit is {max_sequences}")
             if count <= 0:
                 raise _invalid("empty", f"field {f.name}: an insert needs at least one sequence, got {count}")
         elif shape[0] != count:
-            raise _invalid("batch_size", f"field {f.name}: {shape[0]} sequences, other fields have {count}")
+            raise _invalid("batch_size", f"field {f.name}: {shape[0]} sequences, field {first} has {count}")
 
     arrays = {}
     for f in spec.fields:

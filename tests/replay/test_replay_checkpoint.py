@@ -1,0 +1,101 @@
+"""Checkpoints: a kill -9 loses only what came after the last checkpoint; SIGTERM and the
+interval write one; restores bring back contents, counters and rate-limiter state."""
+import json
+import signal
+import zipfile
+
+import numpy as np
+import pytest
+
+from replaytest_utils import SMALL, ServerProcess, batch_of, check_batch, run_cli, spec_file, wait_for
+from services.replay.client import ReplayClient
+
+pytestmark = pytest.mark.timeout(90)
+
+
+def _args(tmp_path, *extra):
+    return ("--spec", spec_file(tmp_path, SMALL), "--checkpoint-dir", str(tmp_path / "ckpt"),
+            "--max-size", "64", "--min-size", "2", "--samples-per-insert", "1", "--error-buffer", "200",
+            "--log-level", "WARNING", *extra)
+
+
+def _contents(client, size):
+    """Every stored sequence by key: one batch of exactly `size` is drawn without replacement."""
+    batch = client.sample_batch(size, with_keys=True)
+    keys = batch.pop("_key").tolist()
+    assert len(set(keys)) == size
+    check_batch(batch)
+    return {k: {name: a[i].copy() for name, a in batch.items()} for i, k in enumerate(keys)}
+
+
+def _counters(info):
+    return (info.size, info.inserts, info.samples, info.first_key, info.rate_limiter.cursor,
+            info.inserted_bytes, info.sampled_bytes)
+
+
+def test_kill_9_after_checkpoint_restores_it_exactly(tmp_path):
+    with ServerProcess(*_args(tmp_path)) as server, ReplayClient(server.target, timeout=10) as client:
+        for start in range(0, 80, 10):                       # 80 inserts into 64 slots: the ring wrapped
+            client.insert(batch_of(range(start, start + 10), SMALL))
+        for _ in range(3):
+            client.sample_batch(8)
+        before = _contents(client, 64)
+        saved = client.checkpoint()
+        info = client.info()
+        assert _counters(saved) == _counters(info)
+        assert (saved.size, saved.inserts, saved.samples, saved.first_key) == (64, 80, 24 + 64, 16)
+        client.insert(batch_of(range(100, 105), SMALL))      # after the checkpoint: lost by the kill
+        client.sample_batch(4)
+        assert server.kill() == -signal.SIGKILL
+
+    with ServerProcess(*_args(tmp_path)) as server, ReplayClient(server.target, timeout=10) as client:
+        restored = client.info()
+        assert _counters(restored) == _counters(saved)
+        assert restored.last_checkpoint_path == saved.last_checkpoint_path
+        after = _contents(client, 64)
+        assert after.keys() == before.keys() == set(range(16, 80))
+        for key in before:
+            for name in before[key]:
+                np.testing.assert_array_equal(after[key][name], before[key][name])
+
+
+def test_sigterm_checkpoints_and_interval_checkpoints(tmp_path):
+    with ServerProcess(*_args(tmp_path, "--checkpoint-interval", "0.3")) as server, \
+            ReplayClient(server.target, timeout=10) as client:
+        client.insert(batch_of(range(5), SMALL))
+        wait_for(lambda: client.info().checkpoints >= 1)       # the interval wrote one
+        first = client.info().last_checkpoint_path
+        client.insert(batch_of(range(5, 12), SMALL))
+        client.sample_batch(3)
+        expected = client.info()
+        assert server.stop(signal.SIGTERM) == 0                 # graceful: final checkpoint
+        assert "replay stopped" in server.output
+
+    files = sorted((tmp_path / "ckpt" / "replay").iterdir())
+    assert [f.name for f in files if not f.name.startswith("ckpt-")] == []   # no temp files left
+    assert len(files) <= 2                                                   # --checkpoint-keep 2
+    with zipfile.ZipFile(files[-1]) as zf:
+        meta = json.loads(zf.read("meta.json"))
+    assert (meta["inserts"], meta["samples"], meta["size"]) == (12, 3, 12)
+    assert str(files[-1]) != first
+    with ServerProcess(*_args(tmp_path)) as server, ReplayClient(server.target, timeout=10) as client:
+        assert _counters(client.info()) == _counters(expected)
+        data = np.load(files[-1])                              # the format is plain npz
+        assert data["action"].shape == (12, *SMALL["action"].shape)
+
+
+def test_unreadable_latest_checkpoint_falls_back_and_spec_mismatch_refuses(tmp_path):
+    with ServerProcess(*_args(tmp_path)) as server, ReplayClient(server.target, timeout=10) as client:
+        client.insert(batch_of(range(7), SMALL))
+        client.checkpoint()
+    table_dir = tmp_path / "ckpt" / "replay"
+    (table_dir / "ckpt-0000000099.npz").write_bytes(b"not a zip")
+    with ServerProcess(*_args(tmp_path)) as server, ReplayClient(server.target, timeout=10) as client:
+        assert client.info().inserts == 7
+    assert (table_dir / "ckpt-0000000099.npz.corrupt").exists()
+
+    other = SMALL.to_dicts()
+    other[0]["shape"] = [9, 9]
+    (tmp_path / "other.json").write_text(json.dumps(other))
+    result = run_cli("--port", "0", "--spec", str(tmp_path / "other.json"), "--checkpoint-dir", str(tmp_path / "ckpt"))
+    assert result.returncode == 2 and "differs" in result.stderr

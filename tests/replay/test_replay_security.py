@@ -1,0 +1,127 @@
+"""Bearer-token auth, TLS, the loopback-only default and the standard health service."""
+import datetime
+import ipaddress
+
+import grpc
+import pytest
+from cryptography import x509
+from cryptography.hazmat.primitives import hashes, serialization
+from cryptography.hazmat.primitives.asymmetric import ec
+from cryptography.x509.oid import NameOID
+from grpc_health.v1 import health_pb2, health_pb2_grpc
+
+from replaytest_utils import SMALL, ServerProcess, batch_of, run_cli, spec_file
+from services.grpc_common import load_token
+from services.replay.client import ReplayClient
+
+pytestmark = pytest.mark.timeout(60)
+UNAUTH = grpc.StatusCode.UNAUTHENTICATED
+
+
+def _code(fn):
+    with pytest.raises(grpc.RpcError) as err:
+        fn()
+    return err.value.code()
+
+
+def _self_signed(tmp_path, name):
+    key = ec.generate_private_key(ec.SECP256R1())
+    subject = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, "localhost")])
+    now = datetime.datetime.now(datetime.timezone.utc)
+    cert = (x509.CertificateBuilder().subject_name(subject).issuer_name(subject).public_key(key.public_key())
+            .serial_number(x509.random_serial_number())
+            .not_valid_before(now - datetime.timedelta(minutes=5)).not_valid_after(now + datetime.timedelta(days=1))
+            .add_extension(x509.SubjectAlternativeName([x509.DNSName("localhost"),
+                                                        x509.IPAddress(ipaddress.ip_address("127.0.0.1"))]), False)
+            .add_extension(x509.BasicConstraints(ca=True, path_length=None), True)
+            .sign(key, hashes.SHA256()))
+    cert_path, key_path = tmp_path / f"{name}.crt", tmp_path / f"{name}.key"
+    cert_path.write_bytes(cert.public_bytes(serialization.Encoding.PEM))
+    key_path.write_bytes(key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
+                                           serialization.NoEncryption()))
+    return str(cert_path), str(key_path)
+
+
+def _health(channel, service=""):
+    stub = health_pb2_grpc.HealthStub(channel)
+    return stub.Check(health_pb2.HealthCheckRequest(service=service), timeout=5).status
+
+
+def test_bearer_token_is_required_on_every_method(tmp_path):
+    token_file = tmp_path / "token"
+    token_file.write_text("s3cret-token\n")
+    with ServerProcess("--spec", spec_file(tmp_path, SMALL), "--token-file", str(token_file),
+                       "--checkpoint-dir", str(tmp_path / "ck"), "--log-level", "WARNING") as server:
+        for token in (None, "wrong", "s3cret-token-but-longer", "s3cret-toke"):
+            with ReplayClient(server.target, token=token, timeout=5, retries=1) as client:
+                assert _code(client.info) == UNAUTH
+                assert _code(lambda: client.insert(batch_of([1], SMALL))) == UNAUTH
+                assert _code(lambda: client.sample_batch(1)) == UNAUTH
+                assert _code(client.checkpoint) == UNAUTH
+        # "Bearer" must be spelled out; a bare token in the header is refused too.
+        channel = grpc.insecure_channel(server.target)
+        info = channel.unary_unary("/decadqn.v1.ReplayService/Info")
+        with pytest.raises(grpc.RpcError) as err:
+            info(b"", metadata=[("authorization", "s3cret-token")], timeout=5)
+        assert err.value.code() == UNAUTH
+        assert _health(channel) == health_pb2.HealthCheckResponse.SERVING  # probes need no token
+        channel.close()
+        with ReplayClient(server.target, token_file=str(token_file), timeout=5) as client:
+            client.insert(batch_of([1, 2], SMALL))
+            assert client.info().size == 2
+            assert client.checkpoint().inserts == 2
+
+
+def test_token_comes_from_env_or_file(tmp_path, monkeypatch):
+    monkeypatch.setenv("DECADQN_TOKEN", "from-env")
+    assert load_token() == "from-env"
+    (tmp_path / "t").write_text("from-file\n")
+    assert load_token(tmp_path / "t") == "from-file"
+    (tmp_path / "empty").write_text("\n")
+    with pytest.raises(ValueError):
+        load_token(tmp_path / "empty")
+    monkeypatch.delenv("DECADQN_TOKEN")
+    assert load_token() is None
+
+
+def test_public_bind_needs_a_token(tmp_path):
+    result = run_cli("--host", "0.0.0.0", "--port", "0")
+    assert result.returncode == 2 and "without a token" in result.stderr
+    with ServerProcess("--host", "0.0.0.0", "--log-level", "WARNING", env={"DECADQN_TOKEN": "t0ken"}) as server:
+        port = server.port
+        with ReplayClient(f"127.0.0.1:{port}", token="t0ken", timeout=5) as client:
+            assert client.info().size == 0
+        with ReplayClient(f"127.0.0.1:{port}", timeout=5, retries=1) as client:
+            assert _code(client.info) == UNAUTH
+
+
+def test_tls_with_a_self_signed_certificate_and_health(tmp_path):
+    cert, key = _self_signed(tmp_path, "server")
+    other_cert, _ = _self_signed(tmp_path, "other")
+    with ServerProcess("--spec", spec_file(tmp_path, SMALL), "--tls-cert", cert, "--tls-key", key,
+                       "--log-level", "WARNING", env={"DECADQN_TOKEN": "tls-token"}) as server:
+        assert "(tls" in server.output
+        with ReplayClient(server.target, root_cert=cert, token="tls-token", timeout=5) as client:
+            client.insert(batch_of([1, 2, 3], SMALL))
+            assert sorted(client.sample_batch(3)["param_version"] >> 32) == [1, 2, 3]
+        with ReplayClient(f"localhost:{server.port}", root_cert=cert, token="tls-token", timeout=5) as client:
+            assert client.info().size == 3
+        for kwargs in ({}, {"root_cert": other_cert}):                # plaintext, or a CA it doesn't trust
+            with ReplayClient(server.target, token="tls-token", timeout=3, retries=1, **kwargs) as client:
+                assert _code(client.info) == grpc.StatusCode.UNAVAILABLE
+        with open(cert, "rb") as f:
+            channel = grpc.secure_channel(server.target, grpc.ssl_channel_credentials(f.read()))
+        assert _health(channel) == health_pb2.HealthCheckResponse.SERVING
+        assert _health(channel, "decadqn.v1.ReplayService") == health_pb2.HealthCheckResponse.SERVING
+        channel.close()
+
+
+def test_health_serving_on_plaintext_loopback():
+    with ServerProcess("--log-level", "WARNING") as server:
+        channel = grpc.insecure_channel(server.target)
+        assert _health(channel) == health_pb2.HealthCheckResponse.SERVING
+        assert _health(channel, "decadqn.v1.ReplayService") == health_pb2.HealthCheckResponse.SERVING
+        with pytest.raises(grpc.RpcError) as err:
+            _health(channel, "no.such.Service")
+        assert err.value.code() == grpc.StatusCode.NOT_FOUND
+        channel.close()
