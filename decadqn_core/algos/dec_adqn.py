@@ -53,19 +53,16 @@ def critic_values(model, critic_params, tm, alt_action):
     return u, u_alt
 
 
-def loss(model, params, target, tm):
-    algo = model.cfg.algo
-    w = C.window(tm, model.burn_in)
+def loss_from_values(w, u, u_next, q_sel, gamma, variance_reduced=False):
+    """The Dec-ADQN objective given network outputs over the window of T' steps.
+
+    u [T', B]: U(tau_t, s_t, u_t); u_next [T', B]: U_target(tau_t, s_t, pi_hat(tau_t));
+    q_sel [T', B, N]: Q_i(tau_i_t, u_i_t). Returns (loss, metrics).
+    """
     mask = C.td_mask(w)
-    q = C.agent_q(model, params["agent"], tm)
-    q_sel = C.take(q, w["action"])
-    q_src = q if algo.greedy_from == "online" else C.agent_q(model, target["agent"], tm)
-    pi_hat = jax.lax.stop_gradient(C.greedy(q_src, w["avail"]))
-    u, _ = critic_values(model, params["critic"], tm, w["action"])
-    _, u_next = critic_values(model, target["critic"], tm, pi_hat)
-    y = jax.lax.stop_gradient(C.bellman_target(w, u_next, model.gamma))
+    y = jax.lax.stop_gradient(C.bellman_target(w, u_next, gamma))
     loss_u = 0.5 * C.masked_mean((y - u[:-1]) ** 2, mask)
-    q_target = jax.lax.stop_gradient(u[:-1]) if algo.variance_reduced else y
+    q_target = jax.lax.stop_gradient(u[:-1]) if variance_reduced else y
     sq = (q_target[..., None] - q_sel[:-1]) ** 2
     loss_q = 0.5 * jnp.sum(sq * mask[..., None], (0, 1)) / jnp.maximum(jnp.sum(mask), 1.0)
     metrics = {
@@ -78,3 +75,15 @@ def loss(model, params, target, tm):
         "td_steps": jnp.sum(mask),
     }
     return loss_u + jnp.sum(loss_q), metrics
+
+
+def loss(model, params, target, tm):
+    algo = model.cfg.algo
+    w = C.window(tm, model.burn_in)
+    q = C.agent_q(model, params["agent"], tm)
+    q_sel = C.take(q, w["action"])
+    q_src = q if algo.greedy_from == "online" else C.agent_q(model, target["agent"], tm)
+    pi_hat = jax.lax.stop_gradient(C.greedy(q_src, w["avail"]))
+    u, _ = critic_values(model, params["critic"], tm, w["action"])
+    _, u_next = critic_values(model, target["critic"], tm, pi_hat)
+    return loss_from_values(w, u, u_next, q_sel, model.gamma, algo.variance_reduced)

@@ -18,69 +18,72 @@ def _next_action(model, q, q_t, avail):
 
 
 def _agent_terms(model, params, target, tm):
+    """(window, q, q_target, q at taken actions, next greedy action, target q at it)."""
     w = C.window(tm, model.burn_in)
     q = C.agent_q(model, params["agent"], tm)
     q_t = jax.lax.stop_gradient(C.agent_q(model, target["agent"], tm))
     a_next = jax.lax.stop_gradient(_next_action(model, q, q_t, w["avail"]))
-    return w, C.td_mask(w), q, q_t, C.take(q, w["action"]), a_next, C.take(q_t, a_next)
+    return w, q, q_t, C.take(q, w["action"]), a_next, C.take(q_t, a_next)
 
 
-def _team_metrics(loss_tot, y, q_sel, mask, n):
-    return {
-        "loss_u": loss_tot,
-        "loss_q": jnp.full((n,), loss_tot),
-        "residual": C.per_agent_metrics(y, q_sel, mask),
-        "q_mean": C.masked_mean(jnp.mean(q_sel[:-1], -1), mask),
-        "target_mean": C.masked_mean(y, mask),
-        "td_steps": jnp.sum(mask),
-    }
-
-
-def iql_loss(model, params, target, tm):
-    w, mask, _, _, q_sel, _, q_next = _agent_terms(model, params, target, tm)
+def iql_from_values(w, q_sel, q_next, gamma):
+    """Independent TD per agent: q_sel, q_next [T', B, N] (q_next: target value of the next action)."""
+    mask = C.td_mask(w)
     not_term = 1.0 - w["terminated"][:-1].astype(jnp.float32)
-    y = w["reward"][:-1, :, None] + model.gamma * not_term[..., None] * q_next[1:]
-    y = jax.lax.stop_gradient(y)
+    y = jax.lax.stop_gradient(w["reward"][:-1, :, None] + gamma * not_term[..., None] * q_next[1:])
     sq = (y - q_sel[:-1]) ** 2
-    denom = jnp.maximum(jnp.sum(mask), 1.0)
-    loss_q = 0.5 * jnp.sum(sq * mask[..., None], (0, 1)) / denom
-    team_y = jax.lax.stop_gradient(C.bellman_target(w, jnp.mean(q_next, -1), model.gamma))
+    loss_q = 0.5 * jnp.sum(sq * mask[..., None], (0, 1)) / jnp.maximum(jnp.sum(mask), 1.0)
     metrics = {
         "loss_u": jnp.mean(loss_q),
         "loss_q": loss_q,
-        "residual": loss_q * 2.0,
+        "residual": 2.0 * loss_q,
         "q_mean": C.masked_mean(jnp.mean(q_sel[:-1], -1), mask),
-        "target_mean": C.masked_mean(team_y, mask),
+        "target_mean": C.masked_mean(jnp.mean(y, -1), mask),
         "td_steps": jnp.sum(mask),
     }
     return jnp.sum(loss_q), metrics
 
 
+def team_td_from_values(w, q_tot, q_tot_next, q_sel, gamma):
+    """TD on a team value: q_tot [T', B] at the taken joint action, q_tot_next [T', B] the target
+    team value at the next greedy joint action; q_sel [T', B, N] only feeds the residual metric."""
+    mask = C.td_mask(w)
+    y = jax.lax.stop_gradient(C.bellman_target(w, q_tot_next, gamma))
+    loss = 0.5 * C.masked_mean((y - q_tot[:-1]) ** 2, mask)
+    n = q_sel.shape[-1]
+    metrics = {
+        "loss_u": loss,
+        "loss_q": jnp.full((n,), loss),
+        "residual": C.per_agent_metrics(y, q_sel, mask),
+        "q_mean": C.masked_mean(jnp.mean(q_sel[:-1], -1), mask),
+        "target_mean": C.masked_mean(y, mask),
+        "td_steps": jnp.sum(mask),
+    }
+    return loss, metrics
+
+
+def iql_loss(model, params, target, tm):
+    w, _, _, q_sel, _, q_next = _agent_terms(model, params, target, tm)
+    return iql_from_values(w, q_sel, q_next, model.gamma)
+
+
 def vdn_loss(model, params, target, tm):
-    w, mask, _, _, q_sel, _, q_next = _agent_terms(model, params, target, tm)
-    y = jax.lax.stop_gradient(C.bellman_target(w, jnp.sum(q_next, -1), model.gamma))
-    loss = 0.5 * C.masked_mean((y - jnp.sum(q_sel, -1)[:-1]) ** 2, mask)
-    return loss, _team_metrics(loss, y, q_sel, mask, model.spec.num_agents)
+    w, _, _, q_sel, _, q_next = _agent_terms(model, params, target, tm)
+    return team_td_from_values(w, jnp.sum(q_sel, -1), jnp.sum(q_next, -1), q_sel, model.gamma)
 
 
 def qmix_loss(model, params, target, tm):
-    w, mask, _, _, q_sel, _, q_next = _agent_terms(model, params, target, tm)
+    w, _, _, q_sel, _, q_next = _agent_terms(model, params, target, tm)
     q_tot = model.critic.apply(params["critic"], q_sel, w["state"])
     q_tot_next = model.critic.apply(target["critic"], q_next, w["state"])
-    y = jax.lax.stop_gradient(C.bellman_target(w, q_tot_next, model.gamma))
-    loss = 0.5 * C.masked_mean((y - q_tot[:-1]) ** 2, mask)
-    return loss, _team_metrics(loss, y, q_sel, mask, model.spec.num_agents)
+    return team_td_from_values(w, q_tot, q_tot_next, q_sel, model.gamma)
 
 
 def qplex_loss(model, params, target, tm):
-    w, mask, q, q_t, q_sel, a_next, q_next = _agent_terms(model, params, target, tm)
-    v = C.max_avail(q, w["avail"])
-    q_tot = model.critic.apply(params["critic"], q_sel, v, w["state"], w["action"])
-    v_next = C.max_avail(q_t, w["avail"])
-    q_tot_next = model.critic.apply(target["critic"], q_next, v_next, w["state"], a_next)
-    y = jax.lax.stop_gradient(C.bellman_target(w, q_tot_next, model.gamma))
-    loss = 0.5 * C.masked_mean((y - q_tot[:-1]) ** 2, mask)
-    return loss, _team_metrics(loss, y, q_sel, mask, model.spec.num_agents)
+    w, q, q_t, q_sel, a_next, q_next = _agent_terms(model, params, target, tm)
+    q_tot = model.critic.apply(params["critic"], q_sel, C.max_avail(q, w["avail"]), w["state"], w["action"])
+    q_tot_next = model.critic.apply(target["critic"], q_next, C.max_avail(q_t, w["avail"]), w["state"], a_next)
+    return team_td_from_values(w, q_tot, q_tot_next, q_sel, model.gamma)
 
 
 def build_qmix(spec, cfg):

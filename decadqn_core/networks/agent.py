@@ -55,11 +55,22 @@ class AgentNetwork:
 
     def apply(self, params, h0, obs, first):
         """h0 [B, N, H], obs [T, B, N, *obs], first [T, B] -> (h_T [B, N, H], q [T, B, N, A])."""
-        h0_n = jnp.moveaxis(h0, -2, 0)
-        obs_n = jnp.moveaxis(obs, 2, 0)
-        fn = jax.vmap(self.module.apply, in_axes=(None if self.shared else 0, 0, 0, None))
-        h_n, q_n = fn(params, h0_n, obs_n, first)
-        return jnp.moveaxis(h_n, 0, -2), jnp.moveaxis(q_n, 0, 2)
+        if self.shared:
+            # One parameter set: the agents are just more batch rows.
+            T, B = first.shape
+            N = self.num_agents
+            obs_b = obs.reshape((T, B * N, *obs.shape[3:]))
+            first_b = jnp.repeat(first, N, axis=1)
+            h, q = self.module.apply(params, h0.reshape((B * N, -1)), obs_b, first_b)
+            return h.reshape((B, N, -1)), q.reshape((T, B, N, -1))
+        # Independent parameters: one call per agent, unrolled. vmapping over stacked
+        # parameters turns the convolutions into grouped ones, which XLA's CPU backend runs
+        # (and differentiates) several times slower.
+        outs = [
+            self.module.apply(jax.tree_util.tree_map(lambda x: x[i], params), h0[..., i, :], obs[:, :, i], first)
+            for i in range(self.num_agents)
+        ]
+        return jnp.stack([o[0] for o in outs], -2), jnp.stack([o[1] for o in outs], 2)
 
     def step(self, params, h, obs, first):
         """One step for acting: h [B, N, H], obs [B, N, *obs], first [B] -> (h', q [B, N, A])."""
