@@ -1,0 +1,46 @@
+"""Small real configs and batches shared by the core tests."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from decadqn_core import config as C
+from decadqn_core.envs import make_env
+from decadqn_core.update import build
+
+CLIMB = [[11, -30, 0], [-30, 7, 6], [0, 0, 5]]
+
+
+def matrix_cfg(algo="dec_adqn", **train):
+    t = {"total_timesteps": 20000, "num_envs": 4, "num_steps": 4, "buffer_size": 64, "batch_size": 8,
+         "learning_starts": 0, "lr": 1e-2, "lr_linear_decay": False, "num_epochs": 1,
+         "target_update_interval": 3, "test_interval": 0}
+    t.update(train)
+    return C.from_dict({"env": {"name": "matrix_game", "payoff": CLIMB, "rew_shaping_horizon": 0},
+                        "network": {"hidden": 8}, "algo": {"name": algo}, "train": t})
+
+
+def learner_for(cfg):
+    spec = make_env(cfg.env).spec
+    return build(cfg, spec), spec
+
+
+def random_batch(spec, B, T, key, critic_hidden, hidden, first_every=None):
+    """A batch of the sequence contract with random contents (vector observations)."""
+    ks = jax.random.split(key, 4)
+    N, A = spec.num_agents, spec.num_actions
+    first = np.zeros((B, T), bool)
+    if first_every:
+        first[:, ::first_every] = True
+    term = np.roll(first, -1, axis=1)
+    term[:, -1] = False
+    return {
+        "obs": jax.random.normal(ks[0], (B, T, N, *spec.obs_shape)),
+        "state": jax.random.normal(ks[1], (B, T, *spec.state_shape)),
+        "action": jax.random.randint(ks[2], (B, T, N), 0, A),
+        "avail": jnp.ones((B, T, N, A), bool),
+        "reward": jax.random.normal(ks[3], (B, T)),
+        "terminated": jnp.asarray(term), "truncated": jnp.zeros((B, T), bool),
+        "first": jnp.asarray(first), "valid": jnp.ones((B, T), bool),
+        "h0_agents": jnp.zeros((B, N, hidden)), "h0_critic": jnp.zeros((B, critic_hidden)),
+        "param_version": jnp.zeros((B,), jnp.int32),
+    }
