@@ -20,7 +20,6 @@ from services.replay.rate_limiter import RateLimiter
 from services.replay.spec import TableSpec
 from services.replay.table import Cancelled, SpecMismatch, Table, WaitTimeout
 from services.replay.messages import InsertMessage, decode_insert, encode_sample
-from services.replay.tensors import TensorError
 from services.replay.validation import Rejection, validate_insert
 
 log = logging.getLogger(__name__)
@@ -213,7 +212,7 @@ class ReplayServicer:
                 table.adopt_spec(spec)
         except Rejection as err:
             self._reject(context, err)
-        except SpecMismatch as err:
+        except SpecMismatch as err:  # another first insert set a different spec meanwhile
             self._reject(context, Rejection(grpc.StatusCode.INVALID_ARGUMENT, "spec_mismatch", str(err)))
         try:
             first_key, size, waited = table.insert(arrays, count, self._deadline(context, request.timeout_ms),
@@ -236,19 +235,17 @@ class ReplayServicer:
         try:
             if request.spec is not None and request.spec.fields:
                 given = TableSpec.from_proto(request.spec)
-                if table.spec is not None and given != table.spec:
-                    raise SpecMismatch(f"table {table.name}: request spec {given.to_dicts()} differs from "
-                                       f"the table's {table.spec.to_dicts()}")
-                return given
-            if table.spec is not None:
+            elif table.spec is not None:
                 return table.spec
-            return TableSpec.infer(request.fields)
-        except TensorError as err:
-            raise Rejection(grpc.StatusCode.INVALID_ARGUMENT, "spec", str(err)) from err
-        except ValueError as err:
-            if isinstance(err, SpecMismatch):
-                raise
-            raise Rejection(grpc.StatusCode.INVALID_ARGUMENT, "spec", f"invalid spec in request: {err}") from err
+            else:
+                return TableSpec.infer(request.fields)
+        except ValueError as err:  # TensorError included
+            raise Rejection(grpc.StatusCode.INVALID_ARGUMENT, "spec", f"invalid spec: {err}") from err
+        if table.spec is not None and given != table.spec:
+            raise Rejection(grpc.StatusCode.INVALID_ARGUMENT, "spec_mismatch",
+                            f"table {table.name}: request spec {given.to_dicts()} differs from the table's "
+                            f"{table.spec.to_dicts()}")
+        return given
 
     def Sample(self, request: replay_pb2.SampleRequest, context):
         self._check_parsed(request, context)
@@ -260,11 +257,6 @@ class ReplayServicer:
         if size > limit:
             self._reject(context, Rejection(grpc.StatusCode.RESOURCE_EXHAUSTED, "too_large",
                                             f"batch_size {size} exceeds the limit {limit}"))
-        if table.spec is not None and size * table.spec.sequence_nbytes > self._s.config.max_message_bytes:
-            self._reject(context, Rejection(
-                grpc.StatusCode.RESOURCE_EXHAUSTED, "too_large",
-                f"batch of {size} x {table.spec.sequence_nbytes} bytes exceeds the message limit "
-                f"{self._s.config.max_message_bytes}"))
         reason = table.limiter.never_admits("sample", size)
         if reason:
             self._reject(context, Rejection(grpc.StatusCode.INVALID_ARGUMENT, "rate_limit_config",
@@ -273,6 +265,12 @@ class ReplayServicer:
         while request.num_batches == 0 or sent < request.num_batches:
             if self._s.stopping.is_set():
                 context.abort(grpc.StatusCode.UNAVAILABLE, "server shutting down")
+            # Checked per batch: a table without a spec yet may get one while this stream waits.
+            if table.spec is not None and size * table.spec.sequence_nbytes > self._s.config.max_message_bytes:
+                self._reject(context, Rejection(
+                    grpc.StatusCode.RESOURCE_EXHAUSTED, "too_large",
+                    f"batch of {size} x {table.spec.sequence_nbytes} bytes exceeds the message limit "
+                    f"{self._s.config.max_message_bytes}"))
             started = time.perf_counter()
             try:
                 response, _, _, waited = table.sample(size, self._deadline(context, request.timeout_ms),

@@ -7,6 +7,8 @@ buffers and decoding yields TensorViews over the received bytes. Either way deco
 """
 from __future__ import annotations
 
+import functools
+import math
 from collections.abc import Mapping, Sequence
 
 import numpy as np
@@ -41,10 +43,14 @@ class TensorView:
         self.dtype, self.shape, self.data = dtype, tuple(shape), data
 
 
+_LITTLE = {name: np.dtype(name).newbyteorder("<") for name in DTYPES}
+
+
 def dtype_of(name: str) -> np.dtype:
-    if name not in DTYPES:
-        raise TensorError("dtype", f"unsupported dtype {name!r}; expected one of {sorted(DTYPES)}")
-    return np.dtype(name).newbyteorder("<")
+    try:
+        return _LITTLE[name]
+    except KeyError:
+        raise TensorError("dtype", f"unsupported dtype {name!r}; expected one of {sorted(DTYPES)}") from None
 
 
 def _little_endian(array) -> np.ndarray:
@@ -60,7 +66,7 @@ def from_tensor(tensor, name: str = "tensor") -> np.ndarray:
     shape = tuple(tensor.shape)
     if any(d < 0 for d in shape):
         raise TensorError("shape", f"{name}: negative dimension in shape {list(shape)}")
-    expected = int(np.prod(shape, dtype=object)) * dtype.itemsize
+    expected = math.prod(shape) * dtype.itemsize  # exact for any size: no int64 overflow
     data = tensor.data  # a protobuf bytes field builds a new bytes object per access: read it once
     if len(data) != expected:
         raise TensorError(
@@ -100,24 +106,37 @@ def encode_entry(field: int, name: str, dtype: str, shape: Sequence[int], chunks
     data chunks (buffers, joined without an intermediate copy). `offset` is where the entry
     starts in the message; padding puts the data at an aligned offset. Returns (parts,
     offset after the entry)."""
-    key = name.encode()
-    key_part = len_prefix(1, len(key)) + key
-    dt = dtype.encode()
-    dtype_part = len_prefix(1, len(dt)) + dt
-    packed = b"".join(varint(int(d)) for d in shape)
-    shape_part = len_prefix(2, len(packed)) + packed if shape else b""
-    data_head = len_prefix(3, nbytes)
-    head = b""
-    for pad in (None, *range(_ALIGN + 1)):  # each step grows the header by one byte
-        pad_part = b"" if pad is None else len_prefix(4, pad) + bytes(pad)
-        tensor_len = len(dtype_part) + len(shape_part) + len(pad_part) + len(data_head) + nbytes
-        value_head = len_prefix(2, tensor_len)
-        entry_len = len(key_part) + len(value_head) + tensor_len
-        head = b"".join((len_prefix(field, entry_len), key_part, value_head, dtype_part, shape_part,
-                         pad_part, data_head))
-        if (offset + len(head)) % _ALIGN == 0:
-            break
+    head = _entry_head(field, name, dtype, tuple(int(d) for d in shape), nbytes, offset % _ALIGN)
     return [head, *chunks], offset + len(head) + nbytes
+
+
+@functools.lru_cache(maxsize=4096)
+def _entry_head(field: int, name: str, dtype: str, shape: tuple[int, ...], nbytes: int, offset: int) -> bytes:
+    """Everything of an entry before its data. Streams repeat the same few shapes, so the
+    headers are computed once each (offset only matters modulo the alignment)."""
+    key = name.encode()
+    dt = dtype.encode()
+    packed = b"".join(varint(int(d)) for d in shape)
+    fixed = b"".join((len_prefix(1, len(key)), key))
+    tensor_head = b"".join((len_prefix(1, len(dt)), dt, len_prefix(2, len(packed)) + packed if shape else b""))
+    data_head = len_prefix(3, nbytes)
+
+    def build(pad: bytes) -> bytes:
+        tensor_len = len(tensor_head) + len(pad) + len(data_head) + nbytes
+        value_head = len_prefix(2, tensor_len)
+        entry_len = len(fixed) + len(value_head) + tensor_len
+        return b"".join((len_prefix(field, entry_len), fixed, value_head, tensor_head, pad, data_head))
+
+    head = build(b"")
+    if (offset + len(head)) % _ALIGN == 0:
+        return head
+    # Each byte of padding moves the data by one, except where the entry's length varints
+    # widen (a jump of two, at most twice here), so some size below 2 + 3 * 8 aligns it.
+    for size in range(2, 2 + 3 * _ALIGN):  # a padding field: tag, length, size - 2 zero bytes
+        head = build(len_prefix(4, size - 2) + bytes(size - 2))
+        if (offset + len(head)) % _ALIGN == 0:
+            return head
+    raise AssertionError(f"no padding aligns field {name!r} at offset {offset}")
 
 
 def encode_arrays(field: int, arrays: Mapping[str, np.ndarray], offset: int) -> tuple[list, int]:

@@ -93,3 +93,18 @@ def test_overlong_varint_and_length_past_end():
         decode_insert(b"\x12" + b"\xff" * 11)
     with pytest.raises(WireError):
         decode_insert(len_prefix(2, 1000) + b"abc")
+
+
+@pytest.mark.parametrize("nbytes", [0, 1, 7, 100, 127, 128, 129, 16_383, 16_384, 16_390, 2_097_151, 2_097_152])
+def test_entries_align_their_data_at_every_offset_and_length_boundary(nbytes):
+    from services.replay.tensors import encode_entry
+    data = bytes(range(256)) * (nbytes // 256 + 1)
+    data = data[:nbytes]
+    for offset in range(16):
+        parts, end = encode_entry(1, "x" * (offset % 3 + 1), "uint8", (nbytes,), [data], nbytes, offset)
+        assert (offset + len(parts[0])) % 8 == 0
+        encoded = b"".join(parts)
+        assert end == offset + len(encoded)
+        msg = replay_pb2.SampleResponse.FromString(encoded)
+        (tensor,) = msg.fields.values()
+        assert tensor.data == data and list(tensor.shape) == [nbytes]
