@@ -193,18 +193,19 @@ def test_bad_sample_requests_are_refused(tmp_path):
                        "--max-message-bytes", str(20 * SMALL.sequence_nbytes), "--log-level", "ERROR") as server, \
             ReplayClient(server.target, timeout=5, max_message_bytes=MAX_BYTES) as client:
         client.insert(batch_of(range(5), SMALL))
-        for batch_size, code in ((0, INVALID), (101, TOO_BIG), (50, TOO_BIG)):   # 50 x bytes > message limit
+        for batch_size in (101, 50):                      # over --max-batch-size; over the message limit
             with pytest.raises(grpc.RpcError) as err:
                 client.sample_batch(batch_size)
-            assert err.value.code() == code, batch_size
+            assert err.value.code() == TOO_BIG, batch_size
         with pytest.raises(grpc.RpcError) as err:
             client.sample_batch(2, table="elsewhere")
         assert err.value.code() == NOT_FOUND
         channel = grpc.insecure_channel(server.target)
         sample = channel.unary_stream("/decadqn.v1.ReplayService/Sample")
-        with pytest.raises(grpc.RpcError) as err:
-            list(sample(b"\xff\xff", timeout=5))
-        assert err.value.code() == INVALID
+        for request in (b"\xff\xff", replay_pb2.SampleRequest(batch_size=0).SerializeToString()):
+            with pytest.raises(grpc.RpcError) as err:
+                list(sample(request, timeout=5))
+            assert err.value.code() == INVALID
         channel.close()
         assert client.info().samples == 0
         assert len(client.sample_batch(5)["action"]) == 5  # still serving
