@@ -17,6 +17,7 @@ connection is sent again and may be stored twice.
 from __future__ import annotations
 
 import logging
+import math
 import queue
 import threading
 import time
@@ -58,7 +59,8 @@ def _count(batch: Batch) -> int:
 
 
 def _ms(seconds: float | None) -> int:
-    return 0 if seconds is None else max(1, int(seconds * 1000))
+    """A wait in seconds as the requests carry it: 0 = no limit of its own."""
+    return 0 if seconds is None or math.isinf(seconds) else max(1, int(seconds * 1000))
 
 
 class ReplayClient:
@@ -148,16 +150,16 @@ class ReplayClient:
                             timeout or self.timeout)
 
     def sample(self, batch_size: int, *, num_batches: int | None = None, prefetch: int = 2,
-               table: str | None = None, timeout: float | None = -1.0, with_keys: bool = False) -> "SampleIterator":
+               table: str | None = None, timeout: float | None = None, with_keys: bool = False) -> "SampleIterator":
         """Iterate over batches (dicts of read-only [B, ...] arrays) fetched ahead by a
         background thread. num_batches None: until close(). timeout: how long one batch may
-        wait for the rate limiter (default: the client's timeout; None: forever, e.g. a
+        wait for the rate limiter (default: the client's timeout; math.inf: forever, e.g. a
         learner waiting for min_size). with_keys adds "_key" [B] int64 (field names cannot
         start with "_")."""
-        timeout = self.timeout if timeout == -1.0 else timeout
-        return SampleIterator(self, table or self.table, batch_size, num_batches, prefetch, timeout, with_keys)
+        return SampleIterator(self, table or self.table, batch_size, num_batches, prefetch,
+                              timeout or self.timeout, with_keys)
 
-    def sample_batch(self, batch_size: int, *, table: str | None = None, timeout: float | None = -1.0,
+    def sample_batch(self, batch_size: int, *, table: str | None = None, timeout: float | None = None,
                      with_keys: bool = False) -> Batch:
         """One batch, synchronously."""
         with self.sample(batch_size, num_batches=1, prefetch=1, table=table, timeout=timeout,
@@ -346,7 +348,7 @@ class SampleIterator:
     stream on UNAVAILABLE; any other error is raised by next()."""
 
     def __init__(self, client: ReplayClient, table: str, batch_size: int, num_batches: int | None,
-                 prefetch: int, timeout: float | None, with_keys: bool):
+                 prefetch: int, timeout: float, with_keys: bool):
         if batch_size < 1 or prefetch < 1:
             raise ValueError("batch_size and prefetch must be >= 1")
         self._client, self.table, self.batch_size = client, table, batch_size
@@ -365,7 +367,7 @@ class SampleIterator:
     def __next__(self) -> Batch:
         if self._finished:
             raise StopIteration
-        wait = None if self.timeout is None else self.timeout + _MARGIN_S
+        wait = None if math.isinf(self.timeout) else self.timeout + _MARGIN_S
         try:
             item = self._queue.get(timeout=wait)
         except queue.Empty:

@@ -1,6 +1,7 @@
 """Rate limiting over the wire: samplers wait below min_size and when ahead of the ratio,
 inserters when too far ahead of the samplers; both resume when the other side moves and
 get DEADLINE_EXCEEDED when their deadline passes."""
+import math
 import threading
 import time
 
@@ -104,3 +105,14 @@ def test_call_deadline_alone_bounds_the_wait(tmp_path):
         info = stub.Info(replay_pb2.InfoRequest(), timeout=5).tables[0]
         assert (info.size, info.samples) == (0, 0)
         channel.close()
+
+
+def test_learner_can_wait_without_limit_for_min_size(tmp_path):
+    with ServerProcess("--spec", spec_file(tmp_path, SMALL), "--min-size", "3", "--log-level", "WARNING") as server, \
+            ReplayClient(server.target, timeout=0.5) as client:
+        t, result = _in_thread(lambda: client.sample_batch(3, timeout=math.inf))
+        time.sleep(1.5)                                    # well past the client's default timeout
+        assert t.is_alive()
+        client.insert(batch_of(range(3), SMALL))
+        t.join(5)
+        assert sorted(result["value"]["param_version"] >> 32) == [0, 1, 2]
