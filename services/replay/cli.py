@@ -10,7 +10,8 @@ import threading
 from pathlib import Path
 
 from services import grpc_common
-from services.replay.server import DEFAULT_TABLE, ReplayServer, ServerConfig, TableConfig
+from services.replay.messages import DEFAULT_TABLE
+from services.replay.server import ReplayServer, ServerConfig, TableConfig
 from services.replay.spec import TableSpec, overcooked_paper_spec
 
 

@@ -29,8 +29,7 @@ import numpy as np
 
 from services import grpc_common
 from services.proto_gen.decadqn.v1 import replay_pb2, replay_pb2_grpc
-from services.replay.messages import decode_sample, encode_insert
-from services.replay.server import DEFAULT_TABLE, SERVICE_NAME
+from services.replay.messages import DEFAULT_TABLE, SERVICE_NAME, decode_sample, encode_insert
 from services.replay.spec import TableSpec
 
 log = logging.getLogger(__name__)
@@ -132,11 +131,11 @@ class ReplayClient:
                timeout: float | None = None) -> np.ndarray:
         """Store K sequences (a dict of [K, ...] arrays, or a list of per-sequence dicts)
         all-or-nothing; returns their keys."""
-        request = make_insert_request(_as_batch(batch), table or self.table, spec, timeout or self.timeout)
-        t = timeout or self.timeout
+        timeout = timeout or self.timeout
+        request = make_insert_request(_as_batch(batch), table or self.table, spec, timeout)
 
         def call():
-            (ack,) = list(self._insert(iter([request]), timeout=t + _MARGIN_S))
+            (ack,) = list(self._insert(iter([request]), timeout=timeout + _MARGIN_S))
             return np.arange(ack.first_key, ack.first_key + ack.count, dtype=np.int64)
 
         return self._retry(call)

@@ -18,6 +18,10 @@ from services.replay.tensors import TensorView, decode_entry, encode_arrays, enc
 from services.replay.wire import LEN, VARINT, WireError, expect, fields, len_prefix, read_int64s, read_str, tag, varint
 
 
+SERVICE_NAME = "decadqn.v1.ReplayService"
+DEFAULT_TABLE = "replay"  # what an empty table name in a request means
+
+
 @dataclass
 class InsertMessage:
     """A decoded InsertRequest; tensors are views into the received bytes."""

@@ -19,13 +19,11 @@ from services.replay.metrics import ReplayMetrics
 from services.replay.rate_limiter import RateLimiter
 from services.replay.spec import TableSpec
 from services.replay.table import Cancelled, SpecMismatch, Table, WaitTimeout
-from services.replay.messages import InsertMessage, decode_insert, encode_sample
+from services.replay.messages import DEFAULT_TABLE, SERVICE_NAME, InsertMessage, decode_insert, encode_sample
 from services.replay.validation import Rejection, validate_insert
 
 log = logging.getLogger(__name__)
 
-SERVICE_NAME = "decadqn.v1.ReplayService"
-DEFAULT_TABLE = "replay"
 _TABLE_NAME = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.-]*$")  # it names a checkpoint directory
 
 
