@@ -197,7 +197,8 @@ class ReplayWriter:
         self._error: BaseException | None = None
         self._closed = False
         self.acked_sequences = 0
-        self.acked_keys: list[tuple[int, int]] = []  # (first_key, count) per acknowledged request
+        # (first_key, count) of the newest acknowledged requests; bounded, a writer lives for the run
+        self.acked_keys: deque[tuple[int, int]] = deque(maxlen=1024)
         self._queue: queue.Queue = queue.Queue()
         self._call = None
         self._thread = threading.Thread(target=self._run, name="replay-writer", daemon=True)
