@@ -12,6 +12,8 @@ both, one after the other, each phase repeated and the best run kept (the machin
 from __future__ import annotations
 
 import argparse
+import os
+import platform
 import subprocess
 import sys
 import time
@@ -142,11 +144,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--insert-requests", type=int, default=200)
     p.add_argument("--sample-batch", type=int, default=128, help="sequences per sampled batch (paper: 128)")
     p.add_argument("--sample-batches", type=int, default=40)
-    p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--repeats", type=int, default=7)
     args = p.parse_args(argv)
     if args.serve_raw:
         return serve_raw()
 
+    load_at_start = os.getloadavg()[0]
     spec = overcooked_paper_spec()
     seq_bytes = spec.sequence_nbytes
     pool = _sequences(4 * args.insert_batch)
@@ -193,6 +196,8 @@ def main(argv: list[str] | None = None) -> int:
 
     n_ins = args.insert_requests * args.insert_batch
     n_smp = args.sample_batches * args.sample_batch
+    print(f"python {platform.python_version()}, grpcio {grpc.__version__}, numpy {np.__version__}, "
+          f"{os.cpu_count()} CPUs, load average {load_at_start:.1f} at start, {os.getloadavg()[0]:.1f} at end")
     print(f"sequence: OvercookedV2 paper preset, {seq_bytes} bytes ({seq_bytes / 1024:.1f} KiB); "
           f"best and median of {args.repeats} alternating runs")
     _report(f"insert: {args.insert_requests} requests x {args.insert_batch} sequences "
