@@ -6,8 +6,8 @@ import queue
 import re
 import threading
 import time
-from concurrent.futures import ThreadPoolExecutor
 from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import grpc
@@ -15,11 +15,11 @@ import grpc
 from services import grpc_common
 from services.proto_gen.decadqn.v1 import replay_pb2
 from services.replay.checkpoint import CheckpointError, Checkpointer
+from services.replay.messages import DEFAULT_TABLE, SERVICE_NAME, InsertMessage, decode_insert, encode_sample
 from services.replay.metrics import ReplayMetrics
 from services.replay.rate_limiter import RateLimiter
 from services.replay.spec import TableSpec
 from services.replay.table import Cancelled, SpecMismatch, Table, WaitTimeout
-from services.replay.messages import DEFAULT_TABLE, SERVICE_NAME, InsertMessage, decode_insert, encode_sample
 from services.replay.validation import Rejection, validate_insert
 
 log = logging.getLogger(__name__)

@@ -1,7 +1,6 @@
 """8 writers and 2 samplers on one server: everything acknowledged is sampled intact, never
 twice in one batch; every key always maps to the same sequence."""
 import threading
-import time
 
 import pytest
 
