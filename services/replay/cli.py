@@ -85,9 +85,12 @@ def main(argv: list[str] | None = None) -> int:
 
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
-    scheme = "tls" if args.tls_cert else "plaintext"
-    extra = f", metrics on {args.metrics_host}:{server.metrics_port}" if server.metrics_port else ""
-    print(f"replay serving on {grpc_common.host_port(args.host, port)} ({scheme}{extra})", flush=True)
+    # The first line is what scripts wait for: exactly "replay serving on HOST:PORT".
+    print(f"replay serving on {grpc_common.host_port(args.host, port)}", flush=True)
+    details = ["tls" if args.tls_cert else "plaintext", "token auth" if config.token else "no auth"]
+    if server.metrics_port:
+        details.append(f"metrics on {grpc_common.host_port(args.metrics_host, server.metrics_port)}")
+    print(f"replay: {', '.join(details)}", flush=True)
     while not stop.wait(0.2):  # a timed wait, so the signal handler gets to run promptly
         pass
     server.stop()

@@ -53,7 +53,7 @@ class ServerProcess:
     def _read(self) -> None:
         for line in self.proc.stdout:
             self.lines.append(line)
-            if line.startswith("replay serving on"):
+            if line.startswith("replay: "):  # printed right after the "serving on" line
                 self._ready.set()
 
     @property

@@ -115,7 +115,7 @@ def test_tls_with_a_self_signed_certificate_and_health(tmp_path):
     other_cert, _ = _self_signed(tmp_path, "other")
     with ServerProcess("--spec", spec_file(tmp_path, SMALL), "--tls-cert", cert, "--tls-key", key,
                        "--log-level", "WARNING", env={"DECADQN_TOKEN": "tls-token"}) as server:
-        assert "(tls" in server.output
+        assert "replay: tls, token auth" in server.output
         with ReplayClient(server.target, root_cert=cert, token="tls-token", timeout=5) as client:
             client.insert(batch_of([1, 2, 3], SMALL))
             assert sorted(client.sample_batch(3)["param_version"] >> 32) == [1, 2, 3]
