@@ -12,6 +12,7 @@ import time
 import zlib
 from pathlib import Path
 
+import grpc
 import numpy as np
 
 from services.replay.spec import TableSpec, overcooked_paper_spec, sequence_spec
@@ -143,3 +144,12 @@ def spec_file(tmp_path: Path, spec: TableSpec) -> str:
     path = tmp_path / "spec.json"
     path.write_text(json.dumps(spec.to_dicts()))
     return str(path)
+
+
+def status_of(call) -> grpc.StatusCode:
+    """The status code of the grpc.RpcError that call() must raise."""
+    try:
+        call()
+    except grpc.RpcError as err:
+        return err.code()
+    raise AssertionError("the call succeeded")

@@ -8,17 +8,11 @@ import time
 import grpc
 import pytest
 
-from replaytest_utils import SMALL, ServerProcess, batch_of, spec_file
+from replaytest_utils import SMALL, ServerProcess, batch_of, spec_file, status_of
 from services.proto_gen.decadqn.v1 import replay_pb2, replay_pb2_grpc
 from services.replay.client import ReplayClient
 
 pytestmark = pytest.mark.timeout(90)
-
-
-def _code(fn):
-    with pytest.raises(grpc.RpcError) as err:
-        fn()
-    return err.value.code()
 
 
 def _in_thread(fn):
@@ -47,7 +41,7 @@ def test_samplers_and_inserters_block_resume_and_time_out(tmp_path):
 
         # Below min_size: the sampler waits its full deadline.
         started = time.monotonic()
-        assert _code(lambda: client.sample_batch(2, timeout=0.5)) == grpc.StatusCode.DEADLINE_EXCEEDED
+        assert status_of(lambda: client.sample_batch(2, timeout=0.5)) == grpc.StatusCode.DEADLINE_EXCEEDED
         assert time.monotonic() - started >= 0.45
 
         # A blocked sampler resumes once min_size is reached.
@@ -61,7 +55,7 @@ def test_samplers_and_inserters_block_resume_and_time_out(tmp_path):
         client.sample_batch(2)                             # cursor 4
         client.sample_batch(2)                             # cursor 2 = min_diff
         # Ahead of the ratio: waits for inserts, and times out.
-        assert _code(lambda: client.sample_batch(2, timeout=0.4)) == grpc.StatusCode.DEADLINE_EXCEEDED
+        assert status_of(lambda: client.sample_batch(2, timeout=0.4)) == grpc.StatusCode.DEADLINE_EXCEEDED
         t, result = _in_thread(lambda: client.sample_batch(2, timeout=10))
         time.sleep(0.3)
         assert t.is_alive(), "sampled ahead of the ratio"
@@ -71,7 +65,7 @@ def test_samplers_and_inserters_block_resume_and_time_out(tmp_path):
 
         insert(6)                                          # cursor 14 = max_diff
         # Inserter ahead of the samplers: waits, times out, stores nothing.
-        assert _code(lambda: insert(1, timeout=0.4)) == grpc.StatusCode.DEADLINE_EXCEEDED
+        assert status_of(lambda: insert(1, timeout=0.4)) == grpc.StatusCode.DEADLINE_EXCEEDED
         assert client.info().inserts == 11
         t, result = _in_thread(lambda: insert(1))
         time.sleep(0.3)
@@ -88,7 +82,7 @@ def test_samplers_and_inserters_block_resume_and_time_out(tmp_path):
         assert info.rate_limiter.insert_blocked_seconds > 0.1
 
         # A batch wider than the band could never be admitted: refused at once.
-        assert _code(lambda: client.sample_batch(13)) == grpc.StatusCode.INVALID_ARGUMENT
+        assert status_of(lambda: client.sample_batch(13)) == grpc.StatusCode.INVALID_ARGUMENT
 
 
 def test_call_deadline_alone_bounds_the_wait(tmp_path):

@@ -8,18 +8,12 @@ import grpc
 import pytest
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 
-from replaytest_utils import SMALL, ServerProcess, batch_of, run_cli, spec_file
+from replaytest_utils import SMALL, ServerProcess, batch_of, run_cli, spec_file, status_of
 from services.grpc_common import load_token
 from services.replay.client import ReplayClient
 
 pytestmark = pytest.mark.timeout(60)
 UNAUTH = grpc.StatusCode.UNAUTHENTICATED
-
-
-def _code(fn):
-    with pytest.raises(grpc.RpcError) as err:
-        fn()
-    return err.value.code()
 
 
 def _self_signed(tmp_path, name):
@@ -69,10 +63,10 @@ def test_bearer_token_is_required_on_every_method(tmp_path):
                        "--checkpoint-dir", str(tmp_path / "ck"), "--log-level", "WARNING") as server:
         for token in (None, "wrong", "s3cret-token-but-longer", "s3cret-toke"):
             with ReplayClient(server.target, token=token, timeout=5, retries=1) as client:
-                assert _code(client.info) == UNAUTH
-                assert _code(lambda: client.insert(batch_of([1], SMALL))) == UNAUTH
-                assert _code(lambda: client.sample_batch(1)) == UNAUTH
-                assert _code(client.checkpoint) == UNAUTH
+                assert status_of(client.info) == UNAUTH
+                assert status_of(lambda: client.insert(batch_of([1], SMALL))) == UNAUTH
+                assert status_of(lambda: client.sample_batch(1)) == UNAUTH
+                assert status_of(client.checkpoint) == UNAUTH
         # "Bearer" must be spelled out; a bare token in the header is refused too.
         channel = grpc.insecure_channel(server.target)
         info = channel.unary_unary("/decadqn.v1.ReplayService/Info")
@@ -107,7 +101,7 @@ def test_public_bind_needs_a_token(tmp_path):
         with ReplayClient(f"127.0.0.1:{port}", token="t0ken", timeout=5) as client:
             assert client.info().size == 0
         with ReplayClient(f"127.0.0.1:{port}", timeout=5, retries=1) as client:
-            assert _code(client.info) == UNAUTH
+            assert status_of(client.info) == UNAUTH
 
 
 def test_tls_with_a_self_signed_certificate_and_health(tmp_path):
@@ -123,7 +117,7 @@ def test_tls_with_a_self_signed_certificate_and_health(tmp_path):
             assert client.info().size == 3
         for kwargs in ({}, {"root_cert": other_cert}):                # plaintext, or a CA it doesn't trust
             with ReplayClient(server.target, token="tls-token", timeout=3, retries=1, **kwargs) as client:
-                assert _code(client.info) == grpc.StatusCode.UNAVAILABLE
+                assert status_of(client.info) == grpc.StatusCode.UNAVAILABLE
         with open(cert, "rb") as f:
             channel = grpc.secure_channel(server.target, grpc.ssl_channel_credentials(f.read()))
         assert _health(channel) == health_pb2.HealthCheckResponse.SERVING
