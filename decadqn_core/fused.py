@@ -8,21 +8,25 @@ draws the progress bar.
 from __future__ import annotations
 
 import time
-from typing import Any
 
 import flax.struct
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from decadqn_core import sequences as S
 from decadqn_core.acting import epsilon
 from decadqn_core.config import Config
-from decadqn_core.curves import RunDir
+from decadqn_core.curves import RunDir, train_row
 from decadqn_core.envs import make_env
 from decadqn_core.optim import num_updates
 from decadqn_core.rollout import Carry, episode_summary, init_carry, make_evaluate, make_rollout
 from decadqn_core.update import TrainState, build, critic_hidden_size
+
+
+def eval_key(cfg: Config, env_step: int):
+    """The key of the greedy test at env_step: the same in every mode, so equal parameters
+    give equal test returns."""
+    return jax.random.fold_in(jax.random.PRNGKey(cfg.train.seed + 7919), env_step)
 
 
 @flax.struct.dataclass
@@ -66,39 +70,86 @@ class FusedTrainer:
         # of a reset) cannot be donated twice, so every leaf gets its own copy.
         return jax.tree_util.tree_map(lambda x: jnp.array(x, copy=True), state)
 
+    def _learn_step(self, train: TrainState, buffer, key):
+        k_sample, k_update = jax.random.split(key)
+        batch = S.buffer_sample(buffer, k_sample, self.cfg.train.batch_size)
+        return self.learner.update(train, batch, k_update)
+
     def _learn(self, train: TrainState, buffer, key):
-        t = self.cfg.train
-
-        def epoch(ts, k):
-            k_sample, k_update = jax.random.split(k)
-            batch = S.buffer_sample(buffer, k_sample, t.batch_size)
-            return self.learner.update(ts, batch, k_update)
-
-        train, metrics = jax.lax.scan(epoch, train, jax.random.split(key, t.num_epochs))
+        train, metrics = jax.lax.scan(lambda ts, k: self._learn_step(ts, buffer, k), train,
+                                      jax.random.split(key, self.cfg.train.num_epochs))
         return train, jax.tree_util.tree_map(lambda m: jnp.mean(m, 0), metrics)
 
-    def iteration(self, state: FusedState) -> tuple[FusedState, dict]:
-        t = self.cfg.train
+    def _collect(self, state: FusedState):
+        """One rollout and its sequences into the buffer: (state, episode stats, learning key)."""
         key, k_roll, k_learn = jax.random.split(state.key, 3)
         eps = epsilon(self.cfg, state.env_step)
-        agent_params = state.train.params["agent"]
-        carry, records, stats = self.rollout(agent_params, state.carry, state.env_step, eps, k_roll)
+        carry, records, stats = self.rollout(state.train.params["agent"], state.carry, state.env_step, eps, k_roll)
         seqs, tail = S.cut(state.tail, records, self.critic_hidden, state.train.grad_steps)
         buffer = S.buffer_add(state.buffer, seqs)
-        env_step = state.env_step + self.steps_per_iteration
-        can_learn = (env_step >= t.learning_starts) & (buffer.size >= t.batch_size)
-        metric_shapes = jax.eval_shape(self._learn, state.train, buffer, k_learn)[1]
-        skip = lambda tr, b, k: (tr, jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), metric_shapes))
-        train, metrics = jax.lax.cond(can_learn, self._learn, skip, state.train, buffer, k_learn)
-        metrics = dict(metrics, **episode_summary(stats), learned=can_learn.astype(jnp.float32), eps=eps)
-        new = FusedState(train, buffer, carry, tail, env_step, state.iteration + 1, key)
-        return new, metrics
+        new = state.replace(buffer=buffer, carry=carry, tail=tail, iteration=state.iteration + 1,
+                            env_step=state.env_step + self.steps_per_iteration, key=key)
+        return new, dict(episode_summary(stats), eps=eps), k_learn
+
+    def iteration(self, state: FusedState) -> tuple[FusedState, dict]:
+        """One rollout, then num_epochs updates once learning has started; all on device."""
+        t = self.cfg.train
+        state, stats, k_learn = self._collect(state)
+        can_learn = (state.env_step >= t.learning_starts) & (state.buffer.size >= t.batch_size)
+        shapes = jax.eval_shape(self._learn, state.train, state.buffer, k_learn)[1]
+        skip = lambda tr, b, k: (tr, jax.tree_util.tree_map(lambda x: jnp.zeros(x.shape, x.dtype), shapes))
+        train, metrics = jax.lax.cond(can_learn, self._learn, skip, state.train, state.buffer, k_learn)
+        return state.replace(train=train), dict(metrics, **stats, learned=can_learn.astype(jnp.float32))
+
+    def learns_after(self, iteration: int) -> bool:
+        """Whether iteration number `iteration` (0-based) updates: the host twin of `iteration`'s
+        device condition."""
+        t = self.cfg.train
+        env_step = (iteration + 1) * self.steps_per_iteration
+        size = min((iteration + 1) * t.num_envs, t.buffer_size)
+        return env_step >= t.learning_starts and size >= t.batch_size
 
     def make_chunk(self, n: int):
-        def chunk(state):
-            return jax.lax.scan(lambda s, _: self.iteration(s), state, None, length=n)
+        """A function running n iterations, their metrics stacked on a leading axis.
 
-        return jax.jit(chunk, donate_argnums=0)
+        Accelerators run them as one lax.scan. On CPU the host drives them: XLA's CPU backend
+        runs gradient ops nested in a loop or conditional about ten times slower than at top
+        level (measured here: two updates 2.1 s inside lax.scan, 0.2 s outside), so there
+        the rollout and each update are separate jitted calls, the same update the
+        distributed learner calls.
+        """
+        if jax.default_backend() != "cpu":
+            return jax.jit(lambda s: jax.lax.scan(lambda x, _: self.iteration(x), s, None, length=n),
+                           donate_argnums=0)
+        collect = jax.jit(self._collect, donate_argnums=0)
+        learn_step = jax.jit(self._learn_step, donate_argnums=0)
+        epochs = self.cfg.train.num_epochs
+        zeros = None
+
+        def chunk(state):
+            nonlocal zeros
+            rows = []
+            for _ in range(n):
+                learn = self.learns_after(int(state.iteration))
+                state, stats, k_learn = collect(state)
+                train, per_epoch = state.train, []
+                if learn:
+                    for k in jax.random.split(k_learn, epochs):
+                        train, m = learn_step(train, state.buffer, k)
+                        per_epoch.append(m)
+                    metrics = jax.tree_util.tree_map(lambda *x: jnp.mean(jnp.stack(x), 0), *per_epoch)
+                    if zeros is None:
+                        zeros = jax.tree_util.tree_map(jnp.zeros_like, metrics)
+                else:
+                    if zeros is None:
+                        shapes = jax.eval_shape(self._learn_step, train, state.buffer, k_learn)[1]
+                        zeros = jax.tree_util.tree_map(lambda x: jnp.zeros(x.shape, x.dtype), shapes)
+                    metrics = zeros
+                state = state.replace(train=train)
+                rows.append(dict(metrics, **stats, learned=jnp.float32(learn)))
+            return state, jax.tree_util.tree_map(lambda *x: jnp.stack(x), *rows)
+
+        return chunk
 
     def train(self, run: RunDir | None = None, progress: bool | None = None, log=print) -> dict:
         """Run to total_timesteps; log a curve row every log_interval and test every test_interval."""
@@ -154,7 +205,7 @@ class FusedTrainer:
         return {"summary": summary, "rows": rows, "tests": tests}
 
     def _test(self, state: FusedState, run: RunDir | None) -> dict:
-        k = jax.random.fold_in(jax.random.PRNGKey(self.cfg.train.seed + 7919), int(state.env_step))
+        k = eval_key(self.cfg, int(state.env_step))
         res = {k2: float(v) for k2, v in jax.device_get(self.evaluate(state.train.params["agent"], k)).items()}
         row = {"kind": "test", "env_steps": int(state.env_step), "grad_steps": int(state.train.grad_steps), **res}
         if run is not None:
@@ -162,19 +213,4 @@ class FusedTrainer:
         return row
 
     def _row(self, m: dict, state: FusedState, steps: int, sps: float) -> dict:
-        episodes = float(np.sum(m["episodes"]))
-        learned = m["learned"] > 0
-        row: dict[str, Any] = {
-            "kind": "train", "env_steps": steps, "grad_steps": int(state.train.grad_steps),
-            "episodes": episodes, "eps": float(m["eps"][-1]), "env_steps_per_s": sps,
-        }
-        if episodes > 0:
-            row["train_return"] = float(np.sum(m["return_sum"]) / episodes)
-            row["train_shaped_return"] = float(np.sum(m["shaped_return_sum"]) / episodes)
-            row["train_win_rate"] = float(np.sum(m["won_sum"]) / episodes)
-        if learned.any():
-            for key in ("loss", "loss_u", "q_mean", "target_mean", "grad_norm"):
-                row[key] = float(np.mean(m[key][learned]))
-            row["loss_q"] = np.mean(m["loss_q"][learned], 0).tolist()
-            row["residual"] = np.mean(m["residual"][learned], 0).tolist()
-        return row
+        return train_row(m, steps, int(state.train.grad_steps), sps)

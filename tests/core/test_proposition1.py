@@ -71,10 +71,9 @@ def test_trained_q_i_is_the_conditional_expectation_of_y():
     acts = np.asarray(pairs)
     exact = [[y[acts[:, i] == u].mean() for u in range(3)] for i in range(2)]
 
-    def body(s, k):
-        return learner.update(s, batch, k)
-
-    state, metrics = jax.jit(lambda s: jax.lax.scan(body, s, jax.random.split(jax.random.PRNGKey(2), STEPS)))(state)
+    update = jax.jit(learner.update)
+    for k in jax.random.split(jax.random.PRNGKey(2), STEPS):
+        state, metrics = update(state, batch, k)
     q = np.asarray(AC.agent_q(model, state.params["agent"], tm))[0, 0]  # [N, A] at step 0 (same for all)
     np.testing.assert_allclose(q, np.asarray(exact), atol=1e-2)
     # The targets really needed conditioning: the unconditional mean is far from each E[y | u_i].
@@ -83,4 +82,4 @@ def test_trained_q_i_is_the_conditional_expectation_of_y():
     assert np.std(y[(acts[:, 0] == 2) & (acts[:, 1] == 2)]) > 1e-3
     # At the projection the residual is the conditional variance of y given u_i.
     cond_var = [np.mean([(y[j] - exact[i][acts[j, i]]) ** 2 for j in range(len(y))]) for i in range(2)]
-    np.testing.assert_allclose(np.asarray(metrics["residual"][-1]), cond_var, rtol=1e-2)
+    np.testing.assert_allclose(np.asarray(metrics["residual"]), cond_var, rtol=1e-2)
