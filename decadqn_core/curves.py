@@ -10,6 +10,7 @@ import os
 import time
 from pathlib import Path
 
+import numpy as np
 import yaml
 
 from decadqn_core.config import Config, to_dict
@@ -73,3 +74,29 @@ def env_label(cfg: Config) -> str:
         suffix = ("-fixtypes" if e.fix_unit_types else "") + ("-fixpos" if e.fix_start_positions else "")
         return f"smax-{e.map}{suffix}"
     return e.name
+
+
+def train_row(m: dict, env_steps: int, grad_steps: int, sps: float) -> dict:
+    """One `kind: train` curve row from the metrics of a stretch of training.
+
+    m holds arrays: per rollout `episodes`, `return_sum`, `shaped_return_sum`, `won_sum` and
+    `eps`; per update (aligned with `learned`, 1 where the update ran) the loss metrics. The
+    fused trainer passes one entry per iteration for both; the distributed run passes the
+    actors' rollouts and the learner's updates, which need not be the same number.
+    """
+    episodes = float(np.sum(m["episodes"]))
+    learned = np.asarray(m.get("learned", []), dtype=float) > 0
+    row: dict = {
+        "kind": "train", "env_steps": env_steps, "grad_steps": grad_steps,
+        "episodes": episodes, "eps": float(np.asarray(m["eps"])[-1]), "env_steps_per_s": sps,
+    }
+    if episodes > 0:
+        row["train_return"] = float(np.sum(m["return_sum"]) / episodes)
+        row["train_shaped_return"] = float(np.sum(m["shaped_return_sum"]) / episodes)
+        row["train_win_rate"] = float(np.sum(m["won_sum"]) / episodes)
+    if learned.any():
+        for key in ("loss", "loss_u", "q_mean", "target_mean", "grad_norm"):
+            row[key] = float(np.mean(np.asarray(m[key])[learned]))
+        row["loss_q"] = np.mean(np.asarray(m["loss_q"])[learned], 0).tolist()
+        row["residual"] = np.mean(np.asarray(m["residual"])[learned], 0).tolist()
+    return row
