@@ -54,6 +54,10 @@ class FusedTrainer:
         self.evaluate = jax.jit(make_evaluate(self.env, self.agent, t.test_episodes))
         self.steps_per_iteration = t.num_envs * t.num_steps
         self.total_iterations = num_updates(cfg)
+        # Compiled once per trainer and shared by every chunk size.
+        self._collect_jit = jax.jit(self._collect, donate_argnums=0)
+        self._learn_step_jit = jax.jit(self._learn_step, donate_argnums=0)
+        self._chunks: dict = {}
 
     def init(self, key=None) -> FusedState:
         t = self.cfg.train
@@ -118,11 +122,13 @@ class FusedTrainer:
         the rollout and each update are separate jitted calls, the same update the
         distributed learner calls.
         """
+        if n in self._chunks:
+            return self._chunks[n]
         if jax.default_backend() != "cpu":
-            return jax.jit(lambda s: jax.lax.scan(lambda x, _: self.iteration(x), s, None, length=n),
-                           donate_argnums=0)
-        collect = jax.jit(self._collect, donate_argnums=0)
-        learn_step = jax.jit(self._learn_step, donate_argnums=0)
+            self._chunks[n] = jax.jit(lambda s: jax.lax.scan(lambda x, _: self.iteration(x), s, None, length=n),
+                                      donate_argnums=0)
+            return self._chunks[n]
+        collect, learn_step = self._collect_jit, self._learn_step_jit
         epochs = self.cfg.train.num_epochs
         zeros = None
 
@@ -149,6 +155,7 @@ class FusedTrainer:
                 rows.append(dict(metrics, **stats, learned=jnp.float32(learn)))
             return state, jax.tree_util.tree_map(lambda *x: jnp.stack(x), *rows)
 
+        self._chunks[n] = chunk
         return chunk
 
     def train(self, run: RunDir | None = None, progress: bool | None = None, log=print) -> dict:
