@@ -158,8 +158,13 @@ class FusedTrainer:
         self._chunks[n] = chunk
         return chunk
 
-    def train(self, run: RunDir | None = None, progress: bool | None = None, log=print) -> dict:
-        """Run to total_timesteps; log a curve row every log_interval and test every test_interval."""
+    def train(self, run: RunDir | None = None, progress: bool | None = None,
+              on_row: Callable[[dict], None] | None = None) -> dict:
+        """Run to total_timesteps; log a curve row every log_interval and test every test_interval.
+
+        `on_row` sees every train and test row as it is written (the services export them as
+        Prometheus metrics); the core itself stays free of any exporter.
+        """
         cfg, t = self.cfg, self.cfg.train
         progress = cfg.run.progress_bar if progress is None else progress
         chunk_iters = max(1, min(t.log_interval // self.steps_per_iteration, self.total_iterations))
@@ -179,6 +184,8 @@ class FusedTrainer:
             if t.test_interval > 0 and int(state.env_step) >= next_test:
                 tests.append(self._test(state, run))
                 next_test += t.test_interval
+                if on_row is not None:
+                    on_row(tests[-1])
             state, metrics = chunk(state)
             done_iters += chunk_iters
             m = jax.device_get(metrics)
@@ -189,6 +196,8 @@ class FusedTrainer:
             rows.append(row)
             if run is not None:
                 run.log(row)
+            if on_row is not None:
+                on_row(row)
             if bar is not None:
                 bar.update(chunk_iters * self.steps_per_iteration)
                 post = {"ret": row.get("train_return"), "upd": row["grad_steps"], "sps": int(row["env_steps_per_s"])}
@@ -197,6 +206,8 @@ class FusedTrainer:
                 bar.set_postfix({k: v for k, v in post.items() if v is not None})
         if t.test_interval > 0:
             tests.append(self._test(state, run))
+            if on_row is not None:
+                on_row(tests[-1])
         if bar is not None:
             bar.close()
         elapsed = time.perf_counter() - t_start
