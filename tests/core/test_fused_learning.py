@@ -11,7 +11,7 @@ from decadqn_core.presets import CONFIG_DIR
 from decadqn_core.rollout import episode_summary, init_carry, make_rollout
 
 
-def random_policy_returns(trainer: FusedTrainer, episodes_per_env: int = 2):
+def random_policy_returns(trainer: FusedTrainer, episodes_per_env: int = 4):
     """Shaped and sparse return per episode of uniform random actions (eps = 1)."""
     env, agent, cfg = trainer.env, trainer.agent, trainer.cfg
     steps = env.spec.max_steps * episodes_per_env
@@ -35,12 +35,14 @@ def test_dec_adqn_learns_cramped_room(tmp_path):
     shaped = np.array([r["train_shaped_return"] for r in rows])
     best_window = max(np.mean(shaped[i:i + 3]) for i in range(len(shaped) - 2))
     second_half = [r for r in rows if r["env_steps"] > cfg.train.total_timesteps / 2]
-    soups = sum(r["train_return"] * r["episodes"] for r in second_half) / 20.0
-    print(f"random shaped {random_shaped:.2f}, sparse {random_sparse:.2f}; learned: best 3-row shaped "
-          f"{best_window:.2f}, soups delivered in the second half {soups:.0f}")
-    assert random_sparse == 0.0
+    episodes = sum(r["episodes"] for r in second_half)
+    sparse = sum(r["train_return"] * r["episodes"] for r in second_half) / episodes
+    print(f"random policy: shaped {random_shaped:.2f}, sparse {random_sparse:.2f} per episode; learned: best "
+          f"3-row shaped {best_window:.2f}, sparse {sparse:.2f} per episode over the second half "
+          f"({episodes:.0f} episodes)")
     assert best_window > 1.5 * random_shaped
-    assert soups >= 2
+    # Deliveries (+20 each) by the learned epsilon-greedy policy, against chance deliveries.
+    assert sparse > 2.0 * random_sparse and sparse >= 1.0
     # The run directory holds what a user looks at.
     assert (run.path / "config.yaml").exists() and (run.path / "summary.json").exists()
     kinds = {r["kind"] for r in run.read_curves()}
