@@ -1,0 +1,42 @@
+"""Every algorithm trains through the fused trainer on the real environments it is meant for:
+finite losses, parameters that move, greedy tests that run."""
+import jax
+import numpy as np
+import pytest
+
+from decadqn_core import config as C
+from decadqn_core.fused import FusedTrainer
+from decadqn_core.presets import CONFIG_DIR
+
+TINY = ["network.hidden=8", "network.conv_channels=2", "train.num_envs=4", "train.num_steps=8",
+        "train.batch_size=4", "train.buffer_size=32", "train.learning_starts=0", "train.num_epochs=2",
+        "train.total_timesteps=96", "train.test_interval=64", "train.test_episodes=2", "train.log_interval=32",
+        "train.burn_in=2"]
+
+
+@pytest.mark.parametrize("preset,algo", [
+    ("smoke/overcooked_v2_cramped_room", "dec_adqn"),
+    ("smoke/overcooked_v2_cramped_room", "iql"),
+    ("smoke/overcooked_v2_cramped_room", "vdn"),
+    ("smoke/overcooked_v2_cramped_room", "qmix"),
+    ("smoke/overcooked_v2_cramped_room", "qplex"),
+    ("smoke/smax_3m", "dec_adqn"),
+    ("smoke/smax_3m", "qplex"),
+])
+def test_algorithm_trains(preset, algo):
+    overrides = TINY + [f"algo.name={algo}"]
+    if "smax" in preset:
+        overrides += ["env.max_steps=20"]
+    cfg = C.load(CONFIG_DIR / f"{preset}.yaml", overrides)
+    trainer = FusedTrainer(cfg)
+    before = jax.tree_util.tree_leaves(trainer.init().train.params)
+    out = trainer.train(progress=False)
+    learned = [r for r in out["rows"] if "loss" in r]
+    assert learned, "no update ran"
+    assert all(np.isfinite(r["loss"]) and np.isfinite(r["grad_norm"]) for r in learned)
+    assert len(learned[-1]["residual"]) == trainer.spec.num_agents
+    after = jax.tree_util.tree_leaves(trainer.final_state.train.params)
+    assert any(not np.allclose(a, b) for a, b in zip(before, after))
+    assert int(trainer.final_state.train.grad_steps) == sum(
+        cfg.train.num_epochs for i in range(trainer.total_iterations) if trainer.learns_after(i))
+    assert out["tests"] and all(0.0 <= t["test_win_rate"] <= 1.0 for t in out["tests"])
