@@ -1,8 +1,17 @@
-"""`decadqn train`: load and validate a config, then run it in the chosen mode."""
+"""`decadqn train`: load and validate a config, then run it in the chosen mode.
+
+    decadqn train --mode fused|local|cluster --config PRESET_OR_YAML [--set KEY=VALUE ...]
+    decadqn train --resume RUN_DIR [--set KEY=VALUE ...]
+
+Everything that can be checked before training is checked first (config, services
+section, environment, a given replay address and token, the Ray cluster), and fails
+with exit status 2 and a message that names the culprit.
+"""
 from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 
 from decadqn_core import config as C
 from decadqn_core import presets
@@ -12,34 +21,55 @@ MODES = ("fused", "local", "cluster")
 
 def parse(argv: list[str]) -> argparse.Namespace:
     ap = argparse.ArgumentParser(prog="decadqn train")
-    ap.add_argument("--mode", default="fused", help=f"one of {list(MODES)}")
-    ap.add_argument("--config", required=True, help="a YAML path or a preset name (e.g. smoke/overcooked_v2_cramped_room)")
+    ap.add_argument("--mode", default=None, help=f"one of {list(MODES)} (default fused; on --resume, the run's)")
+    ap.add_argument("--config", help="a YAML path or a preset name (e.g. smoke/overcooked_v2_cramped_room)")
+    ap.add_argument("--resume", metavar="RUN_DIR", help="continue a stopped or crashed local/cluster run")
     ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                     help="override a config value, e.g. --set train.lr=1e-3 (repeatable)")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
     return ap.parse_args(argv)
 
 
+def _fail(message: str) -> int:
+    print(f"decadqn train: {message}", file=sys.stderr)
+    return 2
+
+
 def main(argv: list[str]) -> int:
     args = parse(argv)
-    if args.mode not in MODES:
-        print(f"decadqn train: --mode: unknown mode {args.mode!r}; valid choices: {list(MODES)}", file=sys.stderr)
-        return 2
+    if args.mode is not None and args.mode not in MODES:
+        return _fail(f"--mode: unknown mode {args.mode!r}; valid choices: {list(MODES)}")
+    if bool(args.config) == bool(args.resume):
+        return _fail("give exactly one of --config (a new run) or --resume RUN_DIR")
     try:
-        cfg = C.load(presets.resolve(args.config), args.overrides)
+        if args.resume:
+            from services.launch import read_run_file
+
+            run_dir = Path(args.resume)
+            if not (run_dir / "config.yaml").exists():
+                return _fail(f"--resume {run_dir}: no config.yaml there; not a run directory")
+            mode = args.mode or read_run_file(run_dir)["mode"]
+            if mode == "fused":
+                return _fail("--resume: fused runs keep no checkpoints; resume works for local and cluster runs")
+            cfg = C.load(run_dir / "config.yaml", args.overrides)
+        else:
+            run_dir = None
+            mode = args.mode or "fused"
+            cfg = C.load(presets.resolve(args.config), args.overrides)
+        if args.no_progress:
+            cfg = C.replace(cfg, run={"progress_bar": False})
+        if mode != "fused":
+            from services import run_config
+
+            run_config.parse(cfg)
         # Environment and algorithm errors surface here, before anything is compiled.
         from decadqn_core.envs import make_env
         make_env(cfg.env)
     except C.ConfigError as exc:
-        print(f"decadqn train: {exc}", file=sys.stderr)
-        return 2
-    if args.no_progress:
-        cfg = C.replace(cfg, run={"progress_bar": False})
-    if args.mode == "fused":
+        return _fail(str(exc))
+    if mode == "fused":
         return run_fused(cfg)
-    print(f"decadqn train: --mode {args.mode} is not available in this version yet; use --mode fused",
-          file=sys.stderr)
-    return 2
+    return run_distributed(cfg, mode, run_dir)
 
 
 def run_fused(cfg: C.Config) -> int:
@@ -56,3 +86,39 @@ def run_fused(cfg: C.Config) -> int:
     print(f"curve: {run.curves}")
     print(f"summary: {run.path / 'summary.json'}")
     return 0
+
+
+def run_distributed(cfg: C.Config, mode: str, run_dir: Path | None) -> int:
+    from decadqn_core.curves import RunDir
+    from services.launch import RoleFailed
+    from services.preflight import PreflightError
+
+    if run_dir is None:
+        run = RunDir.create(cfg, mode)
+    else:
+        run = RunDir(run_dir)
+        run.write_config(cfg)
+    print(f"run directory: {run.path}", flush=True)
+    try:
+        if mode == "local":
+            from services import run_local
+
+            s = run_local.run(cfg, run)
+        else:
+            from services import run_cluster
+
+            s = run_cluster.run(cfg, run)
+    except (PreflightError, C.ConfigError) as exc:
+        return _fail(str(exc))
+    except RoleFailed as exc:
+        print(f"decadqn train: a role failed; see {run.path / 'logs'}\n{exc}", file=sys.stderr)
+        return 1
+    how = "interrupted" if s["interrupted"] else ("done" if s["completed"] else "stopped")
+    sps = s["env_steps_per_s"] or 0.0
+    print(f"{how}: {s['env_steps']} env steps, {s['grad_steps']} gradient steps in {s['wall_s']:.0f} s "
+          f"({sps:.0f} env steps/s); final greedy test return {s['final_test_return']}")
+    print(f"curve: {run.curves}")
+    print(f"summary: {run.path / 'summary.json'}")
+    if s["interrupted"] or not s["completed"]:
+        print(f"resume with: decadqn train --resume {run.path}")
+    return 130 if s["interrupted"] else 0

@@ -5,3 +5,11 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).parent))
 # Tests must not pick up a developer's token for the replay/parameter services.
 os.environ.pop("DECADQN_TOKEN", None)
+
+import jax  # noqa: E402
+
+# Tests build the same programs again and again (each learner, trainer and role process):
+# a persistent cache lets them compile once per machine. The roles use the same directory
+# (services.compile_cache).
+jax.config.update("jax_compilation_cache_dir", "/tmp/decadqn-jax-cache")
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)

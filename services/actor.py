@@ -1,0 +1,244 @@
+"""The actor role: E vectorised environments acting with the agents' Q_i only.
+
+Each loop turn is one jitted call that rolls K steps (the core's `make_rollout`) and cuts
+the records into E sequences of the contract (`sequences.cut`: stored initial recurrent
+states, burn-in overlap with the previous rollout); the host streams them to replay as
+one insert request, which replay stores whole or not at all, so an actor that dies mid-
+rollout leaves no partial sequence behind. Parameters come from the learner's
+ParameterService through a VariableClient every `param_sync` env steps, fetched in the
+background while the next rollouts run. ε and the shaping weight follow the global env
+step, read from replay's insert keys (every sequence holds num_steps env steps).
+"""
+from __future__ import annotations
+
+import collections
+import os
+import threading
+import time
+
+import grpc
+import jax
+import numpy as np
+
+from decadqn_core import config as C
+from decadqn_core import sequences as S
+from decadqn_core.acting import epsilon
+from decadqn_core.envs import make_env
+from decadqn_core.rollout import episode_summary, init_carry, make_rollout
+from decadqn_core.update import build, critic_hidden_size
+from services import run_config as RC
+from services.params.client import VariableClient
+from services.replay.client import ReplayClient
+from services.role_base import Worker, role_logger
+from services.specs import table_spec
+
+# Rate-limiter waits are part of normal operation (the learner sets the pace), so an insert
+# may wait this long before the actor treats the replay service as stuck.
+_INSERT_WAIT_S = 3600.0
+
+
+class ActorLoop(Worker):
+    def __init__(self, cfg: C.Config, index: int, *, replay_resolve, params_resolve, token: str | None,
+                 incarnation: int = 1, run_dir: str | None = None, claim=None):
+        self.log = role_logger(run_dir, f"actor{index}")
+        super().__init__(f"actor{index}", self.log)
+        self.cfg, self.sc, self.index = cfg, RC.parse(cfg), index
+        self.incarnation = incarnation
+        # claim(n) -> bool reserves n sequences of the run's total (None: no budget, run until stopped).
+        self._claim = claim
+        self._replay_resolve, self._token = replay_resolve, token
+        self.params = VariableClient(params_resolve, token=token, timeout=self.sc.connect_timeout_s)
+        self._stats: collections.deque = collections.deque(maxlen=100_000)
+        self._stats_lock = threading.Lock()
+        self.rollouts = 0
+        self.env_steps = 0  # this incarnation's
+        self.inserted = 0
+        self.lost = 0  # sequences of requests that a replay crash swallowed unacknowledged
+        self.global_inserts = 0
+        self.param_version = -1
+        self.state = "starting"
+        self._client = self._writer = None
+
+    # -- setup ---------------------------------------------------------------------
+    def _build(self):
+        cfg, t = self.cfg, self.cfg.train
+        env = make_env(cfg.env)
+        learner = build(cfg, env.spec)  # only the agent network and U's state size are used
+        agent = learner.model.agent
+        critic_hidden = critic_hidden_size(learner)
+        rollout = make_rollout(env, agent, cfg, t.num_steps)
+
+        def act(agent_params, carry, tail, env_step, key, version):
+            eps = epsilon(cfg, env_step)
+            carry, records, stats = rollout(agent_params, carry, env_step, eps, key)
+            seqs, tail = S.cut(tail, records, critic_hidden, version)
+            return carry, tail, seqs, episode_summary(stats), eps
+
+        # Seeds differ per actor and per restart, so a restarted actor does not replay the
+        # trajectories of its previous life.
+        key = jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(t.seed), 1000 + self.index), self.incarnation)
+        key, k_env = jax.random.split(key)
+        carry = init_carry(env, agent, k_env, t.num_envs)
+        tail = S.init_tail(env.spec, cfg.network.hidden, t.num_envs, t.burn_in)
+        copy = lambda tree: jax.tree_util.tree_map(lambda x: jax.numpy.array(x, copy=True), tree)
+        self.table_spec = table_spec(cfg, env.spec, critic_hidden)
+        return jax.jit(act, donate_argnums=(1, 2)), copy(carry), copy(tail), key
+
+    def _connect_replay(self):
+        client = ReplayClient(self._replay_resolve(), token=self._token, timeout=self.sc.connect_timeout_s)
+        self._client = client
+        info = client.info()
+        self.global_inserts = max(self.global_inserts, int(info.inserts))
+        request_bytes = self.cfg.train.num_envs * self.table_spec.sequence_nbytes
+        # At most two rollouts unacknowledged: a rate-limited replay holds the actor back
+        # instead of letting it run ahead with ever staler parameters. The spec goes with the
+        # first request, so a table started without one adopts it and a different one is refused.
+        writer = client.writer(max_in_flight_bytes=2 * request_bytes + 4096, timeout=_INSERT_WAIT_S,
+                               spec=self.table_spec)
+        self._writer, self._sent_on_writer = writer, 0
+
+    def _first_connect(self) -> None:
+        deadline = time.monotonic() + self.sc.reconnect_timeout_s
+        while True:
+            try:
+                self._connect_replay()
+                return
+            except grpc.RpcError as err:
+                self._drop_replay()
+                if time.monotonic() > deadline or self.stopping.is_set():
+                    raise RuntimeError(f"actor{self.index}: replay unreachable: {err.code().name}") from err
+                time.sleep(0.5)
+
+    def _wait_for_params(self):
+        deadline = time.monotonic() + self.sc.reconnect_timeout_s
+        while not self.stopping.is_set():
+            try:
+                answer = self.params.fetch()
+                if answer.params is not None:
+                    return answer
+            except grpc.RpcError as err:
+                if time.monotonic() > deadline:
+                    raise RuntimeError(f"actor{self.index}: no parameters from the learner: {err.code().name}") from err
+                self.params._drop()
+            time.sleep(0.2)
+        return None
+
+    # -- loop ----------------------------------------------------------------------
+    def main(self) -> None:
+        t = self.cfg.train
+        self.state = "compiling"
+        act, carry, tail, key = self._build()
+        self.state = "connecting"
+        answer = self._wait_for_params()
+        if answer is None:
+            return
+        params, self.param_version = jax.device_put(answer.params), answer.version
+        self._first_connect()
+        sync = RC.param_sync_steps(self.cfg, self.sc)
+        since_sync = 0
+        steps_per_rollout = t.num_envs * t.num_steps
+        self.state = "acting"
+        self.log.info("acting: incarnation %d, parameters v%d, replay at %s, %d inserts so far",
+                      self.incarnation, self.param_version, self._client.target, self.global_inserts)
+        try:
+            while not self.stopping.is_set():
+                if self._claim is not None and not self._claim(t.num_envs):
+                    self.log.info("run complete: the run's env steps are all claimed")
+                    break
+                if since_sync >= sync:
+                    self.params.request()
+                    since_sync = 0
+                fresh = self.params.take()
+                if fresh is not None:
+                    params, self.param_version = jax.device_put(fresh.params), fresh.version
+                env_step = self.global_inserts * t.num_steps
+                key, k = jax.random.split(key)
+                carry, tail, seqs, summary, eps = act(params, carry, tail, env_step, k, self.param_version)
+                batch = {name: np.asarray(v) for name, v in jax.device_get(seqs).items()}
+                self._insert(batch)
+                self.rollouts += 1
+                self.env_steps += steps_per_rollout
+                since_sync += steps_per_rollout
+                row = {k2: float(v) for k2, v in jax.device_get(summary).items()}
+                row.update(eps=float(eps), env_step=env_step, param_version=self.param_version, time=time.time())
+                with self._stats_lock:
+                    self._stats.append(row)
+        finally:
+            self._drop_replay()
+            self.params.close()
+            self.state = "stopped"
+
+    def _insert(self, batch) -> None:
+        """Send one rollout's sequences; on a replay that is gone for good (the writer's own
+        reconnects exhausted), resolve the address again and carry on with a new stream."""
+        deadline = time.monotonic() + self.sc.reconnect_timeout_s
+        while True:
+            try:
+                if self._writer is None:
+                    self._connect_replay()
+                self._writer.append_batch(batch)
+                n = len(batch["valid"])
+                self.inserted += n
+                self._sent_on_writer += n
+                self._note_acks(n)
+                return
+            except grpc.RpcError as err:
+                if err.code() not in (grpc.StatusCode.UNAVAILABLE, grpc.StatusCode.CANCELLED,
+                                      grpc.StatusCode.DEADLINE_EXCEEDED, grpc.StatusCode.INTERNAL):
+                    raise
+                failure = err.code().name
+            except (RuntimeError, TimeoutError) as err:  # the stream ended with requests unacknowledged
+                failure = str(err)
+            self._drop_replay()
+            if self.stopping.is_set():
+                return
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"actor{self.index}: replay unreachable for {self.sc.reconnect_timeout_s:.0f}s "
+                                   f"({failure})")
+            self.log.warning("replay stream failed (%s); reconnecting", failure)
+            time.sleep(0.5)
+
+    def _drop_replay(self) -> None:
+        writer = self._writer
+        if writer is not None:
+            self._close_writer()
+            # Requests the server never acknowledged are dropped, never resent halfway.
+            self.lost += max(0, self._sent_on_writer - writer.acked_sequences)
+        if self._client is not None:
+            self._client.close()
+        self._client = self._writer = None
+
+    def _note_acks(self, sent: int) -> None:
+        # Our own rollout counts before its ack arrives (the fused trainer counts a rollout's
+        # steps as soon as it ran); acks bring the other actors' inserts in.
+        self.global_inserts += sent
+        if self._writer.acked_keys:
+            first, count = self._writer.acked_keys[-1]
+            self.global_inserts = max(self.global_inserts, first + count)
+
+    def _close_writer(self) -> None:
+        writer, self._writer = self._writer, None
+        if writer is None:
+            return
+        try:
+            writer.close(timeout=5.0)
+        except (grpc.RpcError, RuntimeError, TimeoutError) as err:
+            # Blocked by the rate limiter or a dead replay: drop what is unacknowledged.
+            self.log.info("closing the replay stream: %s", err)
+            writer.__exit__(RuntimeError, None, None)
+
+    # -- driver side ---------------------------------------------------------------
+    def drain(self) -> list[dict]:
+        with self._stats_lock:
+            rows = list(self._stats)
+            self._stats.clear()
+        return rows
+
+    def status(self) -> dict:
+        return {
+            "index": self.index, "state": self.state, "error": self.error, "finished": self.finished,
+            "incarnation": self.incarnation, "rollouts": self.rollouts, "env_steps": self.env_steps,
+            "inserted": self.inserted, "lost": self.lost, "global_inserts": self.global_inserts, "param_version": self.param_version,
+            "param_fetches": self.params.fetches, "param_errors": self.params.errors, "pid": os.getpid(),
+        }
+

@@ -1,0 +1,87 @@
+"""Where the run's services listen, found through Ray instead of hard-coded.
+
+A small named Ray actor per run (the registry) maps a role to "host:port". Servers
+register when they (re)start; clients resolve before connecting and again after a
+connection failed for good, so a service that Ray restarted on another port or node is
+found again. A restarted server first tries its previous port, so clients that only
+retry the old address reconnect too.
+"""
+from __future__ import annotations
+
+import time
+
+REGISTRY_NAME = "decadqn-registry"
+
+
+class Registry:
+    """Run as a Ray actor (num_cpus=0): role -> address, and start counts per role."""
+
+    def __init__(self):
+        self._addresses: dict[str, str] = {}
+        self._starts: dict[str, int] = {}
+        self._claimed = 0
+
+    # Rollout budget: an actor claims its next rollout's sequences before running it, so
+    # that all actors together insert exactly the run's total, as the fused trainer steps.
+    def reset_claims(self, inserted: int) -> None:
+        """What replay holds is what has been claimed (at start, and when a restarted
+        replay came back with fewer sequences from its checkpoint)."""
+        self._claimed = inserted
+
+    def claim(self, n: int, limit: int) -> bool:
+        if self._claimed + n > limit:
+            return False
+        self._claimed += n
+        return True
+
+    def claimed(self) -> int:
+        return self._claimed
+
+    def set(self, role: str, address: str) -> None:
+        self._addresses[role] = address
+
+    def get(self, role: str) -> str | None:
+        return self._addresses.get(role)
+
+    def started(self, role: str) -> int:
+        """Count one start of `role`; returns how many there were (1 on the first)."""
+        self._starts[role] = self._starts.get(role, 0) + 1
+        return self._starts[role]
+
+    def starts(self) -> dict[str, int]:
+        return dict(self._starts)
+
+
+def registry(namespace: str):
+    import ray
+
+    return ray.get_actor(REGISTRY_NAME, namespace=namespace)
+
+
+def resolver(namespace: str, role: str, timeout: float = 60.0):
+    """A function that returns the current address of `role`, waiting up to `timeout` s
+    for it to be registered."""
+    import ray
+
+    def resolve() -> str:
+        deadline = time.monotonic() + timeout
+        while True:
+            address = ray.get(registry(namespace).get.remote(role), timeout=timeout)
+            if address:
+                return address
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"no {role} service registered after {timeout:.0f}s")
+            time.sleep(0.2)
+
+    return resolve
+
+
+def previous_port(namespace: str, role: str, host: str) -> int:
+    """The port `role` had before a restart on this host (0: none, pick a free one)."""
+    import ray
+
+    address = ray.get(registry(namespace).get.remote(role))
+    if not address:
+        return 0
+    prev_host, _, port = address.rpartition(":")
+    return int(port) if prev_host.strip("[]") == host else 0

@@ -1,0 +1,423 @@
+"""The driver of a distributed run, shared by local and cluster mode.
+
+It starts the roles (registry, replay, learner, K actors, evaluator), then polls them:
+their counters drive the progress bar, the actors' episode statistics and the learner's
+update metrics become the same `train` curve rows as the fused trainer writes (through the
+core's `train_row`), the evaluator's tests become `test` rows. At the end, or on Ctrl-C,
+it stops the actors, checkpoints learner and replay, and writes the summary.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import os
+import secrets
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import ray
+
+from decadqn_core import config as C
+from decadqn_core.curves import RunDir, train_row
+from services import run_config as RC
+from services import ray_roles
+
+log = logging.getLogger("decadqn.driver")
+
+RUN_FILE = "run.json"
+TOKEN_FILE = "token"
+
+
+class RoleFailed(RuntimeError):
+    pass
+
+
+def run_token(run: RunDir, sc: RC.ServicesConfig) -> str:
+    """The bearer token of the run's services: from services.token_file, else one made for
+    this run and kept (0600) in the run directory, so a resumed run uses the same."""
+    from services import grpc_common
+
+    if sc.token_file:
+        return grpc_common.load_token(sc.token_file)
+    path = run.path / TOKEN_FILE
+    if path.exists():
+        return path.read_text().strip()
+    token = secrets.token_urlsafe(32)
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+    with os.fdopen(fd, "w") as f:
+        f.write(token)
+    return token
+
+
+def _file_logger(run: RunDir) -> None:
+    path = run.path / "logs" / "driver.log"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    handler = logging.FileHandler(path)
+    handler.setFormatter(logging.Formatter("%(asctime)s driver %(levelname)s %(message)s"))
+    log.addHandler(handler)
+    log.setLevel(logging.INFO)
+
+
+@dataclass
+class Poller:
+    """At most one outstanding poll per role, so a role that Ray is restarting (its calls
+    wait) never piles up requests or blocks the driver."""
+    name: str
+    handle: object
+    ref: object = None
+    status: dict = field(default_factory=dict)
+    failures: int = 0
+
+    def collect(self):
+        """The role's answer if the last poll finished, else None; a new poll is sent."""
+        answer = None
+        if self.ref is not None:
+            ready, _ = ray.wait([self.ref], timeout=0)
+            if not ready:
+                return None
+            try:
+                answer = ray.get(self.ref)
+                self.status = answer["status"]
+            except ray.exceptions.RayActorError as err:
+                self.failures += 1
+                log.warning("%s: %s", self.name, str(err).splitlines()[0])
+        self.ref = self.handle.poll.remote()
+        return answer
+
+
+class DistributedRun:
+    def __init__(self, cfg: C.Config, run: RunDir, *, mode: str, namespace: str,
+                 placement: "Placement | None" = None, progress: bool | None = None):
+        self.cfg, self.run, self.mode, self.namespace = cfg, run, mode, namespace
+        self.sc = RC.parse(cfg)
+        self.placement = placement
+        self.progress = cfg.run.progress_bar if progress is None else progress
+        self.token = run_token(run, self.sc)
+        self.registry = None
+        self.replay = None
+        self.learner = None
+        self.actors: list = []
+        self.evaluator = None
+        self.pollers: dict[str, Poller] = {}
+        self.tests: list[dict] = []
+        self._pending = {"rollouts": [], "updates": {}}
+        self._lag_sum, self._lag_n = 0.0, 0
+        self._unlagged: list[dict] = []
+        self._learner_progress: list = []
+        _file_logger(run)
+
+    # -- start ---------------------------------------------------------------------
+    def _opts(self, role: str) -> dict:
+        return self.placement.options(role) if self.placement is not None else {}
+
+    def start(self) -> None:
+        from decadqn_core.envs import make_env
+        from decadqn_core.update import build, critic_hidden_size
+        from services.specs import table_spec
+
+        cfg, sc, t = self.cfg, self.sc, self.cfg.train
+        env = make_env(cfg.env)
+        spec = table_spec(cfg, env.spec, critic_hidden_size(build(cfg, env.spec)))
+        common = dict(namespace=self.namespace, mode=self.mode, token=self.token, run_dir=str(self.run.path))
+        self.registry = ray_roles.start_registry(self.namespace, self._opts("registry"))
+        if sc.replay_address:
+            from services.replay.client import ReplayClient
+
+            with ReplayClient(sc.replay_address, token=self.token, timeout=sc.connect_timeout_s) as client:
+                ray.get(self.registry.reset_claims.remote(int(client.info().inserts)))
+            ray.get(self.registry.set.remote("replay", sc.replay_address))
+        else:
+            self.replay = ray_roles.start_replay_role(cfg, spec.to_dicts(), num_cpus=sc.cpus.replay,
+                                                      max_restarts=sc.max_restarts, options=self._opts("replay"),
+                                                      **common)
+            # Constructing it binds and registers the server: wait, so that a bad bind fails here.
+            ray.get(self.replay.poll.remote(), timeout=120)
+            self.pollers["replay"] = Poller("replay", self.replay)
+        self.learner = ray_roles.start_loop_role("learner", cfg, num_cpus=sc.cpus.learner,
+                                                 max_restarts=sc.max_restarts, options=self._opts("learner"),
+                                                 **common)
+        self.pollers["learner"] = Poller("learner", self.learner)
+        for i in range(sc.num_actors):
+            a = ray_roles.start_loop_role("actor", cfg, index=i, num_cpus=sc.cpus.actor,
+                                          max_restarts=sc.max_restarts, options=self._opts(f"actor{i}"), **common)
+            self.actors.append(a)
+            self.pollers[f"actor{i}"] = Poller(f"actor{i}", a)
+        if t.test_interval > 0:
+            self.evaluator = ray_roles.start_loop_role("evaluator", cfg, num_cpus=sc.cpus.evaluator,
+                                                       max_restarts=sc.max_restarts,
+                                                       options=self._opts("evaluator"),
+                                                       next_test=self._next_test(), **common)
+            self.pollers["evaluator"] = Poller("evaluator", self.evaluator)
+        log.info("started %d actors, namespace %s", sc.num_actors, self.namespace)
+
+    def _next_test(self) -> int:
+        tests = [r for r in self.run.read_curves() if r.get("kind") == "test"]
+        if not tests:
+            return 0
+        interval = self.cfg.train.test_interval
+        return (tests[-1]["env_steps"] // interval + 1) * interval
+
+    def _next_log(self) -> int:
+        rows = [r for r in self.run.read_curves() if r.get("kind") == "train"]
+        every = self._log_every()
+        return (rows[-1]["env_steps"] // every + 1) * every if rows else every
+
+    def _log_every(self) -> int:
+        # The fused trainer writes a row per chunk of log_interval // steps_per_iteration iterations.
+        t = self.cfg.train
+        per_it = t.num_envs * t.num_steps
+        return max(1, t.log_interval // per_it) * per_it
+
+    # -- poll ----------------------------------------------------------------------
+    def _collect(self) -> None:
+        for name, p in self.pollers.items():
+            answer = p.collect()
+            if answer is None:
+                continue
+            st = answer["status"]
+            if st.get("error"):
+                raise RoleFailed(f"{name} failed:\n{st['error']}")
+            data = answer["data"]
+            if name.startswith("actor") and data:
+                self._pending["rollouts"] += data
+                self._unlagged += data
+            elif name == "learner" and data:
+                self._learner_progress += data.pop("_progress").tolist()
+                for k, v in data.items():
+                    self._pending["updates"].setdefault(k, []).append(v)
+            elif name == "evaluator" and data:
+                for row in data:
+                    self._log_test(row)
+        self._policy_lag()
+
+    def _policy_lag(self) -> None:
+        """Updates the learner had made when a rollout ran, beyond the version it acted
+        with: the learner's (time, grad_steps) trace interpolated at the rollout's time."""
+        import numpy as np
+
+        trace = self._learner_progress
+        if not trace:
+            return
+        times, steps = np.asarray(trace).T
+        ready = [r for r in self._unlagged if r["time"] <= times[-1]]
+        self._unlagged = [r for r in self._unlagged if r["time"] > times[-1]]
+        for r in ready:
+            # Before the trace starts the learner had not moved: no lag.
+            learner_steps = np.interp(r["time"], times, steps, left=r["param_version"])
+            r["policy_lag"] = max(0.0, float(learner_steps) - r["param_version"])
+            self._lag_sum += r["policy_lag"]
+            self._lag_n += 1
+        self._learner_progress = trace[-64:]
+
+    def _log_test(self, row: dict) -> None:
+        self.tests.append(row)
+        self.run.log(row)
+
+    def env_steps(self) -> int:
+        t = self.cfg.train
+        counts = [self.pollers["learner"].status.get("env_steps", 0)]
+        counts += [p.status.get("global_inserts", 0) * t.num_steps for n, p in self.pollers.items()
+                   if n.startswith("actor")]
+        if "replay" in self.pollers:
+            counts.append(self.pollers["replay"].status.get("inserts", 0) * t.num_steps)
+        return max(counts)
+
+    def _train_row(self, env_steps: int, sps: float) -> dict | None:
+        import numpy as np
+
+        # Actors report in their own order: sort by step so that `eps` is the latest one's.
+        rollouts = sorted(self._pending["rollouts"], key=lambda r: r["env_step"])
+        if not rollouts:
+            return None
+        m = {k: np.array([r[k] for r in rollouts]) for k in ("episodes", "return_sum", "shaped_return_sum",
+                                                             "won_sum", "eps")}
+        ups = {k: np.concatenate(v) for k, v in self._pending["updates"].items()}
+        if ups:
+            m.update(ups)
+            m["learned"] = np.ones(len(ups["loss"]))
+        ls = self.pollers["learner"].status
+        row = train_row(m, env_steps, int(ls.get("grad_steps", 0)), sps)
+        row["param_version_mean"] = float(np.mean([r["param_version"] for r in rollouts]))
+        lags = [r["policy_lag"] for r in rollouts if "policy_lag" in r]
+        row["policy_lag_mean"] = float(np.mean(lags)) if lags else None
+        row["sample_age_mean"] = ls.get("staleness_mean")
+        row["learner_wait_frac"] = _frac(ls.get("wait_s", 0.0), ls.get("busy_s", 0.0))
+        self._pending = {"rollouts": [], "updates": {}}
+        return row
+
+    # -- run -----------------------------------------------------------------------
+    def train(self) -> dict:
+        cfg, sc, t = self.cfg, self.sc, self.cfg.train
+        total = RC.total_inserts(cfg) * t.num_steps
+        bar = None
+        started = time.perf_counter()
+        interrupted, failure = False, None
+        next_log = self._next_log()
+        last_t, last_steps, last_grad = started, None, None
+        steps0 = None
+        done_at = done_steps = None
+        try:
+            self.start()
+            if self.progress:
+                from tqdm import tqdm
+                bar = tqdm(total=total, unit="step", unit_scale=True, dynamic_ncols=True)
+            while True:
+                time.sleep(sc.poll_interval_s)
+                self._collect()
+                steps = self.env_steps()
+                ls = self.pollers["learner"].status
+                grad = int(ls.get("grad_steps", 0))
+                if steps0 is None and ls:
+                    steps0 = steps
+                now = time.perf_counter()
+                if last_steps is None:
+                    last_steps, last_grad = steps, grad
+                if steps >= next_log:
+                    row = self._train_row(steps, (steps - last_steps) / max(now - last_t, 1e-9))
+                    if row is not None:
+                        row["updates_per_s"] = (grad - last_grad) / max(now - last_t, 1e-9)
+                        self.run.log(row)
+                        last_t, last_steps, last_grad = now, steps, grad
+                        next_log = (steps // self._log_every() + 1) * self._log_every()
+                if bar is not None:
+                    bar.n = min(steps, total)
+                    post = {"upd": grad, "sps": int((steps - (steps0 or 0)) / max(now - started, 1e-9))}
+                    rets = [r for r in self._pending["rollouts"] if r["episodes"] > 0]
+                    if rets:
+                        post["ret"] = round(sum(r["return_sum"] for r in rets) / sum(r["episodes"] for r in rets), 2)
+                    if self.tests:
+                        post["test"] = round(self.tests[-1]["test_return"], 2)
+                    bar.set_postfix(post)
+                    bar.refresh()
+                if ls.get("done"):
+                    # Let the actors insert the run's last claimed rollouts too (the limiter
+                    # admits them), unless they stop making progress.
+                    acting = [p for n, p in self.pollers.items() if n.startswith("actor")
+                              and not p.status.get("finished")]
+                    if done_at is None:
+                        done_at, done_steps = now, steps
+                    if steps != done_steps:
+                        done_at, done_steps = now, steps
+                    if not acting or now - done_at > 30:
+                        break
+        except KeyboardInterrupt:
+            interrupted = True
+            log.warning("interrupted: checkpointing and stopping every role")
+        except RoleFailed as err:
+            failure = str(err)
+            log.error("%s", failure)
+        finally:
+            if bar is not None:
+                bar.close()
+        summary = self.shutdown(interrupted=interrupted, failure=failure, started=started)
+        if failure:
+            raise RoleFailed(failure)
+        return summary
+
+    def shutdown(self, *, interrupted: bool, failure: str | None, started: float) -> dict:
+        """Stop actors first (their last inserts land or are dropped whole), then test with
+        the final parameters, then checkpoint and stop learner and replay."""
+        t = self.cfg.train
+        stops = [a.stop.remote(30.0) for a in self.actors]
+        for ref in stops:
+            try:
+                answer = ray.get(ref, timeout=90)
+                self._pending["rollouts"] += answer["data"] or []
+            except (ray.exceptions.RayActorError, ray.exceptions.GetTimeoutError) as err:
+                log.warning("actor stop: %s", err)
+        steps = self.env_steps()
+        if self.evaluator is not None and not failure:
+            try:
+                rows = ray.get(self.evaluator.poll.remote(), timeout=60)["data"]
+                for row in rows:
+                    self._log_test(row)
+                if not interrupted or not self.tests or self.tests[-1]["env_steps"] < steps:
+                    self._log_test(ray.get(self.evaluator.call.remote("final_test", steps), timeout=300))
+            except (ray.exceptions.RayActorError, ray.exceptions.GetTimeoutError, RuntimeError) as err:
+                log.warning("final test: %s", err)
+        learner_status = self.pollers["learner"].status if "learner" in self.pollers else {}
+        if self.learner is not None:
+            try:
+                answer = ray.get(self.learner.stop.remote(120.0), timeout=180)
+                learner_status = answer["status"]
+                for k, v in (answer["data"] or {}).items():
+                    if k != "_progress":
+                        self._pending["updates"].setdefault(k, []).append(v)
+            except (ray.exceptions.RayActorError, ray.exceptions.GetTimeoutError) as err:
+                log.warning("learner stop: %s", err)
+        row = self._train_row(steps, 0.0)
+        if row is not None:
+            self.run.log(row)
+        if self.evaluator is not None:
+            try:
+                ray.get(self.evaluator.stop.remote(30.0), timeout=60)
+            except (ray.exceptions.RayActorError, ray.exceptions.GetTimeoutError) as err:
+                log.warning("evaluator stop: %s", err)
+        replay_status = {}
+        if self.replay is not None:
+            try:
+                replay_status = ray.get(self.replay.stop.remote(), timeout=120)["status"]
+            except (ray.exceptions.RayActorError, ray.exceptions.GetTimeoutError) as err:
+                log.warning("replay stop: %s", err)
+        starts = {}
+        if self.registry is not None:
+            try:
+                starts = ray.get(self.registry.starts.remote(), timeout=10)
+            except (ray.exceptions.RayActorError, ray.exceptions.GetTimeoutError):
+                pass
+        elapsed = time.perf_counter() - started
+        final = self.tests[-1] if self.tests else {}
+        grad = int(learner_status.get("grad_steps", 0))
+        summary = {
+            "mode": self.mode, "env_steps": steps, "grad_steps": grad, "wall_s": elapsed,
+            "env_steps_per_s": steps / elapsed if elapsed else None,
+            "final_test_return": final.get("test_return"), "final_test_win_rate": final.get("test_win_rate"),
+            "final_test_shaped_return": final.get("test_shaped_return"),
+            "num_actors": self.sc.num_actors, "learner_wait_frac": _frac(learner_status.get("wait_s", 0.0),
+                                                                         learner_status.get("busy_s", 0.0)),
+            "policy_lag_mean": self._lag_sum / self._lag_n if self._lag_n else None,
+            "sample_age_mean": learner_status.get("staleness_mean"),
+            "sample_age_max": learner_status.get("staleness_max"),
+            "target_grad_steps": learner_status.get("target"), "completed": bool(learner_status.get("done")),
+            "interrupted": interrupted, "failure": failure, "role_starts": starts,
+            "learner_checkpoint": learner_status.get("last_checkpoint"),
+            "replay": {k: replay_status.get(k) for k in ("size", "inserts", "samples")} if replay_status else None,
+        }
+        self.run.write_summary(summary)
+        return summary
+
+
+def _frac(wait: float, busy: float) -> float | None:
+    return wait / (wait + busy) if wait + busy > 0 else None
+
+
+def write_run_file(run: RunDir, mode: str) -> dict:
+    path = run.path / RUN_FILE
+    info = json.loads(path.read_text()) if path.exists() else {"mode": mode, "created_unix": time.time(), "sessions": 0}
+    info["sessions"] += 1
+    info["mode"] = mode
+    run.write_atomic(RUN_FILE, json.dumps(info, indent=2))
+    return info
+
+
+def read_run_file(path: str | Path) -> dict:
+    p = Path(path) / RUN_FILE
+    if not p.exists():
+        raise C.ConfigError(f"--resume {path}: no {RUN_FILE}; only local and cluster runs can be resumed")
+    return json.loads(p.read_text())
+
+
+class Placement:
+    """Ray options per role: the bundles of one placement group (cluster mode)."""
+
+    def __init__(self, pg, index: dict[str, int]):
+        self.pg, self.index = pg, index
+
+    def options(self, role: str) -> dict:
+        from ray.util.scheduling_strategies import PlacementGroupSchedulingStrategy
+
+        if role not in self.index:
+            return {}
+        return {"scheduling_strategy": PlacementGroupSchedulingStrategy(
+            placement_group=self.pg, placement_group_bundle_index=self.index[role])}

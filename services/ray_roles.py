@@ -1,0 +1,124 @@
+"""The roles as Ray actors, and the options they are started with.
+
+Each Ray actor is a thin shell: its constructor starts the role's loop on a thread and
+returns, so the actor keeps answering poll/stop calls while it works, and a restart by Ray
+(after a crash) runs the constructor again, which resumes the role: the learner from its
+latest checkpoint, the replay from its own, an actor with fresh environments.
+"""
+from __future__ import annotations
+
+import os
+
+import ray
+
+from decadqn_core import config as C
+from services import run_config as RC
+from services.addresses import REGISTRY_NAME, Registry, previous_port, registry, resolver
+from services.role_base import jax_env
+
+
+def node_host(mode: str, sc: RC.ServicesConfig) -> str:
+    if sc.host:
+        return sc.host
+    return "127.0.0.1" if mode == "local" else ray.util.get_node_ip_address()
+
+
+class LoopRole:
+    """A learner, actor or evaluator loop inside a Ray actor."""
+
+    def __init__(self, kind: str, cfg: C.Config, *, namespace: str, mode: str, token: str, run_dir: str,
+                 index: int = 0, next_test: int = 0):
+        sc = RC.parse(cfg)
+        reg = registry(namespace)
+        name = f"{kind}{index}" if kind == "actor" else kind
+        incarnation = ray.get(reg.started.remote(name))
+        replay = resolver(namespace, "replay", sc.reconnect_timeout_s)
+        params = resolver(namespace, "params", sc.reconnect_timeout_s)
+        if kind == "learner":
+            from services.learner import LearnerLoop
+
+            host = node_host(mode, sc)
+            self.loop = LearnerLoop(cfg, replay_resolve=replay, token=token, host=host,
+                                    port=previous_port(namespace, "params", host),
+                                    checkpoint_dir=os.path.join(run_dir, "checkpoints", "learner"), run_dir=run_dir,
+                                    on_address=lambda address: ray.get(reg.set.remote("params", address)))
+        elif kind == "actor":
+            from services.actor import ActorLoop
+
+            total = RC.total_inserts(cfg)
+            self.loop = ActorLoop(cfg, index, replay_resolve=replay, params_resolve=params, token=token,
+                                  incarnation=incarnation, run_dir=run_dir,
+                                  claim=lambda n: ray.get(reg.claim.remote(n, total)))
+        elif kind == "evaluator":
+            from services.evaluator import EvaluatorLoop
+
+            self.loop = EvaluatorLoop(cfg, params_resolve=params, token=token, next_test=next_test, run_dir=run_dir)
+        else:
+            raise ValueError(f"unknown role {kind!r}")
+        self.incarnation = incarnation
+        self.loop.start()
+
+    def poll(self) -> dict:
+        """Status plus what accumulated since the last poll (curve material)."""
+        return {"status": {**self.loop.status(), "incarnation": self.incarnation}, "data": self.loop.drain()}
+
+    def call(self, method: str, *args):
+        return getattr(self.loop, method)(*args)
+
+    def stop(self, timeout: float = 60.0) -> dict:
+        self.loop.stopping.set()
+        self.loop.join(timeout)
+        return {"status": self.loop.status(), "data": self.loop.drain()}
+
+
+class ReplayRole:
+    def __init__(self, cfg: C.Config, spec_dicts: list, *, namespace: str, mode: str, token: str, run_dir: str):
+        from services.replay.spec import TableSpec
+        from services.replay_host import ReplayHost
+
+        sc = RC.parse(cfg)
+        reg = registry(namespace)
+        self.incarnation = ray.get(reg.started.remote("replay"))
+        host = node_host(mode, sc)
+        self.host = ReplayHost(cfg, TableSpec.from_dicts(spec_dicts), host=host,
+                               port=previous_port(namespace, "replay", host), token=token,
+                               checkpoint_dir=os.path.join(run_dir, "checkpoints", "replay"), run_dir=run_dir)
+        ray.get(reg.reset_claims.remote(self.host.info()["inserts"]))
+        ray.get(reg.set.remote("replay", self.host.address))
+
+    def poll(self) -> dict:
+        return {"status": {**self.host.info(), "incarnation": self.incarnation, "error": None}, "data": None}
+
+    def checkpoint(self) -> str | None:
+        return self.host.checkpoint()
+
+    def stop(self, timeout: float = 60.0) -> dict:
+        self.host.stop()
+        return {"status": self.host.info(), "data": None}
+
+
+def role_env(sc: RC.ServicesConfig, threads: int | None = None) -> dict:
+    return {"env_vars": jax_env(threads or sc.jax_threads, sc.compile_cache)}
+
+
+def start_registry(namespace: str, options: dict | None = None):
+    return ray.remote(Registry).options(name=REGISTRY_NAME, namespace=namespace, num_cpus=0, max_restarts=-1,
+                                        **(options or {})).remote()
+
+
+def start_loop_role(kind: str, cfg: C.Config, *, namespace: str, mode: str, token: str, run_dir: str,
+                    num_cpus: float, max_restarts: int, options: dict | None = None, **kwargs):
+    sc = RC.parse(cfg)
+    name = f"{kind}{kwargs.get('index', 0)}" if kind == "actor" else kind
+    return ray.remote(LoopRole).options(
+        name=name, namespace=namespace, num_cpus=num_cpus, max_restarts=max_restarts, max_concurrency=4,
+        runtime_env=role_env(sc), **(options or {}),
+    ).remote(kind, cfg, namespace=namespace, mode=mode, token=token, run_dir=run_dir, **kwargs)
+
+
+def start_replay_role(cfg: C.Config, spec_dicts: list, *, namespace: str, mode: str, token: str, run_dir: str,
+                      num_cpus: float, max_restarts: int, options: dict | None = None):
+    return ray.remote(ReplayRole).options(
+        name="replay", namespace=namespace, num_cpus=num_cpus, max_restarts=max_restarts, max_concurrency=4,
+        **(options or {}),
+    ).remote(cfg, spec_dicts, namespace=namespace, mode=mode, token=token, run_dir=run_dir)

@@ -1,0 +1,78 @@
+"""What every role process shares: JAX settings for a shared machine, a log file in the
+run directory, and a main loop on a background thread, so that the Ray actor keeps
+answering status/stop calls while it works."""
+from __future__ import annotations
+
+import logging
+import os
+import threading
+import time
+import traceback
+from pathlib import Path
+
+
+def jax_env(threads: int, compile_cache: str) -> dict[str, str]:
+    """Environment variables for a role process: one XLA host device, `threads` threads,
+    and a persistent compilation cache so that roles compiling the same program (actors)
+    and later runs pay the compile once. Must be set before JAX is imported."""
+    flags = ["--xla_force_host_platform_device_count=1"]
+    if threads == 1:
+        flags.append("--xla_cpu_multi_thread_eigen=false")
+    env = {
+        "XLA_FLAGS": " ".join(flags),
+        "OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads),
+        "OPENBLAS_NUM_THREADS": str(threads), "TF_CPP_MIN_LOG_LEVEL": "2",
+    }
+    if compile_cache:
+        env.update({
+            "JAX_COMPILATION_CACHE_DIR": compile_cache,
+            "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "1",
+            "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "0",
+        })
+    return env
+
+
+def role_logger(run_dir: str | None, role: str) -> logging.Logger:
+    log = logging.getLogger(f"decadqn.{role}")
+    log.setLevel(logging.INFO)
+    if run_dir and not any(isinstance(h, logging.FileHandler) for h in log.handlers):
+        path = Path(run_dir) / "logs" / f"{role}.log"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        handler = logging.FileHandler(path)
+        handler.setFormatter(logging.Formatter(f"%(asctime)s {role}[{os.getpid()}] %(levelname)s %(message)s"))
+        log.addHandler(handler)
+        for name in ("services", "grpc"):  # the clients' reconnect messages go to the same file
+            logging.getLogger(name).addHandler(handler)
+            logging.getLogger(name).setLevel(logging.INFO)
+    return log
+
+
+class Worker:
+    """Runs self.main() on a thread; records its failure for status()."""
+
+    def __init__(self, name: str, log: logging.Logger):
+        self.name, self.log = name, log
+        self.stopping = threading.Event()
+        self.error: str | None = None
+        self.finished = False
+        self.started_at = time.time()
+        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def _run(self) -> None:
+        try:
+            self.main()
+        except Exception:  # noqa: BLE001 - any failure of the role is reported to the driver, not lost
+            self.error = traceback.format_exc()
+            self.log.error("%s failed:\n%s", self.name, self.error)
+        finally:
+            self.finished = True
+
+    def main(self) -> None:
+        raise NotImplementedError
+
+    def join(self, timeout: float | None = None) -> bool:
+        self._thread.join(timeout)
+        return not self._thread.is_alive()

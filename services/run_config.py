@@ -1,0 +1,153 @@
+"""The `services:` section of a run config, validated into a typed object.
+
+The core keeps `Config.services` a free-form mapping so that it does not depend on the
+services; this module gives it the same strictness as the rest of the config (unknown keys,
+wrong types and impossible values fail with the dotted key), and derives the numbers the
+distributed run needs from `train:` so that it keeps the fused trainer's ratios.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Optional
+
+from decadqn_core import config as C
+from decadqn_core.config import Config, ConfigError
+from decadqn_core.optim import num_updates
+
+
+@dataclasses.dataclass(frozen=True)
+class RoleCpus:
+    """Ray CPU reservations; fractional so that every role fits on a 2-core machine."""
+    learner: float = 0.7
+    actor: float = 0.3
+    replay: float = 0.2
+    evaluator: float = 0.2
+
+
+@dataclasses.dataclass(frozen=True)
+class ServicesConfig:
+    num_actors: int = 2
+    # Env steps each actor runs between parameter pulls; 0: every rollout.
+    param_sync: int = 0
+    # Samples per inserted sequence; None keeps the fused ratio num_epochs * batch_size / num_envs.
+    samples_per_insert: Optional[float] = None
+    # Allowed drift of the rate limiter, in rollouts of one actor (num_envs sequences) worth of
+    # samples; must be >= 1 so the learner can make the last updates of the run.
+    error_buffer_rollouts: float = 4.0
+    # Batches the learner's sample stream decodes ahead (plus one group on device). Drawn
+    # batches count for replay's rate limiter, so the ones in flight when the learner stops
+    # are lost to it: keep this small.
+    prefetch: int = 2
+    # Publish parameters every this many updates; 0: every num_epochs (once per rollout's worth).
+    publish_interval: int = 0
+    learner_checkpoint_interval_s: float = 60.0
+    replay_checkpoint_interval_s: float = 60.0
+    keep_checkpoints: int = 2
+    # Address services bind; None: 127.0.0.1 in local mode, the node's address in cluster mode.
+    host: Optional[str] = None
+    # File holding the bearer token of replay and parameter service; None: a fresh random one
+    # per run, kept in the run directory.
+    token_file: Optional[str] = None
+    # host:port of a replay service that is already running (else the run starts its own).
+    replay_address: Optional[str] = None
+    # Local mode: CPUs Ray may use (0: all of this machine's).
+    num_cpus: float = 0
+    cpus: RoleCpus = RoleCpus()
+    # How long a role waits for a service to answer at start before the run fails.
+    connect_timeout_s: float = 15.0
+    # How long roles keep reconnecting to a service that went away before giving up.
+    reconnect_timeout_s: float = 180.0
+    # Threads each role's XLA may use; roles share the machine.
+    jax_threads: int = 1
+    # Directory of a JAX persistent compilation cache shared by the roles ("" disables).
+    compile_cache: str = "/tmp/decadqn-jax-cache"
+    # Seconds between polls of the roles by the driver (progress bar, curve rows).
+    poll_interval_s: float = 1.0
+    # Ray actor restarts per role after a crash (-1: unlimited).
+    max_restarts: int = -1
+
+
+def parse(cfg: Config) -> ServicesConfig:
+    if not isinstance(cfg.services, dict):
+        raise ConfigError(f"services: expected a mapping, got {type(cfg.services).__name__}")
+    # The core's own typed walker, so `services.*` errors read like every other key's.
+    return validate(C._build(ServicesConfig, dict(cfg.services), "services"), cfg)
+
+
+def validate(sc: ServicesConfig, cfg: Config) -> ServicesConfig:
+    t = cfg.train
+    if sc.num_actors < 1:
+        raise ConfigError(f"services.num_actors: must be >= 1, got {sc.num_actors}")
+    for key in ("param_sync", "publish_interval", "num_cpus"):
+        if getattr(sc, key) < 0:
+            raise ConfigError(f"services.{key}: must be >= 0, got {getattr(sc, key)}")
+    if sc.prefetch < 1:
+        raise ConfigError(f"services.prefetch: must be >= 1, got {sc.prefetch}")
+    if sc.keep_checkpoints < 1:
+        raise ConfigError(f"services.keep_checkpoints: must be >= 1, got {sc.keep_checkpoints}")
+    if sc.jax_threads < 1:
+        raise ConfigError(f"services.jax_threads: must be >= 1, got {sc.jax_threads}")
+    if sc.samples_per_insert is not None and not sc.samples_per_insert > 0:
+        raise ConfigError(f"services.samples_per_insert: must be > 0, got {sc.samples_per_insert}")
+    if sc.error_buffer_rollouts < 1:
+        raise ConfigError(
+            f"services.error_buffer_rollouts: must be >= 1 (the learner's last updates need one rollout of "
+            f"slack), got {sc.error_buffer_rollouts}")
+    for key in ("connect_timeout_s", "reconnect_timeout_s", "poll_interval_s"):
+        if not getattr(sc, key) > 0:
+            raise ConfigError(f"services.{key}: must be > 0, got {getattr(sc, key)}")
+    for role in ("learner", "actor", "replay", "evaluator"):
+        if getattr(sc.cpus, role) < 0:
+            raise ConfigError(f"services.cpus.{role}: must be >= 0, got {getattr(sc.cpus, role)}")
+    if sc.replay_address is not None and ":" not in sc.replay_address:
+        raise ConfigError(f"services.replay_address: expected host:port, got {sc.replay_address!r}")
+    if min_size(cfg) > t.buffer_size:
+        raise ConfigError(
+            f"train.buffer_size: {t.buffer_size} sequences cannot hold the {min_size(cfg)} that learning_starts="
+            f"{t.learning_starts} and batch_size={t.batch_size} need before the first update")
+    return sc
+
+
+# -- numbers derived from train: (the fused trainer's schedule) -----------------------------
+def samples_per_insert(cfg: Config, sc: ServicesConfig) -> float:
+    t = cfg.train
+    return sc.samples_per_insert or t.num_epochs * t.batch_size / t.num_envs
+
+
+def error_buffer(cfg: Config, sc: ServicesConfig) -> float:
+    spi = samples_per_insert(cfg, sc)
+    one_rollout = spi * cfg.train.num_envs
+    # The replay limiter also needs error_buffer >= max(1, spi) and a band wider than one sample.
+    return max(sc.error_buffer_rollouts * one_rollout, cfg.train.batch_size, 1.0, spi)
+
+
+def first_learning_iteration(cfg: Config) -> int:
+    """The fused trainer's first iteration (1-based) that runs updates."""
+    t = cfg.train
+    by_steps = math.ceil(t.learning_starts / (t.num_envs * t.num_steps))
+    by_batch = math.ceil(t.batch_size / t.num_envs)
+    return max(1, by_steps, by_batch)
+
+
+def min_size(cfg: Config) -> int:
+    """Sequences stored before the learner samples: where the fused trainer starts learning."""
+    return first_learning_iteration(cfg) * cfg.train.num_envs
+
+
+def target_grad_steps(cfg: Config) -> int:
+    """Gradient steps the fused trainer makes over the whole run; the learner stops there."""
+    return max(0, num_updates(cfg) - first_learning_iteration(cfg) + 1) * cfg.train.num_epochs
+
+
+def total_inserts(cfg: Config) -> int:
+    """Sequences the actors insert over the run (num_steps env steps each)."""
+    return num_updates(cfg) * cfg.train.num_envs
+
+
+def param_sync_steps(cfg: Config, sc: ServicesConfig) -> int:
+    return sc.param_sync or cfg.train.num_envs * cfg.train.num_steps
+
+
+def publish_every(cfg: Config, sc: ServicesConfig) -> int:
+    return sc.publish_interval or cfg.train.num_epochs

@@ -1,0 +1,52 @@
+"""Shared pieces of the services tests: configs, a replay server in-process, run helpers."""
+from __future__ import annotations
+
+import json
+import os
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+from decadqn_core import config as C
+from decadqn_core import presets
+
+REPO = Path(__file__).resolve().parents[2]
+SMOKE = "configs/smoke/overcooked_v2_cramped_room.yaml"
+DECADQN = str(Path(sys.executable).with_name("decadqn"))
+
+
+def smoke_cfg(*overrides: str) -> C.Config:
+    return C.load(presets.resolve(str(REPO / SMOKE)), list(overrides))
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def read_rows(run_dir: Path, kind: str) -> list[dict]:
+    path = Path(run_dir) / "curves.jsonl"
+    if not path.exists():
+        return []
+    return [r for r in (json.loads(l) for l in path.read_text().splitlines() if l.strip()) if r.get("kind") == kind]
+
+
+def train_env(tmp_path: Path) -> dict:
+    """Environment for `decadqn train` subprocesses: Ray's token kept in the test's own
+    directory (never the developer's ~/.ray), no inherited service token."""
+    token = tmp_path / "ray_auth_token"
+    if not token.exists():
+        token.write_text("decadqn-test-" + os.urandom(16).hex())
+    env = {k: v for k, v in os.environ.items() if k not in ("DECADQN_TOKEN", "RAY_ADDRESS")}
+    env.update(RAY_AUTH_MODE="token", RAY_AUTH_TOKEN_PATH=str(token), PYTHONUNBUFFERED="1")
+    return env
+
+
+def run_dirs(root: Path) -> list[Path]:
+    return sorted(p for p in Path(root).iterdir() if (p / "config.yaml").exists())
+
+
+def decadqn(args: list[str], env: dict, timeout: float, cwd: Path = REPO) -> subprocess.CompletedProcess:
+    return subprocess.run([DECADQN, *args], env=env, cwd=cwd, capture_output=True, text=True, timeout=timeout)

@@ -1,0 +1,108 @@
+"""Learner checkpoints hold the whole state (parameters, targets, optimizer, counters, RNG,
+config), are written atomically, and a restored learner continues exactly where the saved
+one would have."""
+from __future__ import annotations
+
+import jax
+import numpy as np
+import pytest
+import yaml
+from flax import serialization
+
+from decadqn_core import config as C
+from decadqn_core import presets
+from services import checkpoint as ckpt
+from services.learner import LearnerCore
+from services.specs import table_spec
+from decadqn_core.update import critic_hidden_size
+from svc_helpers import REPO
+
+pytestmark = pytest.mark.timeout(300)
+
+
+def climb_cfg(*overrides):
+    return C.load(presets.resolve(str(REPO / "configs/smoke/matrix_climb.yaml")),
+                  ["train.lr_linear_decay=true", *overrides])
+
+
+def batches(core: LearnerCore, seed: int) -> list[dict]:
+    cfg = core.cfg
+    spec = table_spec(cfg, core.env_spec, critic_hidden_size(core.learner))
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(cfg.train.num_epochs):
+        b = {}
+        for f in spec.fields:
+            shape = (cfg.train.batch_size, *f.shape)
+            if f.name == "action":
+                b[f.name] = rng.integers(0, int(f.high), shape).astype(f.np_dtype)
+            elif f.dtype == "bool":
+                b[f.name] = np.ones(shape, bool) if f.name in ("avail", "valid") else rng.random(shape) < 0.3
+            elif f.name == "param_version":
+                b[f.name] = np.zeros(shape, f.np_dtype)
+            else:
+                b[f.name] = rng.standard_normal(shape).astype(f.np_dtype)
+        out.append(b)
+    return out
+
+
+def states_equal(a, b) -> bool:
+    return all(np.array_equal(np.asarray(x), np.asarray(y))
+               for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)))
+
+
+@pytest.fixture(scope="module")
+def trained():
+    core = LearnerCore(climb_cfg())
+    for seed in range(3):
+        core.step(batches(core, seed))
+    return core
+
+
+def test_restore_continues_exactly(trained, tmp_path):
+    core = trained
+    path = core.save(tmp_path)
+    assert path.name == f"ckpt-{core.grad_steps:010d}.msgpack"
+    fresh = LearnerCore(core.cfg)
+    assert not states_equal(fresh.state.params, core.state.params)
+    assert fresh.restore(tmp_path) == path
+    assert states_equal(fresh.state, core.state)  # params, targets, optimizer state, grad_steps
+    assert np.array_equal(np.asarray(fresh.key), np.asarray(core.key))
+    for k in ("grad_steps", "sequences", "staleness_sum", "staleness_max"):
+        assert fresh.counters[k] == core.counters[k]
+    assert fresh.counters["restores"] == 1
+    # One more group from both: identical (learning-rate schedule and RNG carried over).
+    nxt = batches(core, 99)
+    core.step(nxt)
+    fresh.step(nxt)
+    assert states_equal(fresh.state, core.state) and fresh.grad_steps == core.grad_steps
+
+
+def test_checkpoint_holds_the_config_and_no_temporary_files(trained, tmp_path):
+    path = trained.save(tmp_path)
+    payload = serialization.msgpack_restore(path.read_bytes())
+    assert payload["format"] == ckpt.FORMAT
+    assert yaml.safe_load(payload["config"])["train"]["lr"] == trained.cfg.train.lr
+    assert [p.name for p in tmp_path.iterdir()] == [path.name]
+
+
+def test_keeps_the_newest_and_sets_a_torn_file_aside(tmp_path):
+    core = LearnerCore(climb_cfg())
+    saved = []
+    for seed in range(3):
+        core.step(batches(core, seed))
+        saved.append(core.save(tmp_path, keep=2))
+    assert ckpt.list_checkpoints(tmp_path) == saved[1:]
+    saved[2].write_bytes(saved[2].read_bytes()[:100])  # as if cut off mid-write by another tool
+    fresh = LearnerCore(core.cfg)
+    assert fresh.restore(tmp_path) == saved[1]
+    assert fresh.grad_steps == 2 * core.cfg.train.num_epochs
+    assert (tmp_path / (saved[2].name + ".corrupt")).exists()
+
+
+def test_checkpoint_of_other_networks_is_refused_and_kept(trained, tmp_path):
+    path = trained.save(tmp_path)
+    other = LearnerCore(climb_cfg("network.hidden=8"))
+    with pytest.raises(ckpt.CheckpointMismatch, match="ckpt-"):
+        other.restore(tmp_path)
+    assert path.exists()

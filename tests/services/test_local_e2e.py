@@ -1,0 +1,108 @@
+"""`decadqn train --mode local` for real: Ray on this machine, gRPC on 127.0.0.1, jaxmarl
+SMAX 3m on its smoke preset. The run is interrupted like Ctrl-C in a terminal (SIGINT to
+its whole process group), which must checkpoint and stop every role; `--resume` then
+finishes it with continuous counters, and the greedy test return rises well above a
+random policy's, as it does for the fused trainer on the same preset (docs/distributed.md
+has both curves)."""
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+import subprocess
+import time
+from pathlib import Path
+
+import jax
+import pytest
+
+from decadqn_core import config as C
+from decadqn_core import presets
+from decadqn_core.envs import make_env
+from decadqn_core.rollout import episode_summary, init_carry, make_rollout
+from decadqn_core.update import build
+from services import run_config as RC
+from svc_helpers import DECADQN, REPO, read_rows, run_dirs, train_env
+
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(1200)]
+
+PRESET = "configs/smoke/smax_3m.yaml"
+OVERRIDES = ["train.total_timesteps=40960", "train.test_interval=8192", "services.learner_checkpoint_interval_s=20"]
+
+
+def random_policy_return(cfg: C.Config, episodes_envs: int = 64) -> float:
+    """Mean episodic return of uniformly random actions (ε = 1) on the same environment."""
+    env = make_env(cfg.env)
+    agent = build(cfg, env.spec).model.agent
+    params = agent.init(jax.random.PRNGKey(0), env.spec.obs_shape)
+    roll = jax.jit(make_rollout(env, agent, cfg, 3 * env.spec.max_steps))
+    carry = init_carry(env, agent, jax.random.PRNGKey(1), episodes_envs)
+    _, _, stats = roll(params, carry, 0, 1.0, jax.random.PRNGKey(2))
+    s = jax.device_get(episode_summary(stats))
+    return float(s["return_sum"] / s["episodes"])
+
+
+def wait_for(predicate, timeout: float, what: str, proc: subprocess.Popen | None = None):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        value = predicate()
+        if value:
+            return value
+        if proc is not None and proc.poll() is not None:
+            raise AssertionError(f"run exited early ({proc.returncode}) while waiting for {what}")
+        time.sleep(1.0)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+def test_local_run_learns_survives_ctrl_c_and_resumes(tmp_path):
+    env = train_env(tmp_path)
+    runs = tmp_path / "runs"
+    sets = [a for o in OVERRIDES + [f"run.run_dir={runs}"] for a in ("--set", o)]
+    proc = subprocess.Popen([DECADQN, "train", "--mode", "local", "--config", PRESET, *sets], cwd=REPO, env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
+    try:
+        run = wait_for(lambda: run_dirs(runs)[0] if runs.exists() and run_dirs(runs) else None, 120,
+                       "the run directory", proc)
+        wait_for(lambda: any(r["env_steps"] >= 16384 for r in read_rows(run, "test")), 600,
+                 "a test row past 16384 env steps", proc)
+        os.killpg(proc.pid, signal.SIGINT)  # what Ctrl-C in a terminal does
+        out, _ = proc.communicate(timeout=300)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    assert proc.returncode == 130, out
+    assert "resume with: decadqn train --resume" in out, out
+    first = json.loads((run / "summary.json").read_text())
+    assert first["interrupted"] and not first["completed"]
+    cfg = C.load(run / "config.yaml")
+    assert 0 < first["grad_steps"] < RC.target_grad_steps(cfg)
+    # Ctrl-C checkpointed the learner at its last update and the replay with its contents.
+    assert first["learner_checkpoint"].endswith(f"ckpt-{first['grad_steps']:010d}.msgpack")
+    assert list((run / "checkpoints" / "replay" / "replay").glob("ckpt-*.npz"))
+    for role in ("driver", "learner", "replay", "evaluator", "actor0", "actor1"):
+        assert (run / "logs" / f"{role}.log").exists(), role
+
+    done = subprocess.run([DECADQN, "train", "--resume", str(run), "--no-progress"], cwd=REPO, env=env,
+                          capture_output=True, text=True, timeout=900)
+    assert done.returncode == 0, done.stdout + done.stderr
+    final = json.loads((run / "summary.json").read_text())
+    assert final["completed"] and not final["interrupted"]
+    assert final["env_steps"] == cfg.train.total_timesteps
+    # Batches the learner had drawn but not used when it stopped are gone from replay's rate
+    # limiter, so a resumed run may end a few updates short of the fused count, never above.
+    target = RC.target_grad_steps(cfg)
+    assert target - 16 <= final["grad_steps"] <= target, (final["grad_steps"], target)
+    restored = re.findall(r"restored (\S+) at (\d+) gradient steps", (run / "logs" / "learner.log").read_text())
+    assert restored and int(restored[-1][1]) == first["grad_steps"]
+    train = read_rows(run, "train")
+    grads = [r["grad_steps"] for r in train]
+    assert grads == sorted(grads), "gradient steps go backwards in the curve"
+    assert all(k in train[-1] for k in ("loss", "train_return", "policy_lag_mean", "learner_wait_frac"))
+
+    tests = read_rows(run, "test")
+    assert [t["env_steps"] for t in tests] == sorted(t["env_steps"] for t in tests)
+    assert tests[0]["env_steps"] == 0 and tests[-1]["env_steps"] == cfg.train.total_timesteps
+    baseline = random_policy_return(cfg)
+    last = tests[-1]["test_return"]
+    assert last >= baseline + 2.0 and last >= tests[0]["test_return"] + 2.0, (baseline, tests)
