@@ -25,3 +25,8 @@ lock:
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache
+
+# The Prometheus server the observability integration test scrapes with (Debian's package).
+.PHONY: prometheus
+prometheus:
+	command -v prometheus >/dev/null || (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq prometheus)
