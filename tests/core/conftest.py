@@ -1,4 +1,5 @@
-import os
+import sys
+from pathlib import Path
 
-# Tests run on CPU; keep XLA from grabbing every core's thread pool at once.
-os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1")
+# The core tests share small helpers (tests/core/helpers.py).
+sys.path.insert(0, str(Path(__file__).parent))
