@@ -1,0 +1,90 @@
+"""decadqn report: curves and tables of a sweep directory, from run files with known numbers."""
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+import yaml
+
+from decadqn_core import config as C
+from decadqn_core import presets
+from decadqn_core.networks.param_table import count_params
+from services import report as R
+from services.cli import main as cli
+
+pytestmark = pytest.mark.timeout(120)
+
+
+def write_run(path, preset, algo, seed, tests, finished=True):
+    cfg = C.load(presets.resolve(preset), [f"algo.name={algo}", f"train.seed={seed}"])
+    path.mkdir(parents=True)
+    (path / "config.yaml").write_text(yaml.safe_dump(C.to_dict(cfg), sort_keys=False))
+    rows = [{"kind": "train", "env_steps": 10, "grad_steps": 1, "train_return": -99.0}]
+    metric = "test_win_rate" if cfg.env.name == "smax" else "test_return"
+    rows += [{"kind": "test", "env_steps": s, "grad_steps": s // 10, metric: v,
+              "test_return" if metric == "test_win_rate" else "test_win_rate": 0.0} for s, v in tests]
+    (path / "curves.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    if finished:
+        (path / "summary.json").write_text(json.dumps({"env_steps": tests[-1][0]}))
+    return cfg
+
+
+def test_report_of_a_sweep_directory(tmp_path):
+    root = tmp_path / "sweep"
+    finals = {("dec_adqn", 0): 4.0, ("dec_adqn", 1): 6.0, ("dec_adqn", 2): 11.0, ("vdn", 0): 2.0, ("vdn", 1): 3.0}
+    for (algo, seed), final in finals.items():
+        write_run(root / "climb" / algo / f"seed{seed}", "smoke/matrix_climb", algo, seed,
+                  [(0, 0.0), (1000, final / 2), (2000, final)])
+    # A run that has not finished is listed but left out of the numbers.
+    write_run(root / "climb" / "vdn" / "seed2", "smoke/matrix_climb", "vdn", 2, [(0, 0.0), (1000, 100.0)],
+              finished=False)
+    smax_cfg = None
+    for seed, (w0, w1) in enumerate([(0.0, 0.5), (0.25, 0.75)]):
+        smax_cfg = write_run(root / "3m" / "qmix" / f"seed{seed}", "smoke/smax_3m", "qmix", seed,
+                             [(0, w0), (5000, w1)])
+
+    assert cli(["report", str(root)]) == 0
+    out = root / "report"
+    for name in ("matrix_game.png", "smax-3m.png", "curves.png"):
+        data = (out / name).read_bytes()
+        assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 5000, name
+
+    res = json.loads((out / "results.json").read_text())
+    climb = res["results"]["matrix_game"]
+    vals = [4.0, 6.0, 11.0]
+    assert climb["dec_adqn"]["mean"] == pytest.approx(7.0)
+    assert climb["dec_adqn"]["se"] == pytest.approx(np.std(vals, ddof=1) / math.sqrt(3))
+    assert climb["dec_adqn"]["n"] == 3 and climb["vdn"]["n"] == 2
+    assert climb["vdn"]["mean"] == pytest.approx(2.5) and climb["vdn"]["se"] == pytest.approx(0.5)
+    smax = res["results"]["smax-3m"]["qmix"]
+    assert smax["metric"] == "test_win_rate" and smax["mean"] == pytest.approx(0.625)
+
+    md = (out / "results.md").read_text()
+    assert "| matrix_game | test return | 7.00 ± 2.08 (n=3) | 2.50 ± 0.50 (n=2) | – |" in md
+    assert "| smax-3m | test win rate | – | – | 62.5% ± 12.5 (n=2) |" in md
+    assert "| matrix_game | VDN | 2 | unfinished | 1000 | 100 | climb/vdn/seed2 |" in md
+    assert "unfinished" in md and "100" not in md.split("## Runs")[0]
+    counts = count_params(smax_cfg)
+    assert f"| smax-3m | QMIX | {counts['agent']['total']:,} | {counts['critic']['total']:,} |" in md
+    assert res["params"]["smax-3m"]["qmix"]["agent"]["total"] == counts["agent"]["total"]
+
+
+def test_curve_is_mean_and_standard_error_over_seeds_on_a_common_grid():
+    def run(tests):
+        return R.Run(path=None, config={"env": {"name": "matrix_game"}}, environment="e", algorithm="a", seed=0,
+                     finished=True, tests=[{"env_steps": s, "test_return": v} for s, v in tests], summary={})
+    # The second run tested at other steps and stopped earlier: the grid ends at 300.
+    steps, mean, se = R.curve([run([(0, 0.0), (200, 2.0), (400, 4.0)]), run([(0, 2.0), (300, 5.0)])])
+    assert steps.tolist() == [0, 200, 300]
+    a = np.array([0.0, 2.0, 3.0])
+    b = np.array([2.0, 2.0 + 3.0 * 200 / 300, 5.0])
+    assert mean == pytest.approx((a + b) / 2)
+    assert se == pytest.approx(np.abs(a - b) / 2)  # two values: sd/sqrt(2) = |a-b|/2
+
+
+def test_report_fails_clearly_without_runs(tmp_path, capsys):
+    assert cli(["report", str(tmp_path)]) == 1
+    assert "no finished runs" in capsys.readouterr().err
+    assert cli(["report", str(tmp_path / "missing")]) == 2
