@@ -1,0 +1,430 @@
+"""`decadqn sweep SWEEP.yaml`: algorithms × environments × seeds, fanned out over Ray.
+
+    decadqn sweep configs/sweeps/ci.yaml [--out DIR] [--concurrency N] [--dry-run]
+    ray job submit --working-dir . -- python -m services.cli sweep configs/sweeps/paper_smax.yaml --out /shared/sweeps/smax
+
+Each run is one Ray task with the sweep's resource request (num_cpus, num_gpus), writing
+into a directory fixed by its coordinates, SWEEP_DIR/<environment>/<algorithm>/seed<k>/,
+so a rerun of the same sweep finds it: a run with a summary.json and the same config is
+skipped. A run that fails is recorded (state failed, the end of its error) and the others
+go on; SWEEP_DIR/sweep_summary.json lists every run's state and is rewritten as runs end.
+The exit status is 0 when every run finished, 1 when some failed, 2 for a bad sweep file.
+
+Inside a Ray job the tasks go to the job's cluster; elsewhere `--address` (or RAY_ADDRESS)
+names one, and without either a local Ray instance is started.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import os
+import re
+import sys
+import time
+import traceback
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from decadqn_core import config as C
+
+MODES = ("fused", "local", "cluster")
+SUMMARY = "sweep_summary.json"
+ERROR_FILE = "error.txt"
+ERROR_TAIL = 4000  # characters of a failed run's error kept in the summary
+
+
+@dataclasses.dataclass(frozen=True)
+class EnvEntry:
+    # A preset name (cramped_room, smax/3m, smoke/matrix_climb) or a YAML path.
+    config: str
+    overrides: dict = dataclasses.field(default_factory=dict)
+
+
+@dataclasses.dataclass(frozen=True)
+class Resources:
+    num_cpus: float = 1.0
+    num_gpus: float = 0.0
+
+
+@dataclasses.dataclass(frozen=True)
+class SweepConfig:
+    name: str
+    algorithms: tuple[str, ...]
+    seeds: tuple[int, ...]
+    environments: dict
+    # Applied to every run (dotted keys), then the environment's, then the algorithm's.
+    overrides: dict = dataclasses.field(default_factory=dict)
+    per_algorithm: dict = dataclasses.field(default_factory=dict)
+    mode: str = "fused"
+    # Runs in flight at once; 0: as many as the cluster's resources admit.
+    concurrency: int = 0
+    resources: Resources = Resources()
+    # Ray retries of a run whose worker died (node lost, OOM kill); a run that raises is not retried.
+    max_retries: int = 1
+    # Directory of the sweep; relative paths are taken from the working directory.
+    out: str = ""
+    # XLA threads per CPU run (0: as many as num_cpus).
+    jax_threads: int = 0
+    # JAX persistent compilation cache shared by the runs ("" disables).
+    compile_cache: str = "/tmp/decadqn-jax-cache"
+
+
+@dataclasses.dataclass
+class PlannedRun:
+    key: str            # <environment>/<algorithm>/seed<k>
+    environment: str
+    algorithm: str
+    seed: int
+    path: Path
+    config: dict        # the validated config as a mapping
+    label: str          # the Prometheus `run` label
+
+
+def _override_strings(mapping: dict, where: str) -> list[str]:
+    if not isinstance(mapping, dict):
+        raise C.ConfigError(f"{where}: expected a mapping of dotted keys to values, e.g. train.lr: 1.0e-3")
+    return [f"{k}={json.dumps(v)}" for k, v in mapping.items()]
+
+
+def load(path: str | Path, out: str | None = None) -> SweepConfig:
+    path = Path(path)
+    if not path.exists():
+        raise C.ConfigError(f"sweep file {path} does not exist")
+    try:
+        data = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as exc:
+        raise C.ConfigError(f"{path}: not valid YAML: {exc}") from exc
+    if not isinstance(data, dict):
+        raise C.ConfigError(f"{path}: expected a mapping at the top level")
+    for key in ("name", "algorithms", "seeds", "environments"):
+        if key not in data:
+            raise C.ConfigError(f"{path}: missing key {key}")
+    sc = C._build(SweepConfig, data)
+    envs = {}
+    if not isinstance(sc.environments, dict) or not sc.environments:
+        raise C.ConfigError("environments: expected a non-empty mapping of name to {config, overrides}")
+    for name, entry in sc.environments.items():
+        if isinstance(entry, str):
+            entry = {"config": entry}
+        if not re.fullmatch(r"[A-Za-z0-9_.-]+", str(name)):
+            raise C.ConfigError(f"environments.{name}: names become directories; use letters, digits, _ . -")
+        envs[name] = C._build(EnvEntry, entry, f"environments.{name}")
+    for a in sc.algorithms:
+        if a not in C.ALGO_NAMES:
+            raise C.ConfigError(f"algorithms: unknown algorithm {a!r}; valid choices: {list(C.ALGO_NAMES)}")
+    for a in sc.per_algorithm:
+        if a not in C.ALGO_NAMES:
+            raise C.ConfigError(f"per_algorithm.{a}: unknown algorithm; valid choices: {list(C.ALGO_NAMES)}")
+    if not sc.algorithms or not sc.seeds:
+        raise C.ConfigError("algorithms and seeds: each needs at least one entry")
+    if len(set(sc.seeds)) != len(sc.seeds) or len(set(sc.algorithms)) != len(sc.algorithms):
+        raise C.ConfigError("algorithms and seeds: entries must be distinct")
+    if sc.mode not in MODES:
+        raise C.ConfigError(f"mode: {sc.mode!r} is not one of {list(MODES)}")
+    if sc.concurrency < 0 or sc.max_retries < 0 or sc.jax_threads < 0:
+        raise C.ConfigError("concurrency, max_retries, jax_threads: must be >= 0")
+    if sc.resources.num_cpus < 0 or sc.resources.num_gpus < 0:
+        raise C.ConfigError("resources: num_cpus and num_gpus must be >= 0")
+    sc = dataclasses.replace(sc, environments=envs)
+    out = out or sc.out or str(Path("runs") / "sweeps" / sc.name)
+    return dataclasses.replace(sc, out=str(Path(out).absolute()))
+
+
+def _resolve_preset(name: str, sweep_file: Path) -> Path:
+    from decadqn_core import presets
+
+    local = sweep_file.parent / name
+    if local.suffix in (".yaml", ".yml") and local.exists():
+        return local
+    return presets.resolve(name)
+
+
+def plan(sc: SweepConfig, sweep_file: str | Path) -> list[PlannedRun]:
+    """Every run of the sweep with its validated config; any config error fails here,
+    before a single run starts."""
+    runs = []
+    root = Path(sc.out)
+    for env_name, entry in sc.environments.items():
+        preset = _resolve_preset(entry.config, Path(sweep_file))
+        for algo in sc.algorithms:
+            for seed in sc.seeds:
+                key = f"{env_name}/{algo}/seed{seed}"
+                overrides = (_override_strings(sc.overrides, "overrides")
+                             + _override_strings(entry.overrides, f"environments.{env_name}.overrides")
+                             + _override_strings(sc.per_algorithm.get(algo, {}), f"per_algorithm.{algo}")
+                             + [f"algo.name={algo}", f"train.seed={seed}", "run.progress_bar=false",
+                                f"run.run_dir={json.dumps(str(root))}", f"run.name={sc.name}"])
+                try:
+                    cfg = C.load(preset, overrides)
+                except C.ConfigError as exc:
+                    raise C.ConfigError(f"run {key}: {exc}") from exc
+                runs.append(PlannedRun(key, env_name, algo, seed, root / env_name / algo / f"seed{seed}",
+                                       C.to_dict(cfg), f"{sc.name}/{key}"))
+    return runs
+
+
+def _comparable(config: dict) -> dict:
+    # Where a run lives and whether it draws a progress bar do not change what it computes;
+    # the JSON round trip makes tuples (a loaded config) and lists (its YAML file) the same.
+    return json.loads(json.dumps({k: v for k, v in config.items() if k != "run"}))
+
+
+def existing_state(run: PlannedRun) -> str:
+    """finished (same config, summary written), changed (finished with another config),
+    failed (an error recorded), partial (started, no summary) or new."""
+    summary = run.path / "summary.json"
+    if summary.exists():
+        stored = run.path / "config.yaml"
+        if stored.exists() and _comparable(yaml.safe_load(stored.read_text())) == _comparable(run.config):
+            return "finished"
+        return "changed"
+    if (run.path / ERROR_FILE).exists():
+        return "failed"
+    if (run.path / "curves.jsonl").exists():
+        return "partial"
+    return "new"
+
+
+# -- one run, inside a Ray task -----------------------------------------------------------------
+def _prepare_process(num_cpus: float, num_gpus: float, jax_threads: int, compile_cache: str) -> None:
+    """Process settings for JAX, before it is imported (each run gets a fresh worker)."""
+    if num_gpus == 0 and "XLA_FLAGS" not in os.environ:
+        threads = jax_threads or max(1, math.ceil(num_cpus))
+        # XLA:CPU would otherwise size its pools for the whole machine, which the runs share.
+        os.environ["XLA_FLAGS"] = ("--xla_cpu_multi_thread_eigen=false "
+                                   f"intra_op_parallelism_threads={threads}")
+    if 0 < num_gpus < 1:
+        # Runs sharing a GPU must not each preallocate most of its memory.
+        os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
+    if compile_cache:
+        import jax
+
+        jax.config.update("jax_compilation_cache_dir", compile_cache)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+
+
+def execute(job: dict) -> dict:
+    """Run one planned run and report; never raises for a failure of the run itself."""
+    started = time.time()
+    path = Path(job["path"])
+    result = {"key": job["key"], "state": "failed", "wall_s": 0.0, "summary": None, "error": None, "files": {}}
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        (path / ERROR_FILE).unlink(missing_ok=True)
+        _prepare_process(job["num_cpus"], job["num_gpus"], job["jax_threads"], job["compile_cache"])
+        cfg = C.from_dict(job["config"])
+        if job["mode"] == "fused":
+            from services.fused_run import train_into
+
+            summary = train_into(cfg, path, run_label=job["label"])
+        else:
+            summary = _train_distributed(cfg, path, job)
+        result.update(state="finished", summary=summary)
+    except Exception:  # noqa: BLE001 -- any failure of a run is that run's result, not the sweep's
+        result["error"] = traceback.format_exc()[-ERROR_TAIL:]
+        try:
+            (path / ERROR_FILE).write_text(result["error"])
+        except OSError:
+            pass
+    result["wall_s"] = time.time() - started
+    # The driver may not share this node's filesystem: it gets the files to write itself.
+    for name in ("config.yaml", "curves.jsonl", "summary.json", ERROR_FILE):
+        if (path / name).exists():
+            result["files"][name] = (path / name).read_text()
+    return result
+
+
+def _train_distributed(cfg: C.Config, path: Path, job: dict) -> dict:
+    """local/cluster runs start their own roles and Ray connection: a child process.
+    `decadqn train --resume DIR` trains into exactly DIR, from its checkpoints if any."""
+    import subprocess
+
+    from decadqn_core.curves import RunDir
+
+    RunDir(path).write_config(cfg)
+    env = dict(os.environ)
+    if job.get("ray_address"):
+        env["RAY_ADDRESS"] = job["ray_address"]
+    log = path / "train.log"
+    with log.open("a") as f:
+        rc = subprocess.run([sys.executable, "-m", "services.cli", "train", "--resume", str(path),
+                             "--mode", job["mode"], "--no-progress"], stdout=f, stderr=subprocess.STDOUT,
+                            env=env).returncode
+    if rc != 0 or not (path / "summary.json").exists():
+        raise RuntimeError(f"decadqn train exited with {rc}; the end of {log}:\n{log.read_text()[-ERROR_TAIL:]}")
+    return json.loads((path / "summary.json").read_text())
+
+
+# -- the driver -------------------------------------------------------------------------------
+def _record(entry: dict, result: dict | None = None, **extra) -> dict:
+    if result is not None:
+        s = result.get("summary") or {}
+        entry.update(state=result["state"], wall_s=round(result["wall_s"], 1), error=result.get("error"),
+                     env_steps=s.get("env_steps"), final_test_return=s.get("final_test_return"),
+                     final_test_win_rate=s.get("final_test_win_rate"))
+    entry.update(extra)
+    return entry
+
+
+def _entry_from_files(run: PlannedRun, state: str) -> dict:
+    s = json.loads((run.path / "summary.json").read_text()) if (run.path / "summary.json").exists() else {}
+    return {"key": run.key, "environment": run.environment, "algorithm": run.algorithm, "seed": run.seed,
+            "run_dir": str(run.path), "state": state, "skipped": state == "finished", "wall_s": s.get("wall_s"),
+            "env_steps": s.get("env_steps"), "final_test_return": s.get("final_test_return"),
+            "final_test_win_rate": s.get("final_test_win_rate"), "error": None}
+
+
+def _write_summary(sc: SweepConfig, entries: list[dict], started: float, done: bool) -> Path:
+    counts: dict[str, int] = {}
+    for e in entries:
+        counts[e["state"]] = counts.get(e["state"], 0) + 1
+    counts["skipped"] = sum(1 for e in entries if e.get("skipped"))
+    body = {"name": sc.name, "sweep_dir": sc.out, "mode": sc.mode, "started_unix": started,
+            "updated_unix": time.time(), "complete": done, "counts": counts, "runs": entries}
+    path = Path(sc.out) / SUMMARY
+    tmp = path.with_name(f".{SUMMARY}.tmp")
+    tmp.write_text(json.dumps(body, indent=2))
+    os.replace(tmp, path)
+    return path
+
+
+def format_table(entries: list[dict]) -> str:
+    head = f"{'run':<40} {'state':<9} {'wall s':>7} {'env steps':>10} {'final return':>12} {'win rate':>8}"
+    lines = [head, "-" * len(head)]
+    for e in entries:
+        def num(v, fmt):
+            return "-" if v is None else format(v, fmt)
+        state = e["state"] + (" (skipped)" if e.get("skipped") else "")
+        lines.append(f"{e['key']:<40} {state:<9} {num(e.get('wall_s'), '.0f'):>7} {num(e.get('env_steps'), 'd'):>10} "
+                     f"{num(e.get('final_test_return'), '.3f'):>12} {num(e.get('final_test_win_rate'), '.3f'):>8}")
+    return "\n".join(lines)
+
+
+def run_sweep(sc: SweepConfig, runs: list[PlannedRun], address: str | None = None,
+              local_cpus: float | None = None) -> list[dict]:
+    import ray
+
+    started = time.time()
+    Path(sc.out).mkdir(parents=True, exist_ok=True)
+    entries = []
+    todo: list[tuple[PlannedRun, dict]] = []
+    for r in runs:
+        state = existing_state(r)
+        entry = _entry_from_files(r, "finished" if state == "finished" else "pending")
+        entry["previous"] = state
+        entries.append(entry)
+        if state != "finished":
+            todo.append((r, entry))
+    print(f"sweep {sc.name}: {len(runs)} runs, {len(runs) - len(todo)} already finished (skipped), "
+          f"{len(todo)} to run; directory {sc.out}", flush=True)
+    _write_summary(sc, entries, started, done=not todo)
+    if not todo:
+        return entries
+
+    if not ray.is_initialized():
+        kwargs: dict[str, Any] = {"address": address, "log_to_driver": True}
+        if address is None and not os.environ.get("RAY_ADDRESS") and local_cpus:
+            kwargs["num_cpus"] = local_cpus
+        ray.init(**kwargs)
+    print(f"ray: {ray.cluster_resources()}", flush=True)
+    gcs = ray.get_runtime_context().gcs_address
+    task = ray.remote(max_calls=1)(execute)  # a fresh worker per run: JAX state and GPU memory go with it
+    res = sc.resources
+    limit = sc.concurrency or len(todo)
+    pending = list(todo)
+    in_flight: dict = {}
+    finished = 0
+    while pending or in_flight:
+        while pending and len(in_flight) < limit:
+            r, entry = pending.pop(0)
+            # A new attempt: an earlier one's error must not mark this one failed on a shared disk.
+            (r.path / ERROR_FILE).unlink(missing_ok=True)
+            job = {"key": r.key, "path": str(r.path), "config": r.config, "label": r.label, "mode": sc.mode,
+                   "num_cpus": res.num_cpus, "num_gpus": res.num_gpus, "jax_threads": sc.jax_threads,
+                   "compile_cache": sc.compile_cache, "ray_address": gcs}
+            ref = task.options(num_cpus=res.num_cpus, num_gpus=res.num_gpus, max_retries=sc.max_retries,
+                               retry_exceptions=False, name=f"decadqn-run:{r.key}").remote(job)
+            in_flight[ref] = (r, entry)
+            _record(entry, state="running", skipped=False)
+        _write_summary(sc, entries, started, done=False)
+        ready, _ = ray.wait(list(in_flight), num_returns=1)
+        for ref in ready:
+            r, entry = in_flight.pop(ref)
+            try:
+                result = ray.get(ref)
+            except (ray.exceptions.RayError, OSError) as exc:
+                # The worker or its node died (after the retries): the run failed, the sweep goes on.
+                result = {"key": r.key, "state": "failed", "wall_s": 0.0, "summary": None,
+                          "error": f"{type(exc).__name__}: {exc}"[-ERROR_TAIL:], "files": {}}
+            _adopt_files(r.path, result)
+            _record(entry, result)
+            finished += 1
+            tail = "" if result["state"] == "finished" else f": {(result['error'] or '').strip().splitlines()[-1:]}"
+            print(f"[{finished}/{len(todo)}] {result['state']} {r.key} in {result['wall_s']:.0f} s"
+                  f" (final test return {entry.get('final_test_return')}){tail}", flush=True)
+        _write_summary(sc, entries, started, done=not pending and not in_flight)
+    return entries
+
+
+def _adopt_files(path: Path, result: dict) -> None:
+    """Write a run's files where the driver keeps them, unless the task's node already did
+    (one machine, or a shared filesystem)."""
+    files = result.get("files") or {}
+    if not files or (path / "summary.json").exists() or (path / ERROR_FILE).exists():
+        return
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        for name, text in files.items():
+            (path / name).write_text(text)
+    except OSError as exc:
+        result["state"] = "failed"
+        result["error"] = (result.get("error") or "") + f"\nthe sweep driver could not write {path}: {exc}"
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="decadqn sweep", description=__doc__.splitlines()[0])
+    ap.add_argument("sweep_file", help="a sweep YAML, e.g. configs/sweeps/ci.yaml")
+    ap.add_argument("--out", help="sweep directory (default: the file's `out`, else runs/sweeps/<name>)")
+    ap.add_argument("--concurrency", type=int, help="runs in flight at once (0: as resources admit)")
+    ap.add_argument("--num-cpus", type=float, dest="num_cpus", help="CPUs each run reserves")
+    ap.add_argument("--num-gpus", type=float, dest="num_gpus", help="GPUs each run reserves")
+    ap.add_argument("--only", metavar="REGEX", help="only the runs whose key (env/algo/seedK) matches")
+    ap.add_argument("--address", help="Ray cluster address (default: the job's cluster, $RAY_ADDRESS, else local)")
+    ap.add_argument("--local-cpus", type=float, help="CPUs of a local Ray instance started for the sweep")
+    ap.add_argument("--dry-run", action="store_true", help="print the runs and their states; start nothing")
+    args = ap.parse_args(sys.argv[1:] if argv is None else argv)
+    try:
+        sc = load(args.sweep_file, args.out)
+        if args.concurrency is not None:
+            sc = dataclasses.replace(sc, concurrency=args.concurrency)
+        if args.num_cpus is not None or args.num_gpus is not None:
+            sc = dataclasses.replace(sc, resources=Resources(
+                num_cpus=sc.resources.num_cpus if args.num_cpus is None else args.num_cpus,
+                num_gpus=sc.resources.num_gpus if args.num_gpus is None else args.num_gpus))
+        runs = plan(sc, args.sweep_file)
+        if args.only:
+            runs = [r for r in runs if re.search(args.only, r.key)]
+    except (C.ConfigError, re.error) as exc:
+        print(f"decadqn sweep: {exc}", file=sys.stderr)
+        return 2
+    if args.dry_run:
+        for r in runs:
+            print(f"{r.key:<40} {existing_state(r):<9} {r.path}")
+        return 0
+    entries = run_sweep(sc, runs, address=args.address, local_cpus=args.local_cpus)
+    print(format_table(entries))
+    print(f"summary: {Path(sc.out) / SUMMARY}")
+    failed = [e for e in entries if e["state"] != "finished"]
+    if failed:
+        print(f"decadqn sweep: {len(failed)} of {len(entries)} runs did not finish: "
+              f"{[e['key'] for e in failed]}; rerun the same command to retry them", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

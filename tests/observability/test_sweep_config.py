@@ -1,0 +1,104 @@
+"""Sweep files: validation before anything runs, run coordinates, and what a rerun skips."""
+from __future__ import annotations
+
+import pytest
+import yaml
+
+from decadqn_core import config as C
+from decadqn_core.curves import RunDir
+from obs_helpers import ROOT
+from services import sweep as S
+
+pytestmark = pytest.mark.timeout(120)
+SWEEPS = ROOT / "configs" / "sweeps"
+
+
+def write(tmp_path, **body):
+    base = {"name": "t", "algorithms": ["dec_adqn", "vdn"], "seeds": [0, 1],
+            "environments": {"climb": {"config": "smoke/matrix_climb"}}}
+    path = tmp_path / "sweep.yaml"
+    path.write_text(yaml.safe_dump({**base, **body}))
+    return path
+
+
+def test_the_paper_sweeps_cover_the_papers_experiments(tmp_path):
+    expected = {
+        "paper_overcooked_v2.yaml": (5 * 5 * 5, {"cramped_room", "asymm_advantages", "coord_ring", "forced_coord",
+                                                 "counter_circuit"}),
+        "paper_smax.yaml": (5 * 9 * 5, {"3s_vs_5z", "2s3z", "3s5z_vs_3s6z", "3s5z", "6h_vs_8z", "smacv2_5_units",
+                                        "smacv2_10_units", "5m_vs_6m", "10m_vs_11m"}),
+        "paper_smax_ablation.yaml": (2 * 4 * 5 * 5, None),
+        "ci.yaml": (2 * 1 * 2, {"climb"}),
+    }
+    for name, (n, envs) in expected.items():
+        sc = S.load(SWEEPS / name, str(tmp_path / name))
+        runs = S.plan(sc, SWEEPS / name)
+        assert len(runs) == n, name
+        if name.startswith("paper"):
+            assert set(sc.algorithms) == set(C.ALGO_NAMES) and list(sc.seeds) == [0, 1, 2, 3, 4]
+        if envs is not None:
+            assert set(sc.environments) == envs
+        assert len({r.path for r in runs}) == n
+    # The presets' per-algorithm learning rates survive (Appendix E), and the layout is the right one.
+    runs = {r.key: r for r in S.plan(S.load(SWEEPS / "paper_overcooked_v2.yaml", str(tmp_path / "o")),
+                                      SWEEPS / "paper_overcooked_v2.yaml")}
+    assert runs["coord_ring/dec_adqn/seed3"].config["train"]["lr"] == 5e-4
+    assert runs["coord_ring/qmix/seed3"].config["train"]["lr"] == 7e-5
+    assert runs["coord_ring/qmix/seed3"].config["env"]["layout"] == "coord_ring"
+    assert runs["coord_ring/qmix/seed3"].config["train"]["seed"] == 3
+    abl = S.plan(S.load(SWEEPS / "paper_smax_ablation.yaml", str(tmp_path / "a")), SWEEPS / "paper_smax_ablation.yaml")
+    fixed = {(r.config["env"]["map"], r.config["env"]["fix_unit_types"], r.config["env"]["fix_start_positions"])
+             for r in abl}
+    assert len(fixed) == 8
+
+
+def test_bad_sweep_files_fail_before_anything_runs(tmp_path):
+    cases = [
+        ({"algorithms": ["dec_adqn", "dqn"]}, "unknown algorithm 'dqn'"),
+        ({"concurency": 2}, "unknown key concurency"),
+        ({"environments": {"climb": {"config": "smoke/matrix_climb", "overrides": {"train.lr": -1}}}},
+         r"run climb/dec_adqn/seed0: train\.lr: must be > 0"),
+        ({"environments": {"climb": {"config": "no_such_preset"}}}, "unknown preset 'no_such_preset'"),
+        ({"resources": {"num_gpus": -1}}, "num_gpus"),
+        ({"seeds": [1, 1]}, "distinct"),
+        ({"mode": "batch"}, "mode"),
+    ]
+    for body, message in cases:
+        path = write(tmp_path, **body)
+        with pytest.raises(C.ConfigError, match=message):
+            S.plan(S.load(path, str(tmp_path / "out")), path)
+    assert S.main([str(write(tmp_path, algorithms=["dqn"])), "--out", str(tmp_path / "o")]) == 2
+
+
+def test_run_states_decide_what_a_rerun_does(tmp_path):
+    path = write(tmp_path, overrides={"train.total_timesteps": 2000})
+    sc = S.load(path, str(tmp_path / "out"))
+    run = S.plan(sc, path)[0]
+    assert run.key == "climb/dec_adqn/seed0" and run.path == tmp_path / "out" / "climb" / "dec_adqn" / "seed0"
+    assert run.label == "t/climb/dec_adqn/seed0"
+    assert S.existing_state(run) == "new"
+    rd = RunDir(run.path)
+    rd.write_config(C.from_dict(run.config))
+    rd.log({"kind": "train", "env_steps": 64})
+    assert S.existing_state(run) == "partial"
+    rd.write_summary({"env_steps": 2048})
+    assert S.existing_state(run) == "finished"
+    # The same coordinates with another config is not the same run: it runs again.
+    path2 = write(tmp_path, overrides={"train.total_timesteps": 4000})
+    run2 = S.plan(S.load(path2, str(tmp_path / "out")), path2)[0]
+    assert run2.path == run.path and S.existing_state(run2) == "changed"
+    (run.path / "summary.json").unlink()
+    (run.path / S.ERROR_FILE).write_text("Traceback ...")
+    assert S.existing_state(run) == "failed"
+    # --dry-run lists states and starts nothing.
+    assert S.main([str(path), "--out", str(tmp_path / "out"), "--dry-run"]) == 0
+    assert not (tmp_path / "out" / S.SUMMARY).exists()
+
+
+def test_summary_table_lists_every_state():
+    entries = [{"key": "a/vdn/seed0", "state": "finished", "skipped": True, "wall_s": 12.0, "env_steps": 3072,
+                "final_test_return": 5.0, "final_test_win_rate": 0.0},
+               {"key": "a/vdn/seed1", "state": "failed", "skipped": False, "wall_s": 3.0, "env_steps": None,
+                "final_test_return": None, "final_test_win_rate": None}]
+    table = S.format_table(entries)
+    assert "finished (skipped)" in table and "failed" in table and "3072" in table

@@ -1,0 +1,129 @@
+"""The CI sweep through a real `ray start --head` and `ray job submit`, then `decadqn report`
+on it; a rerun skips the finished runs; a run that fails does not stop the others; a real
+Prometheus finds the runs and Ray's own metrics through the shipped scrape config."""
+from __future__ import annotations
+
+import json
+import socket
+import subprocess
+import sys
+import time
+
+import pytest
+import yaml
+
+from obs_helpers import ROOT, Prometheus, RayHead, free_port, prometheus_binary, scrape_config_for_test
+
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(600)]
+
+
+@pytest.fixture(scope="module")
+def ray_head():
+    head = RayHead(num_cpus=2)
+    yield head
+    head.stop()
+
+
+def summary_of(sweep_dir):
+    return json.loads((sweep_dir / "sweep_summary.json").read_text())
+
+
+def test_ci_sweep_through_ray_job_submit_then_report_and_rerun(tmp_path, ray_head):
+    out = tmp_path / "ci-sweep"
+    prom = None
+    binary = prometheus_binary()
+    if binary is not None:
+        port = free_port()
+        prom = Prometheus(binary, scrape_config_for_test(out / "prometheus_sd", port, ray_head.sd_file),
+                          tmp_path / "prom", port)
+    try:
+        started = time.monotonic()
+        r = ray_head.submit("python", "-m", "services.cli", "sweep", "configs/sweeps/ci.yaml", "--out", str(out))
+        first_s = time.monotonic() - started
+        assert r.returncode == 0, r.stdout[-4000:] + r.stderr[-4000:]
+        assert "succeeded" in r.stdout + r.stderr
+        s = summary_of(out)
+        assert s["complete"] and s["counts"]["finished"] == 4 and s["counts"]["skipped"] == 0
+        keys = sorted(e["key"] for e in s["runs"])
+        assert keys == ["climb/dec_adqn/seed0", "climb/dec_adqn/seed1", "climb/vdn/seed0", "climb/vdn/seed1"]
+        for e in s["runs"]:
+            run = out / e["key"]
+            summary = json.loads((run / "summary.json").read_text())
+            assert e["state"] == "finished" and e["env_steps"] == summary["env_steps"] >= 3000
+            assert e["final_test_return"] == summary["final_test_return"]
+            cfg = yaml.safe_load((run / "config.yaml").read_text())
+            assert cfg["algo"]["name"] == e["algorithm"] and cfg["train"]["seed"] == e["seed"]
+
+        if prom is not None:
+            # Ray's own metrics, found through the discovery file Ray's head writes.
+            deadline = time.monotonic() + 60
+            while not prom.query('up{job="ray"} == 1'):
+                assert time.monotonic() < deadline, prom.targets()
+                time.sleep(1)
+            assert prom.query('count({job="ray", __name__=~"ray_.+"})')
+            # The runs were scraped while they ran (their targets are gone now: look back).
+            got = prom.query('max by (run) (max_over_time(decadqn_env_steps_total{run=~"ci/.*"}[10m]))')
+            assert {g["metric"]["run"] for g in got} <= {f"ci/{k}" for k in keys} and got, got
+
+        # The report holds the runs' numbers.
+        rep = subprocess.run([sys.executable, "-m", "services.cli", "report", str(out)], capture_output=True,
+                             text=True, timeout=180, cwd=ROOT)
+        assert rep.returncode == 0, rep.stderr
+        assert (out / "report" / "matrix_game.png").stat().st_size > 5000
+        assert (out / "report" / "curves.png").exists()
+        res = json.loads((out / "report" / "results.json").read_text())["results"]["matrix_game"]
+        for algo in ("dec_adqn", "vdn"):
+            finals = {str(e["seed"]): e["final_test_return"] for e in s["runs"] if e["algorithm"] == algo}
+            assert res[algo]["seeds"] == finals and res[algo]["n"] == 2
+        md = (out / "report" / "results.md").read_text()
+        assert "| matrix_game | test return |" in md and "Dec-ADQN" in md and "VDN" in md
+        for e in s["runs"]:
+            assert f"| {e['seed']} | finished | {e['env_steps']} |" in md
+
+        # A rerun skips every finished run and leaves their files alone.
+        before = {e["key"]: (out / e["key"] / "summary.json").stat().st_mtime_ns for e in s["runs"]}
+        started = time.monotonic()
+        r2 = ray_head.submit("python", "-m", "services.cli", "sweep", "configs/sweeps/ci.yaml", "--out", str(out))
+        assert r2.returncode == 0, r2.stdout[-4000:] + r2.stderr[-4000:]
+        assert "4 already finished (skipped), 0 to run" in r2.stdout
+        assert time.monotonic() - started < first_s
+        s2 = summary_of(out)
+        assert s2["counts"]["skipped"] == 4 and all(e["skipped"] for e in s2["runs"])
+        assert before == {e["key"]: (out / e["key"] / "summary.json").stat().st_mtime_ns for e in s2["runs"]}
+    finally:
+        if prom is not None:
+            prom.stop()
+
+
+def test_a_failed_run_does_not_stop_the_sweep(tmp_path, ray_head):
+    # A fixed metrics port that is taken: a real operator mistake, and the run fails at start.
+    busy = socket.socket()
+    busy.bind(("127.0.0.1", 0))
+    busy.listen()
+    port = busy.getsockname()[1]
+    sweep = tmp_path / "mixed.yaml"
+    sweep.write_text(yaml.safe_dump({
+        "name": "mixed", "algorithms": ["vdn"], "seeds": [0], "concurrency": 1,
+        "resources": {"num_cpus": 1},
+        "environments": {
+            "busy": {"config": "smoke/matrix_climb", "overrides": {"services.metrics.port": port}},
+            "climb": {"config": "smoke/matrix_climb"},
+        },
+        "overrides": {"train.total_timesteps": 1500, "train.test_interval": 1000, "train.log_interval": 512},
+    }))
+    out = tmp_path / "mixed"
+    try:
+        r = ray_head.submit("python", "-m", "services.cli", "sweep", str(sweep), "--out", str(out))
+    finally:
+        busy.close()
+    assert r.returncode != 0, "the job fails when a run failed"
+    s = summary_of(out)
+    states = {e["key"]: e for e in s["runs"]}
+    assert states["busy/vdn/seed0"]["state"] == "failed"
+    assert "Address already in use" in states["busy/vdn/seed0"]["error"]
+    assert "Address already in use" in (out / "busy" / "vdn" / "seed0" / "error.txt").read_text()
+    # The run after the failed one still ran to the end.
+    assert states["climb/vdn/seed0"]["state"] == "finished"
+    assert (out / "climb" / "vdn" / "seed0" / "summary.json").exists()
+    assert s["complete"] and s["counts"] == {"failed": 1, "finished": 1, "skipped": 0}
+    assert "1 of 2 runs did not finish" in r.stdout + r.stderr
