@@ -13,6 +13,7 @@ head node for a single-node cluster.
 from __future__ import annotations
 
 import os
+import socket
 import warnings
 
 from decadqn_core import config as C
@@ -20,7 +21,7 @@ from decadqn_core.curves import RunDir
 from services import run_config as RC
 from services.launch import DistributedRun, Placement, write_run_file
 from services.preflight import PreflightError
-from services.run_local import namespace_for, preflight
+from services.run_local import namespace_for
 
 PLACEMENT_TIMEOUT_S = 120.0
 
@@ -37,26 +38,67 @@ def bundles(cfg: C.Config) -> tuple[list[dict], dict[str, int]]:
     return [{"CPU": max(cpus, 0.01)} for _, cpus in roles], {name: i for i, (name, _) in enumerate(roles)}
 
 
-def connect(namespace: str) -> None:
+def probe_cluster(address: str | None = None, timeout: float = 5.0) -> str:
+    """The cluster's GCS address, checked to answer and to accept this client's Ray token,
+    in seconds: ray.init itself retries an unreachable or token-refusing cluster for
+    minutes before it gives up."""
+    import grpc
+    from ray._private.services import canonicalize_bootstrap_address
+    from ray._raylet import AuthenticationTokenLoader
+
+    address = address or os.environ.get("RAY_ADDRESS") or "auto"
+    try:
+        gcs = canonicalize_bootstrap_address(address)
+    except (ValueError, ConnectionError) as err:
+        gcs, reason = None, str(err)
+    else:
+        reason = "none found"
+    if gcs is None:
+        raise PreflightError(f"cluster mode: no Ray cluster at {address!r} ({reason}); start one with `ray start "
+                             f"--head` and submit with `ray job submit`, or set RAY_ADDRESS")
+    host, _, port = gcs.rpartition(":")
+    try:
+        socket.create_connection((host.strip("[]"), int(port)), timeout=timeout).close()
+    except OSError as err:
+        raise PreflightError(f"cluster mode: the Ray cluster at {gcs} is unreachable ({err})") from None
+    loader = AuthenticationTokenLoader.instance()
+    metadata = tuple(loader.get_token_for_http_header().items()) if loader.has_token() else ()
+    from ray.core.generated import gcs_service_pb2, gcs_service_pb2_grpc
+
+    with grpc.insecure_channel(gcs) as channel:
+        stub = gcs_service_pb2_grpc.NodeInfoGcsServiceStub(channel)
+        try:
+            stub.GetClusterId(gcs_service_pb2.GetClusterIdRequest(), timeout=timeout, metadata=metadata)
+        except grpc.RpcError as err:
+            if err.code() == grpc.StatusCode.UNAUTHENTICATED:
+                where = "no token found" if not metadata else "the token from RAY_AUTH_TOKEN, RAY_AUTH_TOKEN_PATH or ~/.ray/auth_token"
+                raise PreflightError(f"cluster mode: the Ray cluster at {gcs} rejected {where} "
+                                     f"(token authentication is on by default in Ray 2.60)") from None
+            raise PreflightError(f"cluster mode: the Ray cluster at {gcs} did not answer: {err.code().name}") from None
+    return gcs
+
+
+def connect() -> None:
+    """Join the running cluster (inside `ray job submit`, RAY_ADDRESS points at it). Named
+    actors are always looked up with the run's namespace, so none is set here."""
     import ray
 
-    address = os.environ.get("RAY_ADDRESS", "auto")
+    gcs = probe_cluster()
     try:
-        ray.init(address=address, namespace=namespace, log_to_driver=False, configure_logging=False)
+        ray.init(address=gcs, log_to_driver=False, configure_logging=False)
     except ConnectionError as err:
-        raise PreflightError(f"cluster mode: no Ray cluster at {address!r} ({err}); start one with `ray start "
-                             f"--head` or submit with `ray job submit`") from None
+        raise PreflightError(f"cluster mode: cannot join the Ray cluster at {gcs}: {err}") from None
 
 
 def run(cfg: C.Config, run: RunDir, progress: bool | None = None) -> dict:
     import ray
     from ray.util.placement_group import placement_group, remove_placement_group
 
-    preflight(cfg, run)
     write_run_file(run, "cluster")
     warnings.filterwarnings("ignore", message=r"os\.fork\(\) was called")
     namespace = namespace_for(run)
-    connect(namespace)
+    if not ray.is_initialized():
+        connect()
     pg = None
     try:
         specs, index = bundles(cfg)

@@ -12,24 +12,29 @@ import warnings
 from decadqn_core import config as C
 from decadqn_core.curves import RunDir
 from services import run_config as RC
-from services.launch import DistributedRun, run_token, write_run_file
+from services.launch import DistributedRun, write_run_file
 
 
-def preflight(cfg: C.Config, run: RunDir) -> None:
-    """Before Ray starts: a replay service the run was pointed at must answer, accept our
-    token and hold sequences of this config's shape."""
+def preflight(cfg: C.Config) -> None:
+    """Before Ray starts or a run directory exists: a replay service the run was pointed at
+    must answer, accept the token and hold sequences of this config's shape."""
     sc = RC.parse(cfg)
     if not sc.replay_address:
         return
     from decadqn_core.envs import make_env
     from decadqn_core.update import build, critic_hidden_size
+    from services import grpc_common
     from services.preflight import check_replay
     from services.specs import table_spec
 
     env = make_env(cfg.env)
     spec = table_spec(cfg, env.spec, critic_hidden_size(build(cfg, env.spec)))
-    source = f"the token in services.token_file={sc.token_file}" if sc.token_file else "the run's own token"
-    check_replay(sc.replay_address, run_token(run, sc), spec, sc.connect_timeout_s, source)
+    try:
+        token = grpc_common.load_token(sc.token_file) if sc.token_file else None
+    except (OSError, ValueError) as err:
+        raise C.ConfigError(f"services.token_file: {err}") from None
+    source = f"the token in services.token_file={sc.token_file}" if sc.token_file else "no token"
+    check_replay(sc.replay_address, token, spec, sc.connect_timeout_s, source)
 
 
 def namespace_for(run: RunDir) -> str:
@@ -40,7 +45,6 @@ def run(cfg: C.Config, run: RunDir, progress: bool | None = None) -> dict:
     import ray
 
     sc = RC.parse(cfg)
-    preflight(cfg, run)
     write_run_file(run, "local")
     # Ray starts its processes by fork+exec from this (JAX-importing) process; exec follows
     # at once, so JAX's warning about forking a threaded process does not apply.

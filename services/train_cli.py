@@ -93,6 +93,16 @@ def run_distributed(cfg: C.Config, mode: str, run_dir: Path | None) -> int:
     from services.launch import RoleFailed
     from services.preflight import PreflightError
 
+    try:
+        from services.run_local import preflight
+
+        preflight(cfg)
+        if mode == "cluster":
+            from services.run_cluster import connect
+
+            connect()
+    except (PreflightError, C.ConfigError) as exc:
+        return _fail(str(exc))
     if run_dir is None:
         run = RunDir.create(cfg, mode)
     else:

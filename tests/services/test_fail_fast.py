@@ -1,0 +1,108 @@
+"""A bad config, an unreachable replay address, a wrong token or a replay of another shape
+fail `decadqn train` in seconds, with exit status 2 and a message that names the culprit,
+before Ray starts or a run directory is made."""
+from __future__ import annotations
+
+import time
+
+import pytest
+
+from services.replay.server import ReplayServer, ServerConfig, TableConfig
+from services.replay.spec import FieldSpec, TableSpec
+from services import cli
+from decadqn_core.envs import make_env
+from svc_helpers import SMOKE, decadqn, free_port, smoke_cfg, train_env
+
+pytestmark = pytest.mark.timeout(180)
+
+# jaxmarl's first import swaps sys.stderr back to the stream it saw at import time, which
+# would hide the CLI's messages from capsys: import it once, before any test captures.
+make_env(smoke_cfg().env)
+
+
+def fails(tmp_path, *sets: str, mode: str = "local", subprocess: bool = False, capsys=None) -> tuple[str, float]:
+    """Run `decadqn train` (in this process: the checks run before Ray would start, or as a
+    subprocess when the check itself involves Ray); returns (stderr, seconds)."""
+    runs = tmp_path / "runs"
+    args = ["train", "--mode", mode, "--config", SMOKE, "--set", f"run.run_dir={runs}",
+            "--set", "services.connect_timeout_s=3", *[a for s in sets for a in ("--set", s)]]
+    started = time.monotonic()
+    if subprocess:
+        r = decadqn(args, train_env(tmp_path), timeout=150)
+        code, err = r.returncode, r.stderr
+    else:
+        code = cli.main(args)
+        err = capsys.readouterr().err
+    elapsed = time.monotonic() - started
+    assert code == 2, err
+    assert not runs.exists() or not any(runs.iterdir()), "no run directory before the checks pass"
+    assert "Traceback" not in err, err
+    return err, elapsed
+
+
+@pytest.mark.parametrize("bad, message", [
+    ("services.num_actorz=2", "unknown key services.num_actorz"),
+    ("services.cpus.learner=lots", "services.cpus.learner: expected a number"),
+    ("train.num_envs=0", "train.num_envs: must be >= 1"),
+    ("env.layout=kitchen", "env.layout: unknown layout 'kitchen'"),
+    ("services.replay_address=localhost", "services.replay_address: expected host:port"),
+])
+def test_bad_config_names_the_key(tmp_path, capsys, bad, message):
+    err, elapsed = fails(tmp_path, bad, capsys=capsys)
+    assert message in err, err
+    assert elapsed < 60
+
+
+def test_unreachable_replay_address(tmp_path, capsys):
+    port = free_port()  # nothing listens there
+    err, elapsed = fails(tmp_path, f"services.replay_address=127.0.0.1:{port}", capsys=capsys)
+    assert f"replay service at 127.0.0.1:{port} is unreachable" in err, err
+    assert elapsed < 60
+
+
+@pytest.fixture
+def guarded_replay():
+    server = ReplayServer(ServerConfig(token="the-right-token"))
+    server.start()
+    yield server
+    server.stop(checkpoint=False)
+
+
+def test_wrong_token(tmp_path, capsys, guarded_replay):
+    token_file = tmp_path / "token"
+    token_file.write_text("not-the-token")
+    err, _ = fails(tmp_path, f"services.replay_address=127.0.0.1:{guarded_replay.port}",
+                   f"services.token_file={token_file}", capsys=capsys)
+    assert "rejected the token in services.token_file" in err and "UNAUTHENTICATED" in err, err
+
+
+def test_missing_token(tmp_path, capsys, guarded_replay):
+    err, _ = fails(tmp_path, f"services.replay_address=127.0.0.1:{guarded_replay.port}", capsys=capsys)
+    assert "rejected no token" in err and "services.token_file" in err, err
+
+
+def test_token_file_that_does_not_exist(tmp_path, capsys, guarded_replay):
+    err, _ = fails(tmp_path, f"services.replay_address=127.0.0.1:{guarded_replay.port}",
+                   f"services.token_file={tmp_path / 'nope'}", capsys=capsys)
+    assert "services.token_file" in err and "nope" in err, err
+
+
+def test_replay_of_another_shape(tmp_path, capsys):
+    other = TableSpec((FieldSpec("obs", "float32", (3,)), FieldSpec("valid", "bool", ())))
+    server = ReplayServer(ServerConfig(tables=[TableConfig(spec=other)]))
+    server.start()
+    try:
+        err, _ = fails(tmp_path, f"services.replay_address=127.0.0.1:{server.port}", capsys=capsys)
+    finally:
+        server.stop(checkpoint=False)
+    assert "holds sequences of another shape" in err, err
+
+
+def test_cluster_mode_with_nothing_at_the_ray_address(tmp_path, capsys, monkeypatch):
+    # An explicit address: "auto" would find any cluster another user runs on this machine.
+    port = free_port()
+    monkeypatch.setenv("RAY_ADDRESS", f"127.0.0.1:{port}")
+    err, elapsed = fails(tmp_path, mode="cluster", capsys=capsys)
+    # Ray resolves 127.0.0.1 to this node's address.
+    assert "cluster mode: the Ray cluster at " in err and f":{port} is unreachable" in err, err
+    assert elapsed < 60
