@@ -34,7 +34,11 @@ PREFIX = "decadqn_"
 SD_DIR_ENV = "DECADQN_PROM_SD_DIR"
 PORT_ENV = "DECADQN_METRICS_PORT"
 HOST_ENV = "DECADQN_METRICS_HOST"
+ADVERTISE_ENV = "DECADQN_METRICS_ADVERTISE_HOST"
 ENABLED_ENV = "DECADQN_METRICS"
+# One well-known place per machine, as Ray's own discovery file, so that the shipped scrape
+# config finds runs started from any directory (a Ray job runs in a copy of the repo).
+DEFAULT_SD_DIR = "/tmp/decadqn/prometheus_sd"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -332,14 +336,27 @@ def prune_stale(sd_dir: str | Path) -> list[Path]:
     return removed
 
 
+def advertised_host(host: str) -> str:
+    """The address Prometheus should scrape for an exporter bound to `host`:
+    $DECADQN_METRICS_ADVERTISE_HOST if set (on Kubernetes, the pod IP), else the bind
+    address, else (a wildcard bind) this host's address as its name resolves."""
+    if os.environ.get(ADVERTISE_ENV):
+        return os.environ[ADVERTISE_ENV]
+    if host not in ("0.0.0.0", "::", ""):
+        return host
+    try:
+        return socket.gethostbyname(socket.gethostname())
+    except OSError:
+        return socket.gethostname()
+
+
 def register_target(sd_dir: str | Path, host: str, port: int, labels: RunLabels | Mapping[str, str],
                     role: str) -> TargetFile:
     """Announce an exporter that is already listening (e.g. a replay server's --metrics-port)
     to Prometheus with the run's labels; call .remove() when it stops."""
     if isinstance(labels, RunLabels):
         labels = labels.as_dict()
-    # An exporter bound to every interface is scraped through this host's name.
-    scrape_host = socket.gethostname() if host in ("0.0.0.0", "::", "") else host
+    scrape_host = advertised_host(host)
     target = f"[{scrape_host}]:{port}" if ":" in scrape_host else f"{scrape_host}:{port}"
     return TargetFile(sd_dir, target, labels, role)
 
@@ -353,7 +370,7 @@ class MetricsConfig:
     host: str = "127.0.0.1"
     # 0: a free port, announced through the discovery directory.
     port: int = 0
-    # Directory of file_sd target files; "" means <run.run_dir>/prometheus_sd.
+    # Directory of file_sd target files; "" means DEFAULT_SD_DIR.
     sd_dir: str = ""
     # Keep /metrics up this long after the run ends, so the final values are scraped.
     linger_s: float = 0.0
@@ -382,7 +399,7 @@ def parse_config(cfg) -> MetricsConfig:
     if env.get(SD_DIR_ENV):
         mc = dataclasses.replace(mc, sd_dir=env[SD_DIR_ENV])
     if not mc.sd_dir:
-        mc = dataclasses.replace(mc, sd_dir=str(Path(cfg.run.run_dir) / "prometheus_sd"))
+        mc = dataclasses.replace(mc, sd_dir=DEFAULT_SD_DIR)
     if not 0 <= mc.port < 65536:
         raise C.ConfigError(f"services.metrics.port: must be in [0, 65535], got {mc.port}")
     if mc.linger_s < 0:

@@ -2,10 +2,10 @@
 #
 #   prometheus --config.file=deploy/prometheus/prometheus.yml
 #
-# Relative paths are resolved against this file's directory, so the discovery glob below is
-# <repo>/runs/prometheus_sd/*.json: the default services.metrics.sd_dir of runs started from
-# the repository root (run.run_dir: runs). Point it elsewhere, or add globs, when runs use
-# another run_dir or DECADQN_PROM_SD_DIR.
+# Runs announce their /metrics endpoints in /tmp/decadqn/prometheus_sd/ (the default of
+# services.metrics.sd_dir and DECADQN_PROM_SD_DIR), wherever they were started: a
+# `decadqn train`, every run of a sweep, every role of a local-mode run. Add a glob here
+# for runs told to use another directory (e.g. a shared one on a cluster).
 global:
   scrape_interval: 5s       # a smoke run lasts a minute; paper runs hours
   scrape_timeout: 4s
@@ -20,7 +20,7 @@ scrape_configs:
     honor_labels: true
     file_sd_configs:
       - files:
-          - ../../runs/prometheus_sd/*.json
+          - /tmp/decadqn/prometheus_sd/*.json
         refresh_interval: 5s
 
   # Ray's own metrics (nodes, tasks, actors, object store, GPUs). Ray's head writes this

@@ -153,8 +153,11 @@ class RayHead:
         token.write_text(secrets.token_hex(32))
         self.env = {**os.environ, "RAY_AUTH_MODE": "token", "RAY_AUTH_TOKEN_PATH": str(token),
                     "PATH": f"{VENV_BIN}{os.pathsep}{os.environ.get('PATH', '')}"}
-        for var in ("RAY_ADDRESS", "DECADQN_PROM_SD_DIR"):
-            self.env.pop(var, None)
+        self.env.pop("RAY_ADDRESS", None)
+        # Ray's workers inherit the raylet's environment: the runs announce themselves here.
+        self.sd_dir = self.temp / "prometheus_sd"
+        self.sd_dir.mkdir()
+        self.env["DECADQN_PROM_SD_DIR"] = str(self.sd_dir)
         ports = [free_port() for _ in range(7)]
         self.dashboard_port, self.metrics_port = ports[1], ports[6]
         self.dashboard = f"http://127.0.0.1:{self.dashboard_port}"

@@ -81,9 +81,8 @@ def test_scrape_config_finds_runs_and_ray():
     jobs = {j["job_name"]: j for j in cfg["scrape_configs"]}
     run_job = jobs["decadqn"]
     assert run_job["honor_labels"] is True, "the runs' own run/algorithm/environment/seed labels must win"
-    (files,) = [sd["files"] for sd in run_job["file_sd_configs"]]
-    # Resolved against deploy/prometheus/: the default discovery directory of runs started at the repo root.
-    assert (SHIPPED_CONFIG.parent / files[0]).resolve() == (ROOT / "runs" / "prometheus_sd" / "*.json").resolve()
+    files = [f for sd in run_job["file_sd_configs"] for f in sd["files"]]
+    assert f"{M.DEFAULT_SD_DIR}/*.json" in files, "the runs' default discovery directory"
     ray_files = [f for sd in jobs["ray"]["file_sd_configs"] for f in sd["files"]]
     assert "/tmp/ray/prom_metrics_service_discovery.json" in ray_files
     promtool = shutil.which("promtool")

@@ -127,7 +127,7 @@ def test_metrics_config_from_yaml_and_environment(tmp_path, monkeypatch):
     cfg = C.load(presets.resolve("smoke/matrix_climb"), [f"run.run_dir={tmp_path}"])
     mc = M.parse_config(cfg)
     assert mc.enabled and mc.host == "127.0.0.1" and mc.port == 0
-    assert mc.sd_dir == str(tmp_path / "prometheus_sd")
+    assert mc.sd_dir == M.DEFAULT_SD_DIR
     cfg2 = C.load(presets.resolve("smoke/matrix_climb"), ["services.metrics.port=9400",
                                                            "services.metrics.linger_s=1.5"])
     assert M.parse_config(cfg2).port == 9400 and M.parse_config(cfg2).linger_s == 1.5
@@ -142,3 +142,18 @@ def test_metrics_config_from_yaml_and_environment(tmp_path, monkeypatch):
     monkeypatch.setenv("DECADQN_METRICS", "maybe")
     with pytest.raises(C.ConfigError, match="DECADQN_METRICS"):
         M.parse_config(cfg)
+
+
+def test_wildcard_binds_advertise_a_scrapable_address(tmp_path, monkeypatch):
+    t = M.register_target(tmp_path, "0.0.0.0", 9100, LABELS, "actor")
+    try:
+        (target,) = json.loads(t.path.read_text())[0]["targets"]
+        assert not target.startswith("0.0.0.0") and target.endswith(":9100")
+    finally:
+        t.remove()
+    monkeypatch.setenv("DECADQN_METRICS_ADVERTISE_HOST", "10.1.2.3")  # only written to a file, never contacted
+    t = M.register_target(tmp_path, "0.0.0.0", 9100, LABELS, "actor")
+    try:
+        assert json.loads(t.path.read_text())[0]["targets"] == ["10.1.2.3:9100"]
+    finally:
+        t.remove()

@@ -34,7 +34,7 @@ def test_ci_sweep_through_ray_job_submit_then_report_and_rerun(tmp_path, ray_hea
     binary = prometheus_binary()
     if binary is not None:
         port = free_port()
-        prom = Prometheus(binary, scrape_config_for_test(out / "prometheus_sd", port, ray_head.sd_file),
+        prom = Prometheus(binary, scrape_config_for_test(ray_head.sd_dir, port, ray_head.sd_file),
                           tmp_path / "prom", port)
     try:
         started = time.monotonic()
