@@ -90,3 +90,9 @@ def test_scrape_config_finds_runs_and_ray():
         r = subprocess.run([promtool, "check", "config", str(SHIPPED_CONFIG)], capture_output=True, text=True,
                            timeout=30)
         assert r.returncode == 0, r.stdout + r.stderr
+
+
+def test_the_docs_list_every_exported_metric():
+    text = (ROOT / "docs" / "observability.md").read_text()
+    missing = [m.name for m in M.RUN_METRICS if f"`{m.name}`" not in text]
+    assert not missing, f"docs/observability.md does not list {missing}"
