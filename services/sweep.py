@@ -247,8 +247,10 @@ def _train_distributed(cfg: C.Config, path: Path, job: dict) -> dict:
 
     RunDir(path).write_config(cfg)
     env = dict(os.environ)
-    if job.get("ray_address"):
-        env["RAY_ADDRESS"] = job["ray_address"]
+    if job["mode"] == "cluster" and job.get("ray_address"):
+        env["RAY_ADDRESS"] = job["ray_address"]  # its roles join the sweep's cluster
+    else:
+        env.pop("RAY_ADDRESS", None)  # local mode starts a Ray instance of its own
     log = path / "train.log"
     with log.open("a") as f:
         rc = subprocess.run([sys.executable, "-m", "services.cli", "train", "--resume", str(path),

@@ -127,3 +127,22 @@ def test_a_failed_run_does_not_stop_the_sweep(tmp_path, ray_head):
     assert (out / "climb" / "vdn" / "seed0" / "summary.json").exists()
     assert s["complete"] and s["counts"] == {"failed": 1, "finished": 1, "skipped": 0}
     assert "1 of 2 runs did not finish" in r.stdout + r.stderr
+
+
+def test_a_cluster_mode_sweep_run_joins_the_jobs_cluster(tmp_path, ray_head):
+    # The run's roles (replay, learner, actors, evaluator) get their own placement on the
+    # sweep's cluster; the run's task itself reserves no CPU so that they fit on 2 CPUs.
+    sweep = tmp_path / "cluster.yaml"
+    sweep.write_text(yaml.safe_dump({
+        "name": "clu", "algorithms": ["vdn"], "seeds": [0], "mode": "cluster", "resources": {"num_cpus": 0},
+        "environments": {"climb": {"config": "smoke/matrix_climb"}},
+        "overrides": {"train.total_timesteps": 1500, "train.test_interval": 1000, "train.log_interval": 512},
+    }))
+    out = tmp_path / "clu"
+    r = ray_head.submit("python", "-m", "services.cli", "sweep", str(sweep), "--out", str(out))
+    assert r.returncode == 0, r.stdout[-4000:] + r.stderr[-4000:]
+    run = out / "climb" / "vdn" / "seed0"
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["mode"] == "cluster" and summary["completed"] and summary["env_steps"] >= 1024
+    (entry,) = summary_of(out)["runs"]
+    assert entry["state"] == "finished" and entry["env_steps"] == summary["env_steps"]
