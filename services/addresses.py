@@ -19,23 +19,27 @@ class Registry:
     def __init__(self):
         self._addresses: dict[str, str] = {}
         self._starts: dict[str, int] = {}
-        self._claimed = 0
+        self._claimed: int | None = None
 
     # Rollout budget: an actor claims its next rollout's sequences before running it, so
-    # that all actors together insert exactly the run's total, as the fused trainer steps.
-    def reset_claims(self, inserted: int) -> None:
-        """What replay holds is what has been claimed (at start, and when a restarted
-        replay came back with fewer sequences from its checkpoint)."""
-        self._claimed = inserted
+    # that all actors together run exactly the run's env steps, as the fused trainer does.
+    def init_claims(self, inserted: int) -> None:
+        """At the start of a session the budget spent is what replay holds (0, or its
+        checkpoint on --resume). A replay that Ray restarts mid-run does not reset it:
+        steps the actors took count even when a crash lost their sequences."""
+        if self._claimed is None:
+            self._claimed = inserted
 
     def claim(self, n: int, limit: int) -> bool:
+        if self._claimed is None:
+            raise RuntimeError("claims before replay registered its contents")
         if self._claimed + n > limit:
             return False
         self._claimed += n
         return True
 
     def claimed(self) -> int:
-        return self._claimed
+        return self._claimed or 0
 
     def set(self, role: str, address: str) -> None:
         self._addresses[role] = address

@@ -125,7 +125,7 @@ class DistributedRun:
             from services.replay.client import ReplayClient
 
             with ReplayClient(sc.replay_address, token=self.token, timeout=sc.connect_timeout_s) as client:
-                ray.get(self.registry.reset_claims.remote(int(client.info().inserts)))
+                ray.get(self.registry.init_claims.remote(int(client.info().inserts)))
             ray.get(self.registry.set.remote("replay", sc.replay_address))
         else:
             self.replay = ray_roles.start_replay_role(cfg, spec.to_dicts(), num_cpus=sc.cpus.replay,
@@ -364,6 +364,8 @@ class DistributedRun:
         if self.registry is not None:
             try:
                 starts = ray.get(self.registry.starts.remote(), timeout=10)
+                # The env steps the actors took: a crash may have lost some of their sequences.
+                steps = max(steps, ray.get(self.registry.claimed.remote(), timeout=10) * t.num_steps)
             except (ray.exceptions.RayActorError, ray.exceptions.GetTimeoutError):
                 pass
         elapsed = time.perf_counter() - started

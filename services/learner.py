@@ -211,13 +211,15 @@ class BatchStream:
 
 class LearnerLoop(Worker):
     def __init__(self, cfg: C.Config, *, replay_resolve, token: str | None, host: str, port: int,
-                 checkpoint_dir: str, run_dir: str | None = None, on_address=None):
+                 checkpoint_dir: str, run_dir: str | None = None, on_address=None, all_claimed=None):
         self.log = role_logger(run_dir, "learner")
         super().__init__("learner", self.log)
         self.cfg, self.sc = cfg, RC.parse(cfg)
         self._replay_resolve, self._token = replay_resolve, token
         self.host, self._port, self.checkpoint_dir = host, port, checkpoint_dir
         self._on_address = on_address
+        # all_claimed() -> bool: every env step of the run is taken by an actor.
+        self._all_claimed = all_claimed
         self.state = "starting"
         self.core: LearnerCore | None = None
         self.server: ParameterServer | None = None
@@ -323,15 +325,16 @@ class LearnerLoop(Worker):
             self.state = "stopped"
 
     def _starved(self, idle_s: float) -> bool:
-        """All of the run's sequences are in replay and its rate limiter admits no more
+        """All of the run's env steps are taken and replay's rate limiter admits no more
         samples. Batches drawn from replay but never used (prefetched when the learner was
         stopped or crashed) are gone from the limiter's budget, so a resumed run may end a
         few updates short of the fused trainer's count; an uninterrupted one does not."""
         if idle_s < STARVED_AFTER_S:
             return False
+        if self._all_claimed is not None:
+            return self._all_claimed()
         self._refresh_env_steps()
-        t = self.cfg.train
-        return self.env_steps >= RC.total_inserts(self.cfg) * t.num_steps
+        return self.env_steps >= RC.total_inserts(self.cfg) * self.cfg.train.num_steps
 
     def _refresh_env_steps(self) -> None:
         try:

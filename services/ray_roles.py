@@ -38,10 +38,12 @@ class LoopRole:
             from services.learner import LearnerLoop
 
             host = node_host(mode, sc)
+            total = RC.total_inserts(cfg)
             self.loop = LearnerLoop(cfg, replay_resolve=replay, token=token, host=host,
                                     port=previous_port(namespace, "params", host),
                                     checkpoint_dir=os.path.join(run_dir, "checkpoints", "learner"), run_dir=run_dir,
-                                    on_address=lambda address: ray.get(reg.set.remote("params", address)))
+                                    on_address=lambda address: ray.get(reg.set.remote("params", address)),
+                                    all_claimed=lambda: ray.get(reg.claimed.remote()) >= total)
         elif kind == "actor":
             from services.actor import ActorLoop
 
@@ -83,7 +85,7 @@ class ReplayRole:
         self.host = ReplayHost(cfg, TableSpec.from_dicts(spec_dicts), host=host,
                                port=previous_port(namespace, "replay", host), token=token,
                                checkpoint_dir=os.path.join(run_dir, "checkpoints", "replay"), run_dir=run_dir)
-        ray.get(reg.reset_claims.remote(self.host.info()["inserts"]))
+        ray.get(reg.init_claims.remote(self.host.info()["inserts"]))
         ray.get(reg.set.remote("replay", self.host.address))
 
     def poll(self) -> dict:

@@ -34,13 +34,10 @@ def read_rows(run_dir: Path, kind: str) -> list[dict]:
 
 
 def train_env(tmp_path: Path) -> dict:
-    """Environment for `decadqn train` subprocesses: Ray's token kept in the test's own
-    directory (never the developer's ~/.ray), no inherited service token."""
-    token = tmp_path / "ray_auth_token"
-    if not token.exists():
-        token.write_text("decadqn-test-" + os.urandom(16).hex())
+    """Environment for `decadqn train` subprocesses: the session's Ray token (conftest.py;
+    never the developer's ~/.ray), no inherited service token or Ray address."""
     env = {k: v for k, v in os.environ.items() if k not in ("DECADQN_TOKEN", "RAY_ADDRESS")}
-    env.update(RAY_AUTH_MODE="token", RAY_AUTH_TOKEN_PATH=str(token), PYTHONUNBUFFERED="1")
+    env.update(PYTHONUNBUFFERED="1")
     return env
 
 

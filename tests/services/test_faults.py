@@ -1,0 +1,137 @@
+"""Faults in a real local run (Ray in this process, gRPC on 127.0.0.1, jaxmarl
+OvercookedV2), each a SIGKILL of the role's process:
+
+* an actor killed mid-rollout is restarted by Ray and acts again; no partial sequence
+  reaches replay (every insert holds whole rollouts; every stored sequence is complete);
+* the learner killed is restarted from its latest checkpoint: the restored state is
+  byte-for-byte the checkpoint's, and its counters continue from there;
+* the replay service killed comes back from its checkpoint, and actors and learner
+  reconnect by themselves;
+
+and the run still completes its env steps."""
+from __future__ import annotations
+
+import os
+import signal
+import threading
+import time
+import zipfile
+
+import json
+import jax
+import numpy as np
+import pytest
+import ray
+
+from decadqn_core.curves import RunDir
+from services import checkpoint as ckpt
+from services import run_config as RC
+from services.launch import DistributedRun, write_run_file
+from services.learner import LearnerCore
+from svc_helpers import smoke_cfg
+
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(900)]
+
+
+def wait_for(predicate, timeout: float, what: str, run_thread: threading.Thread):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        value = predicate()
+        if value:
+            return value
+        assert run_thread.is_alive(), f"the run ended while waiting for {what}"
+        time.sleep(0.5)
+    raise AssertionError(f"timed out after {timeout:.0f}s waiting for {what}")
+
+
+def status(handle) -> dict:
+    """The role's status, or {} while Ray restarts it."""
+    try:
+        return ray.get(handle.call.remote("status"), timeout=60)
+    except (ray.exceptions.RayActorError, ray.exceptions.GetTimeoutError):
+        return {}
+
+
+def replay_info(run) -> dict:
+    try:
+        return ray.get(run.replay.poll.remote(), timeout=60)["status"]
+    except (ray.exceptions.RayActorError, ray.exceptions.GetTimeoutError):
+        return {}
+
+
+@pytest.fixture
+def ray_local():
+    # Token authentication as conftest.py set it up for the session.
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, object_store_memory=256 << 20)
+    yield
+    ray.shutdown()
+
+
+def test_actor_learner_and_replay_crashes(tmp_path, ray_local):
+    cfg = smoke_cfg("train.total_timesteps=30720", "train.test_interval=0", f"run.run_dir={tmp_path / 'runs'}",
+                    "run.progress_bar=false", "services.learner_checkpoint_interval_s=3",
+                    "services.replay_checkpoint_interval_s=3", "services.reconnect_timeout_s=240")
+    t = cfg.train
+    run_dir = RunDir.create(cfg, "local")
+    write_run_file(run_dir, "local")
+    run = DistributedRun(cfg, run_dir, mode="local", namespace="decadqn-faults")
+    result: dict = {}
+    thread = threading.Thread(target=lambda: result.update(summary=run.train()), daemon=True)
+    thread.start()
+
+    # -- an actor --------------------------------------------------------------------
+    wait_for(lambda: len(run.actors) == 2 and run.learner is not None, 180, "the roles to start", thread)
+    before = wait_for(lambda: (s := status(run.actors[0])).get("rollouts", 0) >= 3 and s, 300, "actor0 rollouts", thread)
+    wait_for(lambda: status(run.learner).get("grad_steps", 0) >= 4, 300, "the first updates", thread)
+    os.kill(before["pid"], signal.SIGKILL)
+    after = wait_for(lambda: (s := status(run.actors[0])).get("incarnation") == 2 and s["rollouts"] >= 2 and s, 240,
+                     "actor0 acting again after its restart", thread)
+    assert after["pid"] != before["pid"]
+    assert replay_info(run)["inserts"] % t.num_envs == 0, "an insert held part of a rollout"
+
+    # -- the learner -----------------------------------------------------------------
+    ckpt_dir = run_dir.path / "checkpoints" / "learner"
+    wait_for(lambda: ckpt.list_checkpoints(ckpt_dir), 120, "a learner checkpoint", thread)
+    learner = wait_for(lambda: status(run.learner), 60, "the learner's status", thread)
+    os.kill(learner["pid"], signal.SIGKILL)
+    latest = ckpt.list_checkpoints(ckpt_dir)[-1]  # no new one can appear: the learner is dead
+    kept = tmp_path / latest.name  # the restarted learner prunes old checkpoints as it saves new ones
+    kept.write_bytes(latest.read_bytes())
+    back = wait_for(lambda: (s := status(run.learner)).get("restored") and s, 240, "the learner restored", thread)
+    assert back["pid"] != learner["pid"] and back["restored"]["path"] == str(latest)
+    saved_steps = int(latest.name.split("-")[1].split(".")[0])
+    assert back["restored"]["grad_steps"] == saved_steps and back["grad_steps"] >= saved_steps
+    template = LearnerCore(cfg)
+    train, key, counters, _, = ckpt.load(kept, jax.device_get(template.state))
+    assert back["restored"]["digest"] == ckpt.digest((train, jax.numpy.asarray(key))), \
+        "the restored learner state differs from its checkpoint"
+    wait_for(lambda: status(run.learner).get("grad_steps", 0) > saved_steps + 2, 240, "updates after the restore", thread)
+
+    # -- the replay service ----------------------------------------------------------
+    saved = ray.get(run.replay.checkpoint.remote(), timeout=60)
+    with zipfile.ZipFile(saved) as zf:
+        meta = json.loads(zf.read("meta.json"))
+    info = wait_for(lambda: replay_info(run), 60, "the replay's status", thread)
+    os.kill(info["pid"], signal.SIGKILL)
+    back = wait_for(lambda: (s := replay_info(run)).get("pid", info["pid"]) != info["pid"] and s, 240, "the replay restarted", thread)
+    assert back["restored"] is not None and back["inserts"] >= meta["inserts"]
+    grads = status(run.learner).get("grad_steps", 0)
+    wait_for(lambda: replay_info(run).get("inserts", 0) > back["inserts"] + 2 * t.num_envs, 240,
+             "actors inserting into the restarted replay", thread)
+    wait_for(lambda: status(run.learner).get("grad_steps", 0) > grads + 2, 240, "the learner sampling again", thread)
+
+    thread.join(timeout=600)
+    assert not thread.is_alive(), "the run did not finish"
+    s = result["summary"]
+    assert s["completed"] and s["failure"] is None
+    assert s["env_steps"] == t.total_timesteps
+    assert s["role_starts"]["actor0"] == 2 and s["role_starts"]["learner"] == 2 and s["role_starts"]["replay"] == 2
+    target = RC.target_grad_steps(cfg)
+    assert 0.8 * target <= s["grad_steps"] <= target
+
+    # Every stored sequence is whole: its K new steps are all real (padding exists only in
+    # the burn-in overlap of an env's first rollout), its recurrent state finite.
+    final = sorted((run_dir.path / "checkpoints" / "replay" / "replay").glob("ckpt-*.npz"))[-1]
+    data = np.load(final)
+    assert data["valid"][:, -t.num_steps:].all()
+    assert np.isfinite(data["h0_agents"]).all()
