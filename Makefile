@@ -17,7 +17,7 @@ install: $(STAMP)
 demo: $(STAMP)
 	$(BIN)/decadqn train --mode fused --config configs/smoke/overcooked_v2_cramped_room.yaml
 
-test: $(STAMP)
+test: $(STAMP) prometheus
 	$(BIN)/python -m pytest -q tests
 
 lock:
