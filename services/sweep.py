@@ -192,11 +192,12 @@ def existing_state(run: PlannedRun) -> str:
 # -- one run, inside a Ray task -----------------------------------------------------------------
 def _prepare_process(num_cpus: float, num_gpus: float, jax_threads: int, compile_cache: str) -> None:
     """Process settings for JAX, before it is imported (each run gets a fresh worker)."""
-    if num_gpus == 0 and "XLA_FLAGS" not in os.environ:
-        threads = jax_threads or max(1, math.ceil(num_cpus))
-        # XLA:CPU would otherwise size its pools for the whole machine, which the runs share.
-        os.environ["XLA_FLAGS"] = ("--xla_cpu_multi_thread_eigen=false "
-                                   f"intra_op_parallelism_threads={threads}")
+    threads = jax_threads or max(1, math.ceil(num_cpus))
+    if num_gpus == 0 and threads == 1 and "XLA_FLAGS" not in os.environ:
+        # XLA:CPU would otherwise run its Eigen pool over every core, which the runs share.
+        os.environ["XLA_FLAGS"] = "--xla_cpu_multi_thread_eigen=false"
+    for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+        os.environ.setdefault(var, str(threads))
     if 0 < num_gpus < 1:
         # Runs sharing a GPU must not each preallocate most of its memory.
         os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
