@@ -228,6 +228,9 @@ def validate(cfg: Config) -> Config:
     for key in ("num_envs", "num_steps", "buffer_size", "batch_size", "num_epochs", "target_update_interval"):
         if getattr(t, key) < 1:
             raise ConfigError(f"train.{key}: must be >= 1, got {getattr(t, key)}")
+    if t.buffer_size < t.batch_size:
+        raise ConfigError(f"train.buffer_size: {t.buffer_size} sequences cannot fill a batch of "
+                          f"train.batch_size={t.batch_size}; learning would never start")
     if t.burn_in < 0 or t.burn_in >= t.num_steps:
         raise ConfigError(f"train.burn_in: must be in [0, num_steps), got {t.burn_in}")
     if not 0.0 < t.gamma <= 1.0:

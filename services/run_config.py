@@ -66,6 +66,8 @@ class ServicesConfig:
     poll_interval_s: float = 1.0
     # Ray actor restarts per role after a crash (-1: unlimited).
     max_restarts: int = -1
+    # Prometheus exporter settings of every role; parsed and checked by services.metrics.
+    metrics: dict = dataclasses.field(default_factory=dict)
 
 
 def parse(cfg: Config) -> ServicesConfig:
@@ -102,6 +104,9 @@ def validate(sc: ServicesConfig, cfg: Config) -> ServicesConfig:
             raise ConfigError(f"services.cpus.{role}: must be >= 0, got {getattr(sc.cpus, role)}")
     if sc.replay_address is not None and ":" not in sc.replay_address:
         raise ConfigError(f"services.replay_address: expected host:port, got {sc.replay_address!r}")
+    from services import metrics as M
+
+    M.parse_config(cfg)
     if min_size(cfg) > t.buffer_size:
         raise ConfigError(
             f"train.buffer_size: {t.buffer_size} sequences cannot hold the {min_size(cfg)} that learning_starts="

@@ -68,24 +68,10 @@ def main(argv: list[str]) -> int:
     except C.ConfigError as exc:
         return _fail(str(exc))
     if mode == "fused":
+        from services.fused_run import run_fused
+
         return run_fused(cfg)
     return run_distributed(cfg, mode, run_dir)
-
-
-def run_fused(cfg: C.Config) -> int:
-    from decadqn_core.curves import RunDir
-    from decadqn_core.fused import FusedTrainer
-
-    run = RunDir.create(cfg, "fused")
-    print(f"run directory: {run.path}")
-    trainer = FusedTrainer(cfg)
-    out = trainer.train(run)
-    s = out["summary"]
-    print(f"done: {s['env_steps']} env steps, {s['grad_steps']} gradient steps in {s['wall_s']:.0f} s "
-          f"({s['env_steps_per_s']:.0f} env steps/s); final greedy test return {s['final_test_return']}")
-    print(f"curve: {run.curves}")
-    print(f"summary: {run.path / 'summary.json'}")
-    return 0
 
 
 def run_distributed(cfg: C.Config, mode: str, run_dir: Path | None) -> int:

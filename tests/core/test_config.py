@@ -44,6 +44,7 @@ def test_paper_presets_carry_table_1():
     (["network.action_into_rnn=maybe"], "network.action_into_rnn: expected true/false"),
     (["train.burn_in=40"], "train.burn_in: must be in [0, num_steps)"),
     (["train.gamma=1.5"], "train.gamma: must be in (0, 1]"),
+    (["train.buffer_size=8"], "train.buffer_size: 8 sequences cannot fill a batch"),
     (["env.name=smax", "env.map=3m", "env.fix_unit_types=true"], "env.fix_unit_types"),
 ])
 def test_bad_values_name_the_key(override, message):
