@@ -7,7 +7,8 @@ one insert request, which replay stores whole or not at all, so an actor that di
 rollout leaves no partial sequence behind. Parameters come from the learner's
 ParameterService through a VariableClient every `param_sync` env steps, fetched in the
 background while the next rollouts run. ε and the shaping weight follow the global env
-step, read from replay's insert keys (every sequence holds num_steps env steps).
+step: the run's rollouts are claimed from a shared budget (the registry), and the count
+claimed before a rollout is the step it starts at (every sequence holds num_steps steps).
 """
 from __future__ import annotations
 
@@ -44,7 +45,8 @@ class ActorLoop(Worker):
         super().__init__(f"actor{index}", self.log)
         self.cfg, self.sc, self.index = cfg, RC.parse(cfg), index
         self.incarnation = incarnation
-        # claim(n) -> bool reserves n sequences of the run's total (None: no budget, run until stopped).
+        # claim(n) -> sequences claimed before, or None when the run's total is spent; reserves
+        # n sequences (None instead of a function: no budget, run until stopped).
         self._claim = claim
         self._replay_resolve, self._token = replay_resolve, token
         self.params = VariableClient(params_resolve, token=token, timeout=self.sc.connect_timeout_s)
@@ -119,7 +121,7 @@ class ActorLoop(Worker):
             except grpc.RpcError as err:
                 if time.monotonic() > deadline:
                     raise RuntimeError(f"actor{self.index}: no parameters from the learner: {err.code().name}") from err
-                self.params._drop()
+                self.params.reset()
             time.sleep(0.2)
         return None
 
@@ -142,16 +144,20 @@ class ActorLoop(Worker):
                       self.incarnation, self.param_version, self._client.target, self.global_inserts)
         try:
             while not self.stopping.is_set():
-                if self._claim is not None and not self._claim(t.num_envs):
-                    self.log.info("run complete: the run's env steps are all claimed")
-                    break
+                # The global env step this rollout starts at, as the fused trainer counts it.
+                env_step = self.global_inserts * t.num_steps
+                if self._claim is not None:
+                    before = self._claim(t.num_envs)
+                    if before is None:
+                        self.log.info("run complete: the run's env steps are all claimed")
+                        break
+                    env_step = before * t.num_steps
                 if since_sync >= sync:
                     self.params.request()
                     since_sync = 0
                 fresh = self.params.take()
                 if fresh is not None:
                     params, self.param_version = jax.device_put(fresh.params), fresh.version
-                env_step = self.global_inserts * t.num_steps
                 key, k = jax.random.split(key)
                 carry, tail, seqs, summary, eps = act(params, carry, tail, env_step, k, self.param_version)
                 batch = {name: np.asarray(v) for name, v in jax.device_get(seqs).items()}

@@ -30,13 +30,15 @@ class Registry:
         if self._claimed is None:
             self._claimed = inserted
 
-    def claim(self, n: int, limit: int) -> bool:
+    def claim(self, n: int, limit: int) -> int | None:
+        """Reserve n sequences; returns how many were claimed before (the global step the
+        rollout starts at, in sequences), or None when the run's budget is spent."""
         if self._claimed is None:
             raise RuntimeError("claims before replay registered its contents")
         if self._claimed + n > limit:
-            return False
-        self._claimed += n
-        return True
+            return None
+        before, self._claimed = self._claimed, self._claimed + n
+        return before
 
     def claimed(self) -> int:
         return self._claimed or 0

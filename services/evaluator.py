@@ -52,7 +52,7 @@ class EvaluatorLoop(Worker):
                 answer = self._pull()
             except grpc.RpcError as err:  # learner restarting: try again on the next tick
                 self.log.info("parameter service: %s", err.code().name)
-                self.params._drop()
+                self.params.reset()
                 continue
             if self._agent_params is None or answer.env_steps < self.next_test:
                 continue

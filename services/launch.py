@@ -102,6 +102,7 @@ class DistributedRun:
         self.pollers: dict[str, Poller] = {}
         self.tests: list[dict] = []
         self._pending = {"rollouts": [], "updates": {}}
+        self.metrics = None
         self._lag_sum, self._lag_n = 0.0, 0
         self._unlagged: list[dict] = []
         self._learner_progress: list = []
@@ -212,7 +213,17 @@ class DistributedRun:
 
     def _log_test(self, row: dict) -> None:
         self.tests.append(row)
+        self._log(row)
+
+    def _log(self, row: dict) -> None:
+        """A curve row into the run directory and, when enabled, the run's Prometheus metrics."""
         self.run.log(row)
+        if self.metrics is not None:
+            self.metrics.observe_row(row)
+            if row.get("kind") == "train":
+                self.metrics.set_param_version(row["grad_steps"])
+                if row.get("policy_lag_mean") is not None:
+                    self.metrics.set_staleness(row["policy_lag_mean"])
 
     def env_steps(self) -> int:
         t = self.cfg.train
@@ -257,6 +268,9 @@ class DistributedRun:
         last_t, last_steps, last_grad = started, None, None
         steps0 = None
         done_at = done_steps = None
+        from services import metrics as M
+
+        self.metrics = M.serve_run_metrics(cfg, self.run.path.name, role="driver")
         try:
             self.start()
             if self.progress:
@@ -277,7 +291,7 @@ class DistributedRun:
                     row = self._train_row(steps, (steps - last_steps) / max(now - last_t, 1e-9))
                     if row is not None:
                         row["updates_per_s"] = (grad - last_grad) / max(now - last_t, 1e-9)
-                        self.run.log(row)
+                        self._log(row)
                         last_t, last_steps, last_grad = now, steps, grad
                         next_log = (steps // self._log_every() + 1) * self._log_every()
                 if bar is not None:
@@ -348,7 +362,7 @@ class DistributedRun:
                 log.warning("learner stop: %s", err)
         row = self._train_row(steps, 0.0)
         if row is not None:
-            self.run.log(row)
+            self._log(row)
         if self.evaluator is not None:
             try:
                 ray.get(self.evaluator.stop.remote(30.0), timeout=60)
@@ -387,6 +401,8 @@ class DistributedRun:
             "replay": {k: replay_status.get(k) for k in ("size", "inserts", "samples")} if replay_status else None,
         }
         self.run.write_summary(summary)
+        if self.metrics is not None:
+            self.metrics.close()
         return summary
 
 

@@ -50,7 +50,7 @@ class LoopRole:
             total = RC.total_inserts(cfg)
             self.loop = ActorLoop(cfg, index, replay_resolve=replay, params_resolve=params, token=token,
                                   incarnation=incarnation, run_dir=run_dir,
-                                  claim=lambda n: ray.get(reg.claim.remote(n, total)))
+                                  claim=lambda n: ray.get(reg.claim.remote(n, total), timeout=sc.reconnect_timeout_s))
         elif kind == "evaluator":
             from services.evaluator import EvaluatorLoop
 

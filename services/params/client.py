@@ -124,16 +124,17 @@ class VariableClient:
         except grpc.RpcError as err:
             self.errors += 1
             log.info("parameter fetch from %s failed: %s", getattr(self._client, "target", "?"), err.code().name)
-            self._drop()
+            self.reset()
         except (OSError, RuntimeError, ValueError) as err:  # e.g. the address could not be resolved
             self.errors += 1
             log.info("parameter fetch failed: %s", err)
-            self._drop()
+            self.reset()
         finally:
             with self._lock:
                 self._in_flight = False
 
-    def _drop(self) -> None:
+    def reset(self) -> None:
+        """Forget the connection (after a failure): the next fetch resolves the address again."""
         client, self._client = self._client, None
         if client is not None:
             client.close()

@@ -11,7 +11,7 @@ from services.replay.server import ReplayServer, ServerConfig, TableConfig
 from services.replay.spec import FieldSpec, TableSpec
 from services import cli
 from decadqn_core.envs import make_env
-from svc_helpers import SMOKE, decadqn, free_port, smoke_cfg, train_env
+from svc_helpers import SMOKE, free_port, smoke_cfg
 
 pytestmark = pytest.mark.timeout(180)
 
@@ -20,19 +20,15 @@ pytestmark = pytest.mark.timeout(180)
 make_env(smoke_cfg().env)
 
 
-def fails(tmp_path, *sets: str, mode: str = "local", subprocess: bool = False, capsys=None) -> tuple[str, float]:
-    """Run `decadqn train` (in this process: the checks run before Ray would start, or as a
-    subprocess when the check itself involves Ray); returns (stderr, seconds)."""
+def fails(tmp_path, *sets: str, mode: str = "local", capsys=None) -> tuple[str, float]:
+    """Run `decadqn train` in this process (the checks run before Ray would start);
+    returns (stderr, seconds)."""
     runs = tmp_path / "runs"
     args = ["train", "--mode", mode, "--config", SMOKE, "--set", f"run.run_dir={runs}",
             "--set", "services.connect_timeout_s=3", *[a for s in sets for a in ("--set", s)]]
     started = time.monotonic()
-    if subprocess:
-        r = decadqn(args, train_env(tmp_path), timeout=150)
-        code, err = r.returncode, r.stderr
-    else:
-        code = cli.main(args)
-        err = capsys.readouterr().err
+    code = cli.main(args)
+    err = capsys.readouterr().err
     elapsed = time.monotonic() - started
     assert code == 2, err
     assert not runs.exists() or not any(runs.iterdir()), "no run directory before the checks pass"

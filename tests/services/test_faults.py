@@ -30,7 +30,9 @@ from services.launch import DistributedRun, write_run_file
 from services.learner import LearnerCore
 from svc_helpers import smoke_cfg
 
-pytestmark = [pytest.mark.slow, pytest.mark.timeout(900)]
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(900),
+              # ray.init forks+execs Ray's processes from this JAX-importing process: harmless.
+              pytest.mark.filterwarnings("ignore:os.fork:RuntimeWarning")]
 
 
 def wait_for(predicate, timeout: float, what: str, run_thread: threading.Thread):

@@ -73,6 +73,7 @@ def test_local_run_learns_survives_ctrl_c_and_resumes(tmp_path):
             os.killpg(proc.pid, signal.SIGKILL)
     assert proc.returncode == 130, out
     assert "resume with: decadqn train --resume" in out, out
+    assert "upd=" in out and "sps=" in out and "ret=" in out, "no progress bar (env steps, updates, return, steps/s)"
     first = json.loads((run / "summary.json").read_text())
     assert first["interrupted"] and not first["completed"]
     cfg = C.load(run / "config.yaml")
