@@ -1,10 +1,11 @@
 """End-to-end throughput: fused vs local mode (1 and 2 actors) on the same preset, one run.
 
-    .venv/bin/python benchmarks/e2e_throughput.py [--config PRESET] [--steps N] [--actors 1 2]
+    .venv/bin/python benchmarks/e2e_throughput.py [--config PRESET] [--steps N] [--actors 1 2] [--repeat R]
 
 Each mode trains the same config for N env steps; rates are measured once learning runs
 (from the second curve row after the first update on, so compiles and the learning_starts
-phase are left out): env steps/s and updates/s, and for the distributed runs the learner's
+phase are left out). With --repeat R the modes take turns R times (machine load drifts)
+and the table shows medians, with the range of the ratio to fused over the rounds: env steps/s and updates/s, and for the distributed runs the learner's
 fraction of time waiting for data, the policy lag (updates the learner had made beyond the
 parameters a rollout acted with) and the sample age (updates between acting and learning
 from a sequence: policy lag plus time in replay). The local runs are real `decadqn train
@@ -90,30 +91,39 @@ def main() -> int:
     ap.add_argument("--steps", type=int, default=40960)
     ap.add_argument("--actors", type=int, nargs="+", default=[1, 2])
     ap.add_argument("--set", dest="overrides", action="append", default=[])
+    ap.add_argument("--repeat", type=int, default=1, help="rounds of all modes, taking turns")
     ap.add_argument("--json", help="also write the results here")
     args = ap.parse_args()
     overrides = [f"train.total_timesteps={args.steps}", "train.test_interval=0", *args.overrides]
-    results = []
+    rounds = []
+    loads = []
     with tempfile.TemporaryDirectory(prefix="decadqn-e2e-") as tmp:
-        results.append(run_fused(args.config, overrides, tmp))
-        for k in args.actors:
-            results.append(run_local(args.config, overrides, tmp, k))
-    fused = results[0]
-    print(f"{args.config}, {args.steps} env steps, python {platform.python_version()}, {os.cpu_count()} CPUs, "
-          f"load average {os.getloadavg()[0]:.1f} at the end")
+        for _ in range(args.repeat):
+            results = [run_fused(args.config, overrides, tmp)]
+            for k in args.actors:
+                results.append(run_local(args.config, overrides, tmp, k))
+            rounds.append(results)
+            loads.append(os.getloadavg()[0])
+    print(f"{args.config}, {args.steps} env steps, {args.repeat} round(s), python {platform.python_version()}, "
+          f"{os.cpu_count()} CPUs, load average after each round {', '.join(f'{x:.1f}' for x in loads)}")
     print()
-    print("| mode | actors | env steps/s | updates/s | vs fused | learner waiting | policy lag (updates) "
+    print("| mode | actors | env steps/s | updates/s | vs fused (range) | learner waiting | policy lag (updates) "
           "| sample age (updates) | wall s |")
     print("|---|---|---|---|---|---|---|---|---|")
     fmt = lambda v, f: "-" if v is None else format(v, f)
-    for r in results:
-        ratio = r.get("env_steps_per_s", 0) / fused["env_steps_per_s"] if fused.get("env_steps_per_s") else None
-        print(f"| {r['mode']} | {r['actors']} | {fmt(r.get('env_steps_per_s'), '.0f')} | "
-              f"{fmt(r.get('updates_per_s'), '.2f')} | {fmt(ratio, '.2f')}x | "
-              f"{fmt(r.get('learner_wait_frac') and 100 * r['learner_wait_frac'], '.1f')}% | "
-              f"{fmt(r.get('policy_lag'), '.1f')} | {fmt(r.get('sample_age'), '.0f')} | {r['wall_s']:.0f} |")
+    med = lambda xs: float(np.median([x for x in xs if x is not None])) if any(x is not None for x in xs) else None
+    for i, first in enumerate(rounds[0]):
+        runs = [r[i] for r in rounds]
+        ratios = [r[i].get("env_steps_per_s", 0) / r[0]["env_steps_per_s"] for r in rounds]
+        span = f" ({min(ratios):.2f}-{max(ratios):.2f})" if len(ratios) > 1 else ""
+        get = lambda key: med([r.get(key) for r in runs])
+        wait = get("learner_wait_frac")
+        print(f"| {first['mode']} | {first['actors']} | {fmt(get('env_steps_per_s'), '.0f')} | "
+              f"{fmt(get('updates_per_s'), '.2f')} | {med(ratios):.2f}x{span} | "
+              f"{fmt(wait and 100 * wait, '.1f')}% | {fmt(get('policy_lag'), '.1f')} | "
+              f"{fmt(get('sample_age'), '.0f')} | {get('wall_s'):.0f} |")
     if args.json:
-        Path(args.json).write_text(json.dumps(results, indent=2))
+        Path(args.json).write_text(json.dumps(rounds, indent=2))
     return 0
 
 

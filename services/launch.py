@@ -8,11 +8,13 @@ it stops the actors, checkpoints learner and replay, and writes the summary.
 """
 from __future__ import annotations
 
+import collections
 import json
 import logging
 import os
 import secrets
 import time
+import traceback
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -263,10 +265,11 @@ class DistributedRun:
         total = RC.total_inserts(cfg) * t.num_steps
         bar = None
         started = time.perf_counter()
-        interrupted, failure = False, None
+        interrupted, failure, raise_after = False, None, None
         next_log = self._next_log()
         last_t, last_steps, last_grad = started, None, None
-        steps0 = None
+        recent = collections.deque(maxlen=16)  # (time, env steps) of the last polls: the bar's rate
+        last_ret = None
         done_at = done_steps = None
         from services import metrics as M
 
@@ -282,9 +285,8 @@ class DistributedRun:
                 steps = self.env_steps()
                 ls = self.pollers["learner"].status
                 grad = int(ls.get("grad_steps", 0))
-                if steps0 is None and ls:
-                    steps0 = steps
                 now = time.perf_counter()
+                recent.append((now, steps))
                 if last_steps is None:
                     last_steps, last_grad = steps, grad
                 if steps >= next_log:
@@ -292,14 +294,18 @@ class DistributedRun:
                     if row is not None:
                         row["updates_per_s"] = (grad - last_grad) / max(now - last_t, 1e-9)
                         self._log(row)
+                        last_ret = row.get("train_return", last_ret)
                         last_t, last_steps, last_grad = now, steps, grad
                         next_log = (steps // self._log_every() + 1) * self._log_every()
                 if bar is not None:
                     bar.n = min(steps, total)
-                    post = {"upd": grad, "sps": int((steps - (steps0 or 0)) / max(now - started, 1e-9))}
+                    (t0, s0), (t1, s1) = recent[0], recent[-1]
+                    post = {"upd": grad, "sps": int((s1 - s0) / (t1 - t0)) if t1 > t0 else 0}
                     rets = [r for r in self._pending["rollouts"] if r["episodes"] > 0]
                     if rets:
-                        post["ret"] = round(sum(r["return_sum"] for r in rets) / sum(r["episodes"] for r in rets), 2)
+                        last_ret = sum(r["return_sum"] for r in rets) / sum(r["episodes"] for r in rets)
+                    if last_ret is not None:
+                        post["ret"] = round(last_ret, 2)
                     if self.tests:
                         post["test"] = round(self.tests[-1]["test_return"], 2)
                     bar.set_postfix(post)
@@ -321,10 +327,16 @@ class DistributedRun:
         except RoleFailed as err:
             failure = str(err)
             log.error("%s", failure)
+        except Exception as err:  # noqa: BLE001 - the driver itself failed: still stop and checkpoint every role
+            failure = f"driver: {traceback.format_exc()}"
+            log.error("%s", failure)
+            raise_after = err
         finally:
             if bar is not None:
                 bar.close()
         summary = self.shutdown(interrupted=interrupted, failure=failure, started=started)
+        if raise_after is not None:
+            raise raise_after
         if failure:
             raise RoleFailed(failure)
         return summary
