@@ -8,14 +8,8 @@ sys.path.insert(0, str(Path(__file__).parent))
 os.environ.pop("DECADQN_TOKEN", None)
 os.environ.pop("RAY_ADDRESS", None)
 
-# Ray's token authentication (on by default in 2.60) with a token of this test session, set
-# before Ray is imported anywhere: Ray reads the mode once, and a cluster started by
-# ray.init would otherwise write ~/.ray/auth_token.
-_ray_token = Path(tempfile.mkdtemp(prefix="decadqn-ray-token-")) / "auth_token"
-_ray_token.write_text("decadqn-tests-" + os.urandom(16).hex())
-os.environ["RAY_AUTH_MODE"] = "token"
-os.environ["RAY_AUTH_TOKEN_PATH"] = str(_ray_token)
-
+# Ray's token authentication for the session is set up in tests/conftest.py, before any
+# test module imports Ray.
 import jax  # noqa: E402
 
 # Tests build the same programs again and again (each learner, trainer and role process):
