@@ -12,13 +12,11 @@ import re
 import signal
 import subprocess
 import time
-from pathlib import Path
 
 import jax
 import pytest
 
 from decadqn_core import config as C
-from decadqn_core import presets
 from decadqn_core.envs import make_env
 from decadqn_core.rollout import episode_summary, init_carry, make_rollout
 from decadqn_core.update import build
