@@ -85,6 +85,5 @@ def build(cfg: Config, spec: EnvSpec) -> Learner:
 
 
 def critic_hidden_size(learner: Learner) -> int:
-    """H_U of the contract's h0_critic (0-sized placeholder for algorithms without a recurrent critic)."""
-    critic = learner.model.critic
-    return getattr(critic, "width", 1) if critic is not None and hasattr(critic, "width") else 1
+    """H_U of the contract's h0_critic; a 1-wide placeholder for algorithms without a recurrent critic."""
+    return getattr(learner.model.critic, "width", 1)

@@ -28,10 +28,6 @@ def build_critic(spec, cfg):
     )
 
 
-def critic_width(critic) -> int:
-    return critic.width
-
-
 def init_critic(critic, key, spec):
     T, B, N = 1, 1, spec.num_agents
     return critic.init(
