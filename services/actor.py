@@ -40,7 +40,7 @@ _INSERT_WAIT_S = 3600.0
 
 class ActorLoop(Worker):
     def __init__(self, cfg: C.Config, index: int, *, replay_resolve, params_resolve, token: str | None,
-                 incarnation: int = 1, run_dir: str | None = None, claim=None):
+                 incarnation: int = 1, run_dir: str | None = None, claim=None, metrics=None):
         self.log = role_logger(run_dir, f"actor{index}")
         super().__init__(f"actor{index}", self.log)
         self.cfg, self.sc, self.index = cfg, RC.parse(cfg), index
@@ -60,6 +60,7 @@ class ActorLoop(Worker):
         self.param_version = -1
         self.state = "starting"
         self._client = self._writer = None
+        self.metrics = metrics  # services.metrics.ServedMetrics of this actor, or None
 
     # -- setup ---------------------------------------------------------------------
     def _build(self):
@@ -169,6 +170,11 @@ class ActorLoop(Worker):
                 row.update(eps=float(eps), env_step=env_step, param_version=self.param_version, time=time.time())
                 with self._stats_lock:
                     self._stats.append(row)
+                if self.metrics is not None:
+                    self.metrics.inc_env_steps(steps_per_rollout)
+                    self.metrics.inc_episodes(row.get("episodes", 0.0))
+                    self.metrics.set_param_version(self.param_version)
+                    self.metrics.set_epsilon(row["eps"])
         finally:
             self._drop_replay()
             self.params.close()

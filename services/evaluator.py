@@ -25,7 +25,7 @@ from services.role_base import Worker, role_logger
 
 class EvaluatorLoop(Worker):
     def __init__(self, cfg: C.Config, *, params_resolve, token: str | None, next_test: int = 0,
-                 run_dir: str | None = None):
+                 run_dir: str | None = None, metrics=None):
         self.log = role_logger(run_dir, "evaluator")
         super().__init__("evaluator", self.log)
         self.cfg, self.sc = cfg, RC.parse(cfg)
@@ -38,6 +38,7 @@ class EvaluatorLoop(Worker):
         self._evaluate = None
         self._agent_params = None
         self._version = -1
+        self.metrics = metrics
 
     def main(self) -> None:
         cfg = self.cfg
@@ -76,6 +77,9 @@ class EvaluatorLoop(Worker):
             row = {"kind": "test", "env_steps": int(env_steps), "grad_steps": int(self._version),
                    **{k: float(v) for k, v in res.items()}, "eval_s": time.perf_counter() - started}
             self._rows.append(row)
+            if self.metrics is not None:
+                self.metrics.observe_row(row)
+                self.metrics.set_param_version(self._version)
             self.state = "waiting"
             self.log.info("test at %d env steps (parameters v%d): %s", env_steps, self._version, row)
             return row

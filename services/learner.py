@@ -211,7 +211,8 @@ class BatchStream:
 
 class LearnerLoop(Worker):
     def __init__(self, cfg: C.Config, *, replay_resolve, token: str | None, host: str, port: int,
-                 checkpoint_dir: str, run_dir: str | None = None, on_address=None, all_claimed=None):
+                 checkpoint_dir: str, run_dir: str | None = None, on_address=None, all_claimed=None,
+                 metrics=None):
         self.log = role_logger(run_dir, "learner")
         super().__init__("learner", self.log)
         self.cfg, self.sc = cfg, RC.parse(cfg)
@@ -237,6 +238,7 @@ class LearnerLoop(Worker):
         self._stream: BatchStream | None = None
         self._info: ReplayClient | None = None
         self.address: str | None = None
+        self.metrics = metrics
 
     # -- loop ----------------------------------------------------------------------
     def main(self) -> None:
@@ -247,6 +249,9 @@ class LearnerLoop(Worker):
         if path is not None:
             self.restored_from = str(path)
             self.log.info("restored %s at %d gradient steps", path, core.grad_steps)
+        if self.metrics is not None:
+            # A restarted learner's counter carries on from its checkpoint: the run's count.
+            self.metrics.inc_updates(core.grad_steps)
         self.core = core
         self.server = ParameterServer(self.host, self._port, token=self._token)
         try:
@@ -281,10 +286,13 @@ class LearnerLoop(Worker):
                     continue
                 if not first:  # before the first update the wait is for min_size and compiles
                     self.wait_s += waited
+                    if self.metrics is not None:
+                        self.metrics.inc_data_wait(waited)
                 waited = 0.0
                 last_batch = time.monotonic()
                 self.state = "learning"
                 started = time.perf_counter()
+                steps_before = core.grad_steps
                 metrics = core.step(batches)
                 jax.block_until_ready(metrics)
                 if not first:  # the first call compiles
@@ -293,6 +301,11 @@ class LearnerLoop(Worker):
                 with self._metrics_lock:
                     self._metrics.append(metrics)
                     self._progress.append((time.time(), core.grad_steps))
+                if self.metrics is not None:
+                    self.metrics.inc_updates(core.grad_steps - steps_before)
+                    seqs = core.counters.get("sequences", 0)
+                    if seqs:
+                        self.metrics.set_sample_age(core.counters.get("staleness_sum", 0) / seqs)
                 if core.grad_steps - last_publish >= publish_every:
                     self._refresh_env_steps()
                     self._publish()
@@ -348,6 +361,9 @@ class LearnerLoop(Worker):
         self.server.publish(core.agent_params(), core.grad_steps, num_agents=spec.num_agents,
                             shared=self.cfg.network.share_agent_params, env_steps=self.env_steps,
                             grad_steps=core.grad_steps)
+        if self.metrics is not None:
+            self.metrics.set_param_version(core.grad_steps)
+            self.metrics.inc_params_published()
 
     def checkpoint(self) -> str:
         path = self.core.save(self.checkpoint_dir, self.sc.keep_checkpoints)

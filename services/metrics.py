@@ -36,6 +36,7 @@ PORT_ENV = "DECADQN_METRICS_PORT"
 HOST_ENV = "DECADQN_METRICS_HOST"
 ADVERTISE_ENV = "DECADQN_METRICS_ADVERTISE_HOST"
 ENABLED_ENV = "DECADQN_METRICS"
+ENV_VARS = (SD_DIR_ENV, PORT_ENV, HOST_ENV, ADVERTISE_ENV, ENABLED_ENV)
 # One well-known place per machine, as Ray's own discovery file, so that the shipped scrape
 # config finds runs started from any directory (a Ray job runs in a copy of the repo).
 DEFAULT_SD_DIR = "/tmp/decadqn/prometheus_sd"
@@ -87,9 +88,39 @@ RUN_METRICS: tuple[MetricDef, ...] = (
     MetricDef("decadqn_param_staleness_versions", "gauge",
               "How many versions the parameters that acted lag the learner's latest (0 in fused mode)."),
     MetricDef("decadqn_params_published_total", "counter", "Parameter versions published by the learner."),
+    # learner (distributed mode)
+    MetricDef("decadqn_learner_data_wait_seconds_total", "counter",
+              "Seconds the learner waited for sampled batches after its first update: replay's rate limiter "
+              "holding it back, or actors too slow."),
+    MetricDef("decadqn_learner_sample_age_updates", "gauge",
+              "Mean age, in learner updates, of the parameters that generated the sequences sampled so far."),
     # run lifecycle
     MetricDef("decadqn_run_start_time_seconds", "gauge", "Unix time at which this process started the run."),
 )
+
+_GAUGES_FROM_ROWS = (
+    "decadqn_train_return", "decadqn_train_shaped_return", "decadqn_train_win_rate", "decadqn_test_return",
+    "decadqn_test_shaped_return", "decadqn_test_win_rate", "decadqn_test_env_steps", "decadqn_epsilon",
+    "decadqn_env_steps_per_second", "decadqn_loss", "decadqn_loss_u", "decadqn_loss_q", "decadqn_loss_q_max",
+    "decadqn_projection_residual", "decadqn_projection_residual_max", "decadqn_q_mean", "decadqn_target_mean",
+    "decadqn_grad_norm", "decadqn_param_staleness_versions",
+)
+# What each process exports. A counter has exactly one owner per run (or, for actors, is a
+# part that dashboards sum), so `sum by (run, ...)` counts every step once in every mode.
+# The distributed driver relays the curve rows as gauges (the same value twice, e.g. a test
+# return from it and from the evaluator, is harmless under `max by (run, ...)`), so the last
+# values stay scrapable while it lingers after the roles have stopped.
+ROLE_METRICS: dict[str, frozenset[str] | None] = {
+    "fused": None,  # everything: one process is the whole run
+    "driver": frozenset(_GAUGES_FROM_ROWS + ("decadqn_run_start_time_seconds",)),
+    "learner": frozenset({"decadqn_learner_updates_total", "decadqn_params_published_total", "decadqn_param_version",
+                          "decadqn_learner_data_wait_seconds_total", "decadqn_learner_sample_age_updates",
+                          "decadqn_run_start_time_seconds"}),
+    "actor": frozenset({"decadqn_env_steps_total", "decadqn_episodes_total", "decadqn_param_version",
+                        "decadqn_epsilon", "decadqn_run_start_time_seconds"}),
+    "evaluator": frozenset({"decadqn_test_return", "decadqn_test_shaped_return", "decadqn_test_win_rate",
+                            "decadqn_test_env_steps", "decadqn_param_version", "decadqn_run_start_time_seconds"}),
+}
 
 # curve-row key -> gauge (the same value, one for one)
 _ROW_GAUGES = {
@@ -162,7 +193,11 @@ class RunMetrics:
     inc_updates, set_param_version, set_staleness, inc_params_published.
     """
 
-    def __init__(self, labels: RunLabels | Mapping[str, str], registry: CollectorRegistry | None = None):
+    def __init__(self, labels: RunLabels | Mapping[str, str], registry: CollectorRegistry | None = None,
+                 role: str = "fused"):
+        if role not in ROLE_METRICS:
+            raise ValueError(f"unknown metrics role {role!r}; one of {sorted(ROLE_METRICS)}")
+        owned = ROLE_METRICS[role]
         if not isinstance(labels, RunLabels):
             labels = RunLabels(**{k: str(labels[k]) for k in LABELS})
         self.labels = labels
@@ -171,6 +206,8 @@ class RunMetrics:
         self._metrics: dict[str, Any] = {}
         values = [getattr(labels, k) for k in LABELS]
         for m in RUN_METRICS:
+            if owned is not None and m.name not in owned:
+                continue
             if m.kind == "counter":
                 # prometheus_client appends _total itself.
                 metric = Counter(m.name[: -len("_total")], m.help, LABELS, registry=self.registry)
@@ -182,7 +219,7 @@ class RunMetrics:
         self._last = {"env_steps": 0, "grad_steps": 0}
 
     def _gauge(self, name: str, value) -> None:
-        if value is None:
+        if value is None or name not in self._metrics:
             return
         value = float(value)
         if math.isfinite(value):
@@ -205,7 +242,7 @@ class RunMetrics:
                         self._gauge(mean_name, sum(per_agent) / len(per_agent))
                         self._gauge(max_name, max(per_agent))
                 if row.get("episodes"):
-                    self._metrics["decadqn_episodes_total"].inc(float(row["episodes"]))
+                    self._inc("decadqn_episodes_total", float(row["episodes"]))
             self._advance("env_steps", row.get("env_steps"), "decadqn_env_steps_total")
             self._advance("grad_steps", row.get("grad_steps"), "decadqn_learner_updates_total")
 
@@ -214,21 +251,28 @@ class RunMetrics:
             return
         delta = int(value) - self._last[key]
         if delta > 0:
-            self._metrics[counter].inc(delta)
+            self._inc(counter, delta)
             self._last[key] = int(value)
+
+    def _inc(self, name: str, n: float) -> None:
+        if n > 0 and name in self._metrics:
+            self._metrics[name].inc(n)
+
+    def exports(self, name: str) -> bool:
+        return name in self._metrics
 
     # -- for the distributed roles, which count as they go rather than per curve row ----------
     def inc_env_steps(self, n: int) -> None:
         with self._lock:
-            self._metrics["decadqn_env_steps_total"].inc(n)
+            self._inc("decadqn_env_steps_total", n)
             self._last["env_steps"] += n
 
     def inc_episodes(self, n: float) -> None:
-        self._metrics["decadqn_episodes_total"].inc(n)
+        self._inc("decadqn_episodes_total", n)
 
     def inc_updates(self, n: int = 1) -> None:
         with self._lock:
-            self._metrics["decadqn_learner_updates_total"].inc(n)
+            self._inc("decadqn_learner_updates_total", n)
             self._last["grad_steps"] += n
 
     def set_param_version(self, version: int) -> None:
@@ -238,7 +282,16 @@ class RunMetrics:
         self._gauge("decadqn_param_staleness_versions", versions)
 
     def inc_params_published(self, n: int = 1) -> None:
-        self._metrics["decadqn_params_published_total"].inc(n)
+        self._inc("decadqn_params_published_total", n)
+
+    def inc_data_wait(self, seconds: float) -> None:
+        self._inc("decadqn_learner_data_wait_seconds_total", seconds)
+
+    def set_sample_age(self, updates: float | None) -> None:
+        self._gauge("decadqn_learner_sample_age_updates", updates)
+
+    def set_epsilon(self, eps: float) -> None:
+        self._gauge("decadqn_epsilon", eps)
 
     def set_start_time(self, unix_s: float) -> None:
         self._gauge("decadqn_run_start_time_seconds", unix_s)
@@ -368,8 +421,13 @@ class MetricsConfig:
     environment variables override it (an operator points a whole sweep elsewhere)."""
     enabled: bool = True
     host: str = "127.0.0.1"
-    # 0: a free port, announced through the discovery directory.
+    # 0: a free port, announced through the discovery directory. `port` is the fused
+    # trainer's or the distributed driver's; actor i listens on actor_port + i.
     port: int = 0
+    learner_port: int = 0
+    actor_port: int = 0
+    evaluator_port: int = 0
+    replay_port: int = 0
     # Directory of file_sd target files; "" means DEFAULT_SD_DIR.
     sd_dir: str = ""
     # Keep /metrics up this long after the run ends, so the final values are scraped.
@@ -400,38 +458,31 @@ def parse_config(cfg) -> MetricsConfig:
         mc = dataclasses.replace(mc, sd_dir=env[SD_DIR_ENV])
     if not mc.sd_dir:
         mc = dataclasses.replace(mc, sd_dir=DEFAULT_SD_DIR)
-    if not 0 <= mc.port < 65536:
-        raise C.ConfigError(f"services.metrics.port: must be in [0, 65535], got {mc.port}")
+    for key in ("port", "learner_port", "actor_port", "evaluator_port", "replay_port"):
+        if not 0 <= getattr(mc, key) < 65536:
+            raise C.ConfigError(f"services.metrics.{key}: must be in [0, 65535], got {getattr(mc, key)}")
     if mc.linger_s < 0:
         raise C.ConfigError(f"services.metrics.linger_s: must be >= 0, got {mc.linger_s}")
     return mc
 
 
-class ServedMetrics:
-    """RunMetrics + its exporter + its discovery file, for one process of one run.
+class ServedRegistry:
+    """A registry's /metrics endpoint plus its discovery file, for one process of one run.
 
-    Use as a context manager, or call close(); an atexit hook removes the discovery file
-    of a process that exits without closing.
+    Use as a context manager, or call close() / close_later(); an atexit hook removes the
+    discovery file of a process that exits without closing.
     """
 
-    def __init__(self, labels: RunLabels, mc: MetricsConfig, role: str):
-        import time
-
+    def __init__(self, registry: CollectorRegistry, labels: RunLabels, mc: MetricsConfig, name: str, port: int = 0):
         self.config = mc
-        self.metrics = RunMetrics(labels)
-        self.metrics.set_start_time(time.time())
-        self.exporter = Exporter(self.metrics.registry, mc.host, mc.port)
-        self.target = register_target(mc.sd_dir, mc.host, self.exporter.port, labels, role)
+        self.exporter = Exporter(registry, mc.host, port)
+        self.target = register_target(mc.sd_dir, mc.host, self.exporter.port, labels, name)
         atexit.register(self.target.remove)
         self._closed = False
 
     @property
     def port(self) -> int:
         return self.exporter.port
-
-    def __getattr__(self, name):
-        # observe_row, set_param_version, ... go straight to the RunMetrics.
-        return getattr(self.metrics, name)
 
     def close(self, linger: bool = True) -> None:
         import time
@@ -445,20 +496,62 @@ class ServedMetrics:
         atexit.unregister(self.target.remove)
         self.exporter.stop()
 
-    def __enter__(self) -> "ServedMetrics":
+    def close_later(self) -> None:
+        """Close after linger_s on a daemon thread: a role's stop call returns at once and its
+        final values stay scrapable while the process lives (the driver lingers too)."""
+        if self.config.linger_s > 0:
+            threading.Thread(target=self.close, name="metrics-linger", daemon=True).start()
+        else:
+            self.close()
+
+    def __enter__(self):
         return self
 
     def __exit__(self, *exc) -> None:
         self.close()
 
 
-def serve_run_metrics(cfg, run_name: str, role: str) -> ServedMetrics | None:
-    """Start exporting the run-level metrics of this process, per `services.metrics`;
-    None when metrics are disabled."""
+class ServedMetrics(ServedRegistry):
+    """RunMetrics of one role, served (see ServedRegistry)."""
+
+    def __init__(self, labels: RunLabels, mc: MetricsConfig, role: str, index: int = 0):
+        import time
+
+        self.metrics = RunMetrics(labels, role=role)
+        self.metrics.set_start_time(time.time())
+        name = f"{role}{index}" if role == "actor" else role
+        super().__init__(self.metrics.registry, labels, mc, name, port_for(mc, role, index))
+
+    def __getattr__(self, name):
+        # observe_row, set_param_version, ... go straight to the RunMetrics.
+        if name == "metrics":
+            raise AttributeError(name)
+        return getattr(self.metrics, name)
+
+
+def port_for(mc: MetricsConfig, role: str, index: int = 0) -> int:
+    """The configured port of a role's exporter (0: a free one)."""
+    if role == "actor":
+        return mc.actor_port + index if mc.actor_port else 0
+    return {"learner": mc.learner_port, "evaluator": mc.evaluator_port, "replay": mc.replay_port}.get(role, mc.port)
+
+
+def serve_run_metrics(cfg, run_name: str, role: str, index: int = 0) -> ServedMetrics | None:
+    """Start exporting the run-level metrics this process owns (ROLE_METRICS[role]), per
+    `services.metrics`; None when metrics are disabled."""
     mc = parse_config(cfg)
     if not mc.enabled:
         return None
-    return ServedMetrics(labels_for(cfg, run_name), mc, role)
+    return ServedMetrics(labels_for(cfg, run_name), mc, role, index)
+
+
+def serve_registry(cfg, run_name: str, registry: CollectorRegistry, role: str) -> ServedRegistry | None:
+    """Serve another registry of a run (the replay service's) with the run's labels on its
+    discovery file; None when metrics are disabled."""
+    mc = parse_config(cfg)
+    if not mc.enabled:
+        return None
+    return ServedRegistry(registry, labels_for(cfg, run_name), mc, role, port_for(mc, role))
 
 
 def read_targets(sd_dir: str | Path) -> list[dict]:

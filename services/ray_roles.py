@@ -34,6 +34,10 @@ class LoopRole:
         incarnation = ray.get(reg.started.remote(name))
         replay = resolver(namespace, "replay", sc.reconnect_timeout_s)
         params = resolver(namespace, "params", sc.reconnect_timeout_s)
+        from services import metrics as M
+
+        # Every role exports what it is the source of (ROLE_METRICS), on its own port.
+        self.metrics = M.serve_run_metrics(cfg, os.path.basename(run_dir.rstrip("/")), kind, index)
         if kind == "learner":
             from services.learner import LearnerLoop
 
@@ -43,18 +47,21 @@ class LoopRole:
                                     port=previous_port(namespace, "params", host),
                                     checkpoint_dir=os.path.join(run_dir, "checkpoints", "learner"), run_dir=run_dir,
                                     on_address=lambda address: ray.get(reg.set.remote("params", address)),
-                                    all_claimed=lambda: ray.get(reg.claimed.remote()) >= total)
+                                    all_claimed=lambda: ray.get(reg.claimed.remote()) >= total,
+                                    metrics=self.metrics)
         elif kind == "actor":
             from services.actor import ActorLoop
 
             total = RC.total_inserts(cfg)
             self.loop = ActorLoop(cfg, index, replay_resolve=replay, params_resolve=params, token=token,
                                   incarnation=incarnation, run_dir=run_dir,
-                                  claim=lambda n: ray.get(reg.claim.remote(n, total), timeout=sc.reconnect_timeout_s))
+                                  claim=lambda n: ray.get(reg.claim.remote(n, total), timeout=sc.reconnect_timeout_s),
+                                  metrics=self.metrics)
         elif kind == "evaluator":
             from services.evaluator import EvaluatorLoop
 
-            self.loop = EvaluatorLoop(cfg, params_resolve=params, token=token, next_test=next_test, run_dir=run_dir)
+            self.loop = EvaluatorLoop(cfg, params_resolve=params, token=token, next_test=next_test, run_dir=run_dir,
+                                      metrics=self.metrics)
         else:
             raise ValueError(f"unknown role {kind!r}")
         self.incarnation = incarnation
@@ -70,6 +77,8 @@ class LoopRole:
     def stop(self, timeout: float = 60.0) -> dict:
         self.loop.stopping.set()
         self.loop.join(timeout)
+        if self.metrics is not None:
+            self.metrics.close_later()
         return {"status": self.loop.status(), "data": self.loop.drain()}
 
 
@@ -84,7 +93,8 @@ class ReplayRole:
         host = node_host(mode, sc)
         self.host = ReplayHost(cfg, TableSpec.from_dicts(spec_dicts), host=host,
                                port=previous_port(namespace, "replay", host), token=token,
-                               checkpoint_dir=os.path.join(run_dir, "checkpoints", "replay"), run_dir=run_dir)
+                               checkpoint_dir=os.path.join(run_dir, "checkpoints", "replay"), run_dir=run_dir,
+                               metrics_name=os.path.basename(run_dir.rstrip("/")))
         ray.get(reg.init_claims.remote(self.host.info()["inserts"]))
         ray.get(reg.set.remote("replay", self.host.address))
 
@@ -100,7 +110,12 @@ class ReplayRole:
 
 
 def role_env(sc: RC.ServicesConfig, threads: int | None = None) -> dict:
-    return {"env_vars": jax_env(threads or sc.jax_threads, sc.compile_cache)}
+    from services import metrics as M
+
+    env = jax_env(threads or sc.jax_threads, sc.compile_cache)
+    # An operator's metrics overrides (discovery directory, bind host) reach every role.
+    env.update({k: v for k, v in os.environ.items() if k in M.ENV_VARS})
+    return {"env_vars": env}
 
 
 def start_registry(namespace: str, options: dict | None = None):
@@ -122,5 +137,5 @@ def start_replay_role(cfg: C.Config, spec_dicts: list, *, namespace: str, mode: 
                       num_cpus: float, max_restarts: int, options: dict | None = None):
     return ray.remote(ReplayRole).options(
         name="replay", namespace=namespace, num_cpus=num_cpus, max_restarts=max_restarts, max_concurrency=4,
-        **(options or {}),
+        runtime_env={"env_vars": role_env(RC.parse(cfg))["env_vars"]}, **(options or {}),
     ).remote(cfg, spec_dicts, namespace=namespace, mode=mode, token=token, run_dir=run_dir)

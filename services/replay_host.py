@@ -29,7 +29,7 @@ def server_config(cfg: C.Config, spec: TableSpec, *, host: str, port: int, token
 
 class ReplayHost:
     def __init__(self, cfg: C.Config, spec: TableSpec, *, host: str, port: int, token: str | None,
-                 checkpoint_dir: str | None, run_dir: str | None = None):
+                 checkpoint_dir: str | None, run_dir: str | None = None, metrics_name: str | None = None):
         self.log = role_logger(run_dir, "replay")
         try:
             self.server = ReplayServer(server_config(cfg, spec, host=host, port=port, token=token,
@@ -47,6 +47,13 @@ class ReplayHost:
         self.address = f"{host}:{self.server.port}"
         self.log.info("serving on %s; restored %s (%d sequences, %d inserts)", self.address, self.restored,
                       table.size, table.limiter.inserts)
+        self.metrics = None
+        if metrics_name is not None:
+            from services import metrics as M
+
+            # An exporter of our own on the server's registry: it outlives server.stop() by
+            # linger_s, so the final fill and counters are scraped.
+            self.metrics = M.serve_registry(cfg, metrics_name, self.server.metrics.registry, "replay")
 
     def info(self) -> dict:
         d = next(iter(self.server.tables.values())).info()
@@ -60,3 +67,5 @@ class ReplayHost:
 
     def stop(self) -> None:
         self.server.stop()
+        if self.metrics is not None:
+            self.metrics.close_later()

@@ -89,6 +89,42 @@ class Layout:
             ],
         })
 
+    def xy(self, title: str, description: str, x: tuple[str, str], y: tuple[str, str], by: str,
+           y_unit: str = "short", width: int = 12, **y_defaults) -> None:
+        """Points (x, y) of two instant-in-time series joined on time, one series per value of
+        label `by`: e.g. greedy test return against the env steps it was tested at. Both queries
+        come back as tables; `merge` joins them on (Time, labels), `partitionByValues` splits
+        the rows into one frame per `by` value, and the xychart draws each frame's x column
+        against its y column."""
+        (x_expr, x_name), (y_expr, y_name) = x, y
+        self._place(width, {
+            "type": "xychart", "title": title, "description": description, "datasource": DATASOURCE,
+            "fieldConfig": {"defaults": {"unit": y_unit, **y_defaults,
+                                         "custom": {"show": "points+lines", "pointSize": {"fixed": 5},
+                                                    "lineWidth": 1, "axisPlacement": "auto"}},
+                            "overrides": [{"matcher": {"id": "byName", "options": x_name},
+                                           "properties": [{"id": "unit", "value": "short"},
+                                                          {"id": "custom.axisLabel", "value": x_name}]}]},
+            "options": {
+                "mapping": "auto",
+                "series": [{"x": {"matcher": {"id": "byName", "options": x_name}},
+                            "y": {"matcher": {"id": "byName", "options": y_name}}}],
+                "legend": {"displayMode": "list", "placement": "bottom", "showLegend": True},
+                "tooltip": {"mode": "single"},
+            },
+            "targets": [{"refId": ref, "datasource": DATASOURCE, "expr": expr, "format": "table",
+                         "range": True, "instant": False}
+                        for ref, expr in (("A", x_expr), ("B", y_expr))],
+            "transformations": [
+                {"id": "merge", "options": {}},
+                {"id": "organize", "options": {
+                    "renameByName": {"Value #A": x_name, "Value #B": y_name},
+                    "indexByName": {by: 0, x_name: 1, y_name: 2}}},
+                {"id": "partitionByValues", "options": {"fields": [by], "keepFields": False,
+                                                        "naming": {"asLabels": False}}},
+            ],
+        })
+
     def _place(self, width: int, panel: dict) -> None:
         if self.x + width > 24:
             self.y += 8
@@ -112,16 +148,30 @@ def by_algorithm(metric: str) -> str:
 
 
 def per_run_rate(counter: str) -> str:
-    return f"max by ({RUN}) (rate({counter}{{{SEL}}}[$__rate_interval]))"
+    return f"sum by ({RUN}) (rate({counter}{{{SEL}}}[$__rate_interval]))"
+
+
+def per_run_total(counter: str) -> str:
+    # A counter's parts: the actors' env steps of a distributed run, or the one fused process.
+    return f"sum by ({RUN}) ({counter}{{{SEL}}})"
 
 
 def training() -> dict:
     L = Layout()
     L.section("Learning curves")
-    L.timeseries("Greedy test return by algorithm",
-                 "Mean over the selected runs (seeds) of the latest greedy decentralized test return "
-                 "(OvercookedV2: the sparse delivery return). Grafana's x axis is wall time; the same "
-                 "curves against env steps, mean ± s.e. over seeds, come from `decadqn report`.",
+    L.xy("Greedy test return vs env steps, by algorithm",
+         "Each point: a greedy decentralized test (OvercookedV2: the sparse delivery return), at the env "
+         "steps it ran; the mean over the selected runs (seeds) of each algorithm. Pick one environment. "
+         "Mean ± s.e. over seeds as the paper plots them: `decadqn report`.",
+         (by_algorithm("decadqn_test_env_steps"), "env steps"), (by_algorithm("decadqn_test_return"), "test return"),
+         by="algorithm")
+    L.xy("Greedy test win rate vs env steps, by algorithm (SMAX)",
+         "Each point: a greedy test's win rate at the env steps it ran; mean over the selected runs.",
+         (by_algorithm("decadqn_test_env_steps"), "env steps"), (by_algorithm("decadqn_test_win_rate"), "win rate"),
+         by="algorithm", y_unit="percentunit", min=0, max=1)
+    L.timeseries("Greedy test return by algorithm (wall time)",
+                 "Mean over the selected runs (seeds) of the latest greedy decentralized test return, "
+                 "against wall time.",
                  [(by_algorithm("decadqn_test_return"), "{{environment}} {{algorithm}}")])
     L.timeseries("Greedy test win rate by algorithm (SMAX)",
                  "Mean over the selected runs of the latest greedy test win rate.",
@@ -132,16 +182,16 @@ def training() -> dict:
                   (per_run("decadqn_train_shaped_return"), "{{run}} shaped")])
     L.timeseries("Training win rate (SMAX)", "Fraction of training episodes won.",
                  [(per_run("decadqn_train_win_rate"), "{{run}}")], unit="percentunit", min=0, max=1)
-    L.timeseries("Environment steps", "Environment steps taken by each run.",
-                 [(per_run("decadqn_env_steps_total"), "{{run}}")])
+    L.timeseries("Environment steps", "Environment steps taken by each run (all its actors).",
+                 [(per_run_total("decadqn_env_steps_total"), "{{run}}")])
     L.timeseries("Greedy test return by run", "Latest greedy test return of each run.",
                  [(per_run("decadqn_test_return"), "{{run}}")])
     L.table("Runs: latest values", "One row per run: where it is and how well its latest greedy test did.",
-            [(per_run("decadqn_env_steps_total"), "env steps"),
+            [(per_run_total("decadqn_env_steps_total"), "env steps"),
              (per_run("decadqn_test_env_steps"), "tested at env steps"),
              (per_run("decadqn_test_return"), "test return"),
              (per_run("decadqn_test_win_rate"), "test win rate"),
-             (per_run("decadqn_learner_updates_total"), "updates")])
+             (per_run_total("decadqn_learner_updates_total"), "updates")])
     L.section("Losses and projection")
     L.timeseries("L_U (critic U / team TD loss)", "Dec-ADQN: the TD loss of the centralized critic U. "
                  "Baselines: their TD loss on the team value.",
@@ -168,9 +218,14 @@ def training() -> dict:
                  [(per_run_rate("decadqn_learner_updates_total"), "{{run}}")])
     L.timeseries("Parameter version", "Latest parameter version of each run (fused mode: its gradient steps).",
                  [(per_run("decadqn_param_version"), "{{run}}")])
-    L.timeseries("Parameter staleness", "Versions the acting parameters lag the learner's latest (worst "
-                 "process of the run; 0 in fused mode).",
-                 [(per_run("decadqn_param_staleness_versions"), "{{run}}")])
+    L.timeseries("Parameter staleness", "Versions the acting parameters lag the learner's latest (0 in "
+                 "fused mode), and the age in updates of the sequences the learner sampled.",
+                 [(per_run("decadqn_param_staleness_versions"), "{{run}} acting lag"),
+                  (per_run("decadqn_learner_sample_age_updates"), "{{run}} sample age")])
+    L.timeseries("Learner waiting for data", "Seconds per second the learner waited for sampled batches "
+                 "(replay's rate limiter or slow actors); 0 in fused mode, where acting and learning alternate.",
+                 [(per_run_rate("decadqn_learner_data_wait_seconds_total"), "{{run}}")], unit="percentunit",
+                 min=0, max=1)
     return dashboard("decadqn-training", "decadqn: training", L, "decadqn_env_steps_total")
 
 

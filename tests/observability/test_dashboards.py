@@ -49,6 +49,38 @@ def test_every_query_uses_exported_metric_names_and_the_variables():
     assert wanted <= used, sorted(wanted - used)
 
 
+def test_test_return_is_plotted_against_env_steps_per_algorithm():
+    board = dashboards()["decadqn-training.json"]
+    xy = [p for p in panels(board) if p["type"] == "xychart"]
+    by_y = {}
+    for p in xy:
+        (a, b) = p["targets"]
+        assert a["format"] == b["format"] == "table"
+        assert metric_names_in(a["expr"]) == {"decadqn_test_env_steps"}, p["title"]
+        assert "by (environment, algorithm)" in a["expr"] and "by (environment, algorithm)" in b["expr"]
+        (series,) = p["options"]["series"]
+        x_name, y_name = series["x"]["matcher"]["options"], series["y"]["matcher"]["options"]
+        ids = [t["id"] for t in p["transformations"]]
+        assert ids == ["merge", "organize", "partitionByValues"], ids
+        rename = p["transformations"][1]["options"]["renameByName"]
+        # The x column is the env-steps query's value, the y column the other query's.
+        assert rename == {"Value #A": x_name, "Value #B": y_name}
+        assert p["transformations"][2]["options"]["fields"] == ["algorithm"]
+        (name,) = metric_names_in(b["expr"])
+        by_y[name] = p
+    assert {"decadqn_test_return", "decadqn_test_win_rate"} <= set(by_y)
+
+
+def test_counters_are_summed_over_the_processes_of_a_run():
+    counters = {m.name for m in M.RUN_METRICS if m.kind == "counter"}
+    for name, board in dashboards().items():
+        for title, expr in panel_queries(board):
+            for c in metric_names_in(expr) & counters:
+                # max would show one actor's share of a distributed run's env steps.
+                assert f"max by (run, algorithm, environment, seed) ({c}" not in expr, (title, expr)
+                assert "sum by" in expr, (title, expr)
+
+
 def test_variables_and_datasource_match_the_provisioning():
     ds = yaml.safe_load((GRAFANA / "provisioning" / "datasources" / "prometheus.yaml").read_text())
     (source,) = ds["datasources"]

@@ -70,6 +70,56 @@ def test_rows_become_gauges_and_counters():
     assert s["decadqn_params_published_total"] == 1
 
 
+def test_each_role_exports_what_it_owns():
+    roles = {role: M.RunMetrics(LABELS, role=role) for role in M.ROLE_METRICS}
+    # Every metric has an exporter in the distributed modes as in the fused one.
+    assert set().union(*(M.ROLE_METRICS[r] for r in M.ROLE_METRICS if r != "fused")) == M.metric_names()
+    # Each counter has one kind of owner among the distributed roles.
+    for m in M.RUN_METRICS:
+        if m.kind == "counter":
+            owners = [r for r in M.ROLE_METRICS if r != "fused" and m.name in M.ROLE_METRICS[r]]
+            assert len(owners) == 1, (m.name, owners)
+    driver, actor, learner = roles["driver"], roles["actor"], roles["learner"]
+    driver.observe_row(train_row(512, 6))
+    driver.observe_row({"kind": "test", "env_steps": 512, "test_return": 2.0})
+    s = samples(driver.registry)
+    assert "decadqn_env_steps_total" not in s and "decadqn_learner_updates_total" not in s
+    assert s["decadqn_train_return"] == 1.5 and s["decadqn_test_return"] == 2.0 and s["decadqn_loss_q_max"] == 1.5
+    actor.inc_env_steps(128)
+    actor.inc_episodes(3)
+    actor.set_epsilon(0.25)
+    actor.inc_updates(5)  # not an actor's: ignored
+    s = samples(actor.registry)
+    assert s["decadqn_env_steps_total"] == 128 and s["decadqn_episodes_total"] == 3 and s["decadqn_epsilon"] == 0.25
+    assert "decadqn_learner_updates_total" not in s
+    learner.inc_updates(4)
+    learner.inc_data_wait(0.5)
+    learner.set_sample_age(3.5)
+    learner.inc_params_published()
+    s = samples(learner.registry)
+    assert s["decadqn_learner_updates_total"] == 4 and s["decadqn_learner_data_wait_seconds_total"] == 0.5
+    assert s["decadqn_learner_sample_age_updates"] == 3.5 and s["decadqn_params_published_total"] == 1
+    assert "decadqn_env_steps_total" not in s
+    with pytest.raises(ValueError, match="unknown metrics role"):
+        M.RunMetrics(LABELS, role="critic")
+
+
+def test_role_ports(tmp_path):
+    mc = M.MetricsConfig(port=9400, learner_port=9401, actor_port=9410, evaluator_port=9402, replay_port=9403)
+    assert [M.port_for(mc, "driver"), M.port_for(mc, "fused"), M.port_for(mc, "learner"),
+            M.port_for(mc, "evaluator"), M.port_for(mc, "replay")] == [9400, 9400, 9401, 9402, 9403]
+    assert [M.port_for(mc, "actor", i) for i in range(3)] == [9410, 9411, 9412]
+    assert M.port_for(M.MetricsConfig(), "actor", 5) == 0
+    bad = C.load(presets.resolve("smoke/matrix_climb"), ["services.metrics.actor_port=70000"])
+    with pytest.raises(C.ConfigError, match=r"services\.metrics\.actor_port"):
+        M.parse_config(bad)
+    served = M.ServedMetrics(M.RunLabels(**LABELS), M.MetricsConfig(sd_dir=str(tmp_path)), role="actor", index=3)
+    try:
+        assert ".actor3." in served.target.path.name
+    finally:
+        served.close()
+
+
 def test_names_follow_prometheus_conventions():
     names = M.metric_names()
     assert len(names) == len(M.RUN_METRICS)
