@@ -4,7 +4,8 @@ Every process of a run that exports metrics (the fused trainer, the distributed 
 learner, actors, evaluator) builds a `RunMetrics` in a registry of its own, serves it on
 127.0.0.1 (port 0 picks a free one) and drops a target file into a discovery directory,
 which Prometheus' `file_sd_configs` (deploy/prometheus/prometheus.yml) watches. Nothing
-has to know ports in advance, and a run that ends removes its file.
+has to know ports in advance, and a run that ends removes its file. What each process
+exports is ROLE_METRICS[role]: one owner per counter, so dashboards sum a run's parts.
 
 Naming: `decadqn_` prefix, base units (seconds, ratios in [0, 1]), `_total` on counters.
 The only labels are run / algorithm / environment / seed, so one run is a handful of
