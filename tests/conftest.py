@@ -11,3 +11,7 @@ _ray_token.write_text("decadqn-tests-" + os.urandom(16).hex())
 os.environ["RAY_AUTH_MODE"] = "token"
 os.environ["RAY_AUTH_TOKEN_PATH"] = str(_ray_token)
 
+
+# The runs of the tests announce their exporters in a directory of this session, not in the
+# machine's /tmp/decadqn/prometheus_sd that a developer's own Prometheus may watch.
+os.environ["DECADQN_PROM_SD_DIR"] = tempfile.mkdtemp(prefix="decadqn-prom-sd-")

@@ -174,6 +174,7 @@ def test_stale_discovery_files_of_dead_processes_are_pruned(tmp_path):
 
 
 def test_metrics_config_from_yaml_and_environment(tmp_path, monkeypatch):
+    monkeypatch.delenv("DECADQN_PROM_SD_DIR", raising=False)
     cfg = C.load(presets.resolve("smoke/matrix_climb"), [f"run.run_dir={tmp_path}"])
     mc = M.parse_config(cfg)
     assert mc.enabled and mc.host == "127.0.0.1" and mc.port == 0
