@@ -120,8 +120,9 @@ class Layout:
                 {"id": "organize", "options": {
                     "renameByName": {"Value #A": x_name, "Value #B": y_name},
                     "indexByName": {by: 0, x_name: 1, y_name: 2}}},
+                # asLabels: each frame's fields carry {by: value}, so the legend names the algorithm.
                 {"id": "partitionByValues", "options": {"fields": [by], "keepFields": False,
-                                                        "naming": {"asLabels": False}}},
+                                                        "naming": {"asLabels": True}}},
             ],
         })
 
