@@ -23,15 +23,12 @@
 """
 from __future__ import annotations
 
-import jax
 import jax.numpy as jnp
-import numpy as np
 
 from decadqn_core.config import OVERCOOKED_V2_LAYOUTS, ConfigError, EnvConfig
-from decadqn_core.envs._jaxmarl_common import make_jaxmarl, select_tree, stack_agents
-from decadqn_core.envs.base import EnvAdapter, EnvSpec, TimeStep, initial_timestep
-
-NUM_ACTIONS = 6
+from decadqn_core.envs._jaxmarl_common import make_jaxmarl
+from decadqn_core.envs._overcooked_common import NUM_ACTIONS, overcooked_adapter
+from decadqn_core.envs.base import EnvAdapter
 
 
 def make(cfg: EnvConfig) -> EnvAdapter:
@@ -51,56 +48,7 @@ def make(cfg: EnvConfig) -> EnvAdapter:
         agent_view_size=cfg.agent_view_size or None,
         max_steps=cfg.max_steps,
     )
-    agents = tuple(env.agents)
-    n = len(agents)
     if env.num_actions != NUM_ACTIONS:
         raise RuntimeError(f"jaxmarl OvercookedV2 has {env.num_actions} actions, expected {NUM_ACTIONS}")
-    avail = jnp.ones((n, NUM_ACTIONS), dtype=jnp.bool_)
-
-    def obs_of(obs: dict) -> jax.Array:
-        return stack_agents(obs, agents).astype(jnp.uint8)
-
-    def state_of(st) -> jax.Array:
-        return env.get_obs_default(st)[0].astype(jnp.uint8)
-
-    def reset(key: jax.Array):
-        obs, st = env.reset(key)
-        return st, initial_timestep(obs_of(obs), state_of(st), avail)
-
-    def step(key: jax.Array, st, actions: jax.Array):
-        k_step, k_reset = jax.random.split(key)
-        acts = {a: actions[i] for i, a in enumerate(agents)}
-        obs_st, st_st, rewards, dones, info = env.step_env(k_step, st, acts)
-        done = dones["__all__"]
-        at_limit = st_st.step >= env.max_steps
-        obs_re, st_re = env.reset(k_reset)
-        next_st = select_tree(done, st_re, st_st)
-        ts = TimeStep(
-            obs=jnp.where(done, obs_of(obs_re), obs_of(obs_st)),
-            state=jnp.where(done, state_of(st_re), state_of(st_st)),
-            avail=avail,
-            first=done,
-            reward=jnp.asarray(rewards[agents[0]], dtype=jnp.float32),
-            shaped_reward=jnp.sum(stack_agents(info["shaped_reward"], agents)).astype(jnp.float32),
-            terminated=done & ~at_limit,
-            truncated=done & at_limit,
-            won=jnp.bool_(False),
-        )
-        return next_st, ts
-
-    obs_sd, st_sd = jax.eval_shape(env.reset, jax.random.PRNGKey(0))
-    obs_shape = tuple(obs_sd[agents[0]].shape)
-    state_shape = tuple(jax.eval_shape(state_of, st_sd).shape)
-    spec = EnvSpec(
-        name="overcooked_v2",
-        num_agents=n,
-        obs_shape=obs_shape,
-        obs_dtype=np.uint8,
-        state_shape=state_shape,
-        state_dtype=np.uint8,
-        num_actions=NUM_ACTIONS,
-        max_steps=cfg.max_steps,
-        obs_kind="image",
-        state_kind="image",
-    )
-    return EnvAdapter(spec=spec, reset=reset, step=step)
+    return overcooked_adapter(env, "overcooked_v2", cfg.max_steps,
+                              lambda st, obs: env.get_obs_default(st)[0].astype(jnp.uint8))
