@@ -19,6 +19,7 @@ from __future__ import annotations
 import atexit
 import dataclasses
 import json
+import logging
 import math
 import os
 import re
@@ -28,6 +29,8 @@ from pathlib import Path
 from typing import Any, Iterable, Mapping
 
 from prometheus_client import CollectorRegistry, Counter, Gauge, start_http_server
+
+log = logging.getLogger(__name__)
 
 LABELS = ("run", "algorithm", "environment", "seed")
 PREFIX = "decadqn_"
@@ -476,7 +479,15 @@ class ServedRegistry:
 
     def __init__(self, registry: CollectorRegistry, labels: RunLabels, mc: MetricsConfig, name: str, port: int = 0):
         self.config = mc
-        self.exporter = Exporter(registry, mc.host, port)
+        try:
+            self.exporter = Exporter(registry, mc.host, port)
+        except OSError as err:
+            if port == 0:
+                raise
+            # A fixed port taken (another run on this machine): metrics on a free one, still
+            # found through the discovery file, rather than a role that cannot start.
+            log.warning("metrics port %d of %s: %s; serving on a free port", port, name, err)
+            self.exporter = Exporter(registry, mc.host, 0)
         self.target = register_target(mc.sd_dir, mc.host, self.exporter.port, labels, name)
         atexit.register(self.target.remove)
         self._closed = False

@@ -116,6 +116,14 @@ def test_role_ports(tmp_path):
     served = M.ServedMetrics(M.RunLabels(**LABELS), M.MetricsConfig(sd_dir=str(tmp_path)), role="actor", index=3)
     try:
         assert ".actor3." in served.target.path.name
+        # A fixed port that is taken falls back to a free one (announced by its file).
+        taken = M.MetricsConfig(sd_dir=str(tmp_path), learner_port=served.port)
+        second = M.ServedMetrics(M.RunLabels(**LABELS), taken, role="learner")
+        try:
+            assert second.port not in (0, served.port)
+            assert json.loads(second.target.path.read_text())[0]["targets"] == [f"127.0.0.1:{second.port}"]
+        finally:
+            second.close()
     finally:
         served.close()
 
