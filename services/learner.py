@@ -212,7 +212,7 @@ class BatchStream:
 class LearnerLoop(Worker):
     def __init__(self, cfg: C.Config, *, replay_resolve, token: str | None, host: str, port: int,
                  checkpoint_dir: str, run_dir: str | None = None, on_address=None, all_claimed=None,
-                 metrics=None):
+                 metrics=None, on_restore=None):
         self.log = role_logger(run_dir, "learner")
         super().__init__("learner", self.log)
         self.cfg, self.sc = cfg, RC.parse(cfg)
@@ -221,6 +221,9 @@ class LearnerLoop(Worker):
         self._on_address = on_address
         # all_claimed() -> bool: every env step of the run is taken by an actor.
         self._all_claimed = all_claimed
+        # on_restore(sequences the restored state has sampled): replay's rate limiter counts
+        # what was drawn; batches drawn and never applied would be lost to the run's budget.
+        self._on_restore = on_restore
         self.state = "starting"
         self.core: LearnerCore | None = None
         self.server: ParameterServer | None = None
@@ -252,6 +255,10 @@ class LearnerLoop(Worker):
         if self.metrics is not None:
             # A restarted learner's counter carries on from its checkpoint: the run's count.
             self.metrics.inc_updates(core.grad_steps)
+        if self._on_restore is not None:
+            change = self._on_restore(core.grad_steps * cfg.train.batch_size)
+            if change:
+                self.log.info("replay's rate limiter aligned to %d updates (%+d sequences)", core.grad_steps, change)
         self.core = core
         self.server = ParameterServer(self.host, self._port, token=self._token)
         try:
@@ -339,9 +346,8 @@ class LearnerLoop(Worker):
 
     def _starved(self, idle_s: float) -> bool:
         """All of the run's env steps are taken and replay's rate limiter admits no more
-        samples. Batches drawn from replay but never used (prefetched when the learner was
-        stopped or crashed) are gone from the limiter's budget, so a resumed run may end a
-        few updates short of the fused trainer's count; an uninterrupted one does not."""
+        samples. (Batches drawn and never applied before a stop or crash are given back to
+        the limiter when the restored learner starts: `on_restore`.)"""
         if idle_s < STARVED_AFTER_S:
             return False
         if self._all_claimed is not None:

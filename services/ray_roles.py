@@ -48,7 +48,7 @@ class LoopRole:
                                     checkpoint_dir=os.path.join(run_dir, "checkpoints", "learner"), run_dir=run_dir,
                                     on_address=lambda address: ray.get(reg.set.remote("params", address)),
                                     all_claimed=lambda: ray.get(reg.claimed.remote()) >= total,
-                                    metrics=self.metrics)
+                                    metrics=self.metrics, on_restore=lambda n: _align_replay(namespace, n))
         elif kind == "actor":
             from services.actor import ActorLoop
 
@@ -104,9 +104,22 @@ class ReplayRole:
     def checkpoint(self) -> str | None:
         return self.host.checkpoint()
 
+    def align_samples(self, consumed: int) -> int:
+        return self.host.align_samples(consumed)
+
     def stop(self, timeout: float = 60.0) -> dict:
         self.host.stop()
         return {"status": self.host.info(), "data": None}
+
+
+def _align_replay(namespace: str, consumed: int) -> int | None:
+    """Tell the run's replay role how many sequences the (restored) learner has used; None
+    when the replay is not a role of this run (services.replay_address)."""
+    try:
+        replay = ray.get_actor("replay", namespace=namespace)
+    except ValueError:
+        return None
+    return ray.get(replay.align_samples.remote(consumed), timeout=60)
 
 
 def role_env(sc: RC.ServicesConfig, threads: int | None = None) -> dict:

@@ -61,6 +61,12 @@ class ReplayHost:
                 "cursor": d["rate_limiter"]["cursor"], "restored": self.restored, "address": self.address,
                 "pid": os.getpid()}
 
+    def align_samples(self, consumed: int) -> int:
+        change = next(iter(self.server.tables.values())).align_samples(consumed)
+        if change:
+            self.log.info("rate limiter: samples set to the learner's %d (%+d sequences)", consumed, change)
+        return change
+
     def checkpoint(self) -> str | None:
         self.server.checkpoint_all()
         return next(iter(self.server.tables.values())).stats.last_checkpoint_path or None

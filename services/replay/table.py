@@ -159,6 +159,19 @@ class Table:
             self._cond.notify_all()
             return out, keys, self.size, waited
 
+    def align_samples(self, consumed: int) -> int:
+        """Set the rate limiter's sample count to what the sampler's state has used (a
+        learner restored from a checkpoint: the batches it drew and never applied, in
+        flight when it stopped or updates lost with a crash, would otherwise be gone from
+        the run's budget). Returns the change (negative: sequences given back)."""
+        if consumed < 0:
+            raise ValueError(f"consumed must be >= 0, got {consumed}")
+        with self._cond:
+            change = consumed - self.limiter.samples
+            self.limiter.samples = consumed
+            self._cond.notify_all()
+            return change
+
     def info(self) -> dict:
         with self._cond:
             return self._describe()

@@ -50,3 +50,31 @@ def test_requests_larger_than_the_band_are_refused_up_front():
 def test_bad_configs_are_rejected(kwargs):
     with pytest.raises(ValueError):
         RateLimiter(**kwargs)
+
+
+def test_a_restored_learner_gets_back_the_batches_it_drew_and_never_applied():
+    """Table.align_samples: the limiter's sample count becomes what the restored learner has
+    used, so the batches in flight at a stop are not lost to the run's budget."""
+    import time
+
+    from replaytest_utils import SMALL, batch_of
+    from services.replay.table import Table, WaitTimeout
+
+    # spi 2, min_size 4, error_buffer 8: the cursor 2*inserts - samples stays in [0, 16].
+    table = Table("t", 100, RateLimiter(min_size=4, samples_per_insert=2.0, error_buffer=8.0), spec=SMALL, seed=0)
+    soon = lambda: time.monotonic() + 0.1  # noqa: E731
+    table.insert(batch_of(range(8), SMALL), 8, deadline=soon())   # cursor 16
+    for _ in range(8):
+        table.sample(2, deadline=soon())                           # 8 batches drawn: cursor 0
+    assert table.limiter.samples == 16
+    with pytest.raises(WaitTimeout):
+        table.sample(2, deadline=soon())                           # 16 - 16 - 2 < 0: blocked
+    # The learner's checkpoint had applied 5 of the 8 batches (10 sequences): 3 come back.
+    assert table.align_samples(10) == -6
+    assert table.limiter.samples == 10 and table.limiter.cursor == 6
+    for _ in range(3):
+        table.sample(2, deadline=soon())                           # cursor 4, 2, 0: admitted
+    with pytest.raises(WaitTimeout):
+        table.sample(2, deadline=soon())
+    with pytest.raises(ValueError):
+        table.align_samples(-1)

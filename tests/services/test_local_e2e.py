@@ -88,12 +88,15 @@ def test_local_run_learns_survives_ctrl_c_and_resumes(tmp_path):
     final = json.loads((run / "summary.json").read_text())
     assert final["completed"] and not final["interrupted"]
     assert final["env_steps"] == cfg.train.total_timesteps
-    # Batches the learner had drawn but not used when it stopped are gone from replay's rate
-    # limiter, so a resumed run may end a few updates short of the fused count, never above.
+    # Batches the learner had drawn but not applied when it stopped are given back to replay's
+    # rate limiter when the restored learner starts, so the resumed run makes exactly the
+    # fused trainer's number of updates.
     target = RC.target_grad_steps(cfg)
-    assert target - 16 <= final["grad_steps"] <= target, (final["grad_steps"], target)
-    restored = re.findall(r"restored (\S+) at (\d+) gradient steps", (run / "logs" / "learner.log").read_text())
+    assert final["grad_steps"] == target, (final["grad_steps"], target)
+    learner_log = (run / "logs" / "learner.log").read_text()
+    restored = re.findall(r"restored (\S+) at (\d+) gradient steps", learner_log)
     assert restored and int(restored[-1][1]) == first["grad_steps"]
+    print("replay alignment on resume:", re.findall(r"rate limiter aligned to .*", learner_log))
     train = read_rows(run, "train")
     grads = [r["grad_steps"] for r in train]
     assert grads == sorted(grads), "gradient steps go backwards in the curve"
