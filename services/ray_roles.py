@@ -7,6 +7,7 @@ latest checkpoint, the replay from its own, an actor with fresh environments.
 """
 from __future__ import annotations
 
+import logging
 import os
 
 import ray
@@ -119,7 +120,12 @@ def _align_replay(namespace: str, consumed: int) -> int | None:
         replay = ray.get_actor("replay", namespace=namespace)
     except ValueError:
         return None
-    return ray.get(replay.align_samples.remote(consumed), timeout=60)
+    try:
+        return ray.get(replay.align_samples.remote(consumed), timeout=60)
+    except (ray.exceptions.RayActorError, ray.exceptions.GetTimeoutError) as err:
+        # Replay restarting: the learner goes on; at worst the run ends a few updates short.
+        logging.getLogger("decadqn.learner").warning("could not align replay's rate limiter: %s", err)
+        return None
 
 
 def role_env(sc: RC.ServicesConfig, threads: int | None = None) -> dict:
