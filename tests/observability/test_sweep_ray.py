@@ -4,7 +4,6 @@ Prometheus finds the runs and Ray's own metrics through the shipped scrape confi
 from __future__ import annotations
 
 import json
-import socket
 import subprocess
 import sys
 import time
@@ -96,32 +95,26 @@ def test_ci_sweep_through_ray_job_submit_then_report_and_rerun(tmp_path, ray_hea
 
 
 def test_a_failed_run_does_not_stop_the_sweep(tmp_path, ray_head):
-    # A fixed metrics port that is taken: a real operator mistake, and the run fails at start.
-    busy = socket.socket()
-    busy.bind(("127.0.0.1", 0))
-    busy.listen()
-    port = busy.getsockname()[1]
+    # A metrics bind address that is not this machine's (TEST-NET-1): a real operator mistake,
+    # and the run fails at start. (A taken fixed port no longer fails: it falls back to a free one.)
     sweep = tmp_path / "mixed.yaml"
     sweep.write_text(yaml.safe_dump({
         "name": "mixed", "algorithms": ["vdn"], "seeds": [0], "concurrency": 1,
         "resources": {"num_cpus": 1},
         "environments": {
-            "busy": {"config": "smoke/matrix_climb", "overrides": {"services.metrics.port": port}},
+            "busy": {"config": "smoke/matrix_climb", "overrides": {"services.metrics.host": "192.0.2.1"}},
             "climb": {"config": "smoke/matrix_climb"},
         },
         "overrides": {"train.total_timesteps": 1500, "train.test_interval": 1000, "train.log_interval": 512},
     }))
     out = tmp_path / "mixed"
-    try:
-        r = ray_head.submit("python", "-m", "services.cli", "sweep", str(sweep), "--out", str(out))
-    finally:
-        busy.close()
+    r = ray_head.submit("python", "-m", "services.cli", "sweep", str(sweep), "--out", str(out))
     assert r.returncode != 0, "the job fails when a run failed"
     s = summary_of(out)
     states = {e["key"]: e for e in s["runs"]}
     assert states["busy/vdn/seed0"]["state"] == "failed"
-    assert "Address already in use" in states["busy/vdn/seed0"]["error"]
-    assert "Address already in use" in (out / "busy" / "vdn" / "seed0" / "error.txt").read_text()
+    assert "Cannot assign requested address" in states["busy/vdn/seed0"]["error"]
+    assert "Cannot assign requested address" in (out / "busy" / "vdn" / "seed0" / "error.txt").read_text()
     # The run after the failed one still ran to the end.
     assert states["climb/vdn/seed0"]["state"] == "finished"
     assert (out / "climb" / "vdn" / "seed0" / "summary.json").exists()
