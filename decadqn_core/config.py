@@ -142,7 +142,7 @@ def _coerce(value: Any, tp: Any, path: str) -> Any:
     if dataclasses.is_dataclass(tp):
         if not isinstance(value, dict):
             raise ConfigError(f"{path}: expected a mapping, got {type(value).__name__}")
-        return _build(tp, value, path)
+        return build_typed(tp, value, path)
     if origin is Literal:
         choices = get_args(tp)
         if value not in choices:
@@ -191,7 +191,10 @@ def _coerce(value: Any, tp: Any, path: str) -> Any:
     raise ConfigError(f"{path}: unsupported type {_type_name(tp)}")
 
 
-def _build(cls: type, data: dict, path: str = "") -> Any:
+def build_typed(cls: type, data: dict, path: str = "") -> Any:
+    """A frozen dataclass `cls` from a mapping, every key and value checked against its type
+    hints; errors name the dotted key under `path`. Public: services build their own
+    config sections (services:, a sweep file) with the same strictness."""
     hints = typing.get_type_hints(cls)
     names = {f.name for f in dataclasses.fields(cls)}
     unknown = sorted(set(data) - names)
@@ -259,7 +262,7 @@ def from_dict(data: dict) -> Config:
     algo = (data.get("algo") or {}).get("name", AlgoConfig.name) if isinstance(data.get("algo"), dict) else AlgoConfig.name
     if algo in per_algo:
         data = _deep_merge(data, per_algo[algo])
-    return validate(_build(Config, data))
+    return validate(build_typed(Config, data))
 
 
 def _deep_merge(base: dict, over: dict) -> dict:

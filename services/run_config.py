@@ -74,7 +74,7 @@ def parse(cfg: Config) -> ServicesConfig:
     if not isinstance(cfg.services, dict):
         raise ConfigError(f"services: expected a mapping, got {type(cfg.services).__name__}")
     # The core's own typed walker, so `services.*` errors read like every other key's.
-    return validate(C._build(ServicesConfig, dict(cfg.services), "services"), cfg)
+    return validate(C.build_typed(ServicesConfig, dict(cfg.services), "services"), cfg)
 
 
 def validate(sc: ServicesConfig, cfg: Config) -> ServicesConfig:

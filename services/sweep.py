@@ -103,7 +103,7 @@ def load(path: str | Path, out: str | None = None) -> SweepConfig:
     for key in ("name", "algorithms", "seeds", "environments"):
         if key not in data:
             raise C.ConfigError(f"{path}: missing key {key}")
-    sc = C._build(SweepConfig, data)
+    sc = C.build_typed(SweepConfig, data)
     envs = {}
     if not isinstance(sc.environments, dict) or not sc.environments:
         raise C.ConfigError("environments: expected a non-empty mapping of name to {config, overrides}")
@@ -112,7 +112,7 @@ def load(path: str | Path, out: str | None = None) -> SweepConfig:
             entry = {"config": entry}
         if not re.fullmatch(r"[A-Za-z0-9_.-]+", str(name)):
             raise C.ConfigError(f"environments.{name}: names become directories; use letters, digits, _ . -")
-        envs[name] = C._build(EnvEntry, entry, f"environments.{name}")
+        envs[name] = C.build_typed(EnvEntry, entry, f"environments.{name}")
     for a in sc.algorithms:
         if a not in C.ALGO_NAMES:
             raise C.ConfigError(f"algorithms: unknown algorithm {a!r}; valid choices: {list(C.ALGO_NAMES)}")
