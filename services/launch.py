@@ -222,10 +222,9 @@ class DistributedRun:
         self.run.log(row)
         if self.metrics is not None:
             self.metrics.observe_row(row)
-            if row.get("kind") == "train":
-                self.metrics.set_param_version(row["grad_steps"])
-                if row.get("policy_lag_mean") is not None:
-                    self.metrics.set_staleness(row["policy_lag_mean"])
+            # The parameter version is the learner's and the actors' to export.
+            if row.get("kind") == "train" and row.get("policy_lag_mean") is not None:
+                self.metrics.set_staleness(row["policy_lag_mean"])
 
     def env_steps(self) -> int:
         t = self.cfg.train

@@ -79,6 +79,12 @@ class LearnerCore:
     def grad_steps(self) -> int:
         return self.counters["grad_steps"]
 
+    @property
+    def sample_age_mean(self) -> float | None:
+        """Mean age, in updates, of the parameters behind the sequences sampled so far."""
+        seqs = self.counters["sequences"]
+        return self.counters["staleness_sum"] / seqs if seqs else None
+
     def step(self, batches: list[dict]) -> dict:
         """One group of updates, one per batch (dicts of [B, ...] arrays); returns the
         metrics stacked [G, ...]."""
@@ -310,9 +316,7 @@ class LearnerLoop(Worker):
                     self._progress.append((time.time(), core.grad_steps))
                 if self.metrics is not None:
                     self.metrics.inc_updates(core.grad_steps - steps_before)
-                    seqs = core.counters.get("sequences", 0)
-                    if seqs:
-                        self.metrics.set_sample_age(core.counters.get("staleness_sum", 0) / seqs)
+                    self.metrics.set_sample_age(core.sample_age_mean)
                 if core.grad_steps - last_publish >= publish_every:
                     self._refresh_env_steps()
                     self._publish()
@@ -393,12 +397,11 @@ class LearnerLoop(Worker):
     def status(self) -> dict:
         core = self.core
         counters = dict(core.counters) if core is not None else {}
-        seqs = counters.get("sequences", 0)
         return {
             "state": self.state, "error": self.error, "finished": self.finished, "done": self.done,
             "grad_steps": counters.get("grad_steps", 0), "target": self.target, "env_steps": self.env_steps,
             "wait_s": self.wait_s, "busy_s": self.busy_s,
-            "staleness_mean": counters.get("staleness_sum", 0) / seqs if seqs else None,
+            "staleness_mean": core.sample_age_mean if core is not None else None,
             "staleness_max": counters.get("staleness_max"), "restored_from": self.restored_from,
             "restored": core.restored if core is not None else None,
             "restores": counters.get("restores", 0), "address": self.address,

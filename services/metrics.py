@@ -102,30 +102,6 @@ RUN_METRICS: tuple[MetricDef, ...] = (
     MetricDef("decadqn_run_start_time_seconds", "gauge", "Unix time at which this process started the run."),
 )
 
-_GAUGES_FROM_ROWS = (
-    "decadqn_train_return", "decadqn_train_shaped_return", "decadqn_train_win_rate", "decadqn_test_return",
-    "decadqn_test_shaped_return", "decadqn_test_win_rate", "decadqn_test_env_steps", "decadqn_epsilon",
-    "decadqn_env_steps_per_second", "decadqn_loss", "decadqn_loss_u", "decadqn_loss_q", "decadqn_loss_q_max",
-    "decadqn_projection_residual", "decadqn_projection_residual_max", "decadqn_q_mean", "decadqn_target_mean",
-    "decadqn_grad_norm", "decadqn_param_staleness_versions",
-)
-# What each process exports. A counter has exactly one owner per run (or, for actors, is a
-# part that dashboards sum), so `sum by (run, ...)` counts every step once in every mode.
-# The distributed driver relays the curve rows as gauges (the same value twice, e.g. a test
-# return from it and from the evaluator, is harmless under `max by (run, ...)`), so the last
-# values stay scrapable while it lingers after the roles have stopped.
-ROLE_METRICS: dict[str, frozenset[str] | None] = {
-    "fused": None,  # everything: one process is the whole run
-    "driver": frozenset(_GAUGES_FROM_ROWS + ("decadqn_run_start_time_seconds",)),
-    "learner": frozenset({"decadqn_learner_updates_total", "decadqn_params_published_total", "decadqn_param_version",
-                          "decadqn_learner_data_wait_seconds_total", "decadqn_learner_sample_age_updates",
-                          "decadqn_run_start_time_seconds"}),
-    "actor": frozenset({"decadqn_env_steps_total", "decadqn_episodes_total", "decadqn_param_version",
-                        "decadqn_epsilon", "decadqn_run_start_time_seconds"}),
-    "evaluator": frozenset({"decadqn_test_return", "decadqn_test_shaped_return", "decadqn_test_win_rate",
-                            "decadqn_test_env_steps", "decadqn_param_version", "decadqn_run_start_time_seconds"}),
-}
-
 # curve-row key -> gauge (the same value, one for one)
 _ROW_GAUGES = {
     "train_return": "decadqn_train_return",
@@ -146,6 +122,25 @@ _ROW_GAUGES = {
 _ROW_PER_AGENT = {
     "loss_q": ("decadqn_loss_q", "decadqn_loss_q_max"),
     "residual": ("decadqn_projection_residual", "decadqn_projection_residual_max"),
+}
+
+# What each process exports. A counter has exactly one owner per run (or, for actors, is a
+# part that dashboards sum), so `sum by (run, ...)` counts every step once in every mode.
+# The distributed driver relays the curve rows as gauges (the same value twice, e.g. a test
+# return from it and from the evaluator, is harmless under `max by (run, ...)`), so the last
+# values stay scrapable while it lingers after the roles have stopped.
+ROLE_METRICS: dict[str, frozenset[str] | None] = {
+    "fused": None,  # everything: one process is the whole run
+    "driver": frozenset({*_ROW_GAUGES.values(), *(n for pair in _ROW_PER_AGENT.values() for n in pair),
+                         "decadqn_test_env_steps", "decadqn_param_staleness_versions",
+                         "decadqn_run_start_time_seconds"}),
+    "learner": frozenset({"decadqn_learner_updates_total", "decadqn_params_published_total", "decadqn_param_version",
+                          "decadqn_learner_data_wait_seconds_total", "decadqn_learner_sample_age_updates",
+                          "decadqn_run_start_time_seconds"}),
+    "actor": frozenset({"decadqn_env_steps_total", "decadqn_episodes_total", "decadqn_param_version",
+                        "decadqn_epsilon", "decadqn_run_start_time_seconds"}),
+    "evaluator": frozenset({"decadqn_test_return", "decadqn_test_shaped_return", "decadqn_test_win_rate",
+                            "decadqn_test_env_steps", "decadqn_param_version", "decadqn_run_start_time_seconds"}),
 }
 
 
@@ -261,9 +256,6 @@ class RunMetrics:
     def _inc(self, name: str, n: float) -> None:
         if n > 0 and name in self._metrics:
             self._metrics[name].inc(n)
-
-    def exports(self, name: str) -> bool:
-        return name in self._metrics
 
     # -- for the distributed roles, which count as they go rather than per curve row ----------
     def inc_env_steps(self, n: int) -> None:
