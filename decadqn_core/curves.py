@@ -6,13 +6,13 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import time
 from pathlib import Path
 
 import numpy as np
 import yaml
 
+from decadqn_core.atomic_file import write_atomic
 from decadqn_core.config import Config, to_dict
 
 
@@ -49,9 +49,7 @@ class RunDir:
         self.write_atomic("config.yaml", yaml.safe_dump(to_dict(cfg), sort_keys=False))
 
     def write_atomic(self, name: str, text: str) -> None:
-        tmp = self.path / f".{name}.tmp"
-        tmp.write_text(text)
-        os.replace(tmp, self.path / name)
+        write_atomic(self.path / name, text)
 
     def log(self, row: dict) -> None:
         with self.curves.open("a") as f:

@@ -18,6 +18,8 @@ import jax
 import numpy as np
 from flax import serialization
 
+from decadqn_core.atomic_file import write_atomic
+
 log = logging.getLogger(__name__)
 
 FORMAT = "decadqn-learner-checkpoint"
@@ -66,22 +68,7 @@ def save(directory: str | os.PathLike, train_state: Any, key: Any, counters: dic
         "counters": {k: int(v) for k, v in counters.items()},
         "config": config_yaml,
     }
-    data = serialization.msgpack_serialize(payload)
-    final = d / f"ckpt-{step:010d}.msgpack"
-    tmp = d / f".{final.name}.tmp-{os.getpid()}"
-    try:
-        with open(tmp, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, final)
-        fd = os.open(d, os.O_RDONLY)
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
-    finally:
-        tmp.unlink(missing_ok=True)
+    final = write_atomic(d / f"ckpt-{step:010d}.msgpack", serialization.msgpack_serialize(payload), durable=True)
     for old in list_checkpoints(d)[:-keep]:
         old.unlink(missing_ok=True)
     return final

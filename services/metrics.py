@@ -30,6 +30,8 @@ from typing import Any, Iterable, Mapping
 
 from prometheus_client import CollectorRegistry, Counter, Gauge, start_http_server
 
+from decadqn_core.atomic_file import write_atomic
+
 log = logging.getLogger(__name__)
 
 LABELS = ("run", "algorithm", "environment", "seed")
@@ -356,9 +358,7 @@ class TargetFile:
         run = _UNSAFE.sub("_", str(labels.get("run", "run")))[:80]
         self.path = self.sd_dir / f"{run}.{role}.{host}.{os.getpid()}.{port}.json"
         body = [{"targets": [target], "labels": {k: str(v) for k, v in labels.items()}}]
-        tmp = self.sd_dir / f".{self.path.name}.tmp"
-        tmp.write_text(json.dumps(body, indent=1))
-        os.replace(tmp, self.path)
+        write_atomic(self.path, json.dumps(body, indent=1))
 
     def remove(self) -> None:
         try:

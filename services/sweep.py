@@ -30,6 +30,7 @@ from typing import Any
 import yaml
 
 from decadqn_core import config as C
+from decadqn_core.atomic_file import write_atomic
 
 MODES = ("fused", "local", "cluster")
 SUMMARY = "sweep_summary.json"
@@ -288,11 +289,7 @@ def _write_summary(sc: SweepConfig, entries: list[dict], started: float, done: b
     counts["skipped"] = sum(1 for e in entries if e.get("skipped"))
     body = {"name": sc.name, "sweep_dir": sc.out, "mode": sc.mode, "started_unix": started,
             "updated_unix": time.time(), "complete": done, "counts": counts, "runs": entries}
-    path = Path(sc.out) / SUMMARY
-    tmp = path.with_name(f".{SUMMARY}.tmp")
-    tmp.write_text(json.dumps(body, indent=2))
-    os.replace(tmp, path)
-    return path
+    return write_atomic(Path(sc.out) / SUMMARY, json.dumps(body, indent=2))
 
 
 def format_table(entries: list[dict]) -> str:

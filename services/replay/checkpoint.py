@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
+from decadqn_core.atomic_file import fsync_dir, temporary_name
 from services.replay.spec import TableSpec
 from services.replay.table import Table
 from services.replay.validation import Rejection, check_arrays
@@ -59,7 +60,7 @@ class Checkpointer:
             existing = self.list(table.name)
             number = int(_NAME.match(existing[-1].name)[1]) + 1 if existing else 1
             final = d / f"ckpt-{number:010d}.npz"
-            tmp = d / f".{final.name}.tmp-{os.getpid()}"
+            tmp = temporary_name(final)
             started = time.monotonic()
             try:
                 with table.frozen() as (state, views):
@@ -75,7 +76,7 @@ class Checkpointer:
                         f.flush()
                         os.fsync(f.fileno())
                 os.replace(tmp, final)
-                _fsync_dir(d)
+                fsync_dir(d)
             finally:
                 tmp.unlink(missing_ok=True)
             for old in self.list(table.name)[:-self.keep]:
@@ -144,10 +145,3 @@ def _write_npy(zf: zipfile.ZipFile, name: str, dtype: np.dtype, shape: tuple, ch
             if chunk.size:
                 out.write(np.ascontiguousarray(chunk).reshape(-1).view(np.uint8).data)
 
-
-def _fsync_dir(directory: Path) -> None:
-    fd = os.open(directory, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
