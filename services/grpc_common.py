@@ -194,6 +194,31 @@ def open_channel(
     return channel
 
 
+class ChannelClient:
+    """What every decadqn client holds: one channel (TLS and bearer token as open_channel),
+    a default deadline, and close / context-manager / wait_ready."""
+
+    def __init__(self, target: str, *, token: str | None = None, token_file: str | None = None,
+                 root_cert: str | bytes | None = None, server_name: str | None = None, timeout: float = 10.0,
+                 max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES):
+        self.target, self.timeout = target, timeout
+        self._channel = open_channel(target, token=token or load_token(token_file), root_cert=root_cert,
+                                     server_name=server_name, max_message_bytes=max_message_bytes)
+
+    def wait_ready(self, timeout: float | None = None) -> None:
+        """Block until the channel connects (raises grpc.FutureTimeoutError)."""
+        grpc.channel_ready_future(self._channel).result(timeout=timeout or self.timeout)
+
+    def close(self) -> None:
+        self._channel.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
 def add_health(server: grpc.Server, service_names: Iterable[str]):
     """Register grpc.health.v1 reporting SERVING for the overall server ("") and each service.
     Returns the servicer so the caller can flip it to NOT_SERVING while shutting down."""

@@ -36,14 +36,10 @@ class Answer:
     finished: bool
 
 
-class ParameterClient:
-    def __init__(self, target: str, *, token: str | None = None, token_file: str | None = None,
-                 root_cert: str | bytes | None = None, server_name: str | None = None, timeout: float = 10.0,
-                 max_message_bytes: int = grpc_common.DEFAULT_MAX_MESSAGE_BYTES):
-        self.target, self.timeout = target, timeout
-        token = token or grpc_common.load_token(token_file)
-        self._channel = grpc_common.open_channel(target, token=token, root_cert=root_cert, server_name=server_name,
-                                                 max_message_bytes=max_message_bytes)
+class ParameterClient(grpc_common.ChannelClient):
+    def __init__(self, target: str, **options):
+        """options: token, token_file, root_cert, server_name, timeout (10 s), max_message_bytes."""
+        super().__init__(target, **options)
         self._get = self._channel.unary_unary(
             f"/{SERVICE_NAME}/GetParameters",
             request_serializer=params_pb2.GetParametersRequest.SerializeToString,
@@ -56,18 +52,6 @@ class ParameterClient:
                       timeout=timeout or self.timeout)
         params = codec.unflatten(from_map(r.params)) if len(r.params) else None
         return Answer(r.version, r.epoch, params, r.num_agents, r.shared, r.env_steps, r.grad_steps, r.finished)
-
-    def wait_ready(self, timeout: float | None = None) -> None:
-        grpc.channel_ready_future(self._channel).result(timeout=timeout or self.timeout)
-
-    def close(self) -> None:
-        self._channel.close()
-
-    def __enter__(self) -> "ParameterClient":
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
 
 
 class VariableClient:

@@ -62,7 +62,7 @@ def _ms(seconds: float | None) -> int:
     return 0 if seconds is None or math.isinf(seconds) else max(1, int(seconds * 1000))
 
 
-class ReplayClient:
+class ReplayClient(grpc_common.ChannelClient):
     def __init__(
         self,
         target: str,
@@ -79,10 +79,9 @@ class ReplayClient:
         """target "host:port". token: bearer token (else token_file, else $DECADQN_TOKEN).
         root_cert: PEM (path or bytes) of the server's CA, enabling TLS. timeout: default
         deadline of unary calls and the default rate-limiter wait of inserts and samples."""
-        self.target, self.table, self.timeout, self.retries = target, table, timeout, retries
-        token = token or grpc_common.load_token(token_file)
-        self._channel = grpc_common.open_channel(target, token=token, root_cert=root_cert,
-                                                 server_name=server_name, max_message_bytes=max_message_bytes)
+        super().__init__(target, token=token, token_file=token_file, root_cert=root_cert, server_name=server_name,
+                         timeout=timeout, max_message_bytes=max_message_bytes)
+        self.table, self.retries = table, retries
         self._stub = replay_pb2_grpc.ReplayServiceStub(self._channel)
         # The bulk RPCs bypass the generated classes (see messages.py); same wire bytes.
         self._insert = self._channel.stream_stream(
@@ -90,20 +89,6 @@ class ReplayClient:
         self._sample = self._channel.unary_stream(
             f"/{SERVICE_NAME}/Sample", request_serializer=replay_pb2.SampleRequest.SerializeToString,
             response_deserializer=decode_sample)
-
-    # -- lifecycle -----------------------------------------------------------------
-    def close(self) -> None:
-        self._channel.close()
-
-    def __enter__(self) -> "ReplayClient":
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
-
-    def wait_ready(self, timeout: float | None = None) -> None:
-        """Block until the channel connects (raises grpc.FutureTimeoutError)."""
-        grpc.channel_ready_future(self._channel).result(timeout=timeout or self.timeout)
 
     def _retry(self, call):
         return grpc_common.with_retries(call, attempts=self.retries)
