@@ -16,6 +16,7 @@ from .errors import ProblemFileError
 from .evaluation import resolve_discount
 from .matrix_game import read_matrix_game
 from .model import DecPOMDP
+from . import problems
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -23,7 +24,9 @@ def _parser() -> argparse.ArgumentParser:
         prog="decadqn tabular",
         description="Exact decentralized asymmetric policy iteration (Theorem 1) from random deterministic "
                     "policies; every result is checked for person-by-person optimality by exact best responses.")
-    p.add_argument("problem", help="a MADP .dpomdp file, or a matrix game as .yaml/.yml with a 'payoff' table")
+    p.add_argument("problem", help="a MADP .dpomdp file, the name of a shipped problem "
+                                   f"({', '.join(problems.names())}), or a matrix game as .yaml/.yml with a "
+                                   "'payoff' table")
     p.add_argument("--horizon", type=_positive_int, default=None,
                    help="planning horizon (required for .dpomdp; a matrix game defaults to 1)")
     p.add_argument("--discount", type=float, default=None, help="override the file's discount factor, in [0, 1]")
@@ -45,8 +48,11 @@ def _positive_int(text: str) -> int:
 
 
 def load_problem(path: str | Path) -> tuple[DecPOMDP, bool]:
-    """(model, is_matrix_game), chosen by extension."""
+    """(model, is_matrix_game), chosen by extension; a name that is no file but a shipped
+    problem's (`dectiger`) reads the shipped file."""
     path = Path(path)
+    if not path.exists() and path.parent == Path(".") and path.stem in problems.names():
+        path = problems.path(path.stem)
     if path.suffix.lower() in (".yaml", ".yml"):
         return read_matrix_game(path), True
     return read_dpomdp(path), False

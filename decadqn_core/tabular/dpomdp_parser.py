@@ -1,4 +1,5 @@
-"""Reader for MADP `.dpomdp` files (the grammar is documented in shared/dpomdp/example.dpomdp).
+"""Reader for MADP `.dpomdp` files (the grammar is documented in the shipped
+problems/example.dpomdp).
 
 Header entries come first, once each, in a fixed order (agents, discount, values, states,
 start, actions, observations); then any number of `T:`, `O:` and `R:` entries, applied in

@@ -5,10 +5,12 @@ from __future__ import annotations
 import itertools
 from pathlib import Path
 
-SHARED = Path(__file__).resolve().parents[2].parent / "shared"
-DPOMDP = SHARED / "dpomdp"
+from decadqn_core.tabular import problems
 
-# REFERENCE.md, "Finite Dec-POMDPs": undiscounted finite-horizon optima (rounded)
+# The problem files shipped as package data (decadqn_core/tabular/problems/).
+DPOMDP = Path(problems.path("dectiger")).parent
+
+# Undiscounted finite-horizon optima (rounded); sources in docs/reference.md, "Finite Dec-POMDPs".
 PUBLISHED = {
     ("dectiger", 2): -4.0, ("dectiger", 3): 5.190812, ("dectiger", 4): 4.802755,
     ("broadcastChannel", 2): 2.0, ("broadcastChannel", 3): 2.99, ("broadcastChannel", 4): 3.89,

@@ -71,3 +71,18 @@ def test_errors_are_reported_not_raised(tmp_path, capsys):
     assert "discount must be in [0, 1]" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         main([str(DPOMDP / "dectiger.dpomdp"), "--horizon", "0"])
+
+
+def test_shipped_problem_by_name_from_any_directory(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)  # nothing here: the name must resolve to the package's file
+    out = run_json(capsys, ["dectiger", "--horizon", "2", "--restarts", "10"])
+    assert out["best_value"] == pytest.approx(-4.0, abs=1e-9) and out["agents"] == 2
+    assert main(["no_such_problem", "--horizon", "2"]) == 2
+    assert "no_such_problem" in capsys.readouterr().err
+
+
+def test_shipped_problems_are_the_documented_ones():
+    from decadqn_core.tabular import problems
+
+    assert problems.names() == ["broadcastChannel", "dectiger", "example", "recycling"]
+    assert (problems.path("dectiger").parent / "NOTICE.md").exists()
