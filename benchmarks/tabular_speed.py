@@ -12,16 +12,17 @@ import time
 
 import numpy as np
 
+from decadqn_core.tabular import problems
 from decadqn_core.tabular.dapi import run_restarts
 from decadqn_core.tabular.dpomdp_parser import read_dpomdp
 
-SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "dpomdp"
+PROBLEMS = problems.path("dectiger").parent  # the shipped problem files
 CASES = [("dectiger", 4, 100), ("broadcastChannel", 5, 100), ("dectiger", 5, 100), ("recycling", 5, 100)]
 
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--problems", type=Path, default=SHARED, help="folder with the .dpomdp files")
+    p.add_argument("--problems", type=Path, default=PROBLEMS, help="folder with the .dpomdp files")
     p.add_argument("--seed", type=int, default=0)
     args = p.parse_args()
     print(f"numpy {np.__version__}, python {platform.python_version()}, {os.cpu_count()} CPUs, seed {args.seed}")

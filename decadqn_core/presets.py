@@ -3,9 +3,10 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from decadqn_core import shipped
 from decadqn_core.config import ConfigError, OVERCOOKED_V2_LAYOUTS, SMAX_MAPS
 
-CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
+CONFIG_DIR = shipped.directory("configs")
 
 
 def resolve(name: str) -> Path:

@@ -12,8 +12,10 @@ import sys
 from importlib import resources
 from pathlib import Path
 
+from decadqn_core import shipped
+
 REPO_ROOT = Path(__file__).resolve().parent.parent
-PROTO_ROOT = REPO_ROOT / "proto"
+PROTO_ROOT = shipped.directory("proto")  # the repository's proto/, or its copy in a wheel
 OUT_DIR = Path(__file__).resolve().parent / "proto_gen"
 IMPORT_PREFIX = "services.proto_gen"
 

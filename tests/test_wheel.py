@@ -1,0 +1,90 @@
+"""The wheel works on its own: built from this checkout, installed into a fresh virtual
+environment from the pinned constraints.txt, and run from an empty directory, with no source
+tree on its path, it finds its presets, problem files and protos (package data)."""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(900)]
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _run(args: list, cwd: Path, env: dict, timeout: float) -> subprocess.CompletedProcess:
+    done = subprocess.run([str(a) for a in args], cwd=cwd, env=env, capture_output=True, text=True,
+                          timeout=timeout)
+    assert done.returncode == 0, f"{args}\nstdout:\n{done.stdout[-3000:]}\nstderr:\n{done.stderr[-3000:]}"
+    return done
+
+
+@pytest.fixture(scope="module")
+def installed(tmp_path_factory):
+    """(venv bin directory, environment): the wheel installed into a fresh venv."""
+    root = tmp_path_factory.mktemp("wheel")
+    # Nothing of this checkout may leak in through the environment.
+    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "VIRTUAL_ENV", "PYTHONHOME")}
+    env["PIP_DISABLE_PIP_VERSION_CHECK"] = "1"
+    # Built with this venv's setuptools (no build isolation: nothing to download).
+    _run([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "--no-build-isolation", "-w", root / "dist",
+          REPO], REPO, env, 300)
+    (wheel,) = (root / "dist").glob("decadqn-*.whl")
+    venv = root / "venv"
+    _run([sys.executable, "-m", "venv", venv], root, env, 120)
+    bin_ = venv / "bin"
+    _run([bin_ / "python", "-m", "pip", "install", "-q", "-c", REPO / "constraints.txt", wheel], root, env, 600)
+    return bin_, env, wheel
+
+
+def test_the_wheel_carries_its_data(installed):
+    import zipfile
+
+    _, _, wheel = installed
+    names = set(zipfile.ZipFile(wheel).namelist())
+    for f in ("decadqn_core/_shipped/configs/smoke/matrix_climb.yaml",
+              "decadqn_core/_shipped/configs/paper/smax_3m.yaml",
+              "decadqn_core/_shipped/configs/sweeps/ci.yaml",
+              "decadqn_core/_shipped/proto/decadqn/v1/replay.proto",
+              "decadqn_core/tabular/problems/dectiger.dpomdp",
+              "decadqn_core/tabular/problems/NOTICE.md",
+              "services/proto_gen/decadqn/v1/replay_pb2.py"):
+        assert f in names, f
+    # Every preset and proto of the repository, and nothing else under _shipped.
+    ours = {f"decadqn_core/_shipped/{p.relative_to(REPO)}" for d in ("configs", "proto")
+            for p in (REPO / d).rglob("*") if p.suffix in (".yaml", ".proto")}
+    assert ours == {n for n in names if n.startswith("decadqn_core/_shipped/")}
+
+
+def test_installed_commands_run_from_an_empty_directory(installed, tmp_path):
+    bin_, env, _ = installed
+    empty = tmp_path / "empty"
+    empty.mkdir()
+
+    where = _run([bin_ / "python", "-c", "import decadqn_core, decadqn_core.shipped as s; "
+                  "print(decadqn_core.__file__); print(s.directory('configs')); print(s.directory('proto'))"],
+                 empty, env, 60).stdout.split()
+    assert all(str(bin_.parent) in w and "_shipped" in w for w in where[1:]), where
+    assert str(REPO) not in where[0], where
+
+    params = json.loads(_run([bin_ / "decadqn", "params", "--env", "cramped_room", "--json"], empty, env, 300).stdout)
+    from decadqn_core import config as C, presets
+    from decadqn_core.networks.param_table import count_params
+
+    assert params == json.loads(json.dumps(count_params(C.load(presets.resolve("cramped_room")))))
+
+    tab = json.loads(_run([bin_ / "decadqn", "tabular", "dectiger", "--horizon", "2", "--json"], empty, env, 120).stdout)
+    assert tab["best_value"] == pytest.approx(-4.0, abs=1e-9) and tab["certified"]
+
+    runs = tmp_path / "runs"
+    _run([bin_ / "decadqn", "train", "--mode", "fused", "--config", "smoke/matrix_climb",
+          "--set", "train.total_timesteps=2048", "--set", "train.test_interval=1024", "--set", f"run.run_dir={runs}",
+          "--set", "run.progress_bar=false"], empty, env, 600)
+    (summary,) = runs.glob("*/summary.json")
+    s = json.loads(summary.read_text())
+    assert s["completed"] and s["env_steps"] == 2048, s
+    assert not list(empty.iterdir()), "the run wrote into the working directory"
