@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test install lock clean
+.PHONY: demo test lint install lock clean
 
 $(STAMP): pyproject.toml constraints.txt
 	test -d $(VENV) || $(PY) -m venv $(VENV)
@@ -17,8 +17,12 @@ install: $(STAMP)
 demo: $(STAMP)
 	$(BIN)/decadqn train --mode local --config configs/smoke/overcooked_v2_cramped_room.yaml
 
-test: $(STAMP) prometheus
-	$(BIN)/python -m pytest -q tests
+test: $(STAMP) check-prometheus
+	$(BIN)/ruff check .
+	$(BIN)/python -m pytest -q --durations=25 tests
+
+lint: $(STAMP)
+	$(BIN)/ruff check .
 
 lock:
 	$(BIN)/pip freeze --exclude-editable | grep -v '^-e' > constraints.txt
@@ -26,7 +30,16 @@ lock:
 clean:
 	rm -rf $(VENV) runs .pytest_cache
 
-# The Prometheus server the observability integration test scrapes with (Debian's package).
-.PHONY: prometheus
+# The Prometheus server the observability integration tests scrape with (Debian's package).
+# `make test` installs it when it can (root, apt-get); otherwise it says what to run and the
+# suite reports the tests that need it as NOT RUN in its summary.
+.PHONY: prometheus check-prometheus
 prometheus:
-	command -v prometheus >/dev/null || (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq prometheus)
+	@command -v prometheus >/dev/null && echo "prometheus: $$(command -v prometheus)" && exit 0; \
+	if [ "$$(id -u)" != 0 ]; then echo "make prometheus: installing Debian's prometheus package needs root: run 'sudo make prometheus' (or 'sudo apt-get install prometheus')" >&2; exit 1; fi; \
+	if ! command -v apt-get >/dev/null; then echo "make prometheus: no apt-get here: install a Prometheus server (2.x) so that 'prometheus' is on PATH" >&2; exit 1; fi; \
+	apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq prometheus
+
+check-prometheus:
+	@command -v prometheus >/dev/null || $(MAKE) --no-print-directory prometheus || \
+	echo "make test: continuing without a Prometheus server; the tests that need it will be reported as NOT RUN" >&2

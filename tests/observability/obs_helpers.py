@@ -28,19 +28,6 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def prometheus_binary() -> str | None:
-    """The prometheus server, installed from Debian's package when missing (as `make
-    prometheus` does); None when it cannot be had here."""
-    found = shutil.which("prometheus")
-    if found or os.geteuid() != 0 or not shutil.which("apt-get"):
-        return found
-    env = {**os.environ, "DEBIAN_FRONTEND": "noninteractive"}
-    for cmd in (["apt-get", "update", "-qq"], ["apt-get", "install", "-y", "-qq", "prometheus"]):
-        if subprocess.run(cmd, env=env, capture_output=True, timeout=600).returncode != 0:
-            return None
-    return shutil.which("prometheus")
-
-
 def scrape_config_for_test(sd_dir: Path, port: int, ray_sd_file: Path) -> dict:
     """The shipped scrape config with the discovery paths pointed at a test's directories
     and a 1 s scrape interval; everything else as shipped."""

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import pytest
 
-from obs_helpers import (Prometheus, dashboards, free_port, panel_queries, prometheus_binary,
+from obs_helpers import (Prometheus, dashboards, free_port, panel_queries,
                          scrape_config_for_test, substitute, variable_queries)
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(420)]
@@ -30,12 +30,11 @@ OVERRIDES = ["train.total_timesteps=2000000", "train.test_interval=4096", "train
              "services.metrics.linger_s=600", "run.progress_bar=false"]
 
 
-@pytest.fixture(scope="module")
-def prometheus_bin():
-    binary = prometheus_binary()
-    if binary is None:
-        pytest.skip("no prometheus binary, and Debian's `prometheus` package could not be installed here")
-    return binary
+@pytest.fixture
+def prometheus_bin(prometheus_server):
+    if prometheus_server is None:
+        pytest.skip("NOT RUN: no prometheus server (listed in the session's NOT RUN report)")
+    return prometheus_server
 
 
 def wait(predicate, timeout: float, what: str, proc=None, lines=()):

@@ -11,7 +11,7 @@ import time
 import pytest
 import yaml
 
-from obs_helpers import ROOT, Prometheus, RayHead, free_port, prometheus_binary, scrape_config_for_test
+from obs_helpers import ROOT, Prometheus, RayHead, free_port, scrape_config_for_test
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(600)]
 
@@ -27,10 +27,10 @@ def summary_of(sweep_dir):
     return json.loads((sweep_dir / "sweep_summary.json").read_text())
 
 
-def test_ci_sweep_through_ray_job_submit_then_report_and_rerun(tmp_path, ray_head):
+def test_ci_sweep_through_ray_job_submit_then_report_and_rerun(tmp_path, ray_head, prometheus_server):
     out = tmp_path / "ci-sweep"
     prom = None
-    binary = prometheus_binary()
+    binary = prometheus_server  # None: its Ray-metrics part is reported as NOT RUN
     if binary is not None:
         port = free_port()
         prom = Prometheus(binary, scrape_config_for_test(ray_head.sd_dir, port, ray_head.sd_file),
