@@ -2,7 +2,7 @@
 
 The fused trainer calls it inside its jitted loop; the distributed learner calls the same
 function on batches from replay. One call is one gradient step on one batch of sequences
-([B, T, ...], the contract of DESIGN.md); target networks follow every
+([B, T, ...], the contract in docs/design.md); target networks follow every
 `target_update_interval * num_epochs` gradient steps, i.e. every `target_update_interval`
 rollouts of the fused trainer, whichever mode counts them.
 """

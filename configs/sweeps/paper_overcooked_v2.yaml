@@ -16,7 +16,7 @@ environments:
 # The presets carry Table 1 and Appendix E (Dec-ADQN's higher learning rate); nothing to override.
 overrides: {}
 mode: fused
-# One fused run per GPU is the fastest way through the sweep (DESIGN.md: fused mode is the
+# One fused run per GPU is the fastest way through the sweep (docs/design.md: fused mode is the
 # reference for speed); on CPUs only, set --num-gpus 0 --num-cpus 2.
 resources:
   num_cpus: 2

@@ -1,6 +1,6 @@
 """What every loss shares: the batch in time-major form, the TD mask, burn-in, masked means.
 
-A batch is the sequence contract of DESIGN.md stacked on a leading batch axis ([B, T, ...]).
+A batch is the sequence contract of docs/design.md stacked on a leading batch axis ([B, T, ...]).
 Losses see it time-major ([T, B, ...]). The TD target at step t uses step t+1 of the same
 sequence, so the last step of a sequence only ever serves as a successor.
 """

@@ -1,7 +1,7 @@
 """Table specs: the fields of one stored sequence, each with dtype, shape and optional bounds.
 
 Services know sequences only through a spec; `sequence_spec` builds the one from the data
-contract in DESIGN.md, with the sizes an environment adapter reports.
+contract in docs/design.md, with the sizes an environment adapter reports.
 """
 from __future__ import annotations
 
@@ -143,7 +143,7 @@ def sequence_spec(
     obs_dtype: str = "float32",
     state_dtype: str = "float32",
 ) -> TableSpec:
-    """The sequence contract of DESIGN.md (T = seq_len, N agents, A actions)."""
+    """The sequence contract of docs/design.md (T = seq_len, N agents, A actions)."""
     T, N, A = seq_len, num_agents, num_actions
     return TableSpec((
         FieldSpec("obs", obs_dtype, (T, N, *obs_shape)),

@@ -9,7 +9,7 @@ from decadqn_core.envs._jaxmarl_common import make_jaxmarl
 
 from envtest_utils import check_episode_boundaries, check_timestep, rollout
 
-# H, W of the classic layouts (REFERENCE.md).
+# H, W of the classic layouts (docs/reference.md, "jaxmarl 0.2.0").
 GRID = {
     "cramped_room": (4, 5),
     "asymm_advantages": (5, 9),

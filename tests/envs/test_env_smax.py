@@ -8,7 +8,7 @@ from decadqn_core.envs import make_env
 
 from envtest_utils import check_episode_boundaries, check_timestep, random_available_actions, rollout
 
-# obs / state / actions per ally (REFERENCE.md), and the number of allies.
+# obs / state / actions per ally (docs/reference.md, "jaxmarl 0.2.0"), and the number of allies.
 DIMS = {
     "3m": (75, 72, 8, 3),
     "2s3z": (127, 120, 10, 5),
