@@ -19,12 +19,13 @@
 from __future__ import annotations
 
 from decadqn_core.config import OVERCOOKED_V1_LAYOUTS, ConfigError, EnvConfig
-from decadqn_core.envs._jaxmarl_common import make_jaxmarl
+from decadqn_core.envs._jaxmarl_common import import_jaxmarl, make_jaxmarl
 from decadqn_core.envs._overcooked_common import NUM_ACTIONS, overcooked_adapter
 from decadqn_core.envs.base import EnvAdapter
 
 
 def make(cfg: EnvConfig) -> EnvAdapter:
+    import_jaxmarl()  # first: its import-time print()s go to stderr
     from jaxmarl.environments.overcooked import overcooked_layouts
 
     if cfg.layout not in OVERCOOKED_V1_LAYOUTS or cfg.layout not in overcooked_layouts:

@@ -33,7 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from decadqn_core.config import SMAX_MAPS, ConfigError, EnvConfig
-from decadqn_core.envs._jaxmarl_common import select_tree, stack_agents
+from decadqn_core.envs._jaxmarl_common import import_jaxmarl, select_tree, stack_agents
 from decadqn_core.envs.base import EnvAdapter, EnvSpec, TimeStep, initial_timestep
 
 SMAX_TIME_LIMIT = 100
@@ -42,6 +42,7 @@ FIXED_DRAW_SEED = 0
 
 def _scenario_and_positions(cfg: EnvConfig):
     """The jaxmarl Scenario for cfg.map with the ablations applied, and frozen positions or None."""
+    import_jaxmarl()  # first: its import-time print()s go to stderr
     from jaxmarl.environments.smax import map_name_to_scenario
     from jaxmarl.environments.smax.distributions import (
         SurroundAndReflectPositionDistribution,
@@ -99,6 +100,7 @@ def make(cfg: EnvConfig) -> EnvAdapter:
         raise ConfigError(f"env.map: unknown SMAX map {cfg.map!r}; valid choices: {list(SMAX_MAPS)}")
     if cfg.max_steps < 1:
         raise ConfigError(f"env.max_steps: must be >= 1, got {cfg.max_steps}")
+    import_jaxmarl()  # first: its import-time print()s go to stderr
     from jaxmarl.environments.smax import HeuristicEnemySMAX
 
     scenario, fixed_positions = _scenario_and_positions(cfg)

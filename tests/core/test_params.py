@@ -1,7 +1,7 @@
 """Parameter counts of the `paper` presets against the paper's Tables 2 and 3."""
+import json
 import subprocess
 import sys
-import json
 
 import pytest
 
@@ -47,7 +47,7 @@ def test_params_cli_json():
     out = subprocess.run([sys.executable, "-m", "services.cli", "params", "--env", "cramped_room", "--json"],
                          capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr
-    data = json.loads(out.stdout.strip().splitlines()[-1])
+    data = json.loads(out.stdout)  # the whole of stdout: one JSON document
     assert data["critic"]["mixer"] == 3073
 
 

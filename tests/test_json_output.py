@@ -1,0 +1,156 @@
+"""Every `--json` output of `decadqn` is exactly one JSON document on stdout; diagnostics
+(jaxmarl's import-time print()s, warnings, logging) go to stderr.
+
+Each command runs as a real subprocess of the installed `decadqn` script, so that nothing
+printed at import time by any library can hide from the check.
+"""
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+import subprocess
+import sys
+
+import pytest
+
+DECADQN = str(Path(sys.executable).with_name("decadqn"))
+CHATTER = "Submoduled environments"  # jaxmarl/environments/__init__.py print()s it when imported
+
+
+def _jaxmarl_chatters() -> bool:
+    """Whether the installed jaxmarl prints its chatter at all (read from its source, not imported)."""
+    spec = importlib.util.find_spec("jaxmarl")
+    init = Path(spec.origin).parent / "environments" / "__init__.py"
+    return CHATTER in init.read_text()
+
+
+def _run(argv: list[str], timeout: float = 300) -> subprocess.CompletedProcess:
+    out = subprocess.run(argv, capture_output=True, text=True, timeout=timeout)
+    assert out.returncode == 0, out.stderr
+    return out
+
+
+def one_document(stdout: str):
+    """The single JSON document that is the whole of stdout, parsed strictly (no NaN/Infinity)."""
+
+    def reject(constant):
+        raise ValueError(f"{constant} is not JSON")
+
+    return json.loads(stdout, parse_constant=reject)
+
+
+# One preset per jaxmarl-importing adapter (each imports jaxmarl first at a different place),
+# and the matrix game, which does not import jaxmarl at all.
+PARAMS_PRESETS = [
+    ("cramped_room", True),  # OvercookedV2, the paper preset of the bug report
+    ("overcooked_cramped_room", True),  # Overcooked v1
+    ("configs/smoke/smax_3m.yaml", True),
+    ("configs/smoke/matrix_climb.yaml", False),
+]
+
+
+@pytest.mark.parametrize("preset, uses_jaxmarl", PARAMS_PRESETS)
+def test_params_json_is_one_document_with_the_in_process_counts(preset, uses_jaxmarl):
+    from decadqn_core import config as C
+    from decadqn_core import presets
+    from decadqn_core.networks.param_table import count_params
+
+    out = _run([DECADQN, "params", "--env", preset, "--json"])
+    doc = one_document(out.stdout)
+    assert doc == count_params(C.load(presets.resolve(preset)))
+    assert doc["agent"]["total"] > 0
+    assert CHATTER not in out.stdout
+    if uses_jaxmarl and _jaxmarl_chatters():
+        assert CHATTER in out.stderr
+
+
+CLIMB = "payoff: [[8, -12, -12], [-12, 0, 0], [-12, 0, 6]]\n"
+
+# Dec-Tiger (Nair et al. 2003) in the MADP .dpomdp format; its horizon-2 optimum is -4.
+DECTIGER = """\
+agents: 2
+discount: 1
+values: reward
+states: tiger-left tiger-right
+start:
+uniform
+actions:
+listen open-left open-right
+listen open-left open-right
+observations:
+hear-left hear-right
+hear-left hear-right
+T: * :
+uniform
+T: listen listen :
+identity
+O: * :
+uniform
+O: listen listen : tiger-left : hear-left hear-left : 0.7225
+O: listen listen : tiger-left : hear-left hear-right : 0.1275
+O: listen listen : tiger-left : hear-right hear-left : 0.1275
+O: listen listen : tiger-left : hear-right hear-right : 0.0225
+O: listen listen : tiger-right : hear-right hear-right : 0.7225
+O: listen listen : tiger-right : hear-left hear-right : 0.1275
+O: listen listen : tiger-right : hear-right hear-left : 0.1275
+O: listen listen : tiger-right : hear-left hear-left : 0.0225
+R: listen listen: * : * : * : -2
+R: open-left open-left : tiger-left : * : * : -50
+R: open-right open-right : tiger-right : * : * : -50
+R: open-left open-left : tiger-right : * : * : +20
+R: open-right open-right : tiger-left : * : * : 20
+R: open-left open-right: tiger-left : * : * : -100
+R: open-left open-right: tiger-right : * : * : -100
+R: open-right open-left: tiger-left : * : * : -100
+R: open-right open-left: tiger-right : * : * : -100
+R: open-left listen: tiger-left : * : * : -101
+R: listen open-right: tiger-right : * : * : -101
+R: listen open-left: tiger-left : * : * : -101
+R: open-right listen: tiger-right : * : * : -101
+R: listen open-right: tiger-left : * : * : 9
+R: listen open-left: tiger-right : * : * : 9
+R: open-right listen: tiger-left : * : * : 9
+R: open-left listen: tiger-right : * : * : 9
+"""
+
+
+@pytest.mark.parametrize("show_policy", [False, True])
+def test_tabular_json_on_a_matrix_game(tmp_path, show_policy):
+    game = tmp_path / "climb.yaml"
+    game.write_text(CLIMB)
+    out = _run([DECADQN, "tabular", str(game), "--restarts", "20", "--json"]
+               + (["--show-policy"] if show_policy else []))
+    doc = one_document(out.stdout)
+    assert doc["best_value"] == 8.0 and doc["horizon"] == 1 and doc["restarts"] == 20
+    assert ("best_policy" in doc) == show_policy
+
+
+def test_tabular_json_on_a_dpomdp(tmp_path):
+    problem = tmp_path / "tiger.dpomdp"
+    problem.write_text(DECTIGER)
+    out = _run([DECADQN, "tabular", str(problem), "--horizon", "2", "--restarts", "10", "--json", "--show-policy"])
+    doc = one_document(out.stdout)
+    assert doc["best_value"] == pytest.approx(-4.0, abs=1e-9) and doc["certified"] is True
+    assert "agent 0" in doc["best_policy"]
+
+
+def test_import_jaxmarl_sends_the_chatter_to_stderr_and_keeps_the_callers_streams():
+    # Own interpreter: in this one jaxmarl may already be imported. jaxmarl's mabrax module
+    # resets sys.stdout/sys.stderr to sys.__stdout__/__stderr__ on the way; the helper puts
+    # the caller's streams back.
+    code = (
+        "import io, json, sys\n"
+        "from decadqn_core.envs._jaxmarl_common import import_jaxmarl\n"
+        "mine_out, mine_err = io.StringIO(), io.StringIO()\n"
+        "sys.stdout, sys.stderr = mine_out, mine_err\n"
+        "jaxmarl = import_jaxmarl()\n"
+        "kept = sys.stdout is mine_out and sys.stderr is mine_err\n"
+        "sys.stdout, sys.stderr = sys.__stdout__, sys.__stderr__\n"
+        "sys.stderr.write(mine_err.getvalue())\n"
+        "print(json.dumps({'kept': kept, 'stdout': mine_out.getvalue(), 'make': callable(jaxmarl.make)}))\n"
+    )
+    out = _run([sys.executable, "-c", code])
+    assert one_document(out.stdout) == {"kept": True, "stdout": "", "make": True}
+    if _jaxmarl_chatters():
+        assert CHATTER in out.stderr
