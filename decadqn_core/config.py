@@ -122,12 +122,26 @@ class RunConfig:
 
 
 @dataclasses.dataclass(frozen=True)
+class LoggingConfig:
+    """Extra sinks for the curve rows (curves.jsonl is always written); decadqn_core.loggers."""
+    wandb: bool = False
+    wandb_project: str = "decadqn"
+    wandb_entity: str = ""  # "": the logged-in user's default entity
+    # Offline by default: nothing leaves the machine unless asked (`wandb sync` uploads later).
+    wandb_mode: Literal["offline", "online", "disabled"] = "offline"
+    wandb_dir: str = ""  # "": the run directory (W&B adds its own wandb/ folder inside)
+    tensorboard: bool = False
+    tensorboard_dir: str = ""  # "": <run dir>/tensorboard
+
+
+@dataclasses.dataclass(frozen=True)
 class Config:
     env: EnvConfig = EnvConfig()
     network: NetworkConfig = NetworkConfig()
     algo: AlgoConfig = AlgoConfig()
     train: TrainConfig = TrainConfig()
     run: RunConfig = RunConfig()
+    logging: LoggingConfig = LoggingConfig()
     # Sections owned by the distributed services; kept as plain mappings so that the core
     # does not depend on them, validated by the services that read them.
     services: dict = dataclasses.field(default_factory=dict)

@@ -1,10 +1,13 @@
-"""A run directory: the config it ran with, curves as JSONL, a final summary.
+"""A run directory: the config it ran with, where its code came from, curves as JSONL, a
+final summary.
 
-Plots and tables are made from these files, so they need no Prometheus server.
+Plots and tables are made from these files, so they need no Prometheus server. The
+optional W&B and TensorBoard loggers (decadqn_core.loggers) get each row as it is written.
 """
 from __future__ import annotations
 
 import json
+import logging
 import math
 import time
 from pathlib import Path
@@ -14,6 +17,8 @@ import yaml
 
 from decadqn_core.atomic_file import write_atomic
 from decadqn_core.config import Config, to_dict
+
+log = logging.getLogger("decadqn.curves")
 
 
 def _jsonable(v):
@@ -31,6 +36,7 @@ class RunDir:
         self.path = Path(path)
         self.path.mkdir(parents=True, exist_ok=True)
         self.curves = self.path / "curves.jsonl"
+        self.sinks: list = []
 
     @classmethod
     def create(cls, cfg: Config, mode: str) -> "RunDir":
@@ -51,9 +57,39 @@ class RunDir:
     def write_atomic(self, name: str, text: str) -> None:
         write_atomic(self.path / name, text)
 
+    def begin(self, cfg: Config, mode: str) -> dict:
+        """At the start of a training session (fused, or the distributed driver): record
+        provenance.json and open the loggers cfg.logging enables. Returns the provenance."""
+        from decadqn_core import loggers, provenance
+
+        record = provenance.write(self.path, mode)
+        self.sinks = loggers.open_sinks(cfg.logging, self.path, name=self.path.name, config=to_dict(cfg),
+                                        provenance=record)
+        return record
+
+    def end(self) -> None:
+        """Close the loggers (W&B finishes its run); safe to call more than once."""
+        sinks, self.sinks = self.sinks, []
+        for sink in sinks:
+            try:
+                sink.close()
+            except Exception as err:  # noqa: BLE001 - the other sinks must still close
+                log.warning("closing %s: %s", type(sink).__name__, err)
+
     def log(self, row: dict) -> None:
+        row = {k: _jsonable(v) for k, v in row.items()}
         with self.curves.open("a") as f:
-            f.write(json.dumps({k: _jsonable(v) for k, v in row.items()}) + "\n")
+            f.write(json.dumps(row) + "\n")
+        for sink in list(self.sinks):
+            try:
+                sink.log(row)
+            except Exception as err:  # noqa: BLE001 - curves.jsonl has the row: a logger must not end a long run
+                log.warning("%s failed, no more rows go to it: %s", type(sink).__name__, err)
+                self.sinks.remove(sink)
+                try:
+                    sink.close()
+                except Exception:  # noqa: BLE001 - already reported as failed
+                    pass
 
     def read_curves(self) -> list[dict]:
         if not self.curves.exists():

@@ -12,7 +12,8 @@ from decadqn_core.curves import RunDir
 
 
 def train(cfg: C.Config, run: RunDir, *, run_label: str | None = None, progress: bool | None = None) -> dict:
-    """Train cfg into `run`, exporting its curve rows as metrics (services.metrics of cfg).
+    """Train cfg into `run`, exporting its curve rows as metrics (services.metrics of cfg) and
+    to the loggers of cfg.logging, with the run's provenance.json.
 
     Returns the fused trainer's summary. `run_label` is the `run` label of the metrics
     (default: the run directory's name).
@@ -34,10 +35,12 @@ def train(cfg: C.Config, run: RunDir, *, run_label: str | None = None, progress:
         print(f"metrics: http://{served.exporter.address}/metrics (discovery file {served.target.path})",
               flush=True)
     try:
+        run.begin(cfg, "fused")
         out = FusedTrainer(cfg).train(run, progress=progress, on_row=on_row)
     finally:
         if served is not None:
             served.close()
+        run.end()
     return out["summary"]
 
 

@@ -218,7 +218,8 @@ class DistributedRun:
         self._log(row)
 
     def _log(self, row: dict) -> None:
-        """A curve row into the run directory and, when enabled, the run's Prometheus metrics."""
+        """A curve row into the run directory (and its loggers) and, when enabled, the run's
+        Prometheus metrics."""
         self.run.log(row)
         if self.metrics is not None:
             self.metrics.observe_row(row)
@@ -260,6 +261,15 @@ class DistributedRun:
 
     # -- run -----------------------------------------------------------------------
     def train(self) -> dict:
+        """The run's provenance and loggers (cfg.logging) come from the driver alone, and are
+        closed however training ends: done, Ctrl-C, a failed role or a failed driver."""
+        self.run.begin(self.cfg, self.mode)
+        try:
+            return self._train()
+        finally:
+            self.run.end()
+
+    def _train(self) -> dict:
         cfg, sc, t = self.cfg, self.sc, self.cfg.train
         total = RC.total_inserts(cfg) * t.num_steps
         bar = None

@@ -169,9 +169,11 @@ def plan(sc: SweepConfig, sweep_file: str | Path) -> list[PlannedRun]:
 
 
 def _comparable(config: dict) -> dict:
-    # Where a run lives and whether it draws a progress bar do not change what it computes;
-    # the JSON round trip makes tuples (a loaded config) and lists (its YAML file) the same.
-    return json.loads(json.dumps({k: v for k, v in config.items() if k != "run"}))
+    # Where a run lives, whether it draws a progress bar and where else it logs its curves
+    # (a run finished before the logging section existed has none) do not change what it
+    # computes; the JSON round trip makes tuples (a loaded config) and lists (its YAML file)
+    # the same.
+    return json.loads(json.dumps({k: v for k, v in config.items() if k not in ("run", "logging")}))
 
 
 def existing_state(run: PlannedRun) -> str:

@@ -65,6 +65,8 @@ def main(argv: list[str]) -> int:
         # Environment and algorithm errors surface here, before anything is compiled.
         from decadqn_core.envs import make_env
         make_env(cfg.env)
+        from decadqn_core.loggers import check_available
+        check_available(cfg.logging)
     except C.ConfigError as exc:
         return _fail(str(exc))
     if mode == "fused":

@@ -83,6 +83,14 @@ def test_run_states_decide_what_a_rerun_does(tmp_path):
     assert S.existing_state(run) == "partial"
     rd.write_summary({"env_steps": 2048})
     assert S.existing_state(run) == "finished"
+    # Where else the curves go changes nothing a run computes; nor does a config written
+    # before the logging section existed.
+    logged = write(tmp_path, overrides={"train.total_timesteps": 2000, "logging.tensorboard": True})
+    assert S.existing_state(S.plan(S.load(logged, str(tmp_path / "out")), logged)[0]) == "finished"
+    old = yaml.safe_load((run.path / "config.yaml").read_text())
+    del old["logging"]
+    (run.path / "config.yaml").write_text(yaml.safe_dump(old))
+    assert S.existing_state(run) == "finished"
     # The same coordinates with another config is not the same run: it runs again.
     path2 = write(tmp_path, overrides={"train.total_timesteps": 4000})
     run2 = S.plan(S.load(path2, str(tmp_path / "out")), path2)[0]
