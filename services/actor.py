@@ -28,6 +28,7 @@ from decadqn_core.envs import make_env
 from decadqn_core.rollout import episode_summary, init_carry, make_rollout
 from decadqn_core.update import build, critic_hidden_size
 from services import run_config as RC
+from services.addresses import HELD
 from services.params.client import VariableClient
 from services.replay.client import ReplayClient
 from services.role_base import Worker, role_logger
@@ -45,8 +46,9 @@ class ActorLoop(Worker):
         super().__init__(f"actor{index}", self.log)
         self.cfg, self.sc, self.index = cfg, RC.parse(cfg), index
         self.incarnation = incarnation
-        # claim(n) -> sequences claimed before, or None when the run's total is spent; reserves
-        # n sequences (None instead of a function: no budget, run until stopped).
+        # claim(n) -> sequences claimed before, None when the run's total is spent, or HELD
+        # while the run is held; reserves n sequences (None instead of a function: no budget,
+        # run until stopped).
         self._claim = claim
         self._replay_resolve, self._token = replay_resolve, token
         self.params = VariableClient(params_resolve, token=token, timeout=self.sc.connect_timeout_s)
@@ -149,6 +151,13 @@ class ActorLoop(Worker):
                 env_step = self.global_inserts * t.num_steps
                 if self._claim is not None:
                     before = self._claim(t.num_envs)
+                    while before == HELD and not self.stopping.is_set():
+                        self.state = "held"
+                        self.stopping.wait(0.2)
+                        before = self._claim(t.num_envs)
+                    if before == HELD:  # stopped while held: nothing was claimed
+                        break
+                    self.state = "acting"
                     if before is None:
                         self.log.info("run complete: the run's env steps are all claimed")
                         break

@@ -11,6 +11,8 @@ from __future__ import annotations
 import time
 
 REGISTRY_NAME = "decadqn-registry"
+# claim()'s answer while the run is held (hold()): not spent, ask again later.
+HELD = -1
 
 
 class Registry:
@@ -20,6 +22,8 @@ class Registry:
         self._addresses: dict[str, str] = {}
         self._starts: dict[str, int] = {}
         self._claimed: int | None = None
+        self._hold: int | None = None
+        self._held_claims = 0
 
     # Rollout budget: an actor claims its next rollout's sequences before running it, so
     # that all actors together run exactly the run's env steps, as the fused trainer does.
@@ -37,11 +41,26 @@ class Registry:
             raise RuntimeError("claims before replay registered its contents")
         if self._claimed + n > limit:
             return None
+        if self._hold is not None and self._claimed + n > self._hold:
+            self._held_claims += 1
+            return HELD
         before, self._claimed = self._claimed, self._claimed + n
         return before
 
     def claimed(self) -> int:
         return self._claimed or 0
+
+    # A hold stops the actors at a known point of the run (after `at` sequences), so that a
+    # test, a dashboard demo or a debugger acts on a run that is certain to be in flight;
+    # everything else (learner, evaluator, services, metrics) keeps running.
+    def hold(self, at: int | None) -> None:
+        """Refuse claims beyond `at` sequences (HELD) until hold(None)."""
+        self._hold = at
+        self._held_claims = 0
+
+    def held(self) -> bool:
+        """Whether an actor has been refused at the hold since it was set."""
+        return self._hold is not None and self._held_claims > 0
 
     def set(self, role: str, address: str) -> None:
         self._addresses[role] = address

@@ -13,6 +13,8 @@ import json
 import logging
 import os
 import secrets
+import signal
+import threading
 import time
 import traceback
 from dataclasses import dataclass, field
@@ -90,8 +92,10 @@ class Poller:
 
 class DistributedRun:
     def __init__(self, cfg: C.Config, run: RunDir, *, mode: str, namespace: str,
-                 placement: "Placement | None" = None, progress: bool | None = None):
+                 placement: "Placement | None" = None, progress: bool | None = None,
+                 hold_at_env_steps: int | None = None):
         self.cfg, self.run, self.mode, self.namespace = cfg, run, mode, namespace
+        self.hold_at_env_steps = hold_at_env_steps
         self.sc = RC.parse(cfg)
         self.placement = placement
         self.progress = cfg.run.progress_bar if progress is None else progress
@@ -103,6 +107,7 @@ class DistributedRun:
         self.evaluator = None
         self.pollers: dict[str, Poller] = {}
         self.tests: list[dict] = []
+        self._held_logged = False
         self._pending = {"rollouts": [], "updates": {}}
         self.metrics = None
         self._lag_sum, self._lag_n = 0.0, 0
@@ -153,6 +158,28 @@ class DistributedRun:
                                                        next_test=self._next_test(), **common)
             self.pollers["evaluator"] = Poller("evaluator", self.evaluator)
         log.info("started %d actors, namespace %s", sc.num_actors, self.namespace)
+        if self.hold_at_env_steps is not None:
+            self.hold(self.hold_at_env_steps)
+
+    # -- hold ----------------------------------------------------------------------
+    def hold(self, env_steps: int) -> None:
+        """Let the actors take no rollout that would end past `env_steps` until release():
+        the run stays in flight at a known point (learner, evaluator and services go on)."""
+        self._held_logged = False
+        ray.get(self.registry.hold.remote(env_steps // self.cfg.train.num_steps), timeout=60)
+        log.info("hold: no rollouts past %d env steps until released (Ctrl-C stops the run there)", env_steps)
+
+    def release(self) -> None:
+        ray.get(self.registry.hold.remote(None), timeout=60)
+        log.info("hold released")
+
+    def claimed_env_steps(self) -> int:
+        """Env steps the actors have claimed (taken or under way)."""
+        return int(ray.get(self.registry.claimed.remote(), timeout=60)) * self.cfg.train.num_steps
+
+    def held(self) -> bool:
+        """Whether an actor is waiting at the hold now."""
+        return bool(ray.get(self.registry.held.remote(), timeout=60))
 
     def _next_test(self) -> int:
         tests = [r for r in self.run.read_curves() if r.get("kind") == "test"]
@@ -265,7 +292,8 @@ class DistributedRun:
         closed however training ends: done, Ctrl-C, a failed role or a failed driver."""
         self.run.begin(self.cfg, self.mode)
         try:
-            return self._train()
+            with _StopSignals() as self._signals:
+                return self._train()
         finally:
             self.run.end()
 
@@ -288,8 +316,11 @@ class DistributedRun:
             if self.progress:
                 from tqdm import tqdm
                 bar = tqdm(total=total, unit="step", unit_scale=True, dynamic_ncols=True)
+            self._signals.deferred = True
             while True:
+                self._signals.check()
                 time.sleep(sc.poll_interval_s)
+                self._signals.check()
                 self._collect()
                 steps = self.env_steps()
                 ls = self.pollers["learner"].status
@@ -319,6 +350,12 @@ class DistributedRun:
                         post["test"] = round(self.tests[-1]["test_return"], 2)
                     bar.set_postfix(post)
                     bar.refresh()
+                if self.hold_at_env_steps is not None and not self._held_logged and self.held():
+                    self._held_logged = True
+                    claimed = self.claimed_env_steps()
+                    print(f"held at {claimed} env steps (--hold-at-env-steps {self.hold_at_env_steps}): "
+                          "Ctrl-C checkpoints and stops the run", flush=True)
+                    log.info("held at %d env steps", claimed)
                 if ls.get("done"):
                     # Let the actors insert the run's last claimed rollouts too (the limiter
                     # admits them), unless they stop making progress.
@@ -332,7 +369,7 @@ class DistributedRun:
                         break
         except KeyboardInterrupt:
             interrupted = True
-            log.warning("interrupted: checkpointing and stopping every role")
+            log.warning("%s: checkpointing and stopping every role", self._signals.name())
         except RoleFailed as err:
             failure = str(err)
             log.error("%s", failure)
@@ -354,6 +391,7 @@ class DistributedRun:
         """Stop actors first (their last inserts land or are dropped whole), then test with
         the final parameters, then checkpoint and stop learner and replay."""
         t = self.cfg.train
+        log.info("shutdown: stopping %d actors", len(self.actors))
         stops = [a.stop.remote(30.0) for a in self.actors]
         for ref in stops:
             try:
@@ -363,6 +401,7 @@ class DistributedRun:
                 log.warning("actor stop: %s", err)
         steps = self.env_steps()
         if self.evaluator is not None and not failure:
+            log.info("shutdown: final test at %d env steps", steps)
             try:
                 rows = ray.get(self.evaluator.poll.remote(), timeout=60)["data"]
                 for row in rows:
@@ -373,6 +412,7 @@ class DistributedRun:
                 log.warning("final test: %s", err)
         learner_status = self.pollers["learner"].status if "learner" in self.pollers else {}
         if self.learner is not None:
+            log.info("shutdown: stopping and checkpointing the learner")
             try:
                 answer = ray.get(self.learner.stop.remote(120.0), timeout=180)
                 learner_status = answer["status"]
@@ -391,6 +431,7 @@ class DistributedRun:
                 log.warning("evaluator stop: %s", err)
         replay_status = {}
         if self.replay is not None:
+            log.info("shutdown: stopping and checkpointing replay")
             try:
                 replay_status = ray.get(self.replay.stop.remote(), timeout=120)["status"]
             except (ray.exceptions.RayActorError, ray.exceptions.GetTimeoutError) as err:
@@ -422,9 +463,52 @@ class DistributedRun:
             "replay": {k: replay_status.get(k) for k in ("size", "inserts", "samples")} if replay_status else None,
         }
         self.run.write_summary(summary)
+        log.info("shutdown: summary written after %.0f s", elapsed)
         if self.metrics is not None:
             self.metrics.close()
         return summary
+
+
+class _StopSignals:
+    """Ctrl-C (SIGINT) and SIGTERM (`kill`, `ray job stop`, a scheduler's preemption) stop
+    the run gracefully: every role checkpoints, the summary is written.
+
+    While the roles start, a signal interrupts at once. Once the poll loop runs it only
+    records the signal, and the loop stops at the top of its next iteration: an exception
+    raised at an arbitrary point could tear a line of curves.jsonl or lose a log line.
+    While the stop runs, a second Ctrl-C forces the exit (as a terminal user expects);
+    further SIGTERMs are ignored (SIGKILL still ends the process)."""
+
+    def __init__(self):
+        self.received: int | None = None
+        self.deferred = False
+        self._previous: dict = {}
+
+    def _handler(self, signum, frame):
+        if self.received is None:
+            self.received = signum
+            if not self.deferred:
+                raise KeyboardInterrupt
+        elif signum == signal.SIGINT:
+            raise KeyboardInterrupt
+
+    def check(self) -> None:
+        """At a safe point of the loop: stop if a signal came."""
+        if self.received is not None:
+            raise KeyboardInterrupt
+
+    def name(self) -> str:
+        return {signal.SIGTERM: "SIGTERM"}.get(self.received, "interrupted (Ctrl-C)")
+
+    def __enter__(self) -> "_StopSignals":
+        if threading.current_thread() is threading.main_thread():  # signal handlers live there only
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                self._previous[sig] = signal.signal(sig, self._handler)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for sig, previous in self._previous.items():
+            signal.signal(sig, previous)
 
 
 def _frac(wait: float, busy: float) -> float | None:

@@ -14,6 +14,7 @@ ParameterService it publishes to, periodic checkpoints, and the counters the dri
 """
 from __future__ import annotations
 
+import math
 import os
 import queue
 import threading
@@ -175,8 +176,10 @@ class BatchStream:
         while not self._stop.is_set():
             try:
                 client = ReplayClient(self._resolve(), token=self._token, timeout=self._connect_timeout)
-                # None: a batch may wait for the rate limiter as long as it takes.
-                self._iterator = client.sample(self.batch_size, prefetch=self.prefetch, timeout=None)
+                # A batch may wait for the rate limiter as long as it takes (actors restarting, a
+                # held run): math.inf, not None, which would mean the client's short default and
+                # end the run after reconnect_timeout_s of normal waiting.
+                self._iterator = client.sample(self.batch_size, prefetch=self.prefetch, timeout=math.inf)
                 for batch in self._iterator:
                     down_since = None
                     pending.append(batch)

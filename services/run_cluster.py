@@ -90,7 +90,7 @@ def connect() -> None:
         raise PreflightError(f"cluster mode: cannot join the Ray cluster at {gcs}: {err}") from None
 
 
-def run(cfg: C.Config, run: RunDir, progress: bool | None = None) -> dict:
+def run(cfg: C.Config, run: RunDir, progress: bool | None = None, hold_at_env_steps: int | None = None) -> dict:
     import ray
     from ray.util.placement_group import placement_group, remove_placement_group
 
@@ -110,7 +110,7 @@ def run(cfg: C.Config, run: RunDir, progress: bool | None = None) -> dict:
                                  f"{need:g} CPUs; it has {ray.cluster_resources().get('CPU', 0):g}); lower "
                                  f"services.num_actors or services.cpus.*")
         return DistributedRun(cfg, run, mode="cluster", namespace=namespace, placement=Placement(pg, index),
-                              progress=progress).train()
+                              progress=progress, hold_at_env_steps=hold_at_env_steps).train()
     finally:
         if pg is not None:
             remove_placement_group(pg)

@@ -41,7 +41,7 @@ def namespace_for(run: RunDir) -> str:
     return f"decadqn-{run.path.name}"
 
 
-def run(cfg: C.Config, run: RunDir, progress: bool | None = None) -> dict:
+def run(cfg: C.Config, run: RunDir, progress: bool | None = None, hold_at_env_steps: int | None = None) -> dict:
     import ray
 
     sc = RC.parse(cfg)
@@ -52,6 +52,7 @@ def run(cfg: C.Config, run: RunDir, progress: bool | None = None) -> dict:
     ray.init(num_cpus=sc.num_cpus or os.cpu_count(), namespace=namespace_for(run), include_dashboard=False,
              log_to_driver=False, object_store_memory=256 << 20, configure_logging=False)
     try:
-        return DistributedRun(cfg, run, mode="local", namespace=namespace_for(run), progress=progress).train()
+        return DistributedRun(cfg, run, mode="local", namespace=namespace_for(run), progress=progress,
+                              hold_at_env_steps=hold_at_env_steps).train()
     finally:
         ray.shutdown()

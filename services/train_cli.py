@@ -27,7 +27,21 @@ def parse(argv: list[str]) -> argparse.Namespace:
     ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                     help="override a config value, e.g. --set train.lr=1e-3 (repeatable)")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
+    ap.add_argument("--hold-at-env-steps", type=_env_steps, default=None, metavar="N",
+                    help="local/cluster: let the actors take no env steps past N, then keep the run in flight "
+                         "(learner, tests, services and metrics go on) until Ctrl-C, which checkpoints it for "
+                         "--resume; for tests, dashboard demos and debugging. Not kept in the run's config")
     return ap.parse_args(argv)
+
+
+def _env_steps(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number of env steps, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected a number of env steps >= 0, got {value}")
+    return value
 
 
 def _fail(message: str) -> int:
@@ -70,13 +84,15 @@ def main(argv: list[str]) -> int:
     except C.ConfigError as exc:
         return _fail(str(exc))
     if mode == "fused":
+        if args.hold_at_env_steps is not None:
+            return _fail("--hold-at-env-steps holds the actors of a local or cluster run; fused mode has none")
         from services.fused_run import run_fused
 
         return run_fused(cfg)
-    return run_distributed(cfg, mode, run_dir)
+    return run_distributed(cfg, mode, run_dir, args.hold_at_env_steps)
 
 
-def run_distributed(cfg: C.Config, mode: str, run_dir: Path | None) -> int:
+def run_distributed(cfg: C.Config, mode: str, run_dir: Path | None, hold_at_env_steps: int | None = None) -> int:
     from decadqn_core.curves import RunDir
     from services.launch import RoleFailed
     from services.preflight import PreflightError
@@ -101,11 +117,11 @@ def run_distributed(cfg: C.Config, mode: str, run_dir: Path | None) -> int:
         if mode == "local":
             from services import run_local
 
-            s = run_local.run(cfg, run)
+            s = run_local.run(cfg, run, hold_at_env_steps=hold_at_env_steps)
         else:
             from services import run_cluster
 
-            s = run_cluster.run(cfg, run)
+            s = run_cluster.run(cfg, run, hold_at_env_steps=hold_at_env_steps)
     except (PreflightError, C.ConfigError) as exc:
         return _fail(str(exc))
     except RoleFailed as exc:

@@ -353,10 +353,19 @@ class SampleIterator:
         if self._finished:
             raise StopIteration
         wait = None if math.isinf(self.timeout) else self.timeout + _MARGIN_S
-        try:
-            item = self._queue.get(timeout=wait)
-        except queue.Empty:
-            raise TimeoutError(f"replay sampler: no batch within {wait}s") from None
+        deadline = None if wait is None else time.monotonic() + wait
+        while True:
+            # In short steps, so that close() from another thread ends a wait without limit
+            # (a learner stopping while no data comes) instead of leaving it blocked forever.
+            try:
+                item = self._queue.get(timeout=0.2)
+                break
+            except queue.Empty:
+                if self._closed.is_set():
+                    self._finished = True
+                    raise StopIteration from None
+                if deadline is not None and time.monotonic() > deadline:
+                    raise TimeoutError(f"replay sampler: no batch within {wait}s") from None
         if item is _END:
             self._finished = True
             raise StopIteration

@@ -20,12 +20,14 @@ import pytest
 from obs_helpers import (Prometheus, dashboards, free_port, panel_queries,
                          scrape_config_for_test, substitute, variable_queries)
 
-pytestmark = [pytest.mark.slow, pytest.mark.timeout(420)]
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(1800)]
 
 DECADQN = str(Path(sys.executable).with_name("decadqn"))
 ROOT = Path(__file__).resolve().parents[2]
 ROLES = {"driver", "learner", "actor0", "evaluator", "replay"}
-# Long enough that it is still training when the queries run; it is stopped with Ctrl-C.
+# Still in flight when the queries run however slow the machine: held at HOLD env steps of a
+# far larger budget, with tests and metrics going on, until the test's Ctrl-C.
+HOLD = 65536
 OVERRIDES = ["train.total_timesteps=2000000", "train.test_interval=4096", "train.log_interval=1024",
              "services.metrics.linger_s=600", "run.progress_bar=false"]
 
@@ -37,16 +39,26 @@ def prometheus_bin(prometheus_server):
     return prometheus_server
 
 
-def wait(predicate, timeout: float, what: str, proc=None, lines=()):
+def tail(lines, runs: Path) -> str:
+    """The run's last output and the tail of each role's log."""
+    parts = ["--- output ---", "".join(lines[-40:])]
+    for log in sorted(runs.glob("*/logs/*.log")):
+        parts += [f"--- {log.name} ---", "\n".join(log.read_text(errors="replace").splitlines()[-10:])]
+    return "\n".join(parts)
+
+
+def wait(predicate, timeout: float, what: str, proc=None, lines=(), runs: Path | None = None):
     deadline = time.monotonic() + timeout
     while True:
         value = predicate()
         if value:
             return value
         if proc is not None and proc.poll() is not None:
-            raise AssertionError(f"the run exited ({proc.returncode}) while waiting for {what}:\n" + "".join(lines))
+            raise AssertionError(f"the run exited ({proc.returncode}) while waiting for {what}:\n"
+                                 + tail(lines, runs or Path("/nonexistent")))
         if time.monotonic() > deadline:
-            raise AssertionError(f"timed out waiting for {what}:\n" + "".join(lines[-40:]))
+            raise AssertionError(f"timed out after {timeout:.0f} s waiting for {what}:\n"
+                                 + tail(lines, runs or Path("/nonexistent")))
         time.sleep(0.5)
 
 
@@ -75,7 +87,9 @@ def test_dashboards_have_data_from_a_scraped_distributed_run(tmp_path, prometheu
     env = {k: v for k, v in os.environ.items() if k not in ("DECADQN_TOKEN", "RAY_ADDRESS")}
     env.update(DECADQN_PROM_SD_DIR=str(sd), PYTHONUNBUFFERED="1")
     sets = [a for o in OVERRIDES + [f"run.run_dir={tmp_path / 'runs'}"] for a in ("--set", o)]
-    run = subprocess.Popen([DECADQN, "train", "--mode", "local", "--config", "configs/smoke/matrix_climb.yaml", *sets],
+    runs = tmp_path / "runs"
+    run = subprocess.Popen([DECADQN, "train", "--mode", "local", "--config", "configs/smoke/matrix_climb.yaml", *sets,
+                            "--hold-at-env-steps", str(HOLD)],
                            cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                            start_new_session=True)
     lines: list[str] = []
@@ -89,7 +103,7 @@ def test_dashboards_have_data_from_a_scraped_distributed_run(tmp_path, prometheu
         def roles():
             names = {p.name.split(".")[1] for p in sd.glob("*.json")}
             return names if ROLES <= names else None
-        wait(roles, 240, "a discovery file of every role", run, lines)
+        wait(roles, 600, "a discovery file of every role", run, lines, runs)
         groups = M.read_targets(sd)
         labels = groups[0]["labels"]
         assert all(g["labels"] == labels for g in groups) and set(labels) == set(M.LABELS)
@@ -100,7 +114,7 @@ def test_dashboards_have_data_from_a_scraped_distributed_run(tmp_path, prometheu
         def all_up():
             ups = {t["labels"]["instance"]: t["health"] for t in prom.targets() if t["labels"]["job"] == "decadqn"}
             return len(ups) == n_targets and set(ups.values()) == {"up"}
-        wait(all_up, 60, "every role's target up in Prometheus", run, lines)
+        wait(all_up, 300, "every role's target up in Prometheus", run, lines, runs)
 
         # While it trains: every panel query and every variable of every shipped dashboard has data.
         boards = dashboards()
@@ -113,7 +127,7 @@ def test_dashboards_have_data_from_a_scraped_distributed_run(tmp_path, prometheu
             last.update(empty_queries(prom))
             return not last
         try:
-            wait(no_empty, 180, "data for every dashboard query", run, lines)
+            wait(no_empty, 600, "data for every dashboard query", run, lines, runs)
         except AssertionError:
             raise AssertionError("queries without data:\n" + "\n".join(f"{k}: {v}" for k, v in last.items()))
 
@@ -126,24 +140,24 @@ def test_dashboards_have_data_from_a_scraped_distributed_run(tmp_path, prometheu
         os.killpg(run.pid, signal.SIGINT)
         (run_dir,) = [p.parent for p in (tmp_path / "runs").glob("*/config.yaml")]
         # summary.json is written when every role has stopped; the driver then lingers.
-        wait(lambda: (run_dir / "summary.json").exists(), 240, "the summary after Ctrl-C", run, lines)
+        wait(lambda: (run_dir / "summary.json").exists(), 600, "the summary after Ctrl-C", run, lines, runs)
         summary = json.loads((run_dir / "summary.json").read_text())
         assert summary["interrupted"] and summary["grad_steps"] > 0
 
         def final(expr, expected, tol=0.0):
             got = prom.query(expr)
             return got and abs(float(got[0]["value"][1]) - expected) <= tol
-        wait(lambda: final(f"sum(decadqn_learner_updates_total{sel})", summary["grad_steps"]), 30,
-             "the learner's final update count")
+        wait(lambda: final(f"sum(decadqn_learner_updates_total{sel})", summary["grad_steps"]), 120,
+             "the learner's final update count", lines=lines, runs=runs)
         from decadqn_core import config as C
 
         t = C.load(run_dir / "config.yaml").train
         # Env steps: the actors' counters; a rollout claimed as the stop arrived may be counted
         # by the run's summary and not by its actor.
         wait(lambda: final(f"sum(decadqn_env_steps_total{sel})", summary["env_steps"], t.num_envs * t.num_steps),
-             30, "the actors' final env steps")
-        wait(lambda: final(f"max(decadqn_test_return{sel})", summary["final_test_return"], 1e-6), 30,
-             "the final greedy test return")
+             120, "the actors' final env steps", lines=lines, runs=runs)
+        wait(lambda: final(f"max(decadqn_test_return{sel})", summary["final_test_return"], 1e-6), 120,
+             "the final greedy test return", lines=lines, runs=runs)
     finally:
         if run.poll() is None:
             os.killpg(run.pid, signal.SIGTERM)

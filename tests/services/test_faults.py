@@ -28,22 +28,15 @@ from services import checkpoint as ckpt
 from services import run_config as RC
 from services.launch import DistributedRun, write_run_file
 from services.learner import LearnerCore
-from svc_helpers import smoke_cfg
+from svc_helpers import log_tail, smoke_cfg, wait_for as svc_wait_for
 
-pytestmark = [pytest.mark.slow, pytest.mark.timeout(900),
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(2400),
               # ray.init forks+execs Ray's processes from this JAX-importing process: harmless.
               pytest.mark.filterwarnings("ignore:os.fork:RuntimeWarning")]
 
 
-def wait_for(predicate, timeout: float, what: str, run_thread: threading.Thread):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        value = predicate()
-        if value:
-            return value
-        assert run_thread.is_alive(), f"the run ended while waiting for {what}"
-        time.sleep(0.5)
-    raise AssertionError(f"timed out after {timeout:.0f}s waiting for {what}")
+def wait_for(predicate, timeout: float, what: str, run_thread: threading.Thread, run_dir=None):
+    return svc_wait_for(predicate, timeout, what, alive=run_thread.is_alive, tail=lambda: log_tail(run_dir))
 
 
 def status(handle) -> dict:
@@ -76,30 +69,53 @@ def test_actor_learner_and_replay_crashes(tmp_path, ray_local):
     t = cfg.train
     run_dir = RunDir.create(cfg, "local")
     write_run_file(run_dir, "local")
-    run = DistributedRun(cfg, run_dir, mode="local", namespace="decadqn-faults")
+    # The run can never finish while the test works on it: the actors take no rollout past
+    # `cap` until released, and each crash is made while they are held where they are
+    # (freeze), so how much they run while a role restarts does not depend on machine speed.
+    per_rollout = t.num_envs * t.num_steps
+    cap = t.total_timesteps - per_rollout
+    run = DistributedRun(cfg, run_dir, mode="local", namespace="decadqn-faults", hold_at_env_steps=cap)
     result: dict = {}
     thread = threading.Thread(target=lambda: result.update(summary=run.train()), daemon=True)
     thread.start()
 
+    def wait(predicate, timeout, what):
+        return wait_for(predicate, timeout, what, thread, run_dir.path)
+
+    def freeze():
+        run.hold(run.claimed_env_steps())
+
+    def unfreeze():
+        assert run.claimed_env_steps() < cap, "the test used up the run's budget before its last check"
+        run.hold(cap)
+
     # -- an actor --------------------------------------------------------------------
-    wait_for(lambda: len(run.actors) == 2 and run.learner is not None, 180, "the roles to start", thread)
-    before = wait_for(lambda: (s := status(run.actors[0])).get("rollouts", 0) >= 3 and s, 300, "actor0 rollouts", thread)
-    wait_for(lambda: status(run.learner).get("grad_steps", 0) >= 4, 300, "the first updates", thread)
+    wait(lambda: len(run.actors) == 2 and run.learner is not None and run.registry is not None, 300,
+         "the roles to start")
+    before = wait(lambda: (s := status(run.actors[0])).get("rollouts", 0) >= 3 and s, 600, "actor0 rollouts")
+    wait(lambda: status(run.learner).get("grad_steps", 0) >= 4, 600, "the first updates")
+    freeze()
     os.kill(before["pid"], signal.SIGKILL)
-    after = wait_for(lambda: (s := status(run.actors[0])).get("incarnation") == 2 and s["rollouts"] >= 2 and s, 240,
-                     "actor0 acting again after its restart", thread)
+    # Restarted, compiled and connected: waiting at the hold, like actor1.
+    wait(lambda: (s := status(run.actors[0])).get("incarnation") == 2 and s.get("state") == "held", 600,
+         "actor0 restarted and waiting at the hold")
+    unfreeze()
+    after = wait(lambda: (s := status(run.actors[0])).get("incarnation") == 2 and s["rollouts"] >= 2 and s, 600,
+                 "actor0 acting again after its restart")
     assert after["pid"] != before["pid"]
     assert replay_info(run)["inserts"] % t.num_envs == 0, "an insert held part of a rollout"
 
     # -- the learner -----------------------------------------------------------------
     ckpt_dir = run_dir.path / "checkpoints" / "learner"
-    wait_for(lambda: ckpt.list_checkpoints(ckpt_dir), 120, "a learner checkpoint", thread)
-    learner = wait_for(lambda: status(run.learner), 60, "the learner's status", thread)
+    wait(lambda: ckpt.list_checkpoints(ckpt_dir), 300, "a learner checkpoint")
+    learner = wait(lambda: status(run.learner), 120, "the learner's status")
+    freeze()
     os.kill(learner["pid"], signal.SIGKILL)
     latest = ckpt.list_checkpoints(ckpt_dir)[-1]  # no new one can appear: the learner is dead
     kept = tmp_path / latest.name  # the restarted learner prunes old checkpoints as it saves new ones
     kept.write_bytes(latest.read_bytes())
-    back = wait_for(lambda: (s := status(run.learner)).get("restored") and s, 240, "the learner restored", thread)
+    back = wait(lambda: (s := status(run.learner)).get("restored") and s, 600, "the learner restored")
+    unfreeze()
     assert back["pid"] != learner["pid"] and back["restored"]["path"] == str(latest)
     saved_steps = int(latest.name.split("-")[1].split(".")[0])
     assert back["restored"]["grad_steps"] == saved_steps and back["grad_steps"] >= saved_steps
@@ -107,23 +123,28 @@ def test_actor_learner_and_replay_crashes(tmp_path, ray_local):
     train, key, counters, _, = ckpt.load(kept, jax.device_get(template.state))
     assert back["restored"]["digest"] == ckpt.digest((train, jax.numpy.asarray(key))), \
         "the restored learner state differs from its checkpoint"
-    wait_for(lambda: status(run.learner).get("grad_steps", 0) > saved_steps + 2, 240, "updates after the restore", thread)
+    wait(lambda: status(run.learner).get("grad_steps", 0) > saved_steps + 2, 600, "updates after the restore")
 
     # -- the replay service ----------------------------------------------------------
-    saved = ray.get(run.replay.checkpoint.remote(), timeout=60)
+    freeze()
+    saved = ray.get(run.replay.checkpoint.remote(), timeout=120)
     with zipfile.ZipFile(saved) as zf:
         meta = json.loads(zf.read("meta.json"))
-    info = wait_for(lambda: replay_info(run), 60, "the replay's status", thread)
+    info = wait(lambda: replay_info(run), 120, "the replay's status")
     os.kill(info["pid"], signal.SIGKILL)
-    back = wait_for(lambda: (s := replay_info(run)).get("pid", info["pid"]) != info["pid"] and s, 240, "the replay restarted", thread)
+    back = wait(lambda: (s := replay_info(run)).get("pid", info["pid"]) != info["pid"] and s, 600,
+                "the replay restarted")
     assert back["restored"] is not None and back["inserts"] >= meta["inserts"]
+    unfreeze()
     grads = status(run.learner).get("grad_steps", 0)
-    wait_for(lambda: replay_info(run).get("inserts", 0) > back["inserts"] + 2 * t.num_envs, 240,
-             "actors inserting into the restarted replay", thread)
-    wait_for(lambda: status(run.learner).get("grad_steps", 0) > grads + 2, 240, "the learner sampling again", thread)
+    wait(lambda: replay_info(run).get("inserts", 0) > back["inserts"] + 2 * t.num_envs, 600,
+         "actors inserting into the restarted replay")
+    wait(lambda: status(run.learner).get("grad_steps", 0) > grads + 2, 600, "the learner sampling again")
 
-    thread.join(timeout=600)
-    assert not thread.is_alive(), "the run did not finish"
+    assert run.claimed_env_steps() < cap, "the run reached its cap before the last check: raise total_timesteps"
+    run.release()
+    thread.join(timeout=1200)
+    assert not thread.is_alive(), "the run did not finish after its release\n" + log_tail(run_dir.path)
     s = result["summary"]
     assert s["completed"] and s["failure"] is None
     assert s["env_steps"] == t.total_timesteps

@@ -11,7 +11,7 @@ import os
 import re
 import signal
 import subprocess
-import time
+import threading
 
 import jax
 import pytest
@@ -21,12 +21,13 @@ from decadqn_core.envs import make_env
 from decadqn_core.rollout import episode_summary, init_carry, make_rollout
 from decadqn_core.update import build
 from services import run_config as RC
-from svc_helpers import DECADQN, REPO, read_rows, run_dirs, train_env
+from svc_helpers import DECADQN, REPO, log_tail, read_rows, run_dirs, train_env, wait_for
 
-pytestmark = [pytest.mark.slow, pytest.mark.timeout(1200)]
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(2400)]
 
 PRESET = "configs/smoke/smax_3m.yaml"
 OVERRIDES = ["train.total_timesteps=40960", "train.test_interval=8192", "services.learner_checkpoint_interval_s=20"]
+HOLD = 20480  # the first session stops taking env steps here; the resumed one finishes
 
 
 def random_policy_return(cfg: C.Config, episodes_envs: int = 64) -> float:
@@ -41,35 +42,36 @@ def random_policy_return(cfg: C.Config, episodes_envs: int = 64) -> float:
     return float(s["return_sum"] / s["episodes"])
 
 
-def wait_for(predicate, timeout: float, what: str, proc: subprocess.Popen | None = None):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        value = predicate()
-        if value:
-            return value
-        if proc is not None and proc.poll() is not None:
-            raise AssertionError(f"run exited early ({proc.returncode}) while waiting for {what}")
-        time.sleep(1.0)
-    raise AssertionError(f"timed out waiting for {what}")
-
-
 def test_local_run_learns_survives_ctrl_c_and_resumes(tmp_path):
     env = train_env(tmp_path)
     runs = tmp_path / "runs"
     sets = [a for o in OVERRIDES + [f"run.run_dir={runs}"] for a in ("--set", o)]
-    proc = subprocess.Popen([DECADQN, "train", "--mode", "local", "--config", PRESET, *sets], cwd=REPO, env=env,
+    # Held at HOLD env steps, the run is still in flight when Ctrl-C comes, however fast
+    # or slow this machine is.
+    proc = subprocess.Popen([DECADQN, "train", "--mode", "local", "--config", PRESET, *sets,
+                             "--hold-at-env-steps", str(HOLD)], cwd=REPO, env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
+    output: list[str] = []
+    reader = threading.Thread(target=lambda: output.extend(proc.stdout), daemon=True)
+    reader.start()
+    run = None
+    alive = lambda: proc.poll() is None
+    tail = lambda: log_tail(run, output)
     try:
-        run = wait_for(lambda: run_dirs(runs)[0] if runs.exists() and run_dirs(runs) else None, 120,
-                       "the run directory", proc)
-        wait_for(lambda: any(r["env_steps"] >= 16384 for r in read_rows(run, "test")), 600,
-                 "a test row past 16384 env steps", proc)
+        run = wait_for(lambda: run_dirs(runs)[0] if runs.exists() and run_dirs(runs) else None, 300,
+                       "the run directory", alive=alive, tail=tail)
+        wait_for(lambda: any(r["env_steps"] >= 16384 for r in read_rows(run, "test")), 1200,
+                 "a test row past 16384 env steps", alive=alive, tail=tail)
+        wait_for(lambda: any("held at " in line for line in output), 600,
+                 f"the run held at {HOLD} env steps", alive=alive, tail=tail)
         os.killpg(proc.pid, signal.SIGINT)  # what Ctrl-C in a terminal does
-        out, _ = proc.communicate(timeout=300)
+        wait_for(lambda: proc.poll() is not None, 900, "the run to checkpoint and exit after Ctrl-C", tail=tail)
+        reader.join(timeout=60)
+        out = "".join(output)
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
-    assert proc.returncode == 130, out
+    assert proc.returncode == 130, tail()
     assert "resume with: decadqn train --resume" in out, out
     assert "upd=" in out and "sps=" in out and "ret=" in out, "no progress bar (env steps, updates, return, steps/s)"
     first = json.loads((run / "summary.json").read_text())
@@ -111,3 +113,32 @@ def test_local_run_learns_survives_ctrl_c_and_resumes(tmp_path):
     baseline = random_policy_return(cfg)
     late = sum(t["test_return"] for t in tests[-2:]) / 2
     assert late >= baseline + 1.5 and late >= tests[0]["test_return"] + 1.5, (baseline, tests)
+
+
+def test_sigterm_stops_a_held_run_as_ctrl_c_does(tmp_path):
+    """`kill PID`, `ray job stop` or a scheduler's preemption send SIGTERM to the driver
+    alone: the run checkpoints every role and writes its summary, as on Ctrl-C."""
+    env = train_env(tmp_path)
+    runs = tmp_path / "runs"
+    hold = 2048
+    proc = subprocess.Popen([DECADQN, "train", "--mode", "local", "--config", "configs/smoke/matrix_climb.yaml",
+                             "--set", f"run.run_dir={runs}", "--set", "train.total_timesteps=200000",
+                             "--no-progress", "--hold-at-env-steps", str(hold)], cwd=REPO, env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
+    output: list[str] = []
+    threading.Thread(target=lambda: output.extend(proc.stdout), daemon=True).start()
+    tail = lambda: log_tail(run_dirs(runs)[0] if runs.exists() and run_dirs(runs) else None, output)
+    try:
+        wait_for(lambda: any("held at " in line for line in output), 600, f"the run held at {hold} env steps",
+                 alive=lambda: proc.poll() is None, tail=tail)
+        proc.send_signal(signal.SIGTERM)
+        wait_for(lambda: proc.poll() is not None, 600, "the run to checkpoint and exit after SIGTERM", tail=tail)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    assert proc.returncode == 130, tail()
+    (run,) = run_dirs(runs)
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["interrupted"] and not summary["completed"] and summary["env_steps"] <= hold
+    assert summary["learner_checkpoint"] and list((run / "checkpoints" / "replay" / "replay").glob("ckpt-*.npz"))
+    assert "SIGTERM: checkpointing and stopping every role" in (run / "logs" / "driver.log").read_text()
