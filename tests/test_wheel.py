@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -30,9 +31,18 @@ def installed(tmp_path_factory):
     # Nothing of this checkout may leak in through the environment.
     env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "VIRTUAL_ENV", "PYTHONHOME")}
     env["PIP_DISABLE_PIP_VERSION_CHECK"] = "1"
-    # Built with this venv's setuptools (no build isolation: nothing to download).
+    # Built from a copy of the checkout's own files (tracked and not ignored), so that neither
+    # a stale build/ of the checkout nor the build's own output touches the checkout; with this
+    # venv's setuptools (no build isolation: nothing to download).
+    src = root / "src"
+    files = subprocess.run(["git", "ls-files", "-z", "--cached", "--others", "--exclude-standard"], cwd=REPO,
+                           capture_output=True, check=True).stdout.decode().split("\0")
+    for name in filter(None, files):
+        if (REPO / name).is_file():
+            (src / name).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(REPO / name, src / name)
     _run([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "--no-build-isolation", "-w", root / "dist",
-          REPO], REPO, env, 300)
+          src], src, env, 300)
     (wheel,) = (root / "dist").glob("decadqn-*.whl")
     venv = root / "venv"
     _run([sys.executable, "-m", "venv", venv], root, env, 120)
@@ -86,5 +96,5 @@ def test_installed_commands_run_from_an_empty_directory(installed, tmp_path):
           "--set", "run.progress_bar=false"], empty, env, 600)
     (summary,) = runs.glob("*/summary.json")
     s = json.loads(summary.read_text())
-    assert s["completed"] and s["env_steps"] == 2048, s
+    assert s["env_steps"] == 2048 and s["final_test_return"] is not None, s
     assert not list(empty.iterdir()), "the run wrote into the working directory"
