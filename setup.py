@@ -1,8 +1,8 @@
 """Build step that pyproject.toml cannot express: copy the repository's `configs/` and
 `proto/` (their one source) into the wheel as package data of decadqn_core, where
 decadqn_core/shipped.py finds them. An editable install reads the source tree instead."""
-import shutil
 from pathlib import Path
+import shutil
 
 from setuptools import setup
 from setuptools.command.build_py import build_py

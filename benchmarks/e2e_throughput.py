@@ -5,7 +5,8 @@
 Each mode trains the same config for N env steps; rates are measured once learning runs
 (from the second curve row after the first update on, so compiles and the learning_starts
 phase are left out). With --repeat R the modes take turns R times (machine load drifts)
-and the table shows medians, with the range of the ratio to fused over the rounds: env steps/s and updates/s, and for the distributed runs the learner's
+and the table shows medians, with the range of the ratio to fused over the rounds: env
+steps/s and updates/s, and for the distributed runs the learner's
 fraction of time waiting for data, the policy lag (updates the learner had made beyond the
 parameters a rollout acted with) and the sample age (updates between acting and learning
 from a sequence: policy lag plus time in replay). The local runs are real `decadqn train
@@ -16,12 +17,12 @@ from __future__ import annotations
 import argparse
 import json
 import os
+from pathlib import Path
 import platform
 import subprocess
 import sys
 import tempfile
 import time
-from pathlib import Path
 
 import numpy as np
 
@@ -116,7 +117,7 @@ def main() -> int:
         runs = [r[i] for r in rounds]
         ratios = [r[i].get("env_steps_per_s", 0) / r[0]["env_steps_per_s"] for r in rounds]
         span = f" ({min(ratios):.2f}-{max(ratios):.2f})" if len(ratios) > 1 else ""
-        get = lambda key: med([r.get(key) for r in runs])
+        get = lambda key, runs=runs: med([r.get(key) for r in runs])
         wait = get("learner_wait_frac")
         print(f"| {first['mode']} | {first['actors']} | {fmt(get('env_steps_per_s'), '.0f')} | "
               f"{fmt(get('updates_per_s'), '.2f')} | {med(ratios):.2f}x{span} | "

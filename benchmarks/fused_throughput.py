@@ -57,7 +57,7 @@ def main(argv=None) -> int:
         runs[algo] = {"trainer": trainer, "state": state, "cfg": cfg, "compile_s": time.perf_counter() - t0,
                       "sps": [], "ups": []}
     for _ in range(args.repeats):
-        for algo, r in runs.items():
+        for r in runs.values():
             r["state"], sps, ups = measure(r["trainer"], r["state"], args.iterations)
             r["sps"].append(sps)
             r["ups"].append(ups)

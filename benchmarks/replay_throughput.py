@@ -12,12 +12,12 @@ both, one after the other, each phase repeated and the best run kept (the machin
 from __future__ import annotations
 
 import argparse
+from concurrent import futures
 import os
 import platform
 import subprocess
 import sys
 import time
-from concurrent import futures
 
 import grpc
 import numpy as np

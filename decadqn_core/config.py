@@ -8,9 +8,9 @@ JAX compilation happens.
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 import types
 import typing
-from pathlib import Path
 from typing import Any, Literal, get_args, get_origin
 
 import yaml
@@ -273,7 +273,8 @@ def from_dict(data: dict) -> Config:
     for name in per_algo:
         if name not in ALGO_NAMES:
             raise ConfigError(f"per_algo.{name}: unknown algorithm; valid choices: {list(ALGO_NAMES)}")
-    algo = (data.get("algo") or {}).get("name", AlgoConfig.name) if isinstance(data.get("algo"), dict) else AlgoConfig.name
+    algo_section = data.get("algo")
+    algo = (algo_section or {}).get("name", AlgoConfig.name) if isinstance(algo_section, dict) else AlgoConfig.name
     if algo in per_algo:
         data = _deep_merge(data, per_algo[algo])
     return validate(build_typed(Config, data))

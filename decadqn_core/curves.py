@@ -9,8 +9,8 @@ from __future__ import annotations
 import json
 import logging
 import math
-import time
 from pathlib import Path
+import time
 
 import numpy as np
 import yaml

@@ -7,6 +7,7 @@ draws the progress bar.
 """
 from __future__ import annotations
 
+from collections.abc import Callable
 import time
 
 import flax.struct

@@ -60,6 +60,7 @@ def make_optimizer(cfg: Config, separate: bool, shared_agents: bool) -> optax.Gr
         return optax.chain(optax.clip_by_global_norm(clip), _base(cfg))
     agent_clip = optax.clip_by_global_norm(clip) if shared_agents else clip_by_norm_per_agent(clip)
     return optax.multi_transform(
-        {"agent": optax.chain(agent_clip, _base(cfg)), "critic": optax.chain(optax.clip_by_global_norm(clip), _base(cfg))},
-        lambda params: {k: jax.tree_util.tree_map(lambda _: k, v) for k, v in params.items()},
+        {"agent": optax.chain(agent_clip, _base(cfg)),
+         "critic": optax.chain(optax.clip_by_global_norm(clip), _base(cfg))},
+        lambda params: {k: jax.tree_util.tree_map(lambda _: k, v) for k, v in params.items()},  # noqa: B023 - used at once
     )

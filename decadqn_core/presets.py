@@ -4,7 +4,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from decadqn_core import shipped
-from decadqn_core.config import ConfigError, OVERCOOKED_V2_LAYOUTS, SMAX_MAPS
+from decadqn_core.config import OVERCOOKED_V2_LAYOUTS, SMAX_MAPS, ConfigError
 
 CONFIG_DIR = shipped.directory("configs")
 

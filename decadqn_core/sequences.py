@@ -8,8 +8,6 @@ first rollout the overlap is padding (valid=False).
 """
 from __future__ import annotations
 
-from typing import NamedTuple
-
 import flax.struct
 import jax
 import jax.numpy as jnp

@@ -9,7 +9,7 @@ rollouts of the fused trainer, whichever mode counts them.
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Callable
+from typing import Any
 
 import flax.struct
 import jax

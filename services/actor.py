@@ -259,7 +259,8 @@ class ActorLoop(Worker):
         return {
             "index": self.index, "state": self.state, "error": self.error, "finished": self.finished,
             "incarnation": self.incarnation, "rollouts": self.rollouts, "env_steps": self.env_steps,
-            "inserted": self.inserted, "lost": self.lost, "global_inserts": self.global_inserts, "param_version": self.param_version,
+            "inserted": self.inserted, "lost": self.lost, "global_inserts": self.global_inserts,
+            "param_version": self.param_version,
             "param_fetches": self.params.fetches, "param_errors": self.params.errors, "pid": os.getpid(),
         }
 

@@ -10,13 +10,13 @@ from __future__ import annotations
 import hashlib
 import logging
 import os
-import re
 from pathlib import Path
+import re
 from typing import Any
 
+from flax import serialization
 import jax
 import numpy as np
-from flax import serialization
 
 from decadqn_core.atomic_file import write_atomic
 

@@ -3,14 +3,14 @@ TLS, health, bind-address policy and retries. Used by the replay service and by 
 parameter service, so both behave the same towards operators and clients."""
 from __future__ import annotations
 
+from collections.abc import Callable, Iterable, Sequence
 import hmac
 import ipaddress
 import logging
 import os
+from pathlib import Path
 import random
 import time
-from collections.abc import Callable, Iterable, Sequence
-from pathlib import Path
 from typing import TypeVar
 
 import grpc

@@ -9,23 +9,23 @@ it stops the actors, checkpoints learner and replay, and writes the summary.
 from __future__ import annotations
 
 import collections
+from dataclasses import dataclass, field
 import json
 import logging
 import os
+from pathlib import Path
 import secrets
 import signal
 import threading
 import time
 import traceback
-from dataclasses import dataclass, field
-from pathlib import Path
 
 import ray
 
 from decadqn_core import config as C
 from decadqn_core.curves import RunDir, train_row
-from services import run_config as RC
 from services import ray_roles
+from services import run_config as RC
 
 log = logging.getLogger("decadqn.driver")
 

@@ -16,10 +16,10 @@ from __future__ import annotations
 
 import math
 import os
+from pathlib import Path
 import queue
 import threading
 import time
-from pathlib import Path
 
 import grpc
 import jax
@@ -35,7 +35,6 @@ from services import run_config as RC
 from services.params.server import ParameterServer
 from services.replay.client import ReplayClient
 from services.role_base import Worker, role_logger
-
 
 # With every sequence of the run in replay, this long without a batch means the rate
 # limiter will admit none (samples and inserts are both final).

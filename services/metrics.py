@@ -22,10 +22,10 @@ import json
 import logging
 import math
 import os
+from pathlib import Path
 import re
 import socket
 import threading
-from pathlib import Path
 from typing import Any, Iterable, Mapping
 
 from prometheus_client import CollectorRegistry, Counter, Gauge, start_http_server

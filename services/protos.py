@@ -7,10 +7,10 @@ the result; tests/replay/test_replay_protos.py fails when the committed stubs dr
 """
 from __future__ import annotations
 
-import re
-import sys
 from importlib import resources
 from pathlib import Path
+import re
+import sys
 
 from decadqn_core import shipped
 

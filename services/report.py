@@ -20,8 +20,8 @@ import argparse
 import dataclasses
 import json
 import math
-import sys
 from pathlib import Path
+import sys
 
 import numpy as np
 import yaml

@@ -5,10 +5,10 @@ from __future__ import annotations
 
 import logging
 import os
+from pathlib import Path
 import threading
 import time
 import traceback
-from pathlib import Path
 
 
 def jax_env(threads: int, compile_cache: str) -> dict[str, str]:

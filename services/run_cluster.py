@@ -71,7 +71,8 @@ def probe_cluster(address: str | None = None, timeout: float = 5.0) -> str:
             stub.GetClusterId(gcs_service_pb2.GetClusterIdRequest(), timeout=timeout, metadata=metadata)
         except grpc.RpcError as err:
             if err.code() == grpc.StatusCode.UNAUTHENTICATED:
-                where = "no token found" if not metadata else "the token from RAY_AUTH_TOKEN, RAY_AUTH_TOKEN_PATH or ~/.ray/auth_token"
+                where = ("no token found" if not metadata
+                         else "the token from RAY_AUTH_TOKEN, RAY_AUTH_TOKEN_PATH or ~/.ray/auth_token")
                 raise PreflightError(f"cluster mode: the Ray cluster at {gcs} rejected {where} "
                                      f"(token authentication is on by default in Ray 2.60)") from None
             raise PreflightError(f"cluster mode: the Ray cluster at {gcs} did not answer: {err.code().name}") from None

@@ -8,6 +8,7 @@ from decadqn_core.config import Config
 from decadqn_core.envs.base import EnvSpec
 from services.replay.spec import FieldSpec, TableSpec
 
+
 # Bounds the replay checks on every insert, beyond dtype and shape.
 def _bounds(name: str, spec: EnvSpec) -> tuple[float | None, float | None]:
     if name == "action":

@@ -1,7 +1,8 @@
 """`decadqn sweep SWEEP.yaml`: algorithms × environments × seeds, fanned out over Ray.
 
     decadqn sweep configs/sweeps/ci.yaml [--out DIR] [--concurrency N] [--dry-run]
-    ray job submit --working-dir . -- python -m services.cli sweep configs/sweeps/paper_smax.yaml --out /shared/sweeps/smax
+    ray job submit --working-dir . -- \
+        python -m services.cli sweep configs/sweeps/paper_smax.yaml --out /shared/sweeps/smax
 
 Each run is one Ray task with the sweep's resource request (num_cpus, num_gpus), writing
 into a directory fixed by its coordinates, SWEEP_DIR/<environment>/<algorithm>/seed<k>/,
@@ -20,11 +21,11 @@ import dataclasses
 import json
 import math
 import os
+from pathlib import Path
 import re
 import sys
 import time
 import traceback
-from pathlib import Path
 from typing import Any
 
 import yaml

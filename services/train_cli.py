@@ -10,8 +10,8 @@ with exit status 2 and a message that names the culprit.
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
+import sys
 
 from decadqn_core import config as C
 from decadqn_core import presets

@@ -3,7 +3,7 @@ network that turns per-agent utilities (or the joint history) into a centralized
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Callable
+from typing import Callable
 
 from decadqn_core.algos import dec_adqn, factorized
 from decadqn_core.algos.common import LossFn, Model

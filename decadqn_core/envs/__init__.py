@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import importlib
 
-from decadqn_core.config import EnvConfig, ConfigError, ENV_NAMES
+from decadqn_core.config import ENV_NAMES, ConfigError, EnvConfig
 from decadqn_core.envs.base import EnvAdapter, EnvSpec, TimeStep
 
 _MODULES = {

@@ -67,7 +67,8 @@ class AgentNetwork:
         # parameters turns the convolutions into grouped ones, which XLA's CPU backend runs
         # (and differentiates) several times slower.
         outs = [
-            self.module.apply(jax.tree_util.tree_map(lambda x: x[i], params), h0[..., i, :], obs[:, :, i], first)
+            self.module.apply(jax.tree_util.tree_map(lambda x: x[i], params),  # noqa: B023 - used at once
+                              h0[..., i, :], obs[:, :, i], first)
             for i in range(self.num_agents)
         ]
         return jnp.stack([o[0] for o in outs], -2), jnp.stack([o[1] for o in outs], 2)

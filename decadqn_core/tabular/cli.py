@@ -10,13 +10,13 @@ import time
 
 import numpy as np
 
+from . import problems
 from .dapi import CERTIFICATE_TOLERANCE, run_restarts
 from .dpomdp_parser import read_dpomdp
 from .errors import ProblemFileError
 from .evaluation import resolve_discount
 from .matrix_game import read_matrix_game
 from .model import DecPOMDP
-from . import problems
 
 
 def _parser() -> argparse.ArgumentParser:

@@ -68,7 +68,8 @@ def sample_targets(model: DecPOMDP, policy: JointPolicy, agent: int, episodes: i
     return Targets(**{k: np.concatenate(v) for k, v in out.items()})
 
 
-def fit_tabular(targets: Targets, n_actions: int, history_counts: list[int]) -> tuple[list[np.ndarray], list[np.ndarray]]:
+def fit_tabular(targets: Targets, n_actions: int,
+                history_counts: list[int]) -> tuple[list[np.ndarray], list[np.ndarray]]:
     """Least squares over one free parameter per (τ_i, u_i) = the sample mean per cell.
     Returns per depth the (AOHs, A_i) estimates (NaN where no sample fell) and sample counts."""
     estimates, counts = [], []

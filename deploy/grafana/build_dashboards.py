@@ -11,8 +11,8 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from pathlib import Path
+import sys
 
 HERE = Path(__file__).resolve().parent
 OUT = HERE / "dashboards"
@@ -20,6 +20,12 @@ DATASOURCE = {"type": "prometheus", "uid": "decadqn-prometheus"}  # provisioning
 SEL = 'run=~"$run", algorithm=~"$algorithm", environment=~"$environment"'
 RUN = "run, algorithm, environment, seed"  # one series per run, whatever processes export it
 
+
+
+def latency_quantile(q: float, kind: str) -> str:
+    """The q-quantile of the replay's insert or sample latency, per run and table."""
+    return (f"histogram_quantile({q}, sum by (run, table, le) ("
+            f"rate(decadqn_replay_{kind}_latency_seconds_bucket{{{SEL}}}[$__rate_interval])))")
 
 def variables(source_metric: str) -> dict:
     """environment -> algorithm -> run, each narrowed by the ones before it."""
@@ -258,14 +264,8 @@ def replay() -> dict:
     L.timeseries("Rate limiter cursor", "inserts * samples_per_insert - samples; the limiter keeps it in a band.",
                  [(f"max by ({r}) (decadqn_replay_rate_limiter_cursor{{{SEL}}})", "{{run}} {{table}}")])
     L.timeseries("Insert and sample latency (p50, p99)", "Per request, rate-limiter wait included.",
-                 [(f"histogram_quantile(0.5, sum by (run, table, le) (rate(decadqn_replay_insert_latency_seconds_bucket"
-                   f"{{{SEL}}}[$__rate_interval])))", "{{run}} insert p50"),
-                  (f"histogram_quantile(0.99, sum by (run, table, le) (rate(decadqn_replay_insert_latency_seconds_bucket"
-                   f"{{{SEL}}}[$__rate_interval])))", "{{run}} insert p99"),
-                  (f"histogram_quantile(0.5, sum by (run, table, le) (rate(decadqn_replay_sample_latency_seconds_bucket"
-                   f"{{{SEL}}}[$__rate_interval])))", "{{run}} sample p50"),
-                  (f"histogram_quantile(0.99, sum by (run, table, le) (rate(decadqn_replay_sample_latency_seconds_bucket"
-                   f"{{{SEL}}}[$__rate_interval])))", "{{run}} sample p99")], unit="s")
+                 [(latency_quantile(q, kind), f"{{{{run}}}} {kind} p{int(q * 100)}")
+                  for kind in ("insert", "sample") for q in (0.5, 0.99)], unit="s")
     L.timeseries("Time since the last replay checkpoint", "Age of the newest checkpoint of each table.",
                  [(f"time() - max by ({r}) (decadqn_replay_last_checkpoint_timestamp_seconds{{{SEL}}})",
                    "{{run}} {{table}}")], unit="s")

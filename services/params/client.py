@@ -7,11 +7,11 @@ rollout; the caller keeps acting with the parameters it has.
 """
 from __future__ import annotations
 
+from collections.abc import Callable
+from dataclasses import dataclass
 import logging
 import threading
 import time
-from collections.abc import Callable
-from dataclasses import dataclass
 
 import grpc
 

@@ -7,8 +7,8 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 
-import numpy as np
 from flax import traverse_util
+import numpy as np
 
 SEP = "/"
 

@@ -6,11 +6,11 @@ Auth, health, TLS and message limits are those of the replay service (grpc_commo
 """
 from __future__ import annotations
 
+from collections.abc import Mapping
+from concurrent.futures import ThreadPoolExecutor
 import logging
 import random
 import threading
-from concurrent.futures import ThreadPoolExecutor
-from collections.abc import Mapping
 
 import grpc
 

@@ -11,11 +11,11 @@ from __future__ import annotations
 import json
 import logging
 import os
+from pathlib import Path
 import re
 import threading
 import time
 import zipfile
-from pathlib import Path
 
 import numpy as np
 
@@ -108,7 +108,8 @@ def load(path: str | os.PathLike) -> tuple[dict, TableSpec, dict[str, np.ndarray
     with zipfile.ZipFile(path) as zf:
         meta = json.loads(zf.read("meta.json"))
         if meta.get("format") != FORMAT or meta.get("version") != VERSION:
-            raise CheckpointError(f"{path}: not a {FORMAT} v{VERSION} file ({meta.get('format')} v{meta.get('version')})")
+            raise CheckpointError(f"{path}: not a {FORMAT} v{VERSION} file "
+                                  f"({meta.get('format')} v{meta.get('version')})")
         spec = TableSpec.from_dicts(meta["spec"])
         arrays = {}
         for field in spec.fields:
@@ -130,7 +131,8 @@ def _meta(state: dict) -> dict:
         "table": state["name"], "max_size": state["max_size"], "size": state["size"],
         "inserts": state["inserts"], "samples": state["samples"],
         "spec": state["spec"].to_dicts(),
-        "rate_limiter": {k: state["rate_limiter"][k] for k in ("min_size", "samples_per_insert", "error_buffer", "cursor")},
+        "rate_limiter": {k: state["rate_limiter"][k]
+                         for k in ("min_size", "samples_per_insert", "error_buffer", "cursor")},
         "stats": {"inserted_bytes": stats.inserted_bytes, "sampled_bytes": stats.sampled_bytes},
         "rng": state["rng"],
     }

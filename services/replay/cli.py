@@ -4,10 +4,10 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+from pathlib import Path
 import signal
 import sys
 import threading
-from pathlib import Path
 
 from services import grpc_common
 from services.replay.messages import DEFAULT_TABLE
@@ -24,8 +24,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--tls-cert", help="PEM certificate (chain) of the server; enables TLS with --tls-key")
     p.add_argument("--tls-key", help="PEM private key of the server")
     p.add_argument("--table", default=DEFAULT_TABLE, help=f"table name (default {DEFAULT_TABLE})")
-    p.add_argument("--spec", help="JSON file: list of {name, dtype, shape, low?, high?}; "
-                                  "'overcooked-paper' for the OvercookedV2 paper preset; default: from the first insert")
+    p.add_argument("--spec", help="JSON file: list of {name, dtype, shape, low?, high?}; 'overcooked-paper' "
+                                  "for the OvercookedV2 paper preset; default: from the first insert")
     p.add_argument("--max-size", type=int, default=10_000, help="capacity in sequences (FIFO eviction)")
     p.add_argument("--min-size", type=int, default=1, help="sequences stored before sampling may start")
     p.add_argument("--samples-per-insert", type=float, default=None,

@@ -16,13 +16,13 @@ connection is sent again and may be stored twice.
 """
 from __future__ import annotations
 
+from collections import deque
+from collections.abc import Iterator, Mapping, Sequence
 import logging
 import math
 import queue
 import threading
 import time
-from collections import deque
-from collections.abc import Iterator, Mapping, Sequence
 
 import grpc
 import numpy as np

@@ -10,13 +10,12 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
-import numpy as np
 from google.protobuf.message import DecodeError
+import numpy as np
 
 from services.proto_gen.decadqn.v1 import replay_pb2
 from services.replay.tensors import TensorView, decode_entry, encode_arrays, encode_entry, from_tensor
 from services.replay.wire import LEN, VARINT, WireError, expect, fields, len_prefix, read_int64s, read_str, tag, varint
-
 
 SERVICE_NAME = "decadqn.v1.ReplayService"
 DEFAULT_TABLE = "replay"  # what an empty table name in a request means

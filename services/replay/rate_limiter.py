@@ -8,8 +8,8 @@ lock: the table calls it under its own, so counters and buffer contents move tog
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
+import math
 
 
 @dataclass

@@ -1,20 +1,20 @@
 """The replay gRPC server: tables, validation, rate limiting, auth, health, checkpoints, metrics."""
 from __future__ import annotations
 
+from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
 import logging
 import queue
 import re
 import threading
 import time
-from collections.abc import Iterator
-from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field
 
 import grpc
 
 from services import grpc_common
 from services.proto_gen.decadqn.v1 import replay_pb2
-from services.replay.checkpoint import CheckpointError, Checkpointer
+from services.replay.checkpoint import Checkpointer, CheckpointError
 from services.replay.messages import DEFAULT_TABLE, SERVICE_NAME, InsertMessage, decode_insert, encode_sample
 from services.replay.metrics import ReplayMetrics
 from services.replay.rate_limiter import RateLimiter

@@ -5,10 +5,10 @@ contract in docs/design.md, with the sizes an environment adapter reports.
 """
 from __future__ import annotations
 
-import math
-import re
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
+import math
+import re
 
 import numpy as np
 

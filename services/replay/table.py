@@ -7,11 +7,11 @@ half-written sequence, and an insert is stored whole or not at all.
 """
 from __future__ import annotations
 
-import threading
-import time
 from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
 from dataclasses import dataclass
+import threading
+import time
 
 import numpy as np
 
@@ -83,7 +83,8 @@ class Table:
             if self.spec is None:
                 self._allocate(spec)
             elif spec != self.spec:
-                raise SpecMismatch(f"table {self.name}: spec {spec.to_dicts()} differs from the table's {self.spec.to_dicts()}")
+                raise SpecMismatch(f"table {self.name}: spec {spec.to_dicts()} differs from the table's "
+                                   f"{self.spec.to_dicts()}")
             return self.spec
 
     @property

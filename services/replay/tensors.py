@@ -7,9 +7,9 @@ buffers and decoding yields TensorViews over the received bytes. Either way deco
 """
 from __future__ import annotations
 
+from collections.abc import Mapping, Sequence
 import functools
 import math
-from collections.abc import Mapping, Sequence
 
 import numpy as np
 

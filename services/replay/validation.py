@@ -90,7 +90,8 @@ def _check_values(f, a: np.ndarray) -> None:
         finite = np.isfinite(a)
         if not finite.all():
             where = np.unravel_index(np.argmin(finite), a.shape)
-            raise _invalid("non_finite", f"field {f.name}: non-finite value {a[where]} at index {list(map(int, where))}")
+            raise _invalid("non_finite",
+                           f"field {f.name}: non-finite value {a[where]} at index {list(map(int, where))}")
     elif kind == "b":
         # Any byte other than 0/1 is a bool numpy would silently treat as True.
         raw = a.view(np.uint8)
