@@ -145,7 +145,11 @@ class RayHead:
         self.sd_dir = self.temp / "prometheus_sd"
         self.sd_dir.mkdir()
         self.env["DECADQN_PROM_SD_DIR"] = str(self.sd_dir)
-        ports = [free_port() for _ in range(7)]
+        ports: list[int] = []  # distinct: free_port() may hand out the same one twice
+        while len(ports) < 7:
+            port = free_port()
+            if port not in ports:
+                ports.append(port)
         self.dashboard_port, self.metrics_port = ports[1], ports[6]
         self.dashboard = f"http://127.0.0.1:{self.dashboard_port}"
         self.log = self.temp / "ray_start.log"
@@ -157,7 +161,8 @@ class RayHead:
              f"--ray-client-server-port={ports[4]}", f"--runtime-env-agent-port={ports[5]}",
              f"--metrics-export-port={ports[6]}", f"--temp-dir={self.temp / 'ray'}", "--disable-usage-stats"],
             stdout=self.log.open("w"), stderr=subprocess.STDOUT, env=self.env, start_new_session=True)
-        deadline = time.monotonic() + 120
+        up_s = 300  # generous: the loop ends as soon as the dashboard answers; a loaded machine is slow
+        deadline = time.monotonic() + up_s
         while True:
             if self.proc.poll() is not None:
                 raise RuntimeError("ray start failed:\n" + self.log.read_text())
@@ -169,7 +174,7 @@ class RayHead:
             except OSError:
                 if time.monotonic() > deadline:
                     self.stop()
-                    raise RuntimeError("the Ray dashboard did not come up:\n" + self.log.read_text())
+                    raise RuntimeError(f"the Ray dashboard did not come up within {up_s} s:\n" + self.log.read_text())
                 time.sleep(0.5)
 
     @property

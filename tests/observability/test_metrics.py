@@ -14,7 +14,7 @@ from decadqn_core import config as C
 from decadqn_core import presets
 from services import metrics as M
 
-pytestmark = pytest.mark.timeout(60)
+pytestmark = pytest.mark.timeout(600)
 
 LABELS = {"run": "r1", "algorithm": "dec_adqn", "environment": "matrix_game", "seed": "3"}
 
@@ -150,7 +150,8 @@ def test_exporter_and_discovery_file(tmp_path):
     served = M.ServedMetrics(M.RunLabels(**LABELS), mc, role="fused")
     try:
         served.observe_row(train_row(64, 1))
-        text = urllib.request.urlopen(f"http://127.0.0.1:{served.port}/metrics", timeout=5).read().decode()
+        # A generous limit: the answer comes as soon as the exporter thread gets to run.
+        text = urllib.request.urlopen(f"http://127.0.0.1:{served.port}/metrics", timeout=60).read().decode()
         assert 'decadqn_env_steps_total{algorithm="dec_adqn",environment="matrix_game",run="r1",seed="3"} 64.0' in text
         files = list(sd.glob("*.json"))
         assert files == [served.target.path]
@@ -170,7 +171,7 @@ def test_stale_discovery_files_of_dead_processes_are_pruned(tmp_path):
             "{'run': 'gone', 'algorithm': 'a', 'environment': 'e', 'seed': '0'}, 'actor'); print(t.path)")
     # The child exits without removing its file (as a killed process would: os._exit skips atexit).
     out = subprocess.run([sys.executable, "-c", code + "; import os; os._exit(0)", str(sd)],
-                         capture_output=True, text=True, timeout=60, check=True)
+                         capture_output=True, text=True, timeout=300, check=True)
     left = sd / out.stdout.strip().split("/")[-1]
     assert left.exists()
     mine = M.register_target(sd, "127.0.0.1", 9998, LABELS, "learner")

@@ -13,7 +13,24 @@ import yaml
 
 from obs_helpers import ROOT, Prometheus, RayHead, free_port, scrape_config_for_test
 
-pytestmark = [pytest.mark.slow, pytest.mark.timeout(600)]
+# A safety net, not a speed check (the head's start counts in the first test's time).
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(3600)]
+
+# Limits for what will happen: generous, each wait returns as soon as it has happened, and a
+# loaded machine may take many times longer than an idle one.
+JOB_S, REPORT_S, SCRAPE_S = 1500, 600, 300
+
+
+def submit(head, *entrypoint: str):
+    """`ray job submit` of one sweep; a job that does not finish in JOB_S fails the test with
+    what it said so far."""
+    try:
+        return head.submit(*entrypoint, timeout=JOB_S)
+    except subprocess.TimeoutExpired as err:
+        said = "".join(x.decode(errors="replace") if isinstance(x, bytes) else (x or "")
+                       for x in (err.stdout, err.stderr))
+        pytest.fail(f"`ray job submit {' '.join(entrypoint)}` did not finish within {JOB_S}s; it said:\n"
+                    f"{said[-6000:]}")
 
 
 @pytest.fixture(scope="module")
@@ -36,9 +53,7 @@ def test_ci_sweep_through_ray_job_submit_then_report_and_rerun(tmp_path, ray_hea
         prom = Prometheus(binary, scrape_config_for_test(ray_head.sd_dir, port, ray_head.sd_file),
                           tmp_path / "prom", port)
     try:
-        started = time.monotonic()
-        r = ray_head.submit("python", "-m", "services.cli", "sweep", "configs/sweeps/ci.yaml", "--out", str(out))
-        first_s = time.monotonic() - started
+        r = submit(ray_head, "python", "-m", "services.cli", "sweep", "configs/sweeps/ci.yaml", "--out", str(out))
         assert r.returncode == 0, r.stdout[-4000:] + r.stderr[-4000:]
         assert "succeeded" in r.stdout + r.stderr
         s = summary_of(out)
@@ -55,9 +70,10 @@ def test_ci_sweep_through_ray_job_submit_then_report_and_rerun(tmp_path, ray_hea
 
         if prom is not None:
             # Ray's own metrics, found through the discovery file Ray's head writes.
-            deadline = time.monotonic() + 60
+            deadline = time.monotonic() + SCRAPE_S
             while not prom.query('up{job="ray"} == 1'):
-                assert time.monotonic() < deadline, prom.targets()
+                assert time.monotonic() < deadline, \
+                    f"Prometheus found no up Ray target within {SCRAPE_S}s; its targets: {prom.targets()}"
                 time.sleep(1)
             assert prom.query('count({job="ray", __name__=~"ray_.+"})')
             # The runs were scraped while they ran (their targets are gone now: look back).
@@ -66,8 +82,8 @@ def test_ci_sweep_through_ray_job_submit_then_report_and_rerun(tmp_path, ray_hea
 
         # The report holds the runs' numbers.
         rep = subprocess.run([sys.executable, "-m", "services.cli", "report", str(out)], capture_output=True,
-                             text=True, timeout=180, cwd=ROOT)
-        assert rep.returncode == 0, rep.stderr
+                             text=True, timeout=REPORT_S, cwd=ROOT)
+        assert rep.returncode == 0, rep.stdout[-4000:] + rep.stderr[-4000:]
         assert (out / "report" / "matrix_game.png").stat().st_size > 5000
         assert (out / "report" / "curves.png").exists()
         res = json.loads((out / "report" / "results.json").read_text())["results"]["matrix_game"]
@@ -79,13 +95,12 @@ def test_ci_sweep_through_ray_job_submit_then_report_and_rerun(tmp_path, ray_hea
         for e in s["runs"]:
             assert f"| {e['seed']} | finished | {e['env_steps']} |" in md
 
-        # A rerun skips every finished run and leaves their files alone.
+        # A rerun skips every finished run and leaves their files alone. (Whether it is also
+        # quicker than the first is the machine's business: what it did is checked instead.)
         before = {e["key"]: (out / e["key"] / "summary.json").stat().st_mtime_ns for e in s["runs"]}
-        started = time.monotonic()
-        r2 = ray_head.submit("python", "-m", "services.cli", "sweep", "configs/sweeps/ci.yaml", "--out", str(out))
+        r2 = submit(ray_head, "python", "-m", "services.cli", "sweep", "configs/sweeps/ci.yaml", "--out", str(out))
         assert r2.returncode == 0, r2.stdout[-4000:] + r2.stderr[-4000:]
         assert "4 already finished (skipped), 0 to run" in r2.stdout
-        assert time.monotonic() - started < first_s
         s2 = summary_of(out)
         assert s2["counts"]["skipped"] == 4 and all(e["skipped"] for e in s2["runs"])
         assert before == {e["key"]: (out / e["key"] / "summary.json").stat().st_mtime_ns for e in s2["runs"]}
@@ -108,7 +123,7 @@ def test_a_failed_run_does_not_stop_the_sweep(tmp_path, ray_head):
         "overrides": {"train.total_timesteps": 1500, "train.test_interval": 1000, "train.log_interval": 512},
     }))
     out = tmp_path / "mixed"
-    r = ray_head.submit("python", "-m", "services.cli", "sweep", str(sweep), "--out", str(out))
+    r = submit(ray_head, "python", "-m", "services.cli", "sweep", str(sweep), "--out", str(out))
     assert r.returncode != 0, "the job fails when a run failed"
     s = summary_of(out)
     states = {e["key"]: e for e in s["runs"]}
@@ -132,7 +147,7 @@ def test_a_cluster_mode_sweep_run_joins_the_jobs_cluster(tmp_path, ray_head):
         "overrides": {"train.total_timesteps": 1500, "train.test_interval": 1000, "train.log_interval": 512},
     }))
     out = tmp_path / "clu"
-    r = ray_head.submit("python", "-m", "services.cli", "sweep", str(sweep), "--out", str(out))
+    r = submit(ray_head, "python", "-m", "services.cli", "sweep", str(sweep), "--out", str(out))
     assert r.returncode == 0, r.stdout[-4000:] + r.stderr[-4000:]
     run = out / "climb" / "vdn" / "seed0"
     summary = json.loads((run / "summary.json").read_text())

@@ -32,7 +32,7 @@ def free_port() -> int:
 class ServerProcess:
     """`python -m services.replay.cli ARGS` until stop(); waits for its ready line."""
 
-    def __init__(self, *args: str, env: dict | None = None, port: int = 0, ready_timeout: float = 30.0):
+    def __init__(self, *args: str, env: dict | None = None, port: int = 0, ready_timeout: float = 120.0):
         self.port = port
         self.args = ["--port", str(port), *args]
         # A token in the developer's environment must not leak into servers meant to run without one.
@@ -45,8 +45,10 @@ class ServerProcess:
         self._reader = threading.Thread(target=self._read, daemon=True)
         self._reader.start()
         if not self._ready.wait(ready_timeout):
+            code = self.proc.poll()
             self.kill()
-            raise RuntimeError("replay server did not start:\n" + "".join(self.lines))
+            raise RuntimeError(f"replay server did not print its ready line within {ready_timeout:g}s "
+                               f"(exit status {code}); its output:\n" + "".join(self.lines))
         line = next(l for l in self.lines if l.startswith("replay serving on"))
         self.target = line.split()[3]
         self.port = int(self.target.rsplit(":", 1)[1])
@@ -61,14 +63,19 @@ class ServerProcess:
     def output(self) -> str:
         return "".join(self.lines)
 
-    def stop(self, sig: int = signal.SIGTERM, timeout: float = 30.0) -> int:
+    def tail(self, n: int = 40) -> str:
+        """The server's last n output lines, for failure messages."""
+        return "".join(self.lines[-n:])
+
+    def stop(self, sig: int = signal.SIGTERM, timeout: float = 120.0) -> int:
         if self.proc.poll() is None:
             self.proc.send_signal(sig)
         try:
             return self.proc.wait(timeout)
         except subprocess.TimeoutExpired:
             self.proc.kill()
-            raise
+            raise AssertionError(f"replay server did not exit within {timeout:g}s of signal {sig}; its output:\n"
+                                 + self.tail()) from None
 
     def kill(self) -> int:
         return self.stop(signal.SIGKILL)
@@ -81,7 +88,7 @@ class ServerProcess:
             self.kill()
 
 
-def run_cli(*args: str, env: dict | None = None, timeout: float = 30.0) -> subprocess.CompletedProcess:
+def run_cli(*args: str, env: dict | None = None, timeout: float = 120.0) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "services.replay.cli", *args], capture_output=True, text=True,
                           env={**os.environ, **(env or {})}, timeout=timeout)
 
@@ -129,14 +136,23 @@ def batch_of(uids, spec: TableSpec = PAPER) -> dict[str, np.ndarray]:
     return {name: np.stack([s[name] for s in seqs]) for name in seqs[0]}
 
 
-def wait_for(predicate, timeout: float = 10.0, interval: float = 0.05):
+def wait_for(predicate, timeout: float = 120.0, interval: float = 0.05, *, what: str = "the condition",
+             show=None):
+    """predicate()'s first truthy value, polled every `interval`. The limit is generous: a
+    wait that succeeds returns as soon as the condition holds, and a loaded machine may take
+    many times longer than an idle one. On giving up, says what it waited for, the last
+    value seen and show() (e.g. the server's output tail)."""
     deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
+    value = None
+    while True:
         value = predicate()
         if value:
             return value
+        if time.monotonic() >= deadline:
+            break
         time.sleep(interval)
-    raise AssertionError("condition not met in time")
+    extra = f"\n{show()}" if show is not None else ""
+    raise AssertionError(f"timed out after {timeout:g}s waiting for {what}; last value: {value!r}{extra}")
 
 
 def spec_file(tmp_path: Path, spec: TableSpec) -> str:

@@ -10,7 +10,7 @@ import pytest
 from replaytest_utils import SMALL, ServerProcess, batch_of, check_batch, run_cli, spec_file, wait_for
 from services.replay.client import ReplayClient
 
-pytestmark = pytest.mark.timeout(90)
+pytestmark = pytest.mark.timeout(600)
 
 
 def _args(tmp_path, *extra):
@@ -34,7 +34,7 @@ def _counters(info):
 
 
 def test_kill_9_after_checkpoint_restores_it_exactly(tmp_path):
-    with ServerProcess(*_args(tmp_path)) as server, ReplayClient(server.target, timeout=10) as client:
+    with ServerProcess(*_args(tmp_path)) as server, ReplayClient(server.target, timeout=60) as client:
         for start in range(0, 80, 10):                       # 80 inserts into 64 slots: the ring wrapped
             client.insert(batch_of(range(start, start + 10), SMALL))
         for _ in range(3):
@@ -48,7 +48,7 @@ def test_kill_9_after_checkpoint_restores_it_exactly(tmp_path):
         client.sample_batch(4)
         assert server.kill() == -signal.SIGKILL
 
-    with ServerProcess(*_args(tmp_path)) as server, ReplayClient(server.target, timeout=10) as client:
+    with ServerProcess(*_args(tmp_path)) as server, ReplayClient(server.target, timeout=60) as client:
         restored = client.info()
         assert _counters(restored) == _counters(saved)
         assert restored.last_checkpoint_path == saved.last_checkpoint_path
@@ -61,9 +61,10 @@ def test_kill_9_after_checkpoint_restores_it_exactly(tmp_path):
 
 def test_sigterm_checkpoints_and_interval_checkpoints(tmp_path):
     with ServerProcess(*_args(tmp_path, "--checkpoint-interval", "0.3")) as server, \
-            ReplayClient(server.target, timeout=10) as client:
+            ReplayClient(server.target, timeout=60) as client:
         client.insert(batch_of(range(5), SMALL))
-        wait_for(lambda: client.info().checkpoints >= 1)       # the interval wrote one
+        wait_for(lambda: client.info().checkpoints >= 1,       # the interval wrote one
+                 what="the interval checkpoint", show=server.tail)
         first = client.info().last_checkpoint_path
         client.insert(batch_of(range(5, 12), SMALL))
         client.sample_batch(3)
@@ -78,19 +79,19 @@ def test_sigterm_checkpoints_and_interval_checkpoints(tmp_path):
         meta = json.loads(zf.read("meta.json"))
     assert (meta["inserts"], meta["samples"], meta["size"]) == (12, 3, 12)
     assert str(files[-1]) != first
-    with ServerProcess(*_args(tmp_path)) as server, ReplayClient(server.target, timeout=10) as client:
+    with ServerProcess(*_args(tmp_path)) as server, ReplayClient(server.target, timeout=60) as client:
         assert _counters(client.info()) == _counters(expected)
         data = np.load(files[-1])                              # the format is plain npz
         assert data["action"].shape == (12, *SMALL["action"].shape)
 
 
 def test_unreadable_latest_checkpoint_falls_back_and_spec_mismatch_refuses(tmp_path):
-    with ServerProcess(*_args(tmp_path)) as server, ReplayClient(server.target, timeout=10) as client:
+    with ServerProcess(*_args(tmp_path)) as server, ReplayClient(server.target, timeout=60) as client:
         client.insert(batch_of(range(7), SMALL))
         client.checkpoint()
     table_dir = tmp_path / "ckpt" / "replay"
     (table_dir / "ckpt-0000000099.npz").write_bytes(b"not a zip")
-    with ServerProcess(*_args(tmp_path)) as server, ReplayClient(server.target, timeout=10) as client:
+    with ServerProcess(*_args(tmp_path)) as server, ReplayClient(server.target, timeout=60) as client:
         assert client.info().inserts == 7
     assert (table_dir / "ckpt-0000000099.npz.corrupt").exists()
 

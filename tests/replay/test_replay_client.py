@@ -1,77 +1,114 @@
 """The client against a real server: backpressure, reconnects, specs, and interoperation
 with a plain client built from the generated stubs."""
+from datetime import datetime
+import logging
+import re
 import signal
 import threading
-import time
 
 import grpc
 import numpy as np
 import pytest
 
-from replaytest_utils import SMALL, ServerProcess, batch_of, check_batch, free_port, make_sequence, spec_file
+from replaytest_utils import (SMALL, ServerProcess, batch_of, check_batch, free_port, make_sequence, spec_file,
+                              wait_for)
 from services.proto_gen.decadqn.v1 import replay_pb2, replay_pb2_grpc
 from services.replay.client import ReplayClient, make_insert_request
 from services.replay.spec import TableSpec
 from services.replay.tensors import fill_map, from_map
 
-pytestmark = pytest.mark.timeout(90)
+pytestmark = pytest.mark.timeout(600)
 
 
 def test_writer_blocks_at_its_in_flight_bound_and_resumes(tmp_path):
     # Inserts stop being admitted 5 sequences ahead of the samples (spi 1, error_buffer 4).
     args = ("--spec", spec_file(tmp_path, SMALL), "--samples-per-insert", "1", "--error-buffer", "4",
             "--log-level", "WARNING")
-    with ServerProcess(*args) as server, ReplayClient(server.target, timeout=30) as client:
-        one = len(make_insert_request(batch_of([0], SMALL), "replay", None, 30.0))
+    # The server holds the 6th insert until a sample comes, however long that takes (its wait
+    # and the writer's are bounded only by the client's generous timeout).
+    with ServerProcess(*args) as server, ReplayClient(server.target, timeout=120) as client:
+        one = len(make_insert_request(batch_of([0], SMALL), "replay", None, client.timeout))
         limit = 3 * one
         writer = client.writer(batch_sequences=1, max_in_flight_bytes=limit)
         done = threading.Event()
+        peak = [0]
 
         def produce():
             for uid in range(20):
                 writer.append(make_sequence(uid, SMALL))
+                peak[0] = max(peak[0], writer.in_flight_bytes)
             done.set()
 
         producer = threading.Thread(target=produce)
         producer.start()
-        peak = 0
-        deadline = time.monotonic() + 1.0
-        while time.monotonic() < deadline:
-            peak = max(peak, writer.in_flight_bytes)
-            time.sleep(0.005)
+        # Held for good: 5 admitted, the next ones fill the in-flight bound, append blocks.
+        wait_for(lambda: writer.acked_sequences >= 5 and writer.in_flight_bytes > limit - one,
+                 what="5 acknowledged sequences and a full in-flight bound",
+                 show=lambda: f"acked {writer.acked_sequences}, in flight {writer.in_flight_bytes} of {limit} bytes, "
+                              f"producer done {done.is_set()}\n{server.tail()}")
         assert not done.is_set(), "append did not block while the server held inserts back"
-        assert writer.acked_sequences == 5 and peak <= limit
+        assert writer.acked_sequences == 5 and writer.in_flight_bytes <= limit and peak[0] <= limit
         for _ in range(15):
             client.sample_batch(1)
-            peak = max(peak, writer.in_flight_bytes)
-        producer.join(10)
+        producer.join(120)
+        assert not producer.is_alive(), (f"the producer is still blocked after 15 samples: acked "
+                                         f"{writer.acked_sequences}, in flight {writer.in_flight_bytes}\n"
+                                         f"{server.tail()}")
         writer.close()
-        assert done.is_set() and writer.acked_sequences == 20 and peak <= limit
+        assert done.is_set() and writer.acked_sequences == 20 and peak[0] <= limit
         assert client.info().inserts == 20
 
 
-def test_writer_and_calls_survive_a_server_restart(tmp_path):
+def _log_time(line: str) -> float:
+    """The timestamp of one of the server's log lines (logging's default asctime), in seconds."""
+    stamp = re.match(r"(\d{4}-\d\d-\d\d \d\d:\d\d:\d\d,\d{3}) ", line)
+    assert stamp, line
+    return datetime.strptime(stamp.group(1), "%Y-%m-%d %H:%M:%S,%f").timestamp()
+
+
+def test_writer_and_calls_survive_a_server_restart(tmp_path, caplog):
     port = free_port()
-    args = ("--spec", spec_file(tmp_path, SMALL), "--checkpoint-dir", str(tmp_path / "ck"), "--log-level", "WARNING")
-    server = ServerProcess(*args, port=port)
-    client = ReplayClient(server.target, timeout=10, retries=12)
+    args = ("--spec", spec_file(tmp_path, SMALL), "--checkpoint-dir", str(tmp_path / "ck"))
+    # INFO: the server logs the signal and its final checkpoint, with timestamps.
+    server = ServerProcess(*args, "--log-level", "INFO", port=port)
+    # Enough retries (backoff capped at 5 s each) for a restart that takes a minute or more on a
+    # loaded machine; the client's reconnects are what is tested, not how fast the server starts.
+    client = ReplayClient(server.target, timeout=60, retries=60)
     writer = client.writer(batch_sequences=2)
     for uid in range(10):
         writer.append(make_sequence(uid, SMALL))
     writer.flush()
-    started = time.monotonic()
     assert server.stop(signal.SIGTERM) == 0                  # checkpoints the 10 acknowledged sequences
-    assert time.monotonic() - started < 4, "shutdown waited out the grace period for an idle stream"
+    # The shutdown, as the server timed it: from the signal to the final checkpoint. Waiting
+    # out gRPC's 5 s grace period for the idle stream would take longer than this.
+    signalled = [line for line in server.lines if "shutting down" in line]
+    checkpointed = [line for line in server.lines
+                    if re.search(r": table \S+: checkpoint .* in [\d.]+s$", line.rstrip())]
+    assert signalled and checkpointed, server.output
+    took = _log_time(checkpointed[-1]) - _log_time(signalled[0])
+    assert took < 4, f"shutdown waited out the grace period for an idle stream ({took:.2f}s):\n{server.output}"
 
     result = {}
-    info_thread = threading.Thread(target=lambda: result.update(info=client.info()))
-    info_thread.start()                                      # retried with backoff while the server is down
-    time.sleep(0.5)
-    with ServerProcess(*args, port=port):
+
+    def info():
+        try:
+            result["info"] = client.info()
+        except BaseException as err:  # checked below
+            result["error"] = err
+
+    caplog.set_level(logging.INFO, logger="services.grpc_common")
+    info_thread = threading.Thread(target=info)
+    info_thread.start()
+    # Restart only once the call has failed against the stopped server and is retrying.
+    wait_for(lambda: any("retrying after UNAVAILABLE" in r.getMessage() for r in caplog.records) or "error" in result,
+             what="Info to be retried while the server is down", show=lambda: f"result: {result}")
+    assert "error" not in result, result
+    with ServerProcess(*args, "--log-level", "WARNING", port=port) as server:
         for uid in range(10, 20):
             writer.append(make_sequence(uid, SMALL))
         writer.close()                                       # reconnected and resent what was not acked
-        info_thread.join(20)
+        info_thread.join(300)
+        assert not info_thread.is_alive() and "info" in result, f"Info did not come back: {result}\n{server.tail()}"
         assert result["info"].inserts >= 10
         info = client.info()
         assert info.inserts == 20 and writer.acked_sequences == 20
@@ -82,7 +119,7 @@ def test_writer_and_calls_survive_a_server_restart(tmp_path):
 
 def test_first_insert_sets_the_spec_and_later_ones_must_match(tmp_path):
     with ServerProcess("--log-level", "WARNING", "--table", "a") as server, \
-            ReplayClient(server.target, table="a", timeout=5) as client:
+            ReplayClient(server.target, table="a", timeout=60) as client:
         assert client.spec() is None
         client.insert(batch_of([1, 2], SMALL))               # no spec sent: inferred, without bounds
         inferred = client.spec()
@@ -98,7 +135,7 @@ def test_first_insert_sets_the_spec_and_later_ones_must_match(tmp_path):
         assert "differs" in err.value.details()
         assert client.info().size == 2
 
-    with ServerProcess("--log-level", "WARNING") as server, ReplayClient(server.target, timeout=5) as client:
+    with ServerProcess("--log-level", "WARNING") as server, ReplayClient(server.target, timeout=60) as client:
         with client.writer(spec=SMALL) as writer:            # a writer's spec is adopted, bounds included
             writer.append(make_sequence(1, SMALL))
         assert client.spec() == SMALL
@@ -120,15 +157,15 @@ def test_plain_generated_stub_client_interoperates(tmp_path):
             msg = replay_pb2.InsertRequest(table="replay")
             fill_map(msg.fields, batch_of(range(start, start + 3), SMALL))
             requests.append(msg)
-        acks = list(stub.Insert(iter(requests), timeout=10))
+        acks = list(stub.Insert(iter(requests), timeout=60))
         assert [(a.first_key, a.count) for a in acks] == [(0, 3), (3, 3)]
         (response,) = list(stub.Sample(replay_pb2.SampleRequest(table="replay", batch_size=6, num_batches=1),
-                                       timeout=10))
+                                       timeout=60))
         assert response.table_size == 6 and sorted(response.keys) == list(range(6))
         assert sorted(check_batch(from_map(response.fields))) == list(range(6))
-        info = stub.Info(replay_pb2.InfoRequest(), timeout=5).tables[0]
+        info = stub.Info(replay_pb2.InfoRequest(), timeout=60).tables[0]
         assert TableSpec.from_proto(info.spec) == SMALL and info.inserts == 6
         with pytest.raises(grpc.RpcError) as err:
-            stub.Checkpoint(replay_pb2.CheckpointRequest(), timeout=5)
+            stub.Checkpoint(replay_pb2.CheckpointRequest(), timeout=60)
         assert err.value.code() == grpc.StatusCode.FAILED_PRECONDITION  # started without --checkpoint-dir
         channel.close()

@@ -8,9 +8,12 @@ from replaytest_utils import ServerProcess, check_batch, make_sequence
 from services.replay.client import ReplayClient
 
 WRITERS, PER_WRITER, BATCH = 8, 40, 32
+# Limits for what will happen (the writers finish, every sequence gets sampled): generous,
+# as the waits end as soon as it has happened; a loaded machine may take many times longer.
+CALL_S, DONE_S = 120, 300
 
 
-@pytest.mark.timeout(120)
+@pytest.mark.timeout(1200)
 def test_concurrent_writers_and_samplers_lose_and_corrupt_nothing():
     with ServerProcess("--spec", "overcooked-paper", "--max-size", "400", "--min-size", str(BATCH),
                        "--log-level", "WARNING") as server:
@@ -25,7 +28,7 @@ def test_concurrent_writers_and_samplers_lose_and_corrupt_nothing():
 
         def write(w: int) -> None:
             try:
-                with ReplayClient(server.target, timeout=30) as client, \
+                with ReplayClient(server.target, timeout=CALL_S) as client, \
                         client.writer(batch_sequences=5, max_in_flight_bytes=1 << 20) as writer:
                     uids = [w * 1000 + i for i in range(PER_WRITER)]
                     for uid in uids:
@@ -36,10 +39,11 @@ def test_concurrent_writers_and_samplers_lose_and_corrupt_nothing():
                         acked.update(uids)
             except BaseException as err:  # surfaced by the main thread
                 errors.append(err)
+                stop.set()  # the samplers would wait for its sequences in vain
 
         def sample() -> None:
             try:
-                with ReplayClient(server.target, timeout=30) as client, \
+                with ReplayClient(server.target, timeout=CALL_S) as client, \
                         client.sample(BATCH, with_keys=True, prefetch=2) as it:
                     for batch in it:
                         uids = check_batch(batch)
@@ -63,15 +67,20 @@ def test_concurrent_writers_and_samplers_lose_and_corrupt_nothing():
         for t in samplers + writers:
             t.start()
         for t in writers:
-            t.join(60)
+            t.join(DONE_S)
+        assert not any(t.is_alive() for t in writers), \
+            f"writers still running after {DONE_S}s: {len(acked)} acknowledged, errors {errors}\n{server.tail()}"
         writers_done.set()
-        assert stop.wait(60), f"not every acknowledged sequence was sampled: {len(acked - seen)} missing"
+        assert stop.wait(DONE_S), (f"not every acknowledged sequence was sampled within {DONE_S}s: "
+                                   f"{len(acked - seen)} missing after {batches[0]} batches, errors {errors}\n"
+                                   f"{server.tail()}")
         for t in samplers:
-            t.join(30)
+            t.join(DONE_S)
+        assert not any(t.is_alive() for t in samplers), f"samplers still running\n{server.tail()}"
         assert not errors, errors
         assert len(acked) == WRITERS * PER_WRITER
         assert seen == acked  # nothing sampled that was not written
-        with ReplayClient(server.target) as client:
+        with ReplayClient(server.target, timeout=CALL_S) as client:
             info = client.info()
         assert (info.size, info.inserts) == (WRITERS * PER_WRITER, WRITERS * PER_WRITER)
         assert info.samples >= batches[0] * BATCH

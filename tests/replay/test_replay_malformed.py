@@ -128,7 +128,7 @@ def _cases():
     return cases
 
 
-@pytest.mark.timeout(120)
+@pytest.mark.timeout(900)
 def test_malformed_inserts_are_rejected_and_change_nothing(tmp_path):
     cases = _cases()
     assert len(cases) >= 1000
@@ -136,7 +136,7 @@ def test_malformed_inserts_are_rejected_and_change_nothing(tmp_path):
     with ServerProcess("--spec", spec_file(tmp_path, SMALL), "--max-size", "50",
                        "--max-insert-sequences", str(MAX_SEQUENCES), "--max-message-bytes", str(MAX_BYTES),
                        "--metrics-port", str(metrics_port), "--log-level", "ERROR") as server, \
-            ReplayClient(server.target, timeout=10) as client:
+            ReplayClient(server.target, timeout=60) as client:
         client.insert(batch_of(range(20), SMALL))
 
         def snapshot():
@@ -155,7 +155,7 @@ def test_malformed_inserts_are_rejected_and_change_nothing(tmp_path):
         def send(case):
             data, _, _ = case
             try:
-                list(insert(iter([data]), timeout=10))
+                list(insert(iter([data]), timeout=60))  # each is refused at once; generous for load
             except grpc.RpcError as err:
                 return err.code(), err.details() or ""
             return grpc.StatusCode.OK, ""
@@ -176,7 +176,7 @@ def test_malformed_inserts_are_rejected_and_change_nothing(tmp_path):
 
         # Every rejection the service itself made is counted by reason (oversize messages
         # are refused by gRPC before the service sees them).
-        text = urllib.request.urlopen(f"http://127.0.0.1:{metrics_port}/metrics", timeout=5).read().decode()
+        text = urllib.request.urlopen(f"http://127.0.0.1:{metrics_port}/metrics", timeout=60).read().decode()
         rejected = sum(float(line.split()[-1]) for line in text.splitlines()
                        if line.startswith("decadqn_replay_rejected_requests_total{"))
         oversize = sum(1 for (data, code, text) in cases if code == TOO_BIG and text == "")
@@ -187,11 +187,11 @@ def test_malformed_inserts_are_rejected_and_change_nothing(tmp_path):
         channel.close()
 
 
-@pytest.mark.timeout(60)
+@pytest.mark.timeout(600)
 def test_bad_sample_requests_are_refused(tmp_path):
     with ServerProcess("--spec", spec_file(tmp_path, SMALL), "--max-batch-size", "100",
                        "--max-message-bytes", str(20 * SMALL.sequence_nbytes), "--log-level", "ERROR") as server, \
-            ReplayClient(server.target, timeout=5, max_message_bytes=MAX_BYTES) as client:
+            ReplayClient(server.target, timeout=60, max_message_bytes=MAX_BYTES) as client:
         client.insert(batch_of(range(5), SMALL))
         for batch_size in (101, 50):                      # over --max-batch-size; over the message limit
             with pytest.raises(grpc.RpcError) as err:
@@ -204,7 +204,7 @@ def test_bad_sample_requests_are_refused(tmp_path):
         sample = channel.unary_stream("/decadqn.v1.ReplayService/Sample")
         for request in (b"\xff\xff", replay_pb2.SampleRequest(batch_size=0).SerializeToString()):
             with pytest.raises(grpc.RpcError) as err:
-                list(sample(request, timeout=5))
+                list(sample(request, timeout=60))
             assert err.value.code() == INVALID
         channel.close()
         assert client.info().samples == 0

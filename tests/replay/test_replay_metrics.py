@@ -9,11 +9,11 @@ from replaytest_utils import SMALL, ServerProcess, batch_of, free_port, spec_fil
 from services.replay.client import ReplayClient
 from services.replay.metrics import ReplayMetrics
 
-pytestmark = pytest.mark.timeout(60)
+pytestmark = pytest.mark.timeout(600)
 
 
 def _scrape(port):
-    text = urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=5).read().decode()
+    text = urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=60).read().decode()
     values = {}
     for line in text.splitlines():
         if line and not line.startswith("#"):
@@ -25,7 +25,7 @@ def _scrape(port):
 def test_metrics_count_what_happened(tmp_path):
     port = free_port()
     with ServerProcess("--spec", spec_file(tmp_path, SMALL), "--min-size", "2", "--metrics-port", str(port),
-                       "--log-level", "WARNING") as server, ReplayClient(server.target, timeout=5) as client:
+                       "--log-level", "WARNING") as server, ReplayClient(server.target, timeout=60) as client:
         assert f"metrics on 127.0.0.1:{port}" in server.output
         with pytest.raises(grpc.RpcError):
             client.sample_batch(1, timeout=0.3)                  # blocked below min_size, then timed out

@@ -12,7 +12,7 @@ from replaytest_utils import SMALL, ServerProcess, batch_of, spec_file, status_o
 from services.proto_gen.decadqn.v1 import replay_pb2, replay_pb2_grpc
 from services.replay.client import ReplayClient
 
-pytestmark = pytest.mark.timeout(90)
+pytestmark = pytest.mark.timeout(600)
 
 
 def _in_thread(fn):
@@ -29,14 +29,26 @@ def _in_thread(fn):
     return t, result
 
 
+# Waits for calls that will complete: generous, they return as soon as the call does.
+DONE_S = 120.0
+
+
+def _finished(t, result, what, server):
+    """Join a call's thread; fail naming the call, with its result and the server's output."""
+    t.join(DONE_S)
+    assert not t.is_alive(), f"{what} still waiting after {DONE_S:g}s\n{server.tail()}"
+    assert "error" not in result, f"{what} failed: {result['error']!r}\n{server.tail()}"
+    return result["value"]
+
+
 def test_samplers_and_inserters_block_resume_and_time_out(tmp_path):
     # spi 2, min_size 4, error_buffer 6: cursor = 2*inserts - samples kept in [2, 14].
     args = ("--spec", spec_file(tmp_path, SMALL), "--max-size", "100", "--min-size", "4",
             "--samples-per-insert", "2", "--error-buffer", "6", "--log-level", "WARNING")
-    with ServerProcess(*args) as server, ReplayClient(server.target, timeout=10) as client:
+    with ServerProcess(*args) as server, ReplayClient(server.target, timeout=DONE_S) as client:
         uid = iter(range(1000))
 
-        def insert(n, timeout=10.0):
+        def insert(n, timeout=DONE_S):
             return client.insert(batch_of([next(uid) for _ in range(n)], SMALL), timeout=timeout)
 
         # Below min_size: the sampler waits its full deadline.
@@ -44,42 +56,52 @@ def test_samplers_and_inserters_block_resume_and_time_out(tmp_path):
         assert status_of(lambda: client.sample_batch(2, timeout=0.5)) == grpc.StatusCode.DEADLINE_EXCEEDED
         assert time.monotonic() - started >= 0.45
 
-        # A blocked sampler resumes once min_size is reached.
-        t, result = _in_thread(lambda: client.sample_batch(2, timeout=10))
+        # A blocked sampler resumes once min_size is reached. (The sleeps give the calls time to
+        # reach the server and block there; a call that arrives later is admitted at once and the
+        # counts below are the same. Nothing is asserted about how long anything was blocked.)
+        blocked_wall = {"sample": 0.0, "insert": 0.0}
+        started = time.monotonic()
+        t, result = _in_thread(lambda: client.sample_batch(2, timeout=DONE_S))
         time.sleep(0.3)
         assert t.is_alive(), "sampled below min_size"
         insert(4)                                          # cursor 8
-        t.join(5)
-        assert not t.is_alive() and "error" not in result and len(result["value"]["action"]) == 2  # cursor 6
+        assert len(_finished(t, result, "the sampler waiting for min_size", server)["action"]) == 2  # cursor 6
+        blocked_wall["sample"] += time.monotonic() - started
 
         client.sample_batch(2)                             # cursor 4
         client.sample_batch(2)                             # cursor 2 = min_diff
         # Ahead of the ratio: waits for inserts, and times out.
         assert status_of(lambda: client.sample_batch(2, timeout=0.4)) == grpc.StatusCode.DEADLINE_EXCEEDED
-        t, result = _in_thread(lambda: client.sample_batch(2, timeout=10))
+        started = time.monotonic()
+        t, result = _in_thread(lambda: client.sample_batch(2, timeout=DONE_S))
         time.sleep(0.3)
         assert t.is_alive(), "sampled ahead of the ratio"
         insert(1)                                          # cursor 4, the waiting sample takes it to 2
-        t.join(5)
-        assert not t.is_alive() and "value" in result
+        _finished(t, result, "the sampler waiting for an insert", server)
+        blocked_wall["sample"] += time.monotonic() - started
 
         insert(6)                                          # cursor 14 = max_diff
         # Inserter ahead of the samplers: waits, times out, stores nothing.
         assert status_of(lambda: insert(1, timeout=0.4)) == grpc.StatusCode.DEADLINE_EXCEEDED
         assert client.info().inserts == 11
+        started = time.monotonic()
         t, result = _in_thread(lambda: insert(1))
         time.sleep(0.3)
         assert t.is_alive(), "inserted beyond the error buffer"
         client.sample_batch(2)                             # cursor 12: room for one insert
-        t.join(5)
-        assert not t.is_alive() and "value" in result
+        _finished(t, result, "the inserter waiting for a sample", server)
+        blocked_wall["insert"] += time.monotonic() - started
 
         info = client.info()
         assert (info.inserts, info.samples, info.size) == (12, 10, 12)
         assert info.rate_limiter.cursor == 14.0
         assert (info.rate_limiter.min_diff, info.rate_limiter.max_diff) == (2.0, 14.0)
-        assert info.rate_limiter.sample_blocked_seconds > 0.3
-        assert info.rate_limiter.insert_blocked_seconds > 0.1
+        # Only admitted calls count their wait, and no more than the test saw them wait. (How
+        # long they were blocked depends on when they reached the server: a lower bound
+        # here would depend on the machine's speed. test_replay_rate_limiter.py checks that the
+        # wait is counted, on a table where the blocking is certain.)
+        assert 0 <= info.rate_limiter.sample_blocked_seconds <= blocked_wall["sample"]
+        assert 0 <= info.rate_limiter.insert_blocked_seconds <= blocked_wall["insert"]
 
         # A batch wider than the band could never be admitted: refused at once.
         assert status_of(lambda: client.sample_batch(13)) == grpc.StatusCode.INVALID_ARGUMENT
@@ -94,9 +116,11 @@ def test_call_deadline_alone_bounds_the_wait(tmp_path):
         with pytest.raises(grpc.RpcError) as err:
             list(stub.Sample(replay_pb2.SampleRequest(table="replay", batch_size=1, num_batches=1), timeout=0.5))
         assert err.value.code() == grpc.StatusCode.DEADLINE_EXCEEDED
-        assert 0.45 <= time.monotonic() - started < 5
+        # At least the deadline; the upper bound only rules out a call that waits for good
+        # (generous: a loaded machine may take seconds to deliver the status).
+        assert 0.45 <= time.monotonic() - started < 30
         # The server is still fine and counted nothing.
-        info = stub.Info(replay_pb2.InfoRequest(), timeout=5).tables[0]
+        info = stub.Info(replay_pb2.InfoRequest(), timeout=60).tables[0]
         assert (info.size, info.samples) == (0, 0)
         channel.close()
 
@@ -106,7 +130,7 @@ def test_learner_can_wait_without_limit_for_min_size(tmp_path):
             ReplayClient(server.target, timeout=0.5) as client:
         t, result = _in_thread(lambda: client.sample_batch(3, timeout=math.inf))
         time.sleep(1.5)                                    # well past the client's default timeout
-        assert t.is_alive()
-        client.insert(batch_of(range(3), SMALL))
-        t.join(5)
-        assert sorted(result["value"]["param_version"] >> 32) == [0, 1, 2]
+        assert t.is_alive(), f"the unlimited sampler ended: {result}"
+        client.insert(batch_of(range(3), SMALL), timeout=DONE_S)
+        batch = _finished(t, result, "the unlimited sampler", server)
+        assert sorted(batch["param_version"] >> 32) == [0, 1, 2]

@@ -78,3 +78,54 @@ def test_a_restored_learner_gets_back_the_batches_it_drew_and_never_applied():
         table.sample(2, deadline=soon())
     with pytest.raises(ValueError):
         table.align_samples(-1)
+
+
+@pytest.mark.parametrize("side", ["sample", "insert"])
+def test_the_time_a_call_was_blocked_is_counted_once_it_is_admitted(side):
+    """Deterministic: the blocked call signals from inside its wait (the limiter's second
+    check runs after the wait's clock started), and only then is it unblocked, at least
+    HOLD_S later; so it waited at least HOLD_S however slow the machine is."""
+    import threading
+    import time
+
+    from replaytest_utils import SMALL, batch_of
+    from services.replay.table import Table
+
+    HOLD_S, LIMIT_S = 0.2, 120.0
+    # min_size 1, spi 1, error_buffer 1: the cursor inserts - samples stays in [0, 2].
+    table = Table("t", 100, RateLimiter(min_size=1, samples_per_insert=1.0, error_buffer=1.0), spec=SMALL, seed=0)
+    if side == "insert":
+        table.insert(batch_of(range(2), SMALL), 2)                 # cursor 2 = max_diff: the next insert waits
+    check = getattr(table.limiter, f"can_{side}")
+    checks, waiting = [], threading.Event()
+
+    def observed(n, size):
+        ok = check(n, size)
+        checks.append(ok)
+        if not ok and len(checks) >= 2:
+            waiting.set()
+        return ok
+
+    setattr(table.limiter, f"can_{side}", observed)
+    result = {}
+
+    def blocked():
+        deadline = time.monotonic() + LIMIT_S
+        if side == "sample":
+            result["waited"] = table.sample(1, deadline=deadline)[3]
+        else:
+            result["waited"] = table.insert(batch_of([2], SMALL), 1, deadline=deadline)[2]
+
+    t = threading.Thread(target=blocked)
+    t.start()
+    assert waiting.wait(LIMIT_S), f"the {side} did not block: checks {checks}"
+    time.sleep(HOLD_S)
+    if side == "sample":
+        table.insert(batch_of(range(2), SMALL), 2)
+    else:
+        table.sample(1)
+    t.join(LIMIT_S)
+    assert not t.is_alive() and "waited" in result, f"the {side} was not admitted: checks {checks}"
+    assert result["waited"] >= HOLD_S
+    blocked_s = table.stats.sample_blocked_s if side == "sample" else table.stats.insert_blocked_s
+    assert blocked_s == result["waited"]

@@ -12,7 +12,7 @@ from replaytest_utils import SMALL, ServerProcess, batch_of, run_cli, spec_file,
 from services.grpc_common import load_token
 from services.replay.client import ReplayClient
 
-pytestmark = pytest.mark.timeout(60)
+pytestmark = pytest.mark.timeout(600)
 UNAUTH = grpc.StatusCode.UNAUTHENTICATED
 
 
@@ -53,7 +53,7 @@ def _self_signed(tmp_path, name):
 
 def _health(channel, service=""):
     stub = health_pb2_grpc.HealthStub(channel)
-    return stub.Check(health_pb2.HealthCheckRequest(service=service), timeout=5).status
+    return stub.Check(health_pb2.HealthCheckRequest(service=service), timeout=60).status
 
 
 def test_bearer_token_is_required_on_every_method(tmp_path):
@@ -62,7 +62,7 @@ def test_bearer_token_is_required_on_every_method(tmp_path):
     with ServerProcess("--spec", spec_file(tmp_path, SMALL), "--token-file", str(token_file),
                        "--checkpoint-dir", str(tmp_path / "ck"), "--log-level", "WARNING") as server:
         for token in (None, "wrong", "s3cret-token-but-longer", "s3cret-toke"):
-            with ReplayClient(server.target, token=token, timeout=5, retries=1) as client:
+            with ReplayClient(server.target, token=token, timeout=60, retries=1) as client:
                 assert status_of(client.info) == UNAUTH
                 assert status_of(lambda: client.insert(batch_of([1], SMALL))) == UNAUTH
                 assert status_of(lambda: client.sample_batch(1)) == UNAUTH
@@ -71,11 +71,11 @@ def test_bearer_token_is_required_on_every_method(tmp_path):
         channel = grpc.insecure_channel(server.target)
         info = channel.unary_unary("/decadqn.v1.ReplayService/Info")
         with pytest.raises(grpc.RpcError) as err:
-            info(b"", metadata=[("authorization", "s3cret-token")], timeout=5)
+            info(b"", metadata=[("authorization", "s3cret-token")], timeout=60)
         assert err.value.code() == UNAUTH
         assert _health(channel) == health_pb2.HealthCheckResponse.SERVING  # probes need no token
         channel.close()
-        with ReplayClient(server.target, token_file=str(token_file), timeout=5) as client:
+        with ReplayClient(server.target, token_file=str(token_file), timeout=60) as client:
             client.insert(batch_of([1, 2], SMALL))
             assert client.info().size == 2
             assert client.checkpoint().inserts == 2
@@ -98,9 +98,9 @@ def test_public_bind_needs_a_token(tmp_path):
     assert result.returncode == 2 and "without a token" in result.stderr
     with ServerProcess("--host", "0.0.0.0", "--log-level", "WARNING", env={"DECADQN_TOKEN": "t0ken"}) as server:
         port = server.port
-        with ReplayClient(f"127.0.0.1:{port}", token="t0ken", timeout=5) as client:
+        with ReplayClient(f"127.0.0.1:{port}", token="t0ken", timeout=60) as client:
             assert client.info().size == 0
-        with ReplayClient(f"127.0.0.1:{port}", timeout=5, retries=1) as client:
+        with ReplayClient(f"127.0.0.1:{port}", timeout=60, retries=1) as client:
             assert status_of(client.info) == UNAUTH
 
 
@@ -110,13 +110,15 @@ def test_tls_with_a_self_signed_certificate_and_health(tmp_path):
     with ServerProcess("--spec", spec_file(tmp_path, SMALL), "--tls-cert", cert, "--tls-key", key,
                        "--log-level", "WARNING", env={"DECADQN_TOKEN": "tls-token"}) as server:
         assert "replay: tls, token auth" in server.output
-        with ReplayClient(server.target, root_cert=cert, token="tls-token", timeout=5) as client:
+        with ReplayClient(server.target, root_cert=cert, token="tls-token", timeout=60) as client:
             client.insert(batch_of([1, 2, 3], SMALL))
             assert sorted(client.sample_batch(3)["param_version"] >> 32) == [1, 2, 3]
-        with ReplayClient(f"localhost:{server.port}", root_cert=cert, token="tls-token", timeout=5) as client:
+        with ReplayClient(f"localhost:{server.port}", root_cert=cert, token="tls-token", timeout=60) as client:
             assert client.info().size == 3
         for kwargs in ({}, {"root_cert": other_cert}):                # plaintext, or a CA it doesn't trust
-            with ReplayClient(server.target, token="tls-token", timeout=3, retries=1, **kwargs) as client:
+            # A long deadline: the refusal comes with the failed handshake, and a short one could
+            # expire first on a loaded machine (DEADLINE_EXCEEDED instead of UNAVAILABLE).
+            with ReplayClient(server.target, token="tls-token", timeout=60, retries=1, **kwargs) as client:
                 assert status_of(client.info) == grpc.StatusCode.UNAVAILABLE
         with open(cert, "rb") as f:
             channel = grpc.secure_channel(server.target, grpc.ssl_channel_credentials(f.read()))

@@ -21,9 +21,17 @@ from decadqn_core import config as C
 from services import run_config as RC
 from svc_helpers import REPO, SMOKE, free_port, read_rows, run_dirs, train_env
 
-pytestmark = [pytest.mark.slow, pytest.mark.timeout(900)]
+# A safety net, not a speed check (the head fixture's start counts in the first test's time).
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(2400)]
 
 RAY = str(Path(os.sys.executable).with_name("ray"))
+# Limits for what will happen: generous, each wait returns as soon as it has happened, and a
+# loaded machine may take many times longer than an idle one.
+HEAD_UP_S, CLI_S, RUN_S = 300, 120, 1500
+
+
+def tail(text: str, lines: int = 60) -> str:
+    return "\n".join(text.splitlines()[-lines:])
 
 
 @pytest.fixture(scope="module")
@@ -32,25 +40,39 @@ def head(tmp_path_factory):
     env = train_env(tmp_path)
     env["PATH"] = f"{Path(RAY).parent}{os.pathsep}{env.get('PATH', '')}"  # `decadqn` for the job's entrypoint
     temp_dir = f"/tmp/rdq-{uuid.uuid4().hex[:8]}"  # short: Ray puts unix sockets under it
-    gcs, dashboard = free_port(), free_port()
-    ports = {"--port": gcs, "--dashboard-port": dashboard, "--ray-client-server-port": free_port(),
-             "--dashboard-agent-listen-port": free_port(), "--dashboard-agent-grpc-port": free_port(),
-             "--metrics-export-port": free_port(), "--runtime-env-agent-port": free_port(),
-             "--node-manager-port": free_port(), "--object-manager-port": free_port()}
+    # Nine distinct ports: free_port() may hand out the same one twice, which ray start refuses.
+    free: list[int] = []
+    while len(free) < 9:
+        port = free_port()
+        if port not in free:
+            free.append(port)
+    gcs, dashboard = free[0], free[1]
+    ports = dict(zip(["--port", "--dashboard-port", "--ray-client-server-port", "--dashboard-agent-listen-port",
+                      "--dashboard-agent-grpc-port", "--metrics-export-port", "--runtime-env-agent-port",
+                      "--node-manager-port", "--object-manager-port"], free))
     args = [RAY, "start", "--head", "--block", "--node-ip-address=127.0.0.1", "--num-cpus=2",
             "--dashboard-host=127.0.0.1", f"--temp-dir={temp_dir}", "--include-dashboard=true",
             *[f"{k}={v}" for k, v in ports.items()]]
-    proc = subprocess.Popen(args, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+    log = tmp_path / "ray_start.log"  # a file, not a pipe nobody reads while the head runs
+    proc = subprocess.Popen(args, env=env, stdout=log.open("w"), stderr=subprocess.STDOUT, text=True,
                             start_new_session=True, cwd=tmp_path)
     address = f"http://127.0.0.1:{dashboard}"
-    deadline = time.monotonic() + 180
+    deadline = time.monotonic() + HEAD_UP_S
     while True:  # the dashboard's job API answers once the head is up
-        r = subprocess.run([RAY, "job", "list", "--address", address], env=env, capture_output=True, text=True,
-                           timeout=60)
-        if r.returncode == 0:
-            break
-        assert proc.poll() is None, "ray start exited:\n" + proc.stdout.read()
-        assert time.monotonic() < deadline, "the Ray head did not come up:\n" + r.stderr
+        try:
+            r = subprocess.run([RAY, "job", "list", "--address", address], env=env, capture_output=True,
+                               text=True, timeout=CLI_S)
+            if r.returncode == 0:
+                break
+            last = f"`ray job list` exited {r.returncode}:\n{tail(r.stdout + r.stderr, 20)}"
+        except subprocess.TimeoutExpired:
+            last = f"`ray job list` did not answer within {CLI_S}s"
+        if proc.poll() is not None:
+            pytest.fail(f"ray start exited with {proc.returncode}:\n{tail(log.read_text())}")
+        if time.monotonic() > deadline:
+            os.killpg(proc.pid, signal.SIGKILL)
+            pytest.fail(f"the Ray head's job API did not answer within {HEAD_UP_S}s; last: {last}\n"
+                        f"ray start's output:\n{tail(log.read_text())}")
         time.sleep(2)
     yield {"address": address, "env": env, "gcs": f"127.0.0.1:{gcs}"}
     os.killpg(proc.pid, signal.SIGTERM)
@@ -73,7 +95,14 @@ def test_ray_job_submit_runs_a_smoke_run(head, tmp_path):
     cmd = [RAY, "job", "submit", "--address", head["address"], "--working-dir", ".", "--",
            "decadqn", "train", "--mode", "cluster", "--config", SMOKE, *[a for s in sets for a in ("--set", s)],
            "--no-progress"]
-    r = subprocess.run(cmd, cwd=REPO, env=head["env"], capture_output=True, text=True, timeout=700)
+    try:
+        r = subprocess.run(cmd, cwd=REPO, env=head["env"], capture_output=True, text=True, timeout=RUN_S)
+    except subprocess.TimeoutExpired as err:
+        said = "".join(x.decode(errors="replace") if isinstance(x, bytes) else (x or "")
+                       for x in (err.stdout, err.stderr))
+        logs = "\n".join(f"--- {p.name} ---\n{tail(p.read_text(errors='replace'), 15)}"
+                         for r in run_dirs(runs) for p in sorted((r / "logs").glob("*.log"))) if runs.exists() else ""
+        pytest.fail(f"the smoke run's job did not finish within {RUN_S}s; the job said:\n{tail(said)}\n{logs}")
     out = r.stdout + r.stderr
     assert r.returncode == 0, out
     assert "succeeded" in out, out
@@ -96,6 +125,6 @@ def test_job_submit_without_the_token_is_refused(head, tmp_path):
     env = {k: v for k, v in head["env"].items() if not k.startswith("RAY_AUTH_TOKEN")}
     env["RAY_AUTH_TOKEN"] = "not-the-token"
     r = subprocess.run([RAY, "job", "list", "--address", head["address"]], env=env, capture_output=True, text=True,
-                       timeout=120)
+                       timeout=CLI_S)  # the refusal comes at once; generous for a loaded machine
     assert r.returncode != 0
     assert "401" in r.stdout + r.stderr or "nauthori" in r.stdout + r.stderr or "token" in (r.stdout + r.stderr).lower()

@@ -13,19 +13,28 @@ from services import cli
 from decadqn_core.envs import make_env
 from svc_helpers import SMOKE, free_port, smoke_cfg
 
-pytestmark = pytest.mark.timeout(180)
+pytestmark = pytest.mark.timeout(600)
+
+# services.connect_timeout_s: short where nothing answers (the test waits it out), generous
+# where a server is there to answer (a connection made returns at once; a loaded machine may
+# take many times longer to make it, and a short limit would fail it as "unreachable").
+NOTHING_THERE_S, SERVER_THERE_S = 3, 120
+# "In seconds, not after minutes of retries": the retries would take reconnect_timeout_s
+# (180 s); this bound leaves a loaded machine many times what an idle one takes (~3 s).
+FAILS_WITHIN_S = 120
 
 # jaxmarl's first import swaps sys.stderr back to the stream it saw at import time, which
 # would hide the CLI's messages from capsys: import it once, before any test captures.
 make_env(smoke_cfg().env)
 
 
-def fails(tmp_path, *sets: str, mode: str = "local", capsys=None) -> tuple[str, float]:
+def fails(tmp_path, *sets: str, mode: str = "local", capsys=None,
+          connect_timeout: float = NOTHING_THERE_S) -> tuple[str, float]:
     """Run `decadqn train` in this process (the checks run before Ray would start);
     returns (stderr, seconds)."""
     runs = tmp_path / "runs"
     args = ["train", "--mode", mode, "--config", SMOKE, "--set", f"run.run_dir={runs}",
-            "--set", "services.connect_timeout_s=3", *[a for s in sets for a in ("--set", s)]]
+            "--set", f"services.connect_timeout_s={connect_timeout:g}", *[a for s in sets for a in ("--set", s)]]
     started = time.monotonic()
     code = cli.main(args)
     err = capsys.readouterr().err
@@ -46,14 +55,14 @@ def fails(tmp_path, *sets: str, mode: str = "local", capsys=None) -> tuple[str, 
 def test_bad_config_names_the_key(tmp_path, capsys, bad, message):
     err, elapsed = fails(tmp_path, bad, capsys=capsys)
     assert message in err, err
-    assert elapsed < 60
+    assert elapsed < FAILS_WITHIN_S
 
 
 def test_unreachable_replay_address(tmp_path, capsys):
     port = free_port()  # nothing listens there
     err, elapsed = fails(tmp_path, f"services.replay_address=127.0.0.1:{port}", capsys=capsys)
     assert f"replay service at 127.0.0.1:{port} is unreachable" in err, err
-    assert elapsed < 60
+    assert elapsed < FAILS_WITHIN_S
 
 
 @pytest.fixture
@@ -68,18 +77,19 @@ def test_wrong_token(tmp_path, capsys, guarded_replay):
     token_file = tmp_path / "token"
     token_file.write_text("not-the-token")
     err, _ = fails(tmp_path, f"services.replay_address=127.0.0.1:{guarded_replay.port}",
-                   f"services.token_file={token_file}", capsys=capsys)
+                   f"services.token_file={token_file}", capsys=capsys, connect_timeout=SERVER_THERE_S)
     assert "rejected the token in services.token_file" in err and "UNAUTHENTICATED" in err, err
 
 
 def test_missing_token(tmp_path, capsys, guarded_replay):
-    err, _ = fails(tmp_path, f"services.replay_address=127.0.0.1:{guarded_replay.port}", capsys=capsys)
+    err, _ = fails(tmp_path, f"services.replay_address=127.0.0.1:{guarded_replay.port}", capsys=capsys,
+                   connect_timeout=SERVER_THERE_S)
     assert "rejected no token" in err and "services.token_file" in err, err
 
 
 def test_token_file_that_does_not_exist(tmp_path, capsys, guarded_replay):
     err, _ = fails(tmp_path, f"services.replay_address=127.0.0.1:{guarded_replay.port}",
-                   f"services.token_file={tmp_path / 'nope'}", capsys=capsys)
+                   f"services.token_file={tmp_path / 'nope'}", capsys=capsys, connect_timeout=SERVER_THERE_S)
     assert "services.token_file" in err and "nope" in err, err
 
 
@@ -88,7 +98,8 @@ def test_replay_of_another_shape(tmp_path, capsys):
     server = ReplayServer(ServerConfig(tables=[TableConfig(spec=other)]))
     server.start()
     try:
-        err, _ = fails(tmp_path, f"services.replay_address=127.0.0.1:{server.port}", capsys=capsys)
+        err, _ = fails(tmp_path, f"services.replay_address=127.0.0.1:{server.port}", capsys=capsys,
+                       connect_timeout=SERVER_THERE_S)
     finally:
         server.stop(checkpoint=False)
     assert "holds sequences of another shape" in err, err
@@ -101,4 +112,4 @@ def test_cluster_mode_with_nothing_at_the_ray_address(tmp_path, capsys, monkeypa
     err, elapsed = fails(tmp_path, mode="cluster", capsys=capsys)
     # Ray resolves 127.0.0.1 to this node's address.
     assert "cluster mode: the Ray cluster at " in err and f":{port} is unreachable" in err, err
-    assert elapsed < 60
+    assert elapsed < FAILS_WITHIN_S

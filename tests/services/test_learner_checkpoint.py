@@ -17,7 +17,9 @@ from services.specs import table_spec
 from decadqn_core.update import critic_hidden_size
 from svc_helpers import REPO
 
-pytestmark = pytest.mark.timeout(300)
+# A safety net, not a speed check: compiling the learner takes ~1 min on an idle 2-core
+# machine and several times that on a loaded one (the module fixture's time counts here).
+pytestmark = pytest.mark.timeout(1800)
 
 
 def climb_cfg(*overrides):

@@ -16,7 +16,9 @@ from services.replay.server import ReplayServer, ServerConfig, TableConfig
 from services.specs import table_spec
 from svc_helpers import smoke_cfg
 
-pytestmark = [pytest.mark.slow, pytest.mark.timeout(600)]
+# A safety net, not a speed check: the compiles take minutes on a shared 2-core machine and
+# several times that on a loaded one.
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(2400)]
 
 
 def through_replay(client: ReplayClient, batch: dict) -> dict:
@@ -55,7 +57,7 @@ def test_learner_state_equals_fused_after_n_updates(overrides):
     chunk = fused.make_chunk(1)
     updates = 0
     try:
-        with ReplayClient(f"127.0.0.1:{server.port}") as client:
+        with ReplayClient(f"127.0.0.1:{server.port}", timeout=120) as client:  # generous: calls return when done
             for _ in range(6):
                 learns = fused.learns_after(int(state.iteration))
                 after_collect, _, k_learn = collect(state)

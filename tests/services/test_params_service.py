@@ -13,7 +13,28 @@ from grpc_health.v1 import health_pb2, health_pb2_grpc
 from services.params.client import ParameterClient, VariableClient
 from services.params.server import SERVICE_NAME, ParameterServer
 
-pytestmark = pytest.mark.timeout(60)
+pytestmark = pytest.mark.timeout(600)
+
+# Deadlines and waits for what will happen: generous, a wait that succeeds returns as soon as
+# it does, and a loaded machine may take many times longer than an idle one.
+CALL_S = 60.0
+WAIT_S = 120.0
+
+
+def wait_for(predicate, what: str, show=lambda: "", timeout: float = WAIT_S, interval: float = 0.01):
+    """predicate()'s first truthy value; on giving up, says what it waited for and show()."""
+    deadline = time.monotonic() + timeout
+    while True:
+        value = predicate()
+        if value:
+            return value
+        if time.monotonic() >= deadline:
+            raise AssertionError(f"timed out after {timeout:g}s waiting for {what}; {show()}")
+        time.sleep(interval)
+
+
+def seen(vc) -> str:
+    return f"fetches {vc.fetches}, errors {vc.errors}, version {vc.version}, last answer {vc.last!r:.300}"
 
 
 def tree(value: float, n: int = 2):
@@ -30,7 +51,7 @@ def server():
 
 
 def client(server, token="secret"):
-    return ParameterClient(f"127.0.0.1:{server.port}", token=token, timeout=5)
+    return ParameterClient(f"127.0.0.1:{server.port}", token=token, timeout=CALL_S)
 
 
 def test_nothing_published_is_an_empty_answer(server):
@@ -78,7 +99,7 @@ def test_health_needs_no_token(server):
     with grpc.insecure_channel(f"127.0.0.1:{server.port}") as ch:
         stub = health_pb2_grpc.HealthStub(ch)
         for name in ("", SERVICE_NAME):
-            r = stub.Check(health_pb2.HealthCheckRequest(service=name), timeout=5)
+            r = stub.Check(health_pb2.HealthCheckRequest(service=name), timeout=CALL_S)
             assert r.status == health_pb2.HealthCheckResponse.SERVING
 
 
@@ -89,7 +110,7 @@ def test_parameters_above_the_message_limit_are_refused_at_publish():
         with pytest.raises(ValueError, match="message limit"):
             s.publish({"w": np.zeros((1 << 15,), np.float32)}, 1, num_agents=1, shared=True)
         s.publish({"w": np.zeros((1 << 10,), np.float32)}, 2, num_agents=1, shared=True)
-        with ParameterClient(f"127.0.0.1:{s.port}", max_message_bytes=1 << 16) as c:
+        with ParameterClient(f"127.0.0.1:{s.port}", max_message_bytes=1 << 16, timeout=CALL_S) as c:
             assert c.get().version == 2
     finally:
         s.stop()
@@ -114,29 +135,31 @@ def test_variable_client_fetches_in_the_background_one_at_a_time(server):
     original = server._get
 
     def slow_get(request, context):
-        release.wait(10)
+        release.wait(WAIT_S)  # held until the test releases it (bounded only in case it fails)
         return original(request, context)
 
     server._get = slow_get  # the handler looks the method up per call
-    vc = VariableClient(lambda: f"127.0.0.1:{server.port}", token="secret", timeout=5)
+    # The fetch is held by the server for as long as the test takes: its deadline must outlast that.
+    vc = VariableClient(lambda: f"127.0.0.1:{server.port}", token="secret", timeout=WAIT_S + CALL_S)
     try:
         assert vc.request() is True
         assert vc.request() is False, "a second fetch must not start while one is in flight"
         assert vc.take() is None, "take() must not wait for the fetch"
         release.set()
-        deadline = time.monotonic() + 10
-        fresh = None
-        while fresh is None and time.monotonic() < deadline:
-            fresh = vc.take()
-            time.sleep(0.01)
-        assert fresh is not None and fresh.version == 1
+        fresh = wait_for(vc.take, "the released fetch's parameters", lambda: seen(vc))
+        assert fresh.version == 1
         assert vc.take() is None
         server._get = original
-        while not vc.request():
-            time.sleep(0.01)
-        time.sleep(0.5)
+        # Wait for the fetch to be over (not in flight), then for the next one to finish:
+        # no newer version, so it brings nothing to take. (The count is read before the next
+        # fetch starts: the finished one has counted itself before handing over its answer.)
+        fetches = vc.fetches
+        wait_for(vc.request, "the finished fetch to free the slot", lambda: seen(vc))
+        wait_for(lambda: vc.fetches > fetches or vc.errors, "the next fetch to finish", lambda: seen(vc))
+        assert vc.errors == 0 and vc.last.params is None, seen(vc)
         assert vc.take() is None, "no newer version: nothing to take"
     finally:
+        release.set()
         vc.close()
 
 
@@ -145,7 +168,7 @@ def test_variable_client_finds_a_restarted_server_through_resolve():
     first.start()
     first.publish(tree(1.0), 5, num_agents=2, shared=False)
     address = {"now": f"127.0.0.1:{first.port}"}
-    vc = VariableClient(lambda: address["now"], token="t", timeout=2)
+    vc = VariableClient(lambda: address["now"], token="t", timeout=CALL_S)
     try:
         assert vc.fetch().version == 5
         first.stop()
@@ -153,13 +176,14 @@ def test_variable_client_finds_a_restarted_server_through_resolve():
         second.start()
         second.publish(tree(7.0), 3, num_agents=2, shared=False)
         address["now"] = f"127.0.0.1:{second.port}"
-        deadline = time.monotonic() + 20
-        fresh = None
-        while fresh is None and time.monotonic() < deadline:
+
+        def poll():
             vc.request()
             time.sleep(0.1)
-            fresh = vc.take()
-        assert fresh is not None and fresh.version == 3 and fresh.epoch == second.epoch
+            return vc.take()
+
+        fresh = wait_for(poll, "parameters from the restarted server", lambda: seen(vc))
+        assert fresh.version == 3 and fresh.epoch == second.epoch
         assert fresh.params["params"]["rnn"]["kernel"][0, 0, 0] == 7.0
         assert vc.errors >= 1
         second.stop()
