@@ -5,10 +5,10 @@ from __future__ import annotations
 
 import json
 import os
+from pathlib import Path
 import shutil
 import subprocess
 import sys
-from pathlib import Path
 
 import pytest
 
@@ -82,12 +82,14 @@ def test_installed_commands_run_from_an_empty_directory(installed, tmp_path):
     assert str(REPO) not in where[0], where
 
     params = json.loads(_run([bin_ / "decadqn", "params", "--env", "cramped_room", "--json"], empty, env, 300).stdout)
-    from decadqn_core import config as C, presets
+    from decadqn_core import config as C
+    from decadqn_core import presets
     from decadqn_core.networks.param_table import count_params
 
     assert params == json.loads(json.dumps(count_params(C.load(presets.resolve("cramped_room")))))
 
-    tab = json.loads(_run([bin_ / "decadqn", "tabular", "dectiger", "--horizon", "2", "--json"], empty, env, 120).stdout)
+    tab = json.loads(_run([bin_ / "decadqn", "tabular", "dectiger", "--horizon", "2", "--json"],
+                          empty, env, 120).stdout)
     assert tab["best_value"] == pytest.approx(-4.0, abs=1e-9) and tab["certified"]
 
     runs = tmp_path / "runs"

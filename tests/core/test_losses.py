@@ -1,7 +1,6 @@
 """Every loss on a tiny batch, against numbers worked out by hand in the comments."""
 import jax.numpy as jnp
 import numpy as np
-import pytest
 
 from decadqn_core.algos import common as C
 from decadqn_core.algos.dec_adqn import loss_from_values as dec_adqn_loss

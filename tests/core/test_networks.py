@@ -1,7 +1,7 @@
 """Recurrent plumbing of the agent network and the critic: resets on `first`, burn-in, the
 counterfactual action of U, and where gradients may and may not flow."""
-import dataclasses
 
+from helpers import learner_for, matrix_cfg, random_batch
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -13,8 +13,6 @@ from decadqn_core.algos.dec_adqn import critic_values
 from decadqn_core.networks.agent import AgentNetwork, AgentQ
 from decadqn_core.optim import clip_by_norm_per_agent
 from decadqn_core.update import critic_hidden_size
-
-from helpers import learner_for, matrix_cfg, random_batch
 
 
 def _agent(N=2):

@@ -8,6 +8,7 @@ networks never sync (U fixed) and pi_hat comes from the fixed target agents, so 
 function of each sample. The joint actions follow a correlated behaviour distribution given by
 exact counts, so the loss is the expectation itself and E[y | u_i] is a weighted average.
 """
+from helpers import CLIMB, learner_for
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -15,8 +16,6 @@ import numpy as np
 from decadqn_core import config as C
 from decadqn_core.algos import common as AC
 from decadqn_core.algos.dec_adqn import critic_values
-
-from helpers import CLIMB, learner_for
 
 COUNTS = np.array([[3, 1, 0], [1, 2, 1], [2, 1, 5]])  # behaviour p(u_0, u_1) = COUNTS / 16
 REPEATS = 4

@@ -1,3 +1,4 @@
+from envtest_utils import check_episode_boundaries, check_timestep, rollout
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -5,8 +6,6 @@ import pytest
 
 from decadqn_core.config import ConfigError, EnvConfig
 from decadqn_core.envs import make_env
-
-from envtest_utils import check_episode_boundaries, check_timestep, rollout
 
 CLIMB = ((11.0, -30.0, 0.0), (-30.0, 7.0, 6.0), (0.0, 0.0, 5.0))
 

@@ -1,3 +1,4 @@
+from envtest_utils import check_episode_boundaries, check_timestep, rollout
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -5,8 +6,6 @@ import pytest
 
 from decadqn_core.config import OVERCOOKED_V1_LAYOUTS, ConfigError, EnvConfig
 from decadqn_core.envs import make_env
-
-from envtest_utils import check_episode_boundaries, check_timestep, rollout
 
 GRID = {
     "cramped_room": (4, 5),

@@ -1,3 +1,4 @@
+from envtest_utils import check_episode_boundaries, check_timestep, rollout
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -6,8 +7,6 @@ import pytest
 from decadqn_core.config import OVERCOOKED_V2_LAYOUTS, ConfigError, EnvConfig
 from decadqn_core.envs import make_env
 from decadqn_core.envs._jaxmarl_common import make_jaxmarl
-
-from envtest_utils import check_episode_boundaries, check_timestep, rollout
 
 # H, W of the classic layouts (docs/reference.md, "jaxmarl 0.2.0").
 GRID = {
@@ -87,7 +86,8 @@ def test_scripted_soup_delivery_is_plus_20_once_with_shaping():
         st_before_last, traj = jax.lax.scan(body, st, (keys[:-1], actions[:-1]))
         _, last = env.step(keys[-1], st_before_last, actions[-1])
         # The same last step on raw jaxmarl: what does each agent get for the delivery?
-        _, _, raw_rewards, _, _ = raw.step_env(keys[-1], st_before_last, {"agent_0": actions[-1, 0], "agent_1": actions[-1, 1]})
+        raw_actions = {"agent_0": actions[-1, 0], "agent_1": actions[-1, 1]}
+        _, _, raw_rewards, _, _ = raw.step_env(keys[-1], st_before_last, raw_actions)
         traj = jax.tree.map(lambda xs, x: jnp.concatenate([xs, x[None]]), traj, last)
         return traj, raw_rewards
 

@@ -1,3 +1,4 @@
+from envtest_utils import check_episode_boundaries, check_timestep, rollout
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -5,8 +6,6 @@ import pytest
 
 from decadqn_core.config import SMAX_MAPS, ConfigError, EnvConfig
 from decadqn_core.envs import make_env
-
-from envtest_utils import check_episode_boundaries, check_timestep, random_available_actions, rollout
 
 # obs / state / actions per ally (docs/reference.md, "jaxmarl 0.2.0"), and the number of allies.
 DIMS = {

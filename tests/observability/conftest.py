@@ -1,6 +1,6 @@
 import os
-import sys
 from pathlib import Path
+import sys
 
 sys.path.insert(0, str(Path(__file__).parent))
 # Keep a developer's metrics settings out of the tests; each test sets what it needs (the

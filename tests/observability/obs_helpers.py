@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import json
 import os
+from pathlib import Path
 import re
 import shutil
 import signal
@@ -13,7 +14,6 @@ import time
 import urllib.error
 import urllib.parse
 import urllib.request
-from pathlib import Path
 
 import yaml
 
@@ -171,10 +171,11 @@ class RayHead:
                 break
             except urllib.error.HTTPError:
                 break  # it answers (401 without the token): it is up
-            except OSError:
+            except OSError as err:
                 if time.monotonic() > deadline:
                     self.stop()
-                    raise RuntimeError(f"the Ray dashboard did not come up within {up_s} s:\n" + self.log.read_text())
+                    raise RuntimeError(f"the Ray dashboard did not come up within {up_s} s:\n"
+                                       + self.log.read_text()) from err
                 time.sleep(0.5)
 
     @property

@@ -5,11 +5,19 @@ import shutil
 import subprocess
 import sys
 
+from obs_helpers import (
+    DASHBOARD_DIR,
+    ROOT,
+    SHIPPED_CONFIG,
+    dashboards,
+    metric_names_in,
+    panel_queries,
+    panels,
+    variable_queries,
+)
 import pytest
 import yaml
 
-from obs_helpers import (DASHBOARD_DIR, ROOT, SHIPPED_CONFIG, dashboards, metric_names_in, panel_queries, panels,
-                         variable_queries)
 from services import metrics as M
 
 pytestmark = pytest.mark.timeout(60)
@@ -38,7 +46,7 @@ def test_every_query_uses_exported_metric_names_and_the_variables():
             for var in ("$run", "$algorithm", "$environment"):
                 assert var in expr, (name, title, expr)
             used |= names
-        for var, definition in variable_queries(board):
+        for _var, definition in variable_queries(board):
             assert metric_names_in(definition) <= exported, definition
     # What the issue asks the dashboards to show.
     wanted = {"decadqn_test_return", "decadqn_test_win_rate", "decadqn_env_steps_total", "decadqn_loss_u",
@@ -73,7 +81,7 @@ def test_test_return_is_plotted_against_env_steps_per_algorithm():
 
 def test_counters_are_summed_over_the_processes_of_a_run():
     counters = {m.name for m in M.RUN_METRICS if m.kind == "counter"}
-    for name, board in dashboards().items():
+    for board in dashboards().values():
         for title, expr in panel_queries(board):
             for c in metric_names_in(expr) & counters:
                 # max would show one actor's share of a distributed run's env steps.

@@ -5,11 +5,11 @@ import re
 import shlex
 import sys
 
+from obs_helpers import ROOT
 import pytest
 import ray
 import yaml
 
-from obs_helpers import ROOT
 from services import sweep as S
 
 pytestmark = pytest.mark.timeout(60)

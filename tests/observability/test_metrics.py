@@ -6,9 +6,9 @@ import subprocess
 import sys
 import urllib.request
 
-import pytest
 from prometheus_client import generate_latest
 from prometheus_client.parser import text_string_to_metric_families
+import pytest
 
 from decadqn_core import config as C
 from decadqn_core import presets

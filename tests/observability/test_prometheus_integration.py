@@ -8,17 +8,23 @@ from __future__ import annotations
 import json
 import math
 import os
+from pathlib import Path
 import signal
 import subprocess
 import sys
 import threading
 import time
-from pathlib import Path
 
+from obs_helpers import (
+    Prometheus,
+    dashboards,
+    free_port,
+    panel_queries,
+    scrape_config_for_test,
+    substitute,
+    variable_queries,
+)
 import pytest
-
-from obs_helpers import (Prometheus, dashboards, free_port, panel_queries,
-                         scrape_config_for_test, substitute, variable_queries)
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(1800)]
 
@@ -129,7 +135,8 @@ def test_dashboards_have_data_from_a_scraped_distributed_run(tmp_path, prometheu
         try:
             wait(no_empty, 600, "data for every dashboard query", run, lines, runs)
         except AssertionError:
-            raise AssertionError("queries without data:\n" + "\n".join(f"{k}: {v}" for k, v in last.items()))
+            raise AssertionError("queries without data:\n"
+                                 + "\n".join(f"{k}: {v}" for k, v in last.items())) from None
 
         # Each counter has one owner: the learner's updates are not also counted by the driver.
         sel = f'{{run="{labels["run"]}"}}'

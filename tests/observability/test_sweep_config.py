@@ -1,12 +1,12 @@
 """Sweep files: validation before anything runs, run coordinates, and what a rerun skips."""
 from __future__ import annotations
 
+from obs_helpers import ROOT
 import pytest
 import yaml
 
 from decadqn_core import config as C
 from decadqn_core.curves import RunDir
-from obs_helpers import ROOT
 from services import sweep as S
 
 pytestmark = pytest.mark.timeout(120)

@@ -8,10 +8,9 @@ import subprocess
 import sys
 import time
 
+from obs_helpers import ROOT, Prometheus, RayHead, free_port, scrape_config_for_test
 import pytest
 import yaml
-
-from obs_helpers import ROOT, Prometheus, RayHead, free_port, scrape_config_for_test
 
 # A safety net, not a speed check (the head's start counts in the first test's time).
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(3600)]

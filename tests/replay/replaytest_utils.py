@@ -3,6 +3,7 @@ their own id and checksum so corruption and duplication can be detected."""
 from __future__ import annotations
 
 import os
+from pathlib import Path
 import signal
 import socket
 import subprocess
@@ -10,7 +11,6 @@ import sys
 import threading
 import time
 import zlib
-from pathlib import Path
 
 import grpc
 import numpy as np

@@ -6,8 +6,8 @@ import zipfile
 
 import numpy as np
 import pytest
-
 from replaytest_utils import SMALL, ServerProcess, batch_of, check_batch, run_cli, spec_file, wait_for
+
 from services.replay.client import ReplayClient
 
 pytestmark = pytest.mark.timeout(600)

@@ -9,9 +9,8 @@ import threading
 import grpc
 import numpy as np
 import pytest
+from replaytest_utils import SMALL, ServerProcess, batch_of, check_batch, free_port, make_sequence, spec_file, wait_for
 
-from replaytest_utils import (SMALL, ServerProcess, batch_of, check_batch, free_port, make_sequence, spec_file,
-                              wait_for)
 from services.proto_gen.decadqn.v1 import replay_pb2, replay_pb2_grpc
 from services.replay.client import ReplayClient, make_insert_request
 from services.replay.spec import TableSpec

@@ -3,8 +3,8 @@ twice in one batch; every key always maps to the same sequence."""
 import threading
 
 import pytest
-
 from replaytest_utils import ServerProcess, check_batch, make_sequence
+
 from services.replay.client import ReplayClient
 
 WRITERS, PER_WRITER, BATCH = 8, 40, 32

@@ -1,13 +1,13 @@
 """Over a thousand malformed inserts: each gets the right status, naming the field where
 there is one; the server keeps serving and its buffer is untouched."""
-import urllib.request
 from concurrent.futures import ThreadPoolExecutor
+import urllib.request
 
 import grpc
 import numpy as np
 import pytest
-
 from replaytest_utils import SMALL, ServerProcess, batch_of, check_batch, free_port, spec_file
+
 from services.proto_gen.decadqn.v1 import replay_pb2
 from services.replay.client import ReplayClient
 from services.replay.spec import TableSpec

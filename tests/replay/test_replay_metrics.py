@@ -4,8 +4,8 @@ import urllib.request
 
 import grpc
 import pytest
-
 from replaytest_utils import SMALL, ServerProcess, batch_of, free_port, spec_file
+
 from services.replay.client import ReplayClient
 from services.replay.metrics import ReplayMetrics
 

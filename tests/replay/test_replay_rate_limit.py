@@ -7,8 +7,8 @@ import time
 
 import grpc
 import pytest
-
 from replaytest_utils import SMALL, ServerProcess, batch_of, spec_file, status_of
+
 from services.proto_gen.decadqn.v1 import replay_pb2, replay_pb2_grpc
 from services.replay.client import ReplayClient
 

@@ -58,6 +58,7 @@ def test_a_restored_learner_gets_back_the_batches_it_drew_and_never_applied():
     import time
 
     from replaytest_utils import SMALL, batch_of
+
     from services.replay.table import Table, WaitTimeout
 
     # spi 2, min_size 4, error_buffer 8: the cursor 2*inserts - samples stays in [0, 16].
@@ -89,6 +90,7 @@ def test_the_time_a_call_was_blocked_is_counted_once_it_is_admitted(side):
     import time
 
     from replaytest_utils import SMALL, batch_of
+
     from services.replay.table import Table
 
     HOLD_S, LIMIT_S = 0.2, 120.0

@@ -2,8 +2,8 @@
 what any protobuf encoder writes they read; garbage raises WireError and nothing else."""
 import numpy as np
 import pytest
-
 from replaytest_utils import PAPER, SMALL, batch_of, check_batch
+
 from services.proto_gen.decadqn.v1 import replay_pb2
 from services.replay.messages import decode_insert, decode_sample, encode_insert, encode_sample
 from services.replay.tensors import fill_map, from_map, from_tensor

@@ -1,6 +1,6 @@
 import os
-import sys
 from pathlib import Path
+import sys
 
 sys.path.insert(0, str(Path(__file__).parent))
 # Tests must not pick up a developer's token for the replay/parameter services.

@@ -3,10 +3,10 @@ from __future__ import annotations
 
 import json
 import os
+from pathlib import Path
 import socket
 import subprocess
 import sys
-from pathlib import Path
 
 from decadqn_core import config as C
 from decadqn_core import presets

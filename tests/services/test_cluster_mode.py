@@ -8,18 +8,18 @@ from __future__ import annotations
 
 import json
 import os
+from pathlib import Path
 import shutil
 import signal
 import subprocess
 import time
 import uuid
-from pathlib import Path
 
 import pytest
+from svc_helpers import REPO, SMOKE, free_port, read_rows, run_dirs, train_env
 
 from decadqn_core import config as C
 from services import run_config as RC
-from svc_helpers import REPO, SMOKE, free_port, read_rows, run_dirs, train_env
 
 # A safety net, not a speed check (the head fixture's start counts in the first test's time).
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(2400)]

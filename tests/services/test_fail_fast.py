@@ -6,12 +6,12 @@ from __future__ import annotations
 import time
 
 import pytest
+from svc_helpers import SMOKE, free_port, smoke_cfg
 
+from decadqn_core.envs import make_env
+from services import cli
 from services.replay.server import ReplayServer, ServerConfig, TableConfig
 from services.replay.spec import FieldSpec, TableSpec
-from services import cli
-from decadqn_core.envs import make_env
-from svc_helpers import SMOKE, free_port, smoke_cfg
 
 pytestmark = pytest.mark.timeout(600)
 

@@ -11,24 +11,24 @@ OvercookedV2), each a SIGKILL of the role's process:
 and the run still completes its env steps."""
 from __future__ import annotations
 
+import json
 import os
 import signal
 import threading
-import time
 import zipfile
 
-import json
 import jax
 import numpy as np
 import pytest
 import ray
+from svc_helpers import log_tail, smoke_cfg
+from svc_helpers import wait_for as svc_wait_for
 
 from decadqn_core.curves import RunDir
 from services import checkpoint as ckpt
 from services import run_config as RC
 from services.launch import DistributedRun, write_run_file
 from services.learner import LearnerCore
-from svc_helpers import log_tail, smoke_cfg, wait_for as svc_wait_for
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(2400),
               # ray.init forks+execs Ray's processes from this JAX-importing process: harmless.

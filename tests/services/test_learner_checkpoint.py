@@ -3,19 +3,19 @@ config), are written atomically, and a restored learner continues exactly where 
 one would have."""
 from __future__ import annotations
 
+from flax import serialization
 import jax
 import numpy as np
 import pytest
+from svc_helpers import REPO
 import yaml
-from flax import serialization
 
 from decadqn_core import config as C
 from decadqn_core import presets
+from decadqn_core.update import critic_hidden_size
 from services import checkpoint as ckpt
 from services.learner import LearnerCore
 from services.specs import table_spec
-from decadqn_core.update import critic_hidden_size
-from svc_helpers import REPO
 
 # A safety net, not a speed check: compiling the learner takes ~1 min on an idle 2-core
 # machine and several times that on a loaded one (the module fixture's time counts here).

@@ -7,6 +7,7 @@ from __future__ import annotations
 import jax
 import numpy as np
 import pytest
+from svc_helpers import smoke_cfg
 
 from decadqn_core import sequences as S
 from decadqn_core.fused import FusedTrainer
@@ -14,7 +15,6 @@ from services.learner import LearnerCore
 from services.replay.client import ReplayClient
 from services.replay.server import ReplayServer, ServerConfig, TableConfig
 from services.specs import table_spec
-from svc_helpers import smoke_cfg
 
 # A safety net, not a speed check: the compiles take minutes on a shared 2-core machine and
 # several times that on a loaded one.

@@ -15,13 +15,13 @@ import threading
 
 import jax
 import pytest
+from svc_helpers import DECADQN, REPO, log_tail, read_rows, run_dirs, train_env, wait_for
 
 from decadqn_core import config as C
 from decadqn_core.envs import make_env
 from decadqn_core.rollout import episode_summary, init_carry, make_rollout
 from decadqn_core.update import build
 from services import run_config as RC
-from svc_helpers import DECADQN, REPO, log_tail, read_rows, run_dirs, train_env, wait_for
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(2400)]
 

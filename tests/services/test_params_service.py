@@ -6,9 +6,9 @@ import threading
 import time
 
 import grpc
+from grpc_health.v1 import health_pb2, health_pb2_grpc
 import numpy as np
 import pytest
-from grpc_health.v1 import health_pb2, health_pb2_grpc
 
 from services.params.client import ParameterClient, VariableClient
 from services.params.server import SERVICE_NAME, ParameterServer

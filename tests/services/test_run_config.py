@@ -4,12 +4,12 @@ actors and learner both finish (no deadlock at the end of a run), with 1 or 2 ac
 from __future__ import annotations
 
 import pytest
+from svc_helpers import smoke_cfg
 
 from decadqn_core import config as C
 from decadqn_core.fused import FusedTrainer
 from services import run_config as RC
 from services.replay.rate_limiter import RateLimiter
-from svc_helpers import smoke_cfg
 
 pytestmark = pytest.mark.timeout(120)
 

@@ -1,11 +1,10 @@
 import json
 
 import pytest
+from tabular_testutils import DPOMDP
 
 from decadqn_core.tabular.cli import main
 from services.cli import main as decadqn
-
-from tabular_testutils import DPOMDP
 
 
 def run_json(capsys, argv):

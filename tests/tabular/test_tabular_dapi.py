@@ -1,13 +1,12 @@
 import numpy as np
 import pytest
+from tabular_testutils import DPOMDP, PUBLISHED, PUBLISHED_DISCOUNTED_DECTIGER
 
 from decadqn_core.tabular.dapi import certify, improve, run_dapi, run_restarts
 from decadqn_core.tabular.dpomdp_parser import parse_dpomdp, read_dpomdp
 from decadqn_core.tabular.evaluation import joint_value
 from decadqn_core.tabular.matrix_game import matrix_game
 from decadqn_core.tabular.policy import JointPolicy
-
-from tabular_testutils import DPOMDP, PUBLISHED, PUBLISHED_DISCOUNTED_DECTIGER
 
 RESTARTS = 200
 # (problem, horizon, discount): the published table is undiscounted, recycling's file says 0.9

@@ -2,13 +2,12 @@ import itertools
 
 import numpy as np
 import pytest
+from tabular_testutils import DPOMDP, all_observation_policies, flat, naive_q, naive_value
 
 from decadqn_core.tabular.dpomdp_parser import read_dpomdp
 from decadqn_core.tabular.evaluation import evaluate, joint_value
 from decadqn_core.tabular.policy import JointPolicy
 from decadqn_core.tabular.projection import agent_view, best_response, project, q_values
-
-from tabular_testutils import (DPOMDP, all_observation_policies, flat, naive_q, naive_value)
 
 PROBLEMS = ["dectiger", "broadcastChannel", "recycling"]
 

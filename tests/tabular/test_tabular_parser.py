@@ -1,10 +1,9 @@
 import numpy as np
 import pytest
+from tabular_testutils import DPOMDP
 
 from decadqn_core.tabular.dpomdp_parser import parse_dpomdp, read_dpomdp
 from decadqn_core.tabular.errors import DpomdpProbabilityError, DpomdpSyntaxError, ProblemFileError
-
-from tabular_testutils import DPOMDP
 
 
 def ja(model, *names):

@@ -2,13 +2,12 @@
 projection Q_i^π = E[U^π | τ_i, u_i], at the Monte-Carlo rate."""
 import numpy as np
 import pytest
+from tabular_testutils import DPOMDP
 
 from decadqn_core.tabular.dpomdp_parser import read_dpomdp
 from decadqn_core.tabular.policy import JointPolicy
 from decadqn_core.tabular.projection import agent_view, aoh_counts, project
 from decadqn_core.tabular.sampling import fit_tabular, sample_targets
-
-from tabular_testutils import DPOMDP
 
 
 def errors(model, policy, agent, episodes, seed, gamma):
