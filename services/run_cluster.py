@@ -38,10 +38,11 @@ def bundles(cfg: C.Config) -> tuple[list[dict], dict[str, int]]:
     return [{"CPU": max(cpus, 0.01)} for _, cpus in roles], {name: i for i, (name, _) in enumerate(roles)}
 
 
-def probe_cluster(address: str | None = None, timeout: float = 5.0) -> str:
+def probe_cluster(address: str | None = None, timeout: float = 30.0) -> str:
     """The cluster's GCS address, checked to answer and to accept this client's Ray token,
     in seconds: ray.init itself retries an unreachable or token-refusing cluster for
-    minutes before it gives up."""
+    minutes before it gives up. A live GCS answers at once; the 30 s limit is for a loaded
+    head, which must not be reported as unreachable."""
     import grpc
     from ray._private.services import canonicalize_bootstrap_address
     from ray._raylet import AuthenticationTokenLoader
