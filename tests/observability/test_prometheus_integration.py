@@ -34,6 +34,10 @@ ROLES = {"driver", "learner", "actor0", "evaluator", "replay"}
 # Still in flight when the queries run however slow the machine: held at HOLD env steps of a
 # far larger budget, with tests and metrics going on, until the test's Ctrl-C.
 HOLD = 65536
+# The rate window the panels' queries are evaluated with: the whole run so far. A held run's
+# counters stand still, so over a short window a latency quantile is NaN (no requests) and
+# a rate is 0; over the run it is what the run did, whichever moment the query comes.
+WINDOW = "1h"
 OVERRIDES = ["train.total_timesteps=2000000", "train.test_interval=4096", "train.log_interval=1024",
              "services.metrics.linger_s=600", "run.progress_bar=false"]
 
@@ -72,7 +76,7 @@ def empty_queries(prom) -> dict:
     empty = {}
     for name, board in dashboards().items():
         for title, expr in panel_queries(board):
-            result = prom.query(substitute(expr))
+            result = prom.query(substitute(expr, WINDOW))
             if not result:
                 empty[(name, title, expr)] = "empty"
             elif not any(math.isfinite(float(r["value"][1])) for r in result):
