@@ -168,12 +168,14 @@ def test_stale_discovery_files_of_dead_processes_are_pruned(tmp_path):
     sd = tmp_path / "sd"
     code = ("import sys; from services import metrics as M; "
             "t = M.register_target(sys.argv[1], '127.0.0.1', 9999, "
-            "{'run': 'gone', 'algorithm': 'a', 'environment': 'e', 'seed': '0'}, 'actor'); print(t.path)")
+            "{'run': 'gone', 'algorithm': 'a', 'environment': 'e', 'seed': '0'}, 'actor'); "
+            "print(t.path, flush=True)")  # flushed: os._exit would drop a buffered line
     # The child exits without removing its file (as a killed process would: os._exit skips atexit).
     out = subprocess.run([sys.executable, "-c", code + "; import os; os._exit(0)", str(sd)],
                          capture_output=True, text=True, timeout=300, check=True)
+    assert out.stdout.strip().endswith(".json"), (out.stdout, out.stderr)
     left = sd / out.stdout.strip().split("/")[-1]
-    assert left.exists()
+    assert left.is_file()
     mine = M.register_target(sd, "127.0.0.1", 9998, LABELS, "learner")
     try:
         assert not left.exists(), "a new target file prunes the files of dead processes"
