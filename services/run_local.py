@@ -49,7 +49,10 @@ def run(cfg: C.Config, run: RunDir, progress: bool | None = None, hold_at_env_st
     # Ray starts its processes by fork+exec from this (JAX-importing) process; exec follows
     # at once, so JAX's warning about forking a threaded process does not apply.
     warnings.filterwarnings("ignore", message=r"os\.fork\(\) was called")
-    ray.init(num_cpus=sc.num_cpus or os.cpu_count(), namespace=namespace_for(run), include_dashboard=False,
+    # address="local": a Ray of this run's own, even when a `ray start` cluster runs on this
+    # machine (ray.init() without an address would join that one and refuse num_cpus).
+    ray.init(address="local", num_cpus=sc.num_cpus or os.cpu_count(), namespace=namespace_for(run),
+             include_dashboard=False,
              log_to_driver=False, object_store_memory=256 << 20, configure_logging=False)
     try:
         return DistributedRun(cfg, run, mode="local", namespace=namespace_for(run), progress=progress,

@@ -57,7 +57,7 @@ def replay_info(run) -> dict:
 @pytest.fixture
 def ray_local():
     # Token authentication as conftest.py set it up for the session.
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, object_store_memory=256 << 20)
+    ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False, object_store_memory=256 << 20)
     yield
     ray.shutdown()
 
