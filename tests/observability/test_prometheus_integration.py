@@ -13,7 +13,6 @@ import signal
 import subprocess
 import sys
 import threading
-import time
 
 from obs_helpers import (
     Prometheus,
@@ -25,6 +24,7 @@ from obs_helpers import (
     variable_queries,
 )
 import pytest
+from run_waits import log_tail, wait_for
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(1800)]
 
@@ -47,29 +47,6 @@ def prometheus_bin(prometheus_server):
     if prometheus_server is None:
         pytest.skip("NOT RUN: no prometheus server (listed in the session's NOT RUN report)")
     return prometheus_server
-
-
-def tail(lines, runs: Path) -> str:
-    """The run's last output and the tail of each role's log."""
-    parts = ["--- output ---", "".join(lines[-40:])]
-    for log in sorted(runs.glob("*/logs/*.log")):
-        parts += [f"--- {log.name} ---", "\n".join(log.read_text(errors="replace").splitlines()[-10:])]
-    return "\n".join(parts)
-
-
-def wait(predicate, timeout: float, what: str, proc=None, lines=(), runs: Path | None = None):
-    deadline = time.monotonic() + timeout
-    while True:
-        value = predicate()
-        if value:
-            return value
-        if proc is not None and proc.poll() is not None:
-            raise AssertionError(f"the run exited ({proc.returncode}) while waiting for {what}:\n"
-                                 + tail(lines, runs or Path("/nonexistent")))
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout:.0f} s waiting for {what}:\n"
-                                 + tail(lines, runs or Path("/nonexistent")))
-        time.sleep(0.5)
 
 
 def empty_queries(prom) -> dict:
@@ -104,6 +81,8 @@ def test_dashboards_have_data_from_a_scraped_distributed_run(tmp_path, prometheu
                            start_new_session=True)
     lines: list[str] = []
     threading.Thread(target=lambda: lines.extend(run.stdout), daemon=True).start()
+    alive = lambda: run.poll() is None
+    tail = lambda: log_tail(next((p.parent for p in runs.glob("*/config.yaml")), None), lines)
 
     port = free_port()
     prom = Prometheus(prometheus_bin, scrape_config_for_test(sd, port, tmp_path / "ray_sd.json"), tmp_path / "prom",
@@ -113,7 +92,7 @@ def test_dashboards_have_data_from_a_scraped_distributed_run(tmp_path, prometheu
         def roles():
             names = {p.name.split(".")[1] for p in sd.glob("*.json")}
             return names if ROLES <= names else None
-        wait(roles, 600, "a discovery file of every role", run, lines, runs)
+        wait_for(roles, 600, "a discovery file of every role", alive=alive, tail=tail)
         groups = M.read_targets(sd)
         labels = groups[0]["labels"]
         assert all(g["labels"] == labels for g in groups) and set(labels) == set(M.LABELS)
@@ -124,7 +103,7 @@ def test_dashboards_have_data_from_a_scraped_distributed_run(tmp_path, prometheu
         def all_up():
             ups = {t["labels"]["instance"]: t["health"] for t in prom.targets() if t["labels"]["job"] == "decadqn"}
             return len(ups) == n_targets and set(ups.values()) == {"up"}
-        wait(all_up, 300, "every role's target up in Prometheus", run, lines, runs)
+        wait_for(all_up, 300, "every role's target up in Prometheus", alive=alive, tail=tail)
 
         # While it trains: every panel query and every variable of every shipped dashboard has data.
         boards = dashboards()
@@ -137,7 +116,7 @@ def test_dashboards_have_data_from_a_scraped_distributed_run(tmp_path, prometheu
             last.update(empty_queries(prom))
             return not last
         try:
-            wait(no_empty, 600, "data for every dashboard query", run, lines, runs)
+            wait_for(no_empty, 600, "data for every dashboard query", alive=alive, tail=tail)
         except AssertionError:
             raise AssertionError("queries without data:\n"
                                  + "\n".join(f"{k}: {v}" for k, v in last.items())) from None
@@ -151,24 +130,24 @@ def test_dashboards_have_data_from_a_scraped_distributed_run(tmp_path, prometheu
         os.killpg(run.pid, signal.SIGINT)
         (run_dir,) = [p.parent for p in (tmp_path / "runs").glob("*/config.yaml")]
         # summary.json is written when every role has stopped; the driver then lingers.
-        wait(lambda: (run_dir / "summary.json").exists(), 600, "the summary after Ctrl-C", run, lines, runs)
+        wait_for(lambda: (run_dir / "summary.json").exists(), 600, "the summary after Ctrl-C", alive=alive, tail=tail)
         summary = json.loads((run_dir / "summary.json").read_text())
         assert summary["interrupted"] and summary["grad_steps"] > 0
 
         def final(expr, expected, tol=0.0):
             got = prom.query(expr)
             return got and abs(float(got[0]["value"][1]) - expected) <= tol
-        wait(lambda: final(f"sum(decadqn_learner_updates_total{sel})", summary["grad_steps"]), 120,
-             "the learner's final update count", lines=lines, runs=runs)
+        wait_for(lambda: final(f"sum(decadqn_learner_updates_total{sel})", summary["grad_steps"]), 120,
+             "the learner's final update count", tail=tail)
         from decadqn_core import config as C
 
         t = C.load(run_dir / "config.yaml").train
         # Env steps: the actors' counters; a rollout claimed as the stop arrived may be counted
         # by the run's summary and not by its actor.
-        wait(lambda: final(f"sum(decadqn_env_steps_total{sel})", summary["env_steps"], t.num_envs * t.num_steps),
-             120, "the actors' final env steps", lines=lines, runs=runs)
-        wait(lambda: final(f"max(decadqn_test_return{sel})", summary["final_test_return"], 1e-6), 120,
-             "the final greedy test return", lines=lines, runs=runs)
+        wait_for(lambda: final(f"sum(decadqn_env_steps_total{sel})", summary["env_steps"], t.num_envs * t.num_steps),
+             120, "the actors' final env steps", tail=tail)
+        wait_for(lambda: final(f"max(decadqn_test_return{sel})", summary["final_test_return"], 1e-6), 120,
+             "the final greedy test return", tail=tail)
     finally:
         if run.poll() is None:
             os.killpg(run.pid, signal.SIGTERM)

@@ -21,8 +21,9 @@ import jax
 import numpy as np
 import pytest
 import ray
-from svc_helpers import log_tail, smoke_cfg
-from svc_helpers import wait_for as svc_wait_for
+from run_waits import log_tail
+from run_waits import wait_for as svc_wait_for
+from svc_helpers import smoke_cfg
 
 from decadqn_core.curves import RunDir
 from services import checkpoint as ckpt

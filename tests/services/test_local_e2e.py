@@ -15,7 +15,8 @@ import threading
 
 import jax
 import pytest
-from svc_helpers import DECADQN, REPO, log_tail, read_rows, run_dirs, train_env, wait_for
+from run_waits import log_tail, wait_for
+from svc_helpers import DECADQN, REPO, read_rows, run_dirs, train_env
 
 from decadqn_core import config as C
 from decadqn_core.envs import make_env
