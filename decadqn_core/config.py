@@ -54,15 +54,26 @@ class NetworkConfig:
     hidden: int = 512
     # Output channels of each of the two 3x3 convolutions of the image embedder.
     conv_channels: int = 32
-    # Width of U's joint streams; 0 means num_agents * hidden (what the paper's 3073 implies).
-    critic_width: int = 0
-    # The paper's text feeds the action embedding into U's RNN; its parameter count says it is
-    # concatenated after it. False reproduces the count.
-    action_into_rnn: bool = False
-    # Hidden width of U's second mixer layer (SMAX uses a two-layer mixer); 0 means one layer.
-    mixer_hidden: int = -1  # -1: by environment (OvercookedV2: 0, SMAX: hidden)
-    # One parameter set for all agents instead of one per agent.
+    # One agent network for all agents (JaxMARL and the authors) or one per agent.
     share_agent_params: bool = False
+    # Append a one-hot agent id to each agent's observation (SMAX in JaxMARL; needs sharing).
+    agent_id: bool = False
+    # --- Dec-ADQN's U (docs/algorithms.md: both papers' readings are options) ---
+    # Width of U's GRU; 0 means its input width (JaxMARL's ScannedRNN convention, which the
+    # paper's counts imply): N*hidden, plus the action embedding when it enters the GRU.
+    critic_width: int = 0
+    # Widths of U's state and joint-action embedders; 0 means N*hidden (OvercookedV2: 3073).
+    critic_state_embed: int = 0
+    critic_action_embed: int = 0
+    # ReLU after the action embedder (the authors' SMAX U has it, their OvercookedV2 U not).
+    action_embed_relu: bool = False
+    # Feed the action embedding into U's GRU (the paper's text, the authors' SMAX U) instead
+    # of concatenating it after (the authors' OvercookedV2 U, additive in the action).
+    action_into_rnn: bool = False
+    # Hidden layers of U's mixer (OvercookedV2: 0, one Dense(1); SMAX: 2) and their width
+    # (0 means 64*(N+1), the authors' SMAX mixer).
+    mixer_layers: int = 0
+    mixer_hidden: int = 0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -78,9 +89,11 @@ class AlgoConfig:
     mixer_embed_dim: int = 64
     hypernet_hidden: int = 256
     mixer_init_scale: float = 0.001
-    # QPLEX
-    qplex_heads: int = 4
-    qplex_embed_dim: int = 64
+    # QPLEX (dmaq_general of the QPLEX reference code; its SMAC settings reproduce Table 3)
+    qplex_num_kernel: int = 10
+    qplex_adv_hypernet_layers: int = 3
+    qplex_adv_hypernet_embed: int = 64
+    qplex_hypernet_embed: int = 64
 
 
 @dataclasses.dataclass(frozen=True)
@@ -91,6 +104,9 @@ class TrainConfig:
     num_steps: int = 32
     # Steps replayed before the loss at the start of each sequence (R2D2 burn-in).
     burn_in: int = 0
+    # Reset every env at the start of every rollout (JaxMARL's QLearning scripts): each stored
+    # sequence is num_steps long and starts at an episode's first step.
+    reset_every_rollout: bool = False
     buffer_size: int = 10_000
     batch_size: int = 128
     eps_start: float = 1.0
@@ -250,6 +266,16 @@ def validate(cfg: Config) -> Config:
                           f"train.batch_size={t.batch_size}; learning would never start")
     if t.burn_in < 0 or t.burn_in >= t.num_steps:
         raise ConfigError(f"train.burn_in: must be in [0, num_steps), got {t.burn_in}")
+    if t.reset_every_rollout and t.burn_in:
+        raise ConfigError("train.burn_in: must be 0 with train.reset_every_rollout: every sequence starts at an "
+                          f"episode's first step, so there is no history to replay (got {t.burn_in})")
+    n = cfg.network
+    if n.agent_id and not n.share_agent_params:
+        raise ConfigError("network.agent_id: the one-hot id tells apart agents that share one network; "
+                          "set network.share_agent_params: true as well")
+    for key in ("critic_width", "critic_state_embed", "critic_action_embed", "mixer_layers", "mixer_hidden"):
+        if getattr(n, key) < 0:
+            raise ConfigError(f"network.{key}: must be >= 0, got {getattr(n, key)}")
     if not 0.0 < t.gamma <= 1.0:
         raise ConfigError(f"train.gamma: must be in (0, 1], got {t.gamma}")
     if not 0.0 < t.tau <= 1.0:

@@ -50,7 +50,8 @@ class FusedTrainer:
         self.agent = self.learner.model.agent
         t = cfg.train
         self.critic_hidden = critic_hidden_size(self.learner)
-        self.seq_spec = S.sequence_spec(self.spec, cfg.network.hidden, self.critic_hidden, t.num_steps, t.burn_in)
+        self.seq_spec = S.sequence_spec(self.spec, cfg.network.hidden, self.critic_hidden, t.num_steps, t.burn_in,
+                                        t.reset_every_rollout)
         self.rollout = make_rollout(self.env, self.agent, cfg, t.num_steps)
         self.evaluate = jax.jit(make_evaluate(self.env, self.agent, t.test_episodes))
         self.steps_per_iteration = t.num_envs * t.num_steps
@@ -68,7 +69,7 @@ class FusedTrainer:
             train=self.learner.init(k_train),
             buffer=S.buffer_init(self.seq_spec, t.buffer_size),
             carry=init_carry(self.env, self.agent, k_env, t.num_envs),
-            tail=S.init_tail(self.spec, self.cfg.network.hidden, t.num_envs, t.burn_in),
+            tail=S.init_tail(self.spec, self.cfg.network.hidden, t.num_envs, t.burn_in, t.reset_every_rollout),
             env_step=jnp.int32(0), iteration=jnp.int32(0), key=k_run,
         )
         # The chunk donates its input; leaves that share a buffer (e.g. constant observations

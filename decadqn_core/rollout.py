@@ -70,6 +70,11 @@ def make_rollout(env: EnvAdapter, agent: AgentNetwork, cfg: Config, num_steps: i
         return (new, env_step + E), (record, stats)
 
     def rollout(agent_params, carry: Carry, env_step, eps, key):
+        if cfg.train.reset_every_rollout:
+            # Episode-aligned: the running episodes are dropped unfinished (JaxMARL's
+            # `batch_reset` at every update), so every record sequence starts at a first step.
+            key, k_reset = jax.random.split(key)
+            carry = init_carry(env, agent, k_reset, carry.ts.first.shape[0])
         keys = jax.random.split(key, num_steps)
         step = lambda c, k: one_step(agent_params, eps, c, k)
         (carry, _), (records, stats) = jax.lax.scan(step, (carry, jnp.asarray(env_step, jnp.int32)), keys)

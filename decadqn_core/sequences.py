@@ -5,6 +5,10 @@ env, then that env's K new records: T = burn_in + 1 + K. The extra record is the
 the previous rollout's last step, so each transition carries a loss in exactly one sequence,
 and the burn-in records rebuild the recurrent state from the stored one. Before an env's
 first rollout the overlap is padding (valid=False).
+
+With `reset_every_rollout` (episode-aligned, as JaxMARL) nothing is carried over: every env
+starts a new episode at every rollout, so a sequence is that rollout's K records, T = K, and
+starts at an episode's first step; the last step only serves as a successor.
 """
 from __future__ import annotations
 
@@ -19,8 +23,13 @@ SEQUENCE_FIELDS = ("obs", "state", "action", "avail", "reward", "terminated", "t
                    "h0_agents", "h0_critic", "param_version")
 
 
-def sequence_length(num_steps: int, burn_in: int) -> int:
-    return num_steps + burn_in + 1
+def carried(burn_in: int, aligned: bool = False) -> int:
+    """Records a sequence takes from the previous rollout of its env."""
+    return 0 if aligned else burn_in + 1
+
+
+def sequence_length(num_steps: int, burn_in: int, aligned: bool = False) -> int:
+    return num_steps + carried(burn_in, aligned)
 
 
 def record_templates(spec: EnvSpec, hidden: int) -> dict:
@@ -34,9 +43,10 @@ def record_templates(spec: EnvSpec, hidden: int) -> dict:
     }
 
 
-def sequence_spec(spec: EnvSpec, hidden: int, critic_hidden: int, num_steps: int, burn_in: int) -> dict:
+def sequence_spec(spec: EnvSpec, hidden: int, critic_hidden: int, num_steps: int, burn_in: int,
+                  aligned: bool = False) -> dict:
     """name -> (shape, dtype) of one stored sequence: the table spec replay is created with."""
-    T = sequence_length(num_steps, burn_in)
+    T = sequence_length(num_steps, burn_in, aligned)
     rec = record_templates(spec, hidden)
     out = {k: ((T, *shape), dt) for k, (shape, dt) in rec.items() if k != "h"}
     out["h0_agents"] = rec["h"]
@@ -45,8 +55,8 @@ def sequence_spec(spec: EnvSpec, hidden: int, critic_hidden: int, num_steps: int
     return {k: out[k] for k in SEQUENCE_FIELDS}
 
 
-def init_tail(spec: EnvSpec, hidden: int, num_envs: int, burn_in: int) -> dict:
-    L = burn_in + 1
+def init_tail(spec: EnvSpec, hidden: int, num_envs: int, burn_in: int, aligned: bool = False) -> dict:
+    L = carried(burn_in, aligned)
     return {k: jnp.zeros((L, num_envs, *shape), dt) for k, (shape, dt) in record_templates(spec, hidden).items()}
 
 
@@ -60,7 +70,7 @@ def cut(tail: dict, records: dict, critic_hidden: int, param_version) -> tuple[d
     # Actors have no U, so the critic's recurrent state starts from zero and burn-in warms it.
     seqs["h0_critic"] = jnp.zeros((E, critic_hidden), jnp.float32)
     seqs["param_version"] = jnp.full((E,), param_version, jnp.int32)
-    new_tail = {k: full[k][-L:] for k in RECORD_FIELDS}
+    new_tail = {k: full[k][full[k].shape[0] - L:] for k in RECORD_FIELDS}
     return {k: seqs[k] for k in SEQUENCE_FIELDS}, new_tail
 
 

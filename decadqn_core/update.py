@@ -76,7 +76,7 @@ def build(cfg: Config, spec: EnvSpec) -> Learner:
     n = cfg.network
     agent = AgentNetwork(
         AgentQ(spec.obs_kind, n.hidden, n.conv_channels, spec.num_actions),
-        spec.num_agents, shared=n.share_agent_params,
+        spec.num_agents, shared=n.share_agent_params, agent_id=n.agent_id,
     )
     critic = algorithm.build_critic(spec, cfg) if algorithm.build_critic else None
     model = Model(agent=agent, critic=critic, cfg=cfg, spec=spec)

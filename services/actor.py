@@ -84,7 +84,7 @@ class ActorLoop(Worker):
         key = jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(t.seed), 1000 + self.index), self.incarnation)
         key, k_env = jax.random.split(key)
         carry = init_carry(env, agent, k_env, t.num_envs)
-        tail = S.init_tail(env.spec, cfg.network.hidden, t.num_envs, t.burn_in)
+        tail = S.init_tail(env.spec, cfg.network.hidden, t.num_envs, t.burn_in, t.reset_every_rollout)
         copy = lambda tree: jax.tree_util.tree_map(lambda x: jax.numpy.array(x, copy=True), tree)
         self.table_spec = table_spec(cfg, env.spec, critic_hidden)
         return jax.jit(act, donate_argnums=(1, 2)), copy(carry), copy(tail), key

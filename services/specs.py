@@ -22,7 +22,7 @@ def table_spec(cfg: Config, env_spec: EnvSpec, critic_hidden: int) -> TableSpec:
     t = cfg.train
     fields = []
     for name, (shape, dtype) in S.sequence_spec(env_spec, cfg.network.hidden, critic_hidden, t.num_steps,
-                                                t.burn_in).items():
+                                                t.burn_in, t.reset_every_rollout).items():
         low, high = _bounds(name, env_spec)
         fields.append(FieldSpec(name, np.dtype(dtype).name, tuple(shape), low, high))
     return TableSpec(tuple(fields))

@@ -7,6 +7,8 @@ env:
 network:
   hidden: 512
   conv_channels: 32
+  # JaxMARL and the authors: one agent network for both agents, no agent id.
+  share_agent_params: true
 algo:
   name: dec_adqn
   mixer_embed_dim: 64
@@ -28,6 +30,10 @@ train:
   num_epochs: 4
   lr: 7.0e-5
   lr_linear_decay: true
+  optimizer: radam         # JaxMARL's and the authors' optimizer
+  # 400-step episodes continue across rollouts; U's recurrent state starts at zero in every
+  # sequence (actors have no U), so 16 burn-in steps rebuild it before the 32 with a loss.
+  burn_in: 16
   gamma: 0.99
   test_interval: 50000
   test_episodes: 16

@@ -5,6 +5,17 @@ env:
   rew_shaping_horizon: 0
 network:
   hidden: 512
+  # JaxMARL and the authors: one agent network for all agents, told apart by a one-hot id.
+  share_agent_params: true
+  agent_id: true
+  # U as the authors' SMAX variant (Table 3's mixer sizes): Dense(256)+ReLU action embedding
+  # into the GRU with the N x hidden observation embeddings, Dense(256) state embedding,
+  # mixer Dense(64(N+1)) -> ReLU -> Dense(64(N+1)) -> ReLU -> Dense(1).
+  action_into_rnn: true
+  action_embed_relu: true
+  critic_state_embed: 256
+  critic_action_embed: 256
+  mixer_layers: 2
 algo:
   name: dec_adqn
   mixer_embed_dim: 64
@@ -26,6 +37,10 @@ train:
   num_epochs: 8
   lr: 5.0e-5
   lr_linear_decay: false
+  optimizer: radam         # JaxMARL's and the authors' optimizer
+  # JaxMARL resets every env at every rollout: each 128-step sequence starts with an
+  # episode (SMAX episodes last at most 100 steps), so U sees every episode from its start.
+  reset_every_rollout: true
   gamma: 0.99
   test_interval: 100000
   test_episodes: 32

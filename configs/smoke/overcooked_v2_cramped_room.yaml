@@ -9,6 +9,7 @@ train:
   total_timesteps: 150000
   num_envs: 16
   num_steps: 16
+  burn_in: 8
   buffer_size: 2000
   batch_size: 32
   learning_starts: 2000

@@ -6,7 +6,7 @@ network:
 train:
   total_timesteps: 100000
   num_envs: 8
-  num_steps: 32
+  num_steps: 128           # episode-aligned rollouts must outlast an episode (<= 100 steps)
   buffer_size: 1000
   batch_size: 32
   learning_starts: 2000

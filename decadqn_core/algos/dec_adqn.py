@@ -16,15 +16,16 @@ from decadqn_core.networks.critic import CriticU
 
 
 def build_critic(spec, cfg):
-    n = cfg.network
-    width = n.critic_width or spec.num_agents * n.hidden
-    mixer_hidden = n.mixer_hidden
-    if mixer_hidden < 0:
-        mixer_hidden = n.hidden if spec.name == "smax" else 0
+    n, N = cfg.network, spec.num_agents
+    state_width = n.critic_state_embed or N * n.hidden
+    action_width = n.critic_action_embed or N * n.hidden
+    # JaxMARL's ScannedRNN is as wide as its input; the paper's counts follow from that.
+    gru_input = N * n.hidden + (action_width if n.action_into_rnn else 0)
     return CriticU(
-        obs_kind=spec.obs_kind, state_kind=spec.state_kind, hidden=n.hidden,
-        conv_channels=n.conv_channels, width=width, num_agents=spec.num_agents,
-        num_actions=spec.num_actions, action_into_rnn=n.action_into_rnn, mixer_hidden=mixer_hidden,
+        obs_kind=spec.obs_kind, state_kind=spec.state_kind, hidden=n.hidden, conv_channels=n.conv_channels,
+        width=n.critic_width or gru_input, state_width=state_width, action_width=action_width,
+        num_agents=N, num_actions=spec.num_actions, action_into_rnn=n.action_into_rnn,
+        action_relu=n.action_embed_relu, mixer_layers=n.mixer_layers, mixer_hidden=n.mixer_hidden or 64 * (N + 1),
     )
 
 

@@ -93,7 +93,8 @@ def build_qmix(spec, cfg):
 
 def build_qplex(spec, cfg):
     a = cfg.algo
-    return QPlexMixer(spec.num_agents, spec.num_actions, a.qplex_heads, a.qplex_embed_dim)
+    return QPlexMixer(spec.num_agents, spec.num_actions, a.qplex_num_kernel, a.qplex_adv_hypernet_layers,
+                      a.qplex_adv_hypernet_embed, a.qplex_hypernet_embed)
 
 
 def init_qmix(mixer, key, spec):

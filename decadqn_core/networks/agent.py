@@ -1,7 +1,8 @@
 """The individual agent network Q_i(tau_i, .): embedder -> GRU -> Dense to Q-values.
 
-Identical for every algorithm (paper Appendix F). Per-agent parameters are stacked on a
-leading agent axis and the network is vmapped over it; see `AgentNetwork`.
+Identical for every algorithm (paper Appendix F). One parameter set shared by the agents
+(JaxMARL and the authors; SMAX appends a one-hot agent id to each observation) or one set per
+agent stacked on a leading agent axis; see `AgentNetwork`.
 """
 from __future__ import annotations
 
@@ -25,7 +26,7 @@ class AgentQ(nn.Module):
         """h0 [B, H], obs [T, B, *obs], first [T, B] -> (h_T [B, H], q [T, B, A])."""
         e = embedder(self.obs_kind, self.hidden, self.conv_channels, "obs_embedder")(obs)
         h, out = ResetGRU(self.hidden, name="rnn")(h0, e, first)
-        q = nn.Dense(self.num_actions, name="q_head")(out)
+        q = nn.Dense(self.num_actions, kernel_init=nn.initializers.orthogonal(1.0), name="q_head")(out)
         return h, q
 
 
@@ -36,13 +37,28 @@ class AgentNetwork:
     module: AgentQ
     num_agents: int
     shared: bool = False
+    agent_id: bool = False
+
+    def with_id(self, obs):
+        """obs [..., N, *obs] -> the network's input: the one-hot agent id appended to a vector
+        observation, or as N constant channels of an image one."""
+        if not self.agent_id:
+            return obs
+        N = self.num_agents
+        inner = obs.shape[obs.ndim - (3 if self.module.obs_kind == "image" else 1):]
+        lead = obs.shape[:obs.ndim - len(inner) - 1]
+        ids = jnp.eye(N, dtype=jnp.float32)
+        if self.module.obs_kind == "image":
+            ids = jnp.broadcast_to(ids[:, None, None, :], (N, *inner[:-1], N))
+        ids = jnp.broadcast_to(ids, (*lead, *ids.shape))
+        return jnp.concatenate([obs.astype(jnp.float32), ids], -1)
 
     @property
     def hidden(self) -> int:
         return self.module.hidden
 
     def init(self, key, obs_shape):
-        dummy_obs = jnp.zeros((1, 1, *obs_shape), jnp.float32)
+        dummy_obs = self.with_id(jnp.zeros((1, 1, self.num_agents, *obs_shape), jnp.float32))[:, :, 0]
         dummy_h = jnp.zeros((1, self.hidden))
         dummy_first = jnp.zeros((1, 1), bool)
         if self.shared:
@@ -55,6 +71,7 @@ class AgentNetwork:
 
     def apply(self, params, h0, obs, first):
         """h0 [B, N, H], obs [T, B, N, *obs], first [T, B] -> (h_T [B, N, H], q [T, B, N, A])."""
+        obs = self.with_id(obs)
         if self.shared:
             # One parameter set: the agents are just more batch rows.
             T, B = first.shape

@@ -1,12 +1,17 @@
 """Dec-ADQN's centralized critic U(tau, s, u) (paper Appendix B, Fig. 4).
 
-Per-agent observation embeddings (one embedder shared by the agents) are concatenated and
-run through a GRU over the joint observation stream; the global state has its own embedder;
-the joint one-hot action goes through a Dense action embedder. By default the action
-embedding is concatenated after the GRU, which is what the paper's 3073-parameter
-OvercookedV2 mixer implies (Dense(1) over 3 x 1024); `action_into_rnn` feeds it into the
-GRU instead, as the paper's text reads. The mixer is one Dense layer (OvercookedV2) or a
-two-layer MLP (SMAX).
+Per-agent observation embeddings (one embedder shared by the agents) are concatenated; the
+joint one-hot action goes through a Dense action embedder; the global state through its own
+embedder. A GRU runs over the joint observation stream, with the action embedding either in
+its input (`action_into_rnn`: the paper's text, the authors' SMAX U) or concatenated after
+it (the authors' OvercookedV2 U, whose 3073-parameter mixer Table 2 counts). The mixer is
+`mixer_layers` hidden ReLU layers and a Dense(1) over [GRU output, state embedding(, action
+embedding)].
+
+With the action after the GRU and no hidden mixer layer, U(tau, s, u) = f(tau) + g(s) + h(u):
+the value of a joint action cannot depend on the state or the history. That is the paper's
+OvercookedV2 U, kept as its default; `action_into_rnn` or `mixer_layers > 0` is the
+non-additive ablation (docs/algorithms.md).
 """
 from __future__ import annotations
 
@@ -22,10 +27,14 @@ class CriticU(nn.Module):
     state_kind: str
     hidden: int
     conv_channels: int
-    width: int
+    width: int  # the GRU's
+    state_width: int
+    action_width: int
     num_agents: int
     num_actions: int
     action_into_rnn: bool = False
+    action_relu: bool = False
+    mixer_layers: int = 0
     mixer_hidden: int = 0
 
     @nn.compact
@@ -38,14 +47,15 @@ class CriticU(nn.Module):
         T, B = first.shape
         e = embedder(self.obs_kind, self.hidden, self.conv_channels, "obs_embedder")(obs)
         e = e.reshape((T, B, self.num_agents * self.hidden))
-        act_dense = nn.Dense(self.width, name="action_embedder")
+        act_dense = nn.Dense(self.action_width, name="action_embedder")
 
         def embed_action(u):
             onehot = jax.nn.one_hot(u, self.num_actions).reshape((T, B, self.num_agents * self.num_actions))
-            return nn.relu(act_dense(onehot))
+            a = act_dense(onehot)
+            return nn.relu(a) if self.action_relu else a
 
         a, a_alt = embed_action(action), embed_action(alt_action)
-        s = embedder(self.state_kind, self.width, self.conv_channels, "state_embedder")(state)
+        s = embedder(self.state_kind, self.state_width, self.conv_channels, "state_embedder")(state)
         if self.action_into_rnn:
             h, (y, y_alt) = ResetGRU(self.width, alt=True, name="rnn")(
                 h0, jnp.concatenate([e, a], -1), first, jnp.concatenate([e, a_alt], -1)
@@ -54,15 +64,16 @@ class CriticU(nn.Module):
         else:
             h, y = ResetGRU(self.width, name="rnn")(h0, e, first)
             z, z_alt = jnp.concatenate([y, s, a], -1), jnp.concatenate([y, s, a_alt], -1)
-        mixer = _Mixer(self.mixer_hidden, name="mixer")
+        mixer = _Mixer(self.mixer_layers, self.mixer_hidden, name="mixer")
         return h, mixer(z)[..., 0], mixer(z_alt)[..., 0]
 
 
 class _Mixer(nn.Module):
+    layers: int
     hidden: int
 
     @nn.compact
     def __call__(self, z):
-        if self.hidden > 0:
-            z = nn.relu(nn.Dense(self.hidden, name="dense_0")(z))
+        for i in range(self.layers):
+            z = nn.relu(nn.Dense(self.hidden, name=f"dense_{i}")(z))
         return nn.Dense(1, name="out")(z)

@@ -30,7 +30,9 @@ class VectorEmbedder(nn.Module):
 
     @nn.compact
     def __call__(self, x):
-        return nn.relu(nn.Dense(self.features, name="dense")(x.astype(jnp.float32)))
+        # Orthogonal(1) kernel, zero bias: JaxMARL's RNN Q-network.
+        dense = nn.Dense(self.features, kernel_init=nn.initializers.orthogonal(1.0), name="dense")
+        return nn.relu(dense(x.astype(jnp.float32)))
 
 
 def embedder(kind: str, features: int, channels: int, name: str) -> nn.Module:

@@ -1,6 +1,7 @@
 """Value-factorization mixers of the baselines: QMIX (monotonic hypernetwork) and QPLEX
 (duplex dueling with attention-weighted advantages). Both map per-agent utilities and the
-global state to Q_tot and are monotonic in every Q_i, so IGM holds."""
+global state to Q_tot, and both keep IGM: QMIX by monotonicity in every Q_i, QPLEX by
+positive weights on non-positive advantages."""
 from __future__ import annotations
 
 import flax.linen as nn
@@ -24,52 +25,88 @@ class QMixMixer(nn.Module):
         s = _flat_state(state, q.ndim - 1)
         init = nn.initializers.orthogonal(self.init_scale)
 
-        def hyper(out, name):
-            x = nn.relu(nn.Dense(self.hypernet_hidden, name=f"{name}_0")(s))
+        # Both layers of every hypernetwork start at orthogonal(init_scale), as JaxMARL's qmix_rnn.py.
+        def hyper(out, hidden, name):
+            x = nn.relu(nn.Dense(hidden, kernel_init=init, name=f"{name}_0")(s))
             return nn.Dense(out, kernel_init=init, name=f"{name}_1")(x)
 
-        w1 = jnp.abs(hyper(self.num_agents * self.embed_dim, "hyper_w1"))
+        w1 = jnp.abs(hyper(self.num_agents * self.embed_dim, self.hypernet_hidden, "hyper_w1"))
         w1 = w1.reshape((*q.shape[:-1], self.num_agents, self.embed_dim))
         b1 = nn.Dense(self.embed_dim, kernel_init=init, name="hyper_b1")(s)
         hidden = nn.elu(jnp.einsum("...n,...ne->...e", q, w1) + b1)
-        w2 = jnp.abs(hyper(self.embed_dim, "hyper_w2"))
-        b2 = nn.Dense(1, kernel_init=init, name="hyper_b2_1")(
-            nn.relu(nn.Dense(self.embed_dim, name="hyper_b2_0")(s))
-        )[..., 0]
+        w2 = jnp.abs(hyper(self.embed_dim, self.hypernet_hidden, "hyper_w2"))
+        b2 = hyper(1, self.embed_dim, "hyper_b2")[..., 0]
         return jnp.sum(hidden * w2, -1) + b2
 
 
-class QPlexMixer(nn.Module):
-    """Q_tot = sum_i V_i' + sum_i lambda_i(s, u) * (Q_i' - V_i').
+def _mlp(x, widths, name):
+    for i, w in enumerate(widths[:-1]):
+        x = nn.relu(nn.Dense(w, name=f"{name}_{i}")(x))
+    return nn.Dense(widths[-1], name=f"{name}_{len(widths) - 1}")(x)
 
-    Q_i' = w_i(s) Q_i + b_i(s) and V_i' = w_i(s) V_i + b_i(s) with w_i > 0 (transformation
-    network); lambda_i > 0 from `heads` attention-like heads over the state and the joint action.
-    Since Q_i' - V_i' <= 0 with equality at the greedy action, the joint greedy action is the
-    tuple of individual greedy actions.
+
+class QPlexSIWeight(nn.Module):
+    """lambda_i(s, u) > 0: a sum over `num_kernel` kernels of |key(s)| * sigmoid(agents(s)) *
+    sigmoid(action(s, u)), each extractor an MLP of `layers` layers (QPLEX's DMAQ_SI_Weight)."""
+
+    num_agents: int
+    num_kernel: int
+    layers: int
+    embed: int
+
+    @nn.compact
+    def __call__(self, s, u_onehot):
+        n = self.num_agents
+        su = jnp.concatenate([s, u_onehot], -1)
+        hidden = [self.embed] * (self.layers - 1)
+        lam = 0.0
+        for k in range(self.num_kernel):
+            key = jnp.abs(_mlp(s, hidden + [1], f"key{k}")) + 1e-10
+            agents = nn.sigmoid(_mlp(s, hidden + [n], f"agents{k}"))
+            action = nn.sigmoid(_mlp(su, hidden + [n], f"action{k}"))
+            lam = lam + key * agents * action
+        return lam
+
+
+class QPlexMixer(nn.Module):
+    """QPLEX's duplex dueling mixer, as its reference code (PyMARL `dmaq_general`) defines it.
+
+    Transformed utilities Q_i' = w_i(s) Q_i + b_i(s) and V_i' = w_i(s) V_i + b_i(s), w_i > 0;
+    Q_tot = sum_i Q_i' + sum_i (lambda_i(s, u) - 1) * stopgrad(Q_i' - V_i'). Its value is
+    sum_i V_i' + sum_i lambda_i A_i' with A_i' = Q_i' - V_i' <= 0 (zero at the greedy action),
+    so the joint greedy action is the tuple of individual greedy ones; the stopped advantage
+    means the utilities are trained through the additive part only.
     """
 
     num_agents: int
     num_actions: int
-    heads: int = 4
-    embed_dim: int = 64
+    num_kernel: int = 10
+    adv_hypernet_layers: int = 3
+    adv_hypernet_embed: int = 64
+    hypernet_embed: int = 64
 
-    @nn.compact
+    def setup(self):
+        n, e = self.num_agents, self.hypernet_embed
+        self.hyper_w_final = [nn.Dense(e, name="hyper_w_final_0"), nn.Dense(n, name="hyper_w_final_1")]
+        self.hyper_v = [nn.Dense(e, name="V_0"), nn.Dense(n, name="V_1")]
+        self.si_weight = QPlexSIWeight(n, self.num_kernel, self.adv_hypernet_layers, self.adv_hypernet_embed)
+
+    def transform(self, state, lead_ndim):
+        """(w [..., N] > 0, b [..., N]) of the weighted head."""
+        s = _flat_state(state, lead_ndim)
+        w = jnp.abs(self.hyper_w_final[1](nn.relu(self.hyper_w_final[0](s)))) + 1e-10
+        b = self.hyper_v[1](nn.relu(self.hyper_v[0](s)))
+        return w, b
+
+    def weights(self, state, action):
+        """lambda [..., N] for joint actions `action` [..., N]."""
+        s = _flat_state(state, action.ndim - 1)
+        u = jax.nn.one_hot(action, self.num_actions).reshape((*action.shape[:-1], -1))
+        return self.si_weight(s, u)
+
     def __call__(self, q, v, state, action):
         """q, v [..., N] chosen utilities and max utilities; state [..., *s]; action [..., N]."""
-        s = _flat_state(state, q.ndim - 1)
-        w = jnp.abs(nn.Dense(self.num_agents, name="transform_w")(
-            nn.relu(nn.Dense(self.embed_dim, name="transform_w_0")(s)))) + 1e-10
-        b = nn.Dense(self.num_agents, name="transform_b")(
-            nn.relu(nn.Dense(self.embed_dim, name="transform_b_0")(s)))
+        w, b = self.transform(state, q.ndim - 1)
         q_t, v_t = w * q + b, w * v + b
-        u = jax.nn.one_hot(action, self.num_actions).reshape((*action.shape[:-1], -1))
-        su = jnp.concatenate([s, u], -1)
-        lam = 0.0
-        for k in range(self.heads):
-            key = jnp.abs(nn.Dense(1, name=f"head{k}_key")(
-                nn.relu(nn.Dense(self.embed_dim, name=f"head{k}_key_0")(s)))) + 1e-10
-            agents = nn.sigmoid(nn.Dense(self.num_agents, name=f"head{k}_agents")(s))
-            acts = nn.sigmoid(nn.Dense(self.num_agents, name=f"head{k}_action")(su))
-            lam = lam + key * agents * acts
-        lam = lam + 1e-10
-        return jnp.sum(v_t, -1) + jnp.sum(lam * (q_t - v_t), -1)
+        adv = jax.lax.stop_gradient(q_t - v_t)
+        return jnp.sum(q_t, -1) + jnp.sum((self.weights(state, action) - 1.0) * adv, -1)

@@ -26,7 +26,8 @@ TINY = ["network.hidden=8", "network.conv_channels=2", "train.num_envs=4", "trai
 def test_algorithm_trains(preset, algo):
     overrides = TINY + [f"algo.name={algo}"]
     if "smax" in preset:
-        overrides += ["env.max_steps=20"]
+        # Episode-aligned rollouts (the SMAX presets) carry no history to burn in.
+        overrides += ["env.max_steps=20", "train.burn_in=0"]
     cfg = C.load(CONFIG_DIR / f"{preset}.yaml", overrides)
     trainer = FusedTrainer(cfg)
     before = jax.tree_util.tree_leaves(trainer.init().train.params)

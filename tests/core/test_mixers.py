@@ -20,7 +20,7 @@ def test_qmix_is_monotonic_in_every_utility():
 
 def test_qplex_joint_greedy_is_the_individual_greedy():
     n, a = 2, 3
-    mixer = QPlexMixer(n, a, heads=2, embed_dim=8)
+    mixer = QPlexMixer(n, a, num_kernel=2, adv_hypernet_layers=3, adv_hypernet_embed=8, hypernet_embed=8)
     key = jax.random.PRNGKey(0)
     s = jax.random.normal(key, (1, 4))
     params = mixer.init(key, jnp.zeros((1, n)), jnp.zeros((1, n)), s, jnp.zeros((1, n), jnp.int32))
@@ -33,3 +33,42 @@ def test_qplex_joint_greedy_is_the_individual_greedy():
                           jnp.asarray(joint))
         best = joint[int(jnp.argmax(tot))]
         np.testing.assert_array_equal(best, np.asarray(jnp.argmax(q, -1)))
+
+
+def _qplex(n=3, a=4, state_dim=6):
+    mixer = QPlexMixer(n, a, num_kernel=3, adv_hypernet_layers=3, adv_hypernet_embed=16, hypernet_embed=16)
+    k = jax.random.split(jax.random.PRNGKey(7), 5)
+    s = jax.random.normal(k[0], (32, state_dim))
+    q_all = jax.random.normal(k[1], (32, n, a)) * 2
+    action = jax.random.randint(k[2], (32, n), 0, a)
+    q = jnp.take_along_axis(q_all, action[..., None], -1)[..., 0]
+    v = jnp.max(q_all, -1)
+    params = mixer.init(k[3], q, v, s, action)
+    return mixer, params, q, v, s, action
+
+
+def test_qplex_value_is_its_duplex_dueling_decomposition():
+    mixer, params, q, v, s, action = _qplex()
+    w, b = mixer.apply(params, s, 1, method=QPlexMixer.transform)
+    lam = mixer.apply(params, s, action, method=QPlexMixer.weights)
+    assert np.all(np.asarray(w) > 0) and np.all(np.asarray(lam) > 0)
+    q_t, v_t = w * q + b, w * v + b
+    expected = jnp.sum(v_t, -1) + jnp.sum(lam * (q_t - v_t), -1)  # sum V' + sum lambda A'
+    np.testing.assert_allclose(mixer.apply(params, q, v, s, action), expected, rtol=1e-5, atol=1e-5)
+    # Some advantages are strictly negative, so lambda really enters the value.
+    assert np.any(np.asarray(q - v) < -1e-3)
+
+
+def test_qplex_advantage_path_carries_no_gradient_into_the_utilities():
+    mixer, params, q, v, s, action = _qplex()
+    total = lambda qq, vv: jnp.sum(mixer.apply(params, qq, vv, s, action))
+    dq, dv = jax.grad(total, argnums=(0, 1))(q, v)
+    w, _ = mixer.apply(params, s, 1, method=QPlexMixer.transform)
+    # Through sum_i Q_i' only: dQ_tot/dQ_i = w_i, whatever lambda is; V_i only enters the
+    # stopped advantage.
+    np.testing.assert_allclose(dq, w, rtol=1e-5)
+    np.testing.assert_array_equal(np.asarray(dv), 0.0)
+    # The attention weights themselves do learn from the advantage.
+    g = jax.grad(lambda p: jnp.sum(mixer.apply(p, q, v, s, action)))(params)
+    si = jax.tree_util.tree_leaves(g["params"]["si_weight"])
+    assert any(float(jnp.max(jnp.abs(x))) > 0 for x in si)

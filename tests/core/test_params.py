@@ -7,6 +7,7 @@ import pytest
 
 from decadqn_core import config as C
 from decadqn_core import presets
+from decadqn_core.envs import make_env
 from decadqn_core.networks.param_table import count_params
 
 LAYOUTS = ["cramped_room", "asymm_advantages", "coord_ring", "forced_coord", "counter_circuit"]
@@ -38,9 +39,61 @@ def test_agent_network_is_identical_for_every_algorithm(algo):
     assert bool(other["critic"]) == (algo in ("qmix", "qplex"))
 
 
-def test_action_into_rnn_option_changes_the_mixer():
-    counts = count_params(C.load(presets.resolve("cramped_room"), ["network.action_into_rnn=true"]))
-    assert counts["critic"]["mixer"] == 2 * 1024 + 1
+def test_action_into_rnn_option_feeds_the_gru_and_keeps_3073():
+    base = count_params(C.load(presets.resolve("cramped_room")))["critic"]
+    counts = count_params(C.load(presets.resolve("cramped_room"), ["network.action_into_rnn=true"]))["critic"]
+    # The GRU is as wide as its input (1024 observation + 1024 action features), so the mixer
+    # reads [GRU 2048, state 1024]: still 3073, now with the action inside the recurrence.
+    assert counts["mixer"] == 3073
+    w, x = 2048, 2048
+    assert counts["rnn"] == 3 * x * w + 3 * w * w + 4 * w
+    assert counts["rnn"] > base["rnn"]
+
+
+# Table 3 of the paper, in millions: (Dec-ADQN mixer, QPLEX mixer), and what we count. The
+# Dec-ADQN mixer is the authors' SMAX variant: Dense(64(N+1)) -> Dense(64(N+1)) -> Dense(1)
+# over [GRU (N*hidden + 256), state embedding 256]; QPLEX is dmaq_general with 10 kernels of
+# 3-layer extractors (64 wide) and 64-wide weight/bias hypernetworks.
+TABLE3 = {
+    "3s_vs_5z": (0.6, 0.3, 590_593, 347_596),
+    "2s3z": (1.3, 0.4, 1_328_257, 412_408),
+    "3s5z_vs_3s6z": (3.0, 0.6, 2_987_713, 628_410),
+    "3s5z": (3.0, 0.6, 2_987_713, 598_714),
+    "6h_vs_8z": (1.8, 0.5, 1_807_681, 530_062),
+    "smacv2_5_units": (1.3, 0.4, 1_328_257, 412_408),
+    "smacv2_10_units": (4.4, 0.7, 4_462_657, 729_318),
+    # The marine maps' QPLEX rows only: their 0.1M Dec-ADQN mixers fit no width rule that
+    # gives the other seven rows (docs/algorithms.md).
+    "5m_vs_6m": (None, 0.4, 1_328_257, 440_184),
+    "10m_vs_11m": (None, 0.8, 4_462_657, 760_294),
+}
+
+
+@pytest.mark.parametrize("map_name", sorted(TABLE3))
+def test_table3_dec_adqn_mixer(map_name):
+    paper, _, ours, _ = TABLE3[map_name]
+    counts = count_params(C.load(presets.resolve(map_name)))
+    assert counts["critic"]["mixer"] == ours
+    if paper is not None:
+        # Table 3 prints 4.4M for smacv2_10_units, where this architecture gives 4.46M.
+        assert abs(ours / 1e6 - paper) < 0.07, (ours, paper)
+
+
+@pytest.mark.parametrize("map_name", sorted(TABLE3))
+def test_table3_qplex_mixer(map_name):
+    _, paper, _, ours = TABLE3[map_name]
+    counts = count_params(C.load(presets.resolve(map_name), ["algo.name=qplex"]))
+    assert counts["critic"]["total"] == ours
+    assert round(ours / 1e6, 1) == paper
+
+
+@pytest.mark.parametrize("map_name", ["3m", "2s3z", "smacv2_10_units"])
+def test_smax_agent_sees_its_one_hot_id(map_name):
+    cfg = C.load(presets.resolve(map_name))
+    counts = count_params(cfg)
+    spec = make_env(cfg.env).spec
+    d = spec.obs_shape[0] + spec.num_agents
+    assert counts["agent"]["obs_embedder"] == d * 512 + 512
 
 
 def test_params_cli_json():
