@@ -129,3 +129,33 @@ def test_target_networks_follow_every_interval_times_epochs_steps():
             np.testing.assert_array_equal(leaf(state.target), initial_target)
     np.testing.assert_array_equal(leaf(state.target), leaf(state.params))
     assert int(state.grad_steps) == 6
+
+
+def test_shared_agents_are_one_network_told_apart_by_their_id():
+    N, D, H, A = 3, 5, 8, 4
+    shared = AgentNetwork(AgentQ("vector", H, 4, A), N, shared=True, agent_id=True)
+    params = shared.init(jax.random.PRNGKey(0), (D,))
+    kernel = params["params"]["obs_embedder"]["dense"]["kernel"]
+    assert kernel.shape == (D + N, H)  # one set, no agent axis; the id is N more inputs
+    obs = jnp.ones((1, 1, N, D))
+    h0 = jnp.zeros((1, N, H))
+    _, q = shared.apply(params, h0, obs, jnp.ones((1, 1), bool))
+    assert not np.allclose(np.asarray(q[0, 0, 0]), np.asarray(q[0, 0, 1]))
+    # The id is exactly what differs: agent i's values are those of the network on [obs, e_i].
+    e1 = jnp.concatenate([obs[:, :, 1], jnp.eye(N)[1][None, None]], -1)
+    _, q1 = shared.module.apply(params, h0[:, 1], e1, jnp.ones((1, 1), bool))
+    np.testing.assert_allclose(np.asarray(q[:, :, 1]), np.asarray(q1), atol=1e-6)
+    # Without the id, agents with the same observation and history act alike.
+    plain = AgentNetwork(AgentQ("vector", H, 4, A), N, shared=True)
+    p2 = plain.init(jax.random.PRNGKey(0), (D,))
+    _, q2 = plain.apply(p2, h0, obs, jnp.ones((1, 1), bool))
+    np.testing.assert_allclose(np.asarray(q2[0, 0, 0]), np.asarray(q2[0, 0, 1]), atol=1e-6)
+
+
+def test_image_agents_get_the_id_as_constant_channels():
+    N = 2
+    net = AgentNetwork(AgentQ("image", 8, 4, 6), N, shared=True, agent_id=True)
+    params = net.init(jax.random.PRNGKey(0), (5, 5, 30))
+    assert params["params"]["obs_embedder"]["conv_0"]["kernel"].shape == (3, 3, 30 + N, 4)
+    x = net.with_id(jnp.zeros((1, 1, N, 5, 5, 30)))
+    np.testing.assert_array_equal(np.asarray(x[0, 0, 1, 2, 3, 30:]), [0.0, 1.0])

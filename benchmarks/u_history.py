@@ -1,0 +1,60 @@
+"""What U's history options change on the smoke presets, side by side in one process.
+
+OvercookedV2 cramped_room: `train.burn_in` (the paper preset's 16, the smoke preset's 8)
+against none. SMAX 3m: episode-aligned rollouts (`train.reset_every_rollout`, the SMAX
+presets' default) against rollouts that continue across updates. Each pair runs with the same
+seed one after the other; the table gives throughput, U's TD loss over the second half of the
+run, and the last greedy test.
+
+    .venv/bin/python benchmarks/u_history.py [--steps-scale 1.0] > docs/u_history.md
+"""
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+from decadqn_core import config as C
+from decadqn_core.fused import FusedTrainer
+from decadqn_core.presets import CONFIG_DIR
+
+PAIRS = [
+    ("smoke/overcooked_v2_cramped_room", "burn-in 8 (smoke default)", []),
+    ("smoke/overcooked_v2_cramped_room", "no burn-in", ["train.burn_in=0"]),
+    ("smoke/smax_3m", "episode-aligned (default)", []),
+    ("smoke/smax_3m", "continuing rollouts", ["train.reset_every_rollout=false"]),
+]
+
+
+def run(preset: str, overrides: list[str], scale: float) -> dict:
+    cfg = C.load(CONFIG_DIR / f"{preset}.yaml", overrides)
+    cfg = C.replace(cfg, train={"total_timesteps": int(cfg.train.total_timesteps * scale)}, run={"progress_bar": False})
+    trainer = FusedTrainer(cfg)
+    t0 = time.perf_counter()
+    out = trainer.train(progress=False)
+    wall = time.perf_counter() - t0
+    rows = [r for r in out["rows"] if r.get("loss_u") is not None and r["env_steps"] > cfg.train.total_timesteps / 2]
+    last = out["tests"][-1] if out["tests"] else {}
+    return {
+        "seq_len": trainer.seq_spec["valid"][0][0], "wall_s": wall, "sps": out["summary"]["env_steps_per_s"],
+        "loss_u": float(np.mean([r["loss_u"] for r in rows])) if rows else float("nan"),
+        "test_return": last.get("test_return", float("nan")), "test_win_rate": last.get("test_win_rate", float("nan")),
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--steps-scale", type=float, default=1.0, help="fraction of each preset's total_timesteps")
+    args = ap.parse_args()
+    print(f"Command: `.venv/bin/python benchmarks/u_history.py --steps-scale {args.steps_scale}`\n")
+    print("| preset | option | T | wall s | env steps/s | U TD loss (2nd half) | last greedy return | win rate |")
+    print("|---|---|---|---|---|---|---|---|")
+    for preset, name, overrides in PAIRS:
+        r = run(preset, overrides, args.steps_scale)
+        print(f"| {preset} | {name} | {r['seq_len']} | {r['wall_s']:.0f} | {r['sps']:.0f} | {r['loss_u']:.4f} | "
+              f"{r['test_return']:.2f} | {r['test_win_rate']:.2f} |", flush=True)
+
+
+if __name__ == "__main__":
+    main()
