@@ -36,7 +36,7 @@ train:
   burn_in: 16
   gamma: 0.99
   test_interval: 50000
-  test_episodes: 16
+  test_episodes: 512       # JaxMARL's TEST_NUM_ENVS: one greedy episode per env
   log_interval: 20480
 # Appendix E: Dec-ADQN uses a higher learning rate on OvercookedV2; baselines keep 7e-5.
 per_algo:

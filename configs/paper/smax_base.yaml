@@ -43,5 +43,5 @@ train:
   reset_every_rollout: true
   gamma: 0.99
   test_interval: 100000
-  test_episodes: 32
+  test_episodes: 512       # JaxMARL's TEST_NUM_ENVS: one greedy episode per env
   log_interval: 20480
