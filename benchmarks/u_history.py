@@ -4,7 +4,7 @@ OvercookedV2 cramped_room: `train.burn_in` (the paper preset's 16, the smoke pre
 against none. SMAX 3m: episode-aligned rollouts (`train.reset_every_rollout`, the SMAX
 presets' default) against rollouts that continue across updates. Each pair runs with the same
 seed one after the other; the table gives throughput, U's TD loss over the second half of the
-run, and the last greedy test.
+run, the training return over the same half, and the last greedy test.
 
     .venv/bin/python benchmarks/u_history.py [--steps-scale 1.0] > docs/u_history.md
 """
@@ -35,10 +35,13 @@ def run(preset: str, overrides: list[str], scale: float) -> dict:
     out = trainer.train(progress=False)
     wall = time.perf_counter() - t0
     rows = [r for r in out["rows"] if r.get("loss_u") is not None and r["env_steps"] > cfg.train.total_timesteps / 2]
+    episodes = sum(r["episodes"] for r in rows)
+    per_episode = lambda key: sum(r.get(key, 0.0) * r["episodes"] for r in rows) / max(episodes, 1.0)
     last = out["tests"][-1] if out["tests"] else {}
     return {
         "seq_len": trainer.seq_spec["valid"][0][0], "wall_s": wall, "sps": out["summary"]["env_steps_per_s"],
         "loss_u": float(np.mean([r["loss_u"] for r in rows])) if rows else float("nan"),
+        "train_return": per_episode("train_return"), "train_win_rate": per_episode("train_win_rate"),
         "test_return": last.get("test_return", float("nan")), "test_win_rate": last.get("test_win_rate", float("nan")),
     }
 
@@ -48,12 +51,16 @@ def main() -> None:
     ap.add_argument("--steps-scale", type=float, default=1.0, help="fraction of each preset's total_timesteps")
     args = ap.parse_args()
     print(f"Command: `.venv/bin/python benchmarks/u_history.py --steps-scale {args.steps_scale}`\n")
-    print("| preset | option | T | wall s | env steps/s | U TD loss (2nd half) | last greedy return | win rate |")
-    print("|---|---|---|---|---|---|---|---|")
+    print("| preset | option | T | wall s | env steps/s | U TD loss | train return | train win rate | "
+          "last greedy return | greedy win rate |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for preset, name, overrides in PAIRS:
         r = run(preset, overrides, args.steps_scale)
         print(f"| {preset} | {name} | {r['seq_len']} | {r['wall_s']:.0f} | {r['sps']:.0f} | {r['loss_u']:.4f} | "
-              f"{r['test_return']:.2f} | {r['test_win_rate']:.2f} |", flush=True)
+              f"{r['train_return']:.2f} | {r['train_win_rate']:.2f} | {r['test_return']:.2f} | "
+              f"{r['test_win_rate']:.2f} |", flush=True)
+    print("\nU TD loss, train return and train win rate: means over the second half of the run (per update / "
+          "per finished episode, exploring); greedy: the last test.")
 
 
 if __name__ == "__main__":

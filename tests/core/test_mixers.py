@@ -72,3 +72,13 @@ def test_qplex_advantage_path_carries_no_gradient_into_the_utilities():
     g = jax.grad(lambda p: jnp.sum(mixer.apply(p, q, v, s, action)))(params)
     si = jax.tree_util.tree_leaves(g["params"]["si_weight"])
     assert any(float(jnp.max(jnp.abs(x))) > 0 for x in si)
+
+
+def test_qmix_hypernetworks_start_as_jaxmarl_orthogonal_at_the_init_scale():
+    mixer = QMixMixer(3, 8, 16, init_scale=0.001)
+    params = mixer.init(jax.random.PRNGKey(0), jnp.zeros((1, 3)), jnp.zeros((1, 5)))["params"]
+    for name in ("hyper_w1_0", "hyper_w1_1", "hyper_w2_0", "hyper_w2_1", "hyper_b1", "hyper_b2_0", "hyper_b2_1"):
+        k = np.asarray(params[name]["kernel"])
+        gram = k.T @ k if k.shape[0] >= k.shape[1] else k @ k.T
+        np.testing.assert_allclose(gram, 1e-6 * np.eye(len(gram)), atol=1e-9, err_msg=name)
+        np.testing.assert_array_equal(np.asarray(params[name]["bias"]), 0.0)
