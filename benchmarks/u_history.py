@@ -6,7 +6,7 @@ presets' default) against rollouts that continue across updates. Each pair runs 
 seed one after the other; the table gives throughput, U's TD loss over the second half of the
 run, the training return over the same half, and the last greedy test.
 
-    .venv/bin/python benchmarks/u_history.py [--steps-scale 1.0] > docs/u_history.md
+    .venv/bin/python benchmarks/u_history.py [--steps-scale 1.0] [--seeds 0 1] [--only smax] > docs/u_history.md
 """
 from __future__ import annotations
 
@@ -27,8 +27,8 @@ PAIRS = [
 ]
 
 
-def run(preset: str, overrides: list[str], scale: float) -> dict:
-    cfg = C.load(CONFIG_DIR / f"{preset}.yaml", overrides)
+def run(preset: str, overrides: list[str], scale: float, seed: int) -> dict:
+    cfg = C.load(CONFIG_DIR / f"{preset}.yaml", overrides + [f"train.seed={seed}"])
     cfg = C.replace(cfg, train={"total_timesteps": int(cfg.train.total_timesteps * scale)}, run={"progress_bar": False})
     trainer = FusedTrainer(cfg)
     t0 = time.perf_counter()
@@ -49,18 +49,28 @@ def run(preset: str, overrides: list[str], scale: float) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps-scale", type=float, default=1.0, help="fraction of each preset's total_timesteps")
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0], help="train.seed values; each pair runs per seed")
+    ap.add_argument("--only", default="", help="run only the presets whose name contains this")
     args = ap.parse_args()
-    print(f"Command: `.venv/bin/python benchmarks/u_history.py --steps-scale {args.steps_scale}`\n")
-    print("| preset | option | T | wall s | env steps/s | U TD loss | train return | train win rate | "
+    seeds = " ".join(map(str, args.seeds))
+    only = f" --only {args.only}" if args.only else ""
+    command = f".venv/bin/python benchmarks/u_history.py --steps-scale {args.steps_scale} --seeds {seeds}{only}"
+    print(f"Command: `{command}`\n")
+    print("| preset | option | seed | T | wall s | env steps/s | U TD loss | train return | train win rate | "
           "last greedy return | greedy win rate |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
-    for preset, name, overrides in PAIRS:
-        r = run(preset, overrides, args.steps_scale)
-        print(f"| {preset} | {name} | {r['seq_len']} | {r['wall_s']:.0f} | {r['sps']:.0f} | {r['loss_u']:.4f} | "
-              f"{r['train_return']:.2f} | {r['train_win_rate']:.2f} | {r['test_return']:.2f} | "
-              f"{r['test_win_rate']:.2f} |", flush=True)
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    for seed in args.seeds:
+        for preset, name, overrides in PAIRS:
+            if args.only in preset:
+                row(preset, name, seed, run(preset, overrides, args.steps_scale, seed))
     print("\nU TD loss, train return and train win rate: means over the second half of the run (per update / "
           "per finished episode, exploring); greedy: the last test.")
+
+
+def row(preset: str, name: str, seed: int, r: dict) -> None:
+    print(f"| {preset} | {name} | {seed} | {r['seq_len']} | {r['wall_s']:.0f} | {r['sps']:.0f} | {r['loss_u']:.4f} | "
+          f"{r['train_return']:.2f} | {r['train_win_rate']:.2f} | {r['test_return']:.2f} | "
+          f"{r['test_win_rate']:.2f} |", flush=True)
 
 
 if __name__ == "__main__":

@@ -77,7 +77,7 @@ def test_u_burn_in_steps_carry_no_loss():
     state = learner.init(jax.random.PRNGKey(0))
     batch = random_batch(spec, B, T, jax.random.PRNGKey(1), critic_hidden_size(learner), 8)
     model = learner.model
-    loss = lambda p, bt: dec_adqn.loss(model, p, state.target, AC.time_major(bt))
+    loss = jax.jit(lambda p, bt: dec_adqn.loss(model, p, state.target, AC.time_major(bt)))
     base, metrics = loss(state.params, batch)
     # Every transition after burn-in has a target, none before.
     assert float(metrics["td_steps"]) == (T - b - 1) * B
