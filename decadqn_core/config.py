@@ -83,6 +83,9 @@ class AlgoConfig:
     greedy_from: Literal["online", "target"] = "online"
     # Dec-ADQN, Remark 2: regress Q_i to stop-gradient U(tau, s, u) instead of y.
     variance_reduced: bool = False
+    # Dec-ADQN: one optimizer and one gradient clip over the summed U and Q_i losses, as the
+    # authors' code (default: separate ones, docs/algorithms.md).
+    joint_optimizer: bool = False
     # Baselines: select the next action with the online agent, evaluate it with the target.
     double_q: bool = True
     # QMIX

@@ -80,7 +80,8 @@ def build(cfg: Config, spec: EnvSpec) -> Learner:
     )
     critic = algorithm.build_critic(spec, cfg) if algorithm.build_critic else None
     model = Model(agent=agent, critic=critic, cfg=cfg, spec=spec)
-    optimizer = make_optimizer(cfg, algorithm.separate_optimizers, n.share_agent_params)
+    optimizer = make_optimizer(cfg, algorithm.separate_optimizers and not cfg.algo.joint_optimizer,
+                               n.share_agent_params)
     return Learner(model, algorithm, optimizer)
 
 

@@ -159,3 +159,21 @@ def test_image_agents_get_the_id_as_constant_channels():
     assert params["params"]["obs_embedder"]["conv_0"]["kernel"].shape == (3, 3, 30 + N, 4)
     x = net.with_id(jnp.zeros((1, 1, N, 5, 5, 30)))
     np.testing.assert_array_equal(np.asarray(x[0, 0, 1, 2, 3, 30:]), [0.0, 1.0])
+
+
+def test_joint_optimizer_option_clips_u_and_the_agents_together():
+    # A huge eps makes Adam's step proportional to the (clipped) gradient, so the clip shows.
+    def agent_step(joint: bool):
+        cfg = matrix_cfg(adam_eps=1e6, max_grad_norm=1.0)
+        cfg = C.replace(cfg, algo={"joint_optimizer": joint})
+        learner, _ = learner_for(cfg)
+        params = learner.init(jax.random.PRNGKey(0)).params
+        grads = jax.tree_util.tree_map(lambda x: jnp.full_like(x, 0.01), params)
+        grads["critic"] = jax.tree_util.tree_map(lambda x: jnp.full_like(x, 100.0), params["critic"])
+        updates, _ = learner.optimizer.update(grads, learner.optimizer.init(params), params)
+        return float(optax.global_norm(updates["agent"]))
+
+    separate, joint = agent_step(False), agent_step(True)
+    # Separate (default): U's large gradient does not shrink the agents' step; the authors'
+    # single clip does.
+    assert joint < 1e-3 * separate
