@@ -1,6 +1,9 @@
 """The wheel works on its own: built from this checkout, installed into a fresh virtual
-environment from the pinned constraints.txt, and run from an empty directory, with no source
-tree on its path, it finds its presets, problem files and protos (package data)."""
+environment and run from an empty directory, with no source tree on its path, it finds its
+presets, problem files and protos (package data). The fresh environment takes the pinned
+dependencies (constraints.txt, what `make install` put in the test's own environment) from
+the test's site-packages instead of installing them again, and `pip check` confirms that
+they satisfy every requirement the wheel declares."""
 from __future__ import annotations
 
 import json
@@ -9,6 +12,7 @@ from pathlib import Path
 import shutil
 import subprocess
 import sys
+import sysconfig
 
 import pytest
 
@@ -45,9 +49,17 @@ def installed(tmp_path_factory):
           src], src, env, 300)
     (wheel,) = (root / "dist").glob("decadqn-*.whl")
     venv = root / "venv"
-    _run([sys.executable, "-m", "venv", venv], root, env, 120)
+    _run([sys.executable, "-m", "venv", "--without-pip", venv], root, env, 120)
     bin_ = venv / "bin"
-    _run([bin_ / "python", "-m", "pip", "install", "-q", "-c", REPO / "constraints.txt", wheel], root, env, 600)
+    # A path line in a .pth file puts the dependencies on sys.path after the venv's own
+    # site-packages (where the wheel goes); the test environment's own .pth files, among them
+    # this checkout's editable install, are not processed from there.
+    purelib = subprocess.run([bin_ / "python", "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
+                             capture_output=True, text=True, check=True).stdout.strip()
+    Path(purelib, "_test_dependencies.pth").write_text(sysconfig.get_paths()["purelib"] + "\n")
+    _run([sys.executable, "-m", "pip", "--python", bin_ / "python", "install", "-q", "--no-deps", wheel], root, env,
+         300)
+    _run([sys.executable, "-m", "pip", "--python", bin_ / "python", "check"], root, env, 120)
     return bin_, env, wheel
 
 
