@@ -1,0 +1,36 @@
+"""The cramped_room learning test's statistic for any overrides of the smoke preset, e.g. to
+compare optimizers or agent sharing on the same seed (docs/algorithms.md, smoke presets):
+
+    .venv/bin/python benchmarks/smoke_learning.py train.optimizer=radam
+    .venv/bin/python benchmarks/smoke_learning.py network.share_agent_params=false
+
+Prints the best 3-row mean shaped training return, the sparse return per episode over the
+second half of the run, the greedy test returns and the throughput.
+"""
+from __future__ import annotations
+
+import sys
+
+import numpy as np
+
+from decadqn_core import config as C
+from decadqn_core.fused import FusedTrainer
+from decadqn_core.presets import CONFIG_DIR
+
+
+def main(overrides: list[str]) -> None:
+    cfg = C.load(CONFIG_DIR / "smoke" / "overcooked_v2_cramped_room.yaml", overrides + ["run.progress_bar=false"])
+    out = FusedTrainer(cfg).train(progress=False)
+    rows = [r for r in out["rows"] if "train_shaped_return" in r]
+    shaped = np.array([r["train_shaped_return"] for r in rows])
+    best = max(np.mean(shaped[i:i + 3]) for i in range(len(shaped) - 2))
+    half = [r for r in rows if r["env_steps"] > cfg.train.total_timesteps / 2]
+    episodes = sum(r["episodes"] for r in half)
+    sparse = sum(r["train_return"] * r["episodes"] for r in half) / max(episodes, 1.0)
+    tests = [round(t["test_return"], 1) for t in out["tests"]]
+    print(overrides, f"best shaped {best:.2f} sparse2nd {sparse:.2f} tests {tests} "
+          f"sps {out['summary']['env_steps_per_s']:.0f}", flush=True)
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
