@@ -11,9 +11,8 @@ from __future__ import annotations
 
 import sys
 
-import numpy as np
-
 from decadqn_core import config as C
+from decadqn_core.curves import learning_summary
 from decadqn_core.fused import FusedTrainer
 from decadqn_core.presets import CONFIG_DIR
 
@@ -21,14 +20,10 @@ from decadqn_core.presets import CONFIG_DIR
 def main(overrides: list[str]) -> None:
     cfg = C.load(CONFIG_DIR / "smoke" / "overcooked_v2_cramped_room.yaml", overrides + ["run.progress_bar=false"])
     out = FusedTrainer(cfg).train(progress=False)
-    rows = [r for r in out["rows"] if "train_shaped_return" in r]
-    shaped = np.array([r["train_shaped_return"] for r in rows])
-    best = max(np.mean(shaped[i:i + 3]) for i in range(len(shaped) - 2))
-    half = [r for r in rows if r["env_steps"] > cfg.train.total_timesteps / 2]
-    episodes = sum(r["episodes"] for r in half)
-    sparse = sum(r["train_return"] * r["episodes"] for r in half) / max(episodes, 1.0)
+    stats = learning_summary(out["rows"], cfg.train.total_timesteps)
     tests = [round(t["test_return"], 1) for t in out["tests"]]
-    print(overrides, f"best shaped {best:.2f} sparse2nd {sparse:.2f} tests {tests} "
+    print(overrides, f"best shaped {stats['best_shaped_3']:.2f} sparse2nd {stats['sparse_second_half']:.2f} "
+          f"tests {tests} "
           f"sps {out['summary']['env_steps_per_s']:.0f}", flush=True)
 
 

@@ -134,3 +134,16 @@ def train_row(m: dict, env_steps: int, grad_steps: int, sps: float) -> dict:
         row["loss_q"] = np.mean(np.asarray(m["loss_q"])[learned], 0).tolist()
         row["residual"] = np.mean(np.asarray(m["residual"])[learned], 0).tolist()
     return row
+
+
+def learning_summary(rows: list[dict], total_timesteps: int) -> dict:
+    """What the cramped_room learning test and benchmarks/smoke_learning.py judge a run by:
+    the best mean shaped training return over 3 consecutive train rows, and the sparse return
+    per finished episode over the second half of the run."""
+    rows = [r for r in rows if "train_shaped_return" in r]
+    shaped = np.array([r["train_shaped_return"] for r in rows])
+    best = max(np.mean(shaped[i:i + 3]) for i in range(len(shaped) - 2))
+    half = [r for r in rows if r["env_steps"] > total_timesteps / 2]
+    episodes = sum(r["episodes"] for r in half)
+    sparse = sum(r["train_return"] * r["episodes"] for r in half) / max(episodes, 1.0)
+    return {"best_shaped_3": float(best), "sparse_second_half": float(sparse), "episodes_second_half": episodes}

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from decadqn_core import config as C
-from decadqn_core.curves import RunDir
+from decadqn_core.curves import RunDir, learning_summary
 from decadqn_core.fused import FusedTrainer
 from decadqn_core.presets import CONFIG_DIR
 from decadqn_core.rollout import episode_summary, init_carry, make_rollout
@@ -31,12 +31,9 @@ def test_dec_adqn_learns_cramped_room(tmp_path):
     run = RunDir.create(cfg, "fused")
     out = trainer.train(run, progress=False)
 
-    rows = [r for r in out["rows"] if "train_shaped_return" in r]
-    shaped = np.array([r["train_shaped_return"] for r in rows])
-    best_window = max(np.mean(shaped[i:i + 3]) for i in range(len(shaped) - 2))
-    second_half = [r for r in rows if r["env_steps"] > cfg.train.total_timesteps / 2]
-    episodes = sum(r["episodes"] for r in second_half)
-    sparse = sum(r["train_return"] * r["episodes"] for r in second_half) / episodes
+    stats = learning_summary(out["rows"], cfg.train.total_timesteps)
+    best_window, sparse, episodes = stats["best_shaped_3"], stats["sparse_second_half"], stats["episodes_second_half"]
+    assert episodes > 0
     print(f"random policy: shaped {random_shaped:.2f}, sparse {random_sparse:.2f} per episode; learned: best "
           f"3-row shaped {best_window:.2f}, sparse {sparse:.2f} per episode over the second half "
           f"({episodes:.0f} episodes)")
