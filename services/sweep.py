@@ -173,7 +173,13 @@ def _comparable(config: dict) -> dict:
     # Where a run lives, whether it draws a progress bar and where else it logs its curves
     # (a run finished before the logging section existed has none) do not change what it
     # computes; the JSON round trip makes tuples (a loaded config) and lists (its YAML file)
-    # the same.
+    # the same. The config goes through from_dict first, so a run finished before a key
+    # existed compares equal when the key's default is what it ran with (new keys keep
+    # the old behaviour at their default); a stored config that no longer loads is changed.
+    try:
+        config = C.to_dict(C.from_dict(config))
+    except C.ConfigError:
+        pass
     return json.loads(json.dumps({k: v for k, v in config.items() if k not in ("run", "logging")}))
 
 

@@ -91,6 +91,15 @@ def test_run_states_decide_what_a_rerun_does(tmp_path):
     del old["logging"]
     (run.path / "config.yaml").write_text(yaml.safe_dump(old))
     assert S.existing_state(run) == "finished"
+    # A config written before a key existed, run at what is now that key's default, is the
+    # same run; the same key at another value is not.
+    old["train"].pop("burn_in")
+    (run.path / "config.yaml").write_text(yaml.safe_dump(old))
+    assert S.existing_state(run) == "finished"
+    old["train"]["lr"] = old["train"]["lr"] * 2
+    (run.path / "config.yaml").write_text(yaml.safe_dump(old))
+    assert S.existing_state(run) == "changed"
+    rd.write_config(C.from_dict(run.config))
     # The same coordinates with another config is not the same run: it runs again.
     path2 = write(tmp_path, overrides={"train.total_timesteps": 4000})
     run2 = S.plan(S.load(path2, str(tmp_path / "out")), path2)[0]
