@@ -1,15 +1,29 @@
-"""`decadqn report SWEEP_DIR`: learning curves and tables of a sweep, from its run files.
+"""`decadqn report SWEEP_DIR`: learning curves, tables and robust statistics of a sweep, from its run files.
 
-    decadqn report runs/sweeps/ci [--out DIR] [--include-unfinished]
+    decadqn report runs/sweeps/ci [--out DIR] [--include-unfinished] [--reps 2000] [--seed 0]
+                                  [--norm TASK=RANDOM:REFERENCE ...]
 
 Reads every run directory under SWEEP_DIR (config.yaml + curves.jsonl; finished when
-summary.json exists) and writes into DIR (default SWEEP_DIR/report):
+summary.json exists) and groups them by **task**: the sweep's environment name, the <task> of
+SWEEP_DIR/<task>/<algorithm>/seed<k> (as sweep_summary.json records it), so two matrix games
+of one sweep stay two tasks. Run directories not in that layout (e.g. `decadqn train`'s
+runs/<name>-<algo>-<env>-s<seed>-...) are grouped by their environment label
+(curves.env_label: matrix_game, smax-3m, overcooked_v2-cramped_room), with a short hash of the
+env section appended where runs with different env sections share a label. A sweep nested
+deeper under SWEEP_DIR gets its path as a prefix (smax/3m). Writes into DIR (default
+SWEEP_DIR/report):
 
-* `<environment>.png`: greedy test return (SMAX: test win rate) against env steps, one
-  line per algorithm, mean ± standard error over seeds (the paper's Figures 2 and 3), and
-  `curves.png` with every environment side by side;
-* `results.md`: final values, mean ± s.e. over seeds, per environment and algorithm, and
-  the parameter counts per component (the paper's Tables 2 and 3);
+* `<task>.png`: greedy test return (SMAX: test win rate) against env steps, one line per
+  algorithm, mean ± standard error over seeds (the paper's Figures 2 and 3), and
+  `curves.png` with every task side by side;
+* `iqm.png`, `performance_profile.png`, `probability_of_improvement.png`,
+  `iqm_per_task.png`: robust statistics with rliable (services/robust_stats.py): the
+  interquartile mean (and mean) of the normalized final scores across tasks with 95%
+  stratified-bootstrap intervals, performance profiles with 95% bands, P(X > Y) for every
+  pair of algorithms, and each task's IQM in its own metric;
+* `results.md`: final values, mean ± s.e. over seeds, per task and algorithm; the
+  normalization of each task; the robust statistics; the parameter counts per component
+  (the paper's Tables 2 and 3); every run with its state;
 * `results.json`: the same numbers, with every seed's value.
 
 No Prometheus and no Ray: only the files the runs wrote.
@@ -18,6 +32,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import hashlib
 import json
 import math
 from pathlib import Path
@@ -35,12 +50,13 @@ ALGO_COLORS = {"dec_adqn": "#d62728", "iql": "#7f7f7f", "vdn": "#1f77b4", "qmix"
 class Run:
     path: Path
     config: dict
-    environment: str
+    environment: str    # the task: the sweep's environment name (see the module docstring)
     algorithm: str
     seed: int
     finished: bool
     tests: list[dict]
     summary: dict | None
+    label: str = ""     # curves.env_label of its config (matrix_game, smax-3m, ...)
 
     @property
     def metric(self) -> str:
@@ -55,12 +71,41 @@ def metric_for(config: dict) -> str:
 METRIC_LABEL = {"test_win_rate": "test win rate", "test_return": "test return"}
 
 
+SWEEP_SUMMARY = "sweep_summary.json"
+
+
+def _sweep_tasks(root: Path) -> dict[Path, str]:
+    """Run directory -> task name, from every sweep_summary.json under root (its runs' keys
+    are <task>/<algorithm>/seed<k>, relative to the summary's directory)."""
+    out: dict[Path, str] = {}
+    for summary in sorted(root.rglob(SWEEP_SUMMARY)):
+        try:
+            entries = json.loads(summary.read_text()).get("runs", [])
+        except (OSError, ValueError, AttributeError):
+            continue
+        prefix = summary.parent.relative_to(root).parts
+        for e in entries:
+            if isinstance(e, dict) and e.get("key") and e.get("environment"):
+                out[(summary.parent / e["key"]).resolve()] = "/".join((*prefix, str(e["environment"])))
+    return out
+
+
+def _layout_task(root: Path, d: Path, algo: str, seed: int) -> str | None:
+    """<task>/<algorithm>/seed<k> under root: the task, None for another layout."""
+    parts = d.relative_to(root).parts
+    if len(parts) < 2 or parts[-2] != algo or parts[-1] != f"seed{seed}":
+        return None
+    return "/".join(parts[:-2]) or root.resolve().name
+
+
 def find_runs(root: str | Path) -> list[Run]:
     from decadqn_core import config as C
     from decadqn_core.curves import env_label
 
+    root = Path(root)
+    by_summary = _sweep_tasks(root)
     runs = []
-    for cfg_path in sorted(Path(root).rglob("config.yaml")):
+    for cfg_path in sorted(root.rglob("config.yaml")):
         d = cfg_path.parent
         if not (d / "curves.jsonl").exists():
             continue
@@ -73,7 +118,17 @@ def find_runs(root: str | Path) -> list[Run]:
                 if row.get("kind") == "test":
                     tests.append(row)
         summary = json.loads((d / "summary.json").read_text()) if (d / "summary.json").exists() else None
-        runs.append(Run(d, raw, env_label(cfg), cfg.algo.name, cfg.train.seed, summary is not None, tests, summary))
+        task = by_summary.get(d.resolve()) or _layout_task(root, d, cfg.algo.name, cfg.train.seed) or ""
+        runs.append(Run(d, raw, task, cfg.algo.name, cfg.train.seed, summary is not None, tests, summary,
+                        label=env_label(cfg)))
+    # Not from a sweep: the environment label, told apart by its env section where it is shared.
+    loose = [r for r in runs if not r.environment]
+    for label in {r.label for r in loose}:
+        same = [r for r in loose if r.label == label]
+        envs = {json.dumps(r.config.get("env", {}), sort_keys=True) for r in same}
+        for r in same:
+            env = json.dumps(r.config.get("env", {}), sort_keys=True)
+            r.environment = label if len(envs) == 1 else f"{label}-{hashlib.sha1(env.encode()).hexdigest()[:6]}"
     return runs
 
 
@@ -199,10 +254,56 @@ def results(groups: dict) -> dict:
             finals = [(r.seed, final_value(r)) for r in runs]
             vals = [v for _, v in finals if v is not None]
             m, se = mean_se(vals)
-            out[env][algo] = {"metric": runs[0].metric, "mean": m, "se": se, "n": len(vals),
+            out[env][algo] = {"metric": runs[0].metric, "environment": runs[0].label, "mean": m, "se": se,
+                              "n": len(vals),
                               "seeds": {str(s): v for s, v in finals},
                               "env_steps": [r.tests[-1]["env_steps"] if r.tests else None for r in runs]}
     return out
+
+
+def robust(groups: dict, reps: int, seed: int, norm: dict[str, tuple[float, float]] | None = None) -> dict:
+    """The robust statistics (services/robust_stats.py) of the runs' final values: each task's
+    normalization and normalized scores, each task's IQM, and across the tasks on which every
+    algorithm has a final value, IQM / mean / performance profiles / probability of improvement.
+    An algorithm with more runs on some tasks than on others takes its lowest seeds, as many as
+    its fewest on a task, so that its scores form a runs x tasks matrix."""
+    from services import robust_stats as S
+
+    norm = norm or {}
+    tasks, finals = {}, {}
+    for task, by_algo in groups.items():
+        first = next(iter(by_algo.values()))[0]
+        vals = {a: [(r.seed, v) for r in runs if (v := final_value(r)) is not None] for a, runs in by_algo.items()}
+        vals = {a: v for a, v in vals.items() if v}
+        finals[task] = vals
+        everything = [x for v in vals.values() for _, x in v]
+        n = S.normalization(first.config.get("env", {}), first.metric, everything, norm.get(task))
+        tasks[task] = {"environment": first.label, "metric": first.metric, **dataclasses.asdict(n),
+                       "normalized": {a: {str(sd): float(n.apply(x)) for sd, x in v} for a, v in vals.items()}}
+    algos = _sorted_algos({a for v in finals.values() for a in v})
+    common = [t for t in finals if finals[t] and all(a in finals[t] for a in algos)]
+    left_out = {t: ("no final value" if not finals[t] else
+                    "no final value of " + ", ".join(ALGO_NAMES.get(a, a) for a in algos if a not in finals[t]))
+                for t in finals if t not in common}
+    per_task = {t: S.per_task_iqm({a: [x for _, x in finals[t][a]] for a in finals[t]}, reps, seed)
+                for t in finals if finals[t]}
+    agg = None
+    if common:
+        mats, seeds_used = {}, {}
+        for a in algos:
+            n_runs = min(len(finals[t][a]) for t in common)
+            cols = []
+            for t in common:
+                kept = sorted(finals[t][a])[:n_runs]
+                seeds_used.setdefault(a, {})[t] = [sd for sd, _ in kept]
+                cols.append(S.Normalization(tasks[t]["random"], tasks[t]["reference"], "", "").apply(
+                    [x for _, x in kept]))
+            mats[a] = np.stack(cols, axis=1)
+        pairs = [(x, y) for i, x in enumerate(algos) for y in algos[i + 1:]]
+        agg = S.aggregate(mats, common, reps, seed, pairs)
+        agg["seeds_used"] = seeds_used
+    return {"reps": reps, "seed": seed, "confidence": 0.95, "tasks": tasks, "aggregate": agg,
+            "left_out": left_out, "per_task_iqm": per_task}
 
 
 def param_counts(groups: dict) -> dict:
@@ -215,29 +316,118 @@ def param_counts(groups: dict) -> dict:
     return out
 
 
-def markdown(res: dict, counts: dict, runs: list[Run], unfinished: list[Run], root: Path) -> str:
+def _ci(v: dict, fmt=lambda x: f"{x:.3f}") -> str:
+    return f"{fmt(v['value'])} [{fmt(v['ci'][0])}, {fmt(v['ci'][1])}]"
+
+
+def _metric_fmt(metric: str):
+    return (lambda x: f"{100 * x:.1f}%") if metric == "test_win_rate" else (lambda x: f"{x:.2f}")
+
+
+def robust_markdown(rob: dict) -> list[str]:
+    from services.robust_stats import PROFILE_TAUS_SHOWN
+
+    lines = ["## Robust statistics", "",
+             "Final values (each run's last greedy test) normalized per task as "
+             "(score − random) / (reference − random): 0 is a uniform random policy, 1 the reference "
+             "(SMAX: win rate as it is; matrix games: random = mean payoff, reference = max payoff; "
+             "OvercookedV2: random = 0 deliveries, reference = the best final score of any run of the task "
+             "in this report; otherwise the lowest and highest final score of the task). "
+             "A task whose reference is not above its random value scores 0 throughout.", "",
+             "| task | environment | metric | random (→ 0) | reference (→ 1) | random from | reference from |",
+             "|---|---|---|---|---|---|---|"]
+    for t, n in rob["tasks"].items():
+        lines.append(f"| {t} | {n['environment']} | {METRIC_LABEL[n['metric']]} | {n['random']:.4g} | "
+                     f"{n['reference']:.4g} | {n['random_source']} | {n['reference_source']} |")
+    agg = rob["aggregate"]
+    ci_text = (f"95% confidence intervals: percentile stratified bootstrap (runs resampled within each task), "
+               f"{rob['reps']} resamples, seed {rob['seed']} (rliable).")
+    lines.append("")
+    if agg is None:
+        lines += ["No task has a final value of every algorithm: nothing is aggregated across tasks.", ""]
+    else:
+        names = [ALGO_NAMES.get(a, a) for a in agg["iqm"]]
+        lines += [f"### Across {len(agg['tasks'])} tasks ({', '.join(agg['tasks'])})", "",
+                  "IQM: the interquartile mean, the mean of the middle 50% of all runs' normalized scores "
+                  "pooled over the tasks (a 25% trimmed mean: robust to outlier runs, less noisy than the "
+                  "median); the mean is given beside it. " + ci_text, ""]
+        if rob["left_out"]:
+            lines += ["Left out of the aggregate: " + "; ".join(f"{t} ({why})" for t, why in rob["left_out"].items())
+                      + ".", ""]
+        uneven = [ALGO_NAMES.get(a, a) for a, used in agg["seeds_used"].items()
+                  if any(len(agg["seeds_used"][a][t]) < len(rob["tasks"][t]["normalized"][a]) for t in used)]
+        if uneven:
+            lines += [f"{', '.join(uneven)}: more runs on some tasks than others; the lowest seeds are used, "
+                      "as many as on its task with the fewest.", ""]
+        lines += ["| algorithm | runs per task | IQM [95% CI] | mean [95% CI] |", "|---|---|---|---|"]
+        for a, name in zip(agg["iqm"], names):
+            lines.append(f"| {name} | {agg['runs'][a]} | {_ci(agg['iqm'][a])} | {_ci(agg['mean'][a])} |")
+        taus = agg["profile"]["tau"]
+        idx = [taus.index(t) for t in PROFILE_TAUS_SHOWN]
+        lines += ["", "### Performance profiles", "",
+                  "The fraction of runs (over all tasks) whose normalized score is above τ, with 95% bands "
+                  "(performance_profile.png draws τ from "
+                  f"{taus[0]:.2f} to {taus[-1]:.2f}): a curve above another everywhere dominates it "
+                  "stochastically.", "",
+                  "| algorithm | " + " | ".join(f"τ = {t}" for t in PROFILE_TAUS_SHOWN) + " |",
+                  "|---|" + "---|" * len(idx)]
+        for a, name in zip(agg["iqm"], names):
+            p = agg["profile"][a]
+            lines.append(f"| {name} | " + " | ".join(
+                f"{p['fraction'][i]:.2f} [{p['lower'][i]:.2f}, {p['upper'][i]:.2f}]" for i in idx) + " |")
+        if agg["probability_of_improvement"]:
+            lines += ["", "### Probability of improvement", "",
+                      "P(X > Y): the probability that a run of X scores more than a run of Y on a task "
+                      "(ties count half; the Mann-Whitney U statistic over runs × runs), averaged over the tasks; "
+                      "0.5 is no difference, and a lower bound of the interval above 0.5 is a significant "
+                      "improvement. " + ci_text, "",
+                      "| X | Y | P(X > Y) [95% CI] |", "|---|---|---|"]
+            for p in agg["probability_of_improvement"]:
+                lines.append(f"| {ALGO_NAMES.get(p['x'], p['x'])} | {ALGO_NAMES.get(p['y'], p['y'])} | "
+                             f"{_ci(p, lambda x: f'{x:.2f}')} |")
+    if rob["per_task_iqm"]:
+        algos = _sorted_algos({a for v in rob["per_task_iqm"].values() for a in v})
+        lines += ["", "### Per task", "",
+                  "IQM of each task's final values in its own metric (not normalized), over its runs. " + ci_text,
+                  "", "| task | metric | " + " | ".join(ALGO_NAMES.get(a, a) for a in algos) + " |",
+                  "|---|---|" + "---|" * len(algos)]
+        for t, by_algo in rob["per_task_iqm"].items():
+            metric = rob["tasks"][t]["metric"]
+            cells = ["–" if a not in by_algo else f"{_ci(by_algo[a], _metric_fmt(metric))} (n={by_algo[a]['n']})"
+                     for a in algos]
+            lines.append(f"| {t} | {METRIC_LABEL[metric]} | " + " | ".join(cells) + " |")
+    return lines + [""]
+
+
+def markdown(res: dict, counts: dict, runs: list[Run], unfinished: list[Run], root: Path,
+             rob: dict | None = None) -> str:
     algos = _sorted_algos({a for env in res.values() for a in env})
     lines = ["# Results", "",
              f"{len(runs)} finished runs. Final greedy test value (last test of each run), "
-             "mean ± standard error over seeds; SMAX: win rate, otherwise episodic return.", "",
-             "| environment | metric | " + " | ".join(ALGO_NAMES.get(a, a) for a in algos) + " |",
-             "|---|---|" + "---|" * len(algos)]
+             "mean ± standard error over seeds; SMAX: win rate, otherwise episodic return. "
+             "A task is an environment of the sweep (its directory).", "",
+             "| task | environment | metric | " + " | ".join(ALGO_NAMES.get(a, a) for a in algos) + " |",
+             "|---|---|---|" + "---|" * len(algos)]
     for env, by_algo in res.items():
-        metric = next(iter(by_algo.values()))["metric"]
+        first = next(iter(by_algo.values()))
+        metric = first["metric"]
         cells = []
         for a in algos:
             r = by_algo.get(a)
             cells.append("–" if r is None else f"{_fmt(r['mean'], r['se'], metric)} (n={r['n']})")
-        lines.append(f"| {env} | {METRIC_LABEL[metric]} | " + " | ".join(cells) + " |")
-    lines += ["", "## Parameters", "",
+        lines.append(f"| {env} | {first['environment']} | {METRIC_LABEL[metric]} | " + " | ".join(cells) + " |")
+    lines.append("")
+    if rob is not None:
+        lines += robust_markdown(rob)
+    lines += ["## Parameters", "",
               "Per component, as the paper's Tables 2 and 3: one individual agent (each), and the "
               "centralized critic U (Dec-ADQN) or the mixer (QMIX, QPLEX); IQL and VDN have none.", "",
-              "| environment | algorithm | individual agent | critic / mixer |", "|---|---|---|---|"]
+              "| task | algorithm | individual agent | critic / mixer |", "|---|---|---|---|"]
     for env, by_algo in counts.items():
         for algo, c in by_algo.items():
             critic = c["critic"].get("total", 0) if c["critic"] else 0
             lines.append(f"| {env} | {ALGO_NAMES.get(algo, algo)} | {c['agent']['total']:,} | {critic:,} |")
-    lines += ["", "## Runs", "", "| environment | algorithm | seed | state | env steps | final value | directory |",
+    lines += ["", "## Runs", "", "| task | algorithm | seed | state | env steps | final value | directory |",
               "|---|---|---|---|---|---|---|"]
     for r in sorted(runs + unfinished, key=lambda r: (r.environment, r.algorithm, r.seed)):
         fv = final_value(r)
@@ -255,11 +445,14 @@ def _rel(path: Path, root: Path) -> str:
         return str(path)
 
 
-def report(root: str | Path, out: str | Path | None = None, include_unfinished: bool = False) -> dict:
+def report(root: str | Path, out: str | Path | None = None, include_unfinished: bool = False,
+           reps: int = 2000, seed: int = 0, norm: dict[str, tuple[float, float]] | None = None) -> dict:
+    """Write the report of the runs under root (see the module docstring); reps = 0 leaves
+    out the robust statistics."""
     root = Path(root)
     out = Path(out) if out else root / "report"
     out.mkdir(parents=True, exist_ok=True)
-    all_runs = [r for r in find_runs(root) if out not in r.path.parents]
+    all_runs = [r for r in find_runs(root) if out.resolve() not in r.path.resolve().parents]
     finished = [r for r in all_runs if r.finished]
     unfinished = [r for r in all_runs if not r.finished]
     used = all_runs if include_unfinished else finished
@@ -267,10 +460,25 @@ def report(root: str | Path, out: str | Path | None = None, include_unfinished: 
     res = results(groups)
     counts = param_counts(groups)
     pngs = plot(groups, out)
-    (out / "results.md").write_text(markdown(res, counts, finished, unfinished, root))
-    (out / "results.json").write_text(json.dumps({"results": res, "params": counts}, indent=2))
-    return {"out": out, "pngs": pngs, "results": res, "params": counts, "runs": len(used),
+    rob = None
+    if reps > 0 and groups:
+        from services import robust_stats as S
+
+        rob = robust(groups, reps, seed, norm)
+        pngs += S.plot(rob["aggregate"], rob["per_task_iqm"], ALGO_NAMES, ALGO_COLORS, out)
+    (out / "results.md").write_text(markdown(res, counts, finished, unfinished, root, rob))
+    (out / "results.json").write_text(json.dumps({"results": res, "robust": rob, "params": counts}, indent=2))
+    return {"out": out, "pngs": pngs, "results": res, "robust": rob, "params": counts, "runs": len(used),
             "unfinished": len(unfinished)}
+
+
+def _norm_arg(text: str) -> tuple[str, tuple[float, float]]:
+    try:
+        task, values = text.rsplit("=", 1)
+        low, high = (float(x) for x in values.split(":"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected TASK=RANDOM:REFERENCE, e.g. cramped_room=0:240") from None
+    return task, (low, high)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -279,11 +487,19 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", help="where to write (default SWEEP_DIR/report)")
     ap.add_argument("--include-unfinished", action="store_true",
                     help="also use runs without summary.json (their tests so far)")
+    ap.add_argument("--reps", type=int, default=2000,
+                    help="bootstrap resamples of the robust statistics (default 2000; 0 leaves them out)")
+    ap.add_argument("--seed", type=int, default=0, help="seed of the bootstrap (default 0)")
+    ap.add_argument("--norm", type=_norm_arg, action="append", default=[], metavar="TASK=RANDOM:REFERENCE",
+                    help="the scores that normalize to 0 and 1 on TASK, instead of the defaults (repeatable)")
     args = ap.parse_args(sys.argv[1:] if argv is None else argv)
     if not Path(args.sweep_dir).is_dir():
         print(f"decadqn report: {args.sweep_dir}: not a directory", file=sys.stderr)
         return 2
-    r = report(args.sweep_dir, args.out, args.include_unfinished)
+    if args.reps < 0:
+        print("decadqn report: --reps must be >= 0", file=sys.stderr)
+        return 2
+    r = report(args.sweep_dir, args.out, args.include_unfinished, args.reps, args.seed, dict(args.norm))
     if r["runs"] == 0:
         print(f"decadqn report: no finished runs under {args.sweep_dir} "
               f"({r['unfinished']} unfinished)", file=sys.stderr)

@@ -45,30 +45,34 @@ def test_report_of_a_sweep_directory(tmp_path):
         smax_cfg = write_run(root / "3m" / "qmix" / f"seed{seed}", "smoke/smax_3m", "qmix", seed,
                              [(0, w0), (5000, w1)])
 
-    assert cli(["report", str(root)]) == 0
+    assert cli(["report", str(root), "--reps", "20"]) == 0
     out = root / "report"
-    for name in ("matrix_game.png", "smax-3m.png", "curves.png"):
+    # Named by task (the sweep's environment directory), not by env kind.
+    for name in ("climb.png", "3m.png", "curves.png", "iqm_per_task.png"):
         data = (out / name).read_bytes()
         assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 5000, name
 
     res = json.loads((out / "results.json").read_text())
-    climb = res["results"]["matrix_game"]
+    climb = res["results"]["climb"]
     vals = [4.0, 6.0, 11.0]
     assert climb["dec_adqn"]["mean"] == pytest.approx(7.0)
     assert climb["dec_adqn"]["se"] == pytest.approx(np.std(vals, ddof=1) / math.sqrt(3))
     assert climb["dec_adqn"]["n"] == 3 and climb["vdn"]["n"] == 2
     assert climb["vdn"]["mean"] == pytest.approx(2.5) and climb["vdn"]["se"] == pytest.approx(0.5)
-    smax = res["results"]["smax-3m"]["qmix"]
+    smax = res["results"]["3m"]["qmix"]
     assert smax["metric"] == "test_win_rate" and smax["mean"] == pytest.approx(0.625)
 
     md = (out / "results.md").read_text()
-    assert "| matrix_game | test return | 7.00 ± 2.08 (n=3) | 2.50 ± 0.50 (n=2) | – |" in md
-    assert "| smax-3m | test win rate | – | – | 62.5% ± 12.5 (n=2) |" in md
-    assert "| matrix_game | VDN | 2 | unfinished | 1000 | 100 | climb/vdn/seed2 |" in md
+    assert "| climb | matrix_game | test return | 7.00 ± 2.08 (n=3) | 2.50 ± 0.50 (n=2) | – |" in md
+    assert "| 3m | smax-3m | test win rate | – | – | 62.5% ± 12.5 (n=2) |" in md
+    assert "| climb | VDN | 2 | unfinished | 1000 | 100 | climb/vdn/seed2 |" in md
+    # No task has runs of all three algorithms: nothing across tasks, each task's IQM.
+    assert "nothing is aggregated across tasks" in md and not (out / "iqm.png").exists()
+    assert "| 3m | test win rate | – | – | 62.5% [50.0%, 75.0%] (n=2) |" in md
     assert "unfinished" in md and "100" not in md.split("## Runs")[0]
     counts = count_params(smax_cfg)
-    assert f"| smax-3m | QMIX | {counts['agent']['total']:,} | {counts['critic']['total']:,} |" in md
-    assert res["params"]["smax-3m"]["qmix"]["agent"]["total"] == counts["agent"]["total"]
+    assert f"| 3m | QMIX | {counts['agent']['total']:,} | {counts['critic']['total']:,} |" in md
+    assert res["params"]["3m"]["qmix"]["agent"]["total"] == counts["agent"]["total"]
 
 
 def test_curve_is_mean_and_standard_error_over_seeds_on_a_common_grid():

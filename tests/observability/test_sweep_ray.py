@@ -80,17 +80,20 @@ def test_ci_sweep_through_ray_job_submit_then_report_and_rerun(tmp_path, ray_hea
             assert {g["metric"]["run"] for g in got} <= {f"ci/{k}" for k in keys} and got, got
 
         # The report holds the runs' numbers.
-        rep = subprocess.run([sys.executable, "-m", "services.cli", "report", str(out)], capture_output=True,
+        rep = subprocess.run([sys.executable, "-m", "services.cli", "report", str(out), "--reps", "200"],
+                             capture_output=True,
                              text=True, timeout=REPORT_S, cwd=ROOT)
         assert rep.returncode == 0, rep.stdout[-4000:] + rep.stderr[-4000:]
-        assert (out / "report" / "matrix_game.png").stat().st_size > 5000
-        assert (out / "report" / "curves.png").exists()
-        res = json.loads((out / "report" / "results.json").read_text())["results"]["matrix_game"]
+        assert (out / "report" / "climb.png").stat().st_size > 5000  # named by the sweep's task
+        for name in ("curves.png", "iqm.png", "performance_profile.png", "probability_of_improvement.png"):
+            assert (out / "report" / name).exists(), name
+        res = json.loads((out / "report" / "results.json").read_text())["results"]["climb"]
         for algo in ("dec_adqn", "vdn"):
             finals = {str(e["seed"]): e["final_test_return"] for e in s["runs"] if e["algorithm"] == algo}
             assert res[algo]["seeds"] == finals and res[algo]["n"] == 2
         md = (out / "report" / "results.md").read_text()
-        assert "| matrix_game | test return |" in md and "Dec-ADQN" in md and "VDN" in md
+        assert "| climb | matrix_game | test return |" in md and "Dec-ADQN" in md and "VDN" in md
+        assert "### Across 1 tasks (climb)" in md and "| Dec-ADQN | VDN |" in md
         for e in s["runs"]:
             assert f"| {e['seed']} | finished | {e['env_steps']} |" in md
 
