@@ -20,7 +20,7 @@ class ConfigError(ValueError):
     """A config value is unknown, missing or of the wrong type; the message names the key."""
 
 
-ENV_NAMES = ("overcooked_v2", "overcooked", "smax", "matrix_game")
+ENV_NAMES = ("overcooked_v2", "overcooked", "smax", "matrix_game", "dpomdp")
 ALGO_NAMES = ("dec_adqn", "iql", "vdn", "qmix", "qplex")
 OVERCOOKED_V2_LAYOUTS = ("cramped_room", "asymm_advantages", "coord_ring", "forced_coord", "counter_circuit")
 OVERCOOKED_V1_LAYOUTS = ("cramped_room", "asymm_advantages", "coord_ring", "forced_coord", "counter_circuit")
@@ -47,6 +47,12 @@ class EnvConfig:
     fix_start_positions: bool = False
     # Matrix game: payoff[u_0][u_1], one step, two agents.
     payoff: tuple[tuple[float, ...], ...] = ()
+    # dpomdp: a MADP .dpomdp file or a shipped problem's name (dectiger, broadcastChannel,
+    # recycling), played for exactly `horizon` steps; `state_time` appends a one-hot time step
+    # to the global state (docs/environments.md).
+    problem: str = ""
+    horizon: int = 0
+    state_time: bool = False
 
 
 @dataclasses.dataclass(frozen=True)
@@ -259,6 +265,12 @@ def validate(cfg: Config) -> Config:
     if e.name == "matrix_game":
         if len(e.payoff) == 0 or len({len(r) for r in e.payoff}) != 1 or len(e.payoff[0]) == 0:
             raise ConfigError("env.payoff: expected a non-empty rectangular table payoff[u_0][u_1]")
+    if e.name == "dpomdp":
+        if not e.problem:
+            raise ConfigError("env.problem: required for env.name: dpomdp (a shipped problem such as "
+                              "dectiger, or a path to a .dpomdp file)")
+        if e.horizon < 1:
+            raise ConfigError(f"env.horizon: must be >= 1 for env.name: dpomdp, got {e.horizon}")
     if a.name not in ALGO_NAMES:
         raise ConfigError(f"algo.name: unknown algorithm {a.name!r}; valid choices: {list(ALGO_NAMES)}")
     for key in ("num_envs", "num_steps", "buffer_size", "batch_size", "num_epochs", "target_update_interval"):

@@ -107,6 +107,8 @@ def env_label(cfg: Config) -> str:
     if e.name == "smax":
         suffix = ("-fixtypes" if e.fix_unit_types else "") + ("-fixpos" if e.fix_start_positions else "")
         return f"smax-{e.map}{suffix}"
+    if e.name == "dpomdp":
+        return f"dpomdp-{Path(e.problem).stem}-h{e.horizon}"
     return e.name
 
 

@@ -11,6 +11,7 @@ _MODULES = {
     "overcooked": "decadqn_core.envs.overcooked_v1",
     "smax": "decadqn_core.envs.smax",
     "matrix_game": "decadqn_core.envs.matrix_game",
+    "dpomdp": "decadqn_core.envs.dpomdp",
 }
 
 
