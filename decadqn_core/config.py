@@ -136,6 +136,10 @@ class TrainConfig:
     # Greedy test episodes every this many env steps (0 disables).
     test_interval: int = 50_000
     test_episodes: int = 16
+    # > 0: each test also plays the same episodes ε-greedy at this ε (test_eps_* columns),
+    # beside the greedy test; a greedy policy on a deterministic layout plays one episode in
+    # every env, and a stall there reads 0 (docs/testing.md). 0: greedy only (the paper's test).
+    test_eps: float = 0.0
     log_interval: int = 10_000
 
 
@@ -271,6 +275,8 @@ def validate(cfg: Config) -> Config:
                               "dectiger, or a path to a .dpomdp file)")
         if e.horizon < 1:
             raise ConfigError(f"env.horizon: must be >= 1 for env.name: dpomdp, got {e.horizon}")
+    if not 0.0 <= t.test_eps <= 1.0:
+        raise ConfigError(f"train.test_eps: must be in [0, 1], got {t.test_eps}")
     if a.name not in ALGO_NAMES:
         raise ConfigError(f"algo.name: unknown algorithm {a.name!r}; valid choices: {list(ALGO_NAMES)}")
     for key in ("num_envs", "num_steps", "buffer_size", "batch_size", "num_epochs", "target_update_interval"):

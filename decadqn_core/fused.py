@@ -20,7 +20,7 @@ from decadqn_core.config import Config
 from decadqn_core.curves import RunDir, train_row
 from decadqn_core.envs import make_env
 from decadqn_core.optim import num_updates
-from decadqn_core.rollout import Carry, episode_summary, init_carry, make_evaluate, make_rollout
+from decadqn_core.rollout import Carry, episode_summary, init_carry, make_evaluate, make_rollout, make_test, random_keys
 from decadqn_core.update import TrainState, build, critic_hidden_size
 
 
@@ -53,7 +53,9 @@ class FusedTrainer:
         self.seq_spec = S.sequence_spec(self.spec, cfg.network.hidden, self.critic_hidden, t.num_steps, t.burn_in,
                                         t.reset_every_rollout)
         self.rollout = make_rollout(self.env, self.agent, cfg, t.num_steps)
-        self.evaluate = jax.jit(make_evaluate(self.env, self.agent, t.test_episodes))
+        self.evaluate = jax.jit(make_test(self.env, self.agent, t.test_episodes, t.test_eps))
+        # Compiled only when a run asks for the baseline (at its end).
+        self.evaluate_random = jax.jit(make_evaluate(self.env, self.agent, t.test_episodes, eps=1.0))
         self.steps_per_iteration = t.num_envs * t.num_steps
         self.total_iterations = num_updates(cfg)
         # Compiled once per trainer and shared by every chunk size.
@@ -219,6 +221,8 @@ class FusedTrainer:
             "final_test_return": tests[-1]["test_return"] if tests else None,
             "final_test_win_rate": tests[-1]["test_win_rate"] if tests else None,
         }
+        if t.test_interval > 0:
+            summary.update(self.random_baseline(state))
         if run is not None:
             run.write_summary(summary)
         self.final_state = state
@@ -231,6 +235,12 @@ class FusedTrainer:
         if run is not None:
             run.log(row)
         return row
+
+    def random_baseline(self, state: FusedState) -> dict:
+        """The uniformly random policy under the final test's protocol and key: what a
+        learned test return is read against (random_test_return, random_test_win_rate, ...)."""
+        res = jax.device_get(self.evaluate_random(state.train.params["agent"], eval_key(self.cfg, int(state.env_step))))
+        return random_keys(res)
 
     def _row(self, m: dict, state: FusedState, steps: int, sps: float) -> dict:
         return train_row(m, steps, int(state.train.grad_steps), sps)

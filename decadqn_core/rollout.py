@@ -95,8 +95,10 @@ def episode_summary(stats: dict) -> dict:
     }
 
 
-def make_evaluate(env: EnvAdapter, agent: AgentNetwork, num_envs: int):
-    """Greedy decentralized test: the first episode of each of num_envs envs, no exploration."""
+def make_evaluate(env: EnvAdapter, agent: AgentNetwork, num_envs: int, eps: float = 0.0):
+    """Decentralized test: the first episode of each of num_envs envs; greedy at eps=0 (the
+    paper's test), ε-greedy otherwise, and eps=1 is the uniformly random policy (the baseline
+    a learned return is read against)."""
     steps = env.spec.max_steps
 
     def evaluate(agent_params, key):
@@ -108,7 +110,7 @@ def make_evaluate(env: EnvAdapter, agent: AgentNetwork, num_envs: int):
             carry, active, ret, shaped, won = c
             k_act, k_env = jax.random.split(k)
             ts = carry.ts
-            h, action = select_actions(agent, agent_params, carry.h, ts.obs, ts.first, ts.avail, 0.0, k_act)
+            h, action = select_actions(agent, agent_params, carry.h, ts.obs, ts.first, ts.avail, eps, k_act)
             env_state, nts = jax.vmap(env.step)(jax.random.split(k_env, num_envs), carry.env_state, action)
             act = active.astype(jnp.float32)
             ret = ret + act * nts.reward
@@ -119,7 +121,30 @@ def make_evaluate(env: EnvAdapter, agent: AgentNetwork, num_envs: int):
 
         init = (carry, jnp.ones((num_envs,), bool), zeros, zeros, jnp.zeros((num_envs,), bool))
         (_, _, ret, shaped, won), _ = jax.lax.scan(body, init, jax.random.split(k_run, steps))
+        # The spread over the test envs says how many episodes the mean is worth: 0 when a
+        # deterministic layout and a greedy policy make every env play the same one.
         return {"test_return": jnp.mean(ret), "test_shaped_return": jnp.mean(shaped),
-                "test_win_rate": jnp.mean(won.astype(jnp.float32))}
+                "test_win_rate": jnp.mean(won.astype(jnp.float32)), "test_return_std": jnp.std(ret)}
 
     return evaluate
+
+
+def make_test(env: EnvAdapter, agent: AgentNetwork, num_envs: int, test_eps: float = 0.0):
+    """The test of every mode: the greedy test, plus at test_eps > 0 an ε-greedy one on the
+    same key whose results are named test_eps_* (test_eps_return, ...)."""
+    greedy = make_evaluate(env, agent, num_envs)
+    if test_eps <= 0:
+        return greedy
+    noisy = make_evaluate(env, agent, num_envs, eps=test_eps)
+
+    def test(agent_params, key):
+        res = greedy(agent_params, key)
+        res.update({"test_eps_" + k[len("test_"):]: v for k, v in noisy(agent_params, key).items()})
+        return res
+
+    return test
+
+
+def random_keys(test: dict) -> dict:
+    """A test result of the random policy under the names the summaries give it."""
+    return {"random_" + k: float(v) for k, v in test.items()}

@@ -16,7 +16,7 @@ import jax
 from decadqn_core import config as C
 from decadqn_core.envs import make_env
 from decadqn_core.fused import eval_key
-from decadqn_core.rollout import make_evaluate
+from decadqn_core.rollout import make_evaluate, make_test, random_keys
 from decadqn_core.update import build
 from services import run_config as RC
 from services.params.client import VariableClient
@@ -35,7 +35,7 @@ class EvaluatorLoop(Worker):
         self._rows: list[dict] = []
         self._lock = threading.Lock()  # one evaluation at a time: the loop's or a final one
         self._pull_lock = threading.Lock()
-        self._evaluate = None
+        self._evaluate = self._evaluate_random = None
         self._agent_params = None
         self._version = -1
         self.metrics = metrics
@@ -45,7 +45,8 @@ class EvaluatorLoop(Worker):
         self.state = "compiling"
         env = make_env(cfg.env)
         agent = build(cfg, env.spec).model.agent
-        self._evaluate = jax.jit(make_evaluate(env, agent, cfg.train.test_episodes))
+        self._evaluate = jax.jit(make_test(env, agent, cfg.train.test_episodes, cfg.train.test_eps))
+        self._evaluate_random = jax.jit(make_evaluate(env, agent, cfg.train.test_episodes, eps=1.0))
         self.state = "waiting"
         interval = cfg.train.test_interval
         while not self.stopping.wait(0.5):
@@ -93,6 +94,15 @@ class EvaluatorLoop(Worker):
             time.sleep(0.2)
         self._pull()
         return self.test(env_steps)
+
+    def random_baseline(self, env_steps: int) -> dict:
+        """The uniformly random policy under the final test's protocol and key (the fused
+        trainer's FusedTrainer.random_baseline): what the learned return is read against."""
+        if self._evaluate_random is None or self._agent_params is None:
+            return {}
+        with self._lock:
+            res = jax.device_get(self._evaluate_random(self._agent_params, eval_key(self.cfg, int(env_steps))))
+        return random_keys(res)
 
     def drain(self) -> list[dict]:
         rows, self._rows = self._rows, []

@@ -49,6 +49,7 @@ def run_fused(cfg: C.Config) -> int:
     import sys
 
     from services import metrics as M
+    from services.run_plot import finish
 
     try:
         M.parse_config(cfg)  # a bad services.metrics fails before anything is created or compiled
@@ -59,7 +60,9 @@ def run_fused(cfg: C.Config) -> int:
     print(f"run directory: {run.path}", flush=True)
     s = train(cfg, run)
     print(f"done: {s['env_steps']} env steps, {s['grad_steps']} gradient steps in {s['wall_s']:.0f} s "
-          f"({s['env_steps_per_s']:.0f} env steps/s); final greedy test return {s['final_test_return']}")
+          f"({s['env_steps_per_s']:.0f} env steps/s)")
+    for line in finish(run.path, s, cfg.env.name == "smax"):
+        print(line)
     print(f"curve: {run.curves}")
     print(f"summary: {run.path / 'summary.json'}")
     return 0

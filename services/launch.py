@@ -400,6 +400,7 @@ class DistributedRun:
             except (ray.exceptions.RayActorError, ray.exceptions.GetTimeoutError) as err:
                 log.warning("actor stop: %s", err)
         steps = self.env_steps()
+        baseline: dict = {}
         if self.evaluator is not None and not failure:
             log.info("shutdown: final test at %d env steps", steps)
             try:
@@ -408,6 +409,7 @@ class DistributedRun:
                     self._log_test(row)
                 if not interrupted or not self.tests or self.tests[-1]["env_steps"] < steps:
                     self._log_test(ray.get(self.evaluator.call.remote("final_test", steps), timeout=300))
+                baseline = ray.get(self.evaluator.call.remote("random_baseline", steps), timeout=300)
             except (ray.exceptions.RayActorError, ray.exceptions.GetTimeoutError, RuntimeError) as err:
                 log.warning("final test: %s", err)
         learner_status = self.pollers["learner"].status if "learner" in self.pollers else {}
@@ -452,6 +454,7 @@ class DistributedRun:
             "env_steps_per_s": steps / elapsed if elapsed else None,
             "final_test_return": final.get("test_return"), "final_test_win_rate": final.get("test_win_rate"),
             "final_test_shaped_return": final.get("test_shaped_return"),
+            **baseline,
             "num_actors": self.sc.num_actors, "learner_wait_frac": _frac(learner_status.get("wait_s", 0.0),
                                                                          learner_status.get("busy_s", 0.0)),
             "policy_lag_mean": self._lag_sum / self._lag_n if self._lag_n else None,

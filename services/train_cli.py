@@ -130,7 +130,11 @@ def run_distributed(cfg: C.Config, mode: str, run_dir: Path | None, hold_at_env_
     how = "interrupted" if s["interrupted"] else ("done" if s["completed"] else "stopped")
     sps = s["env_steps_per_s"] or 0.0
     print(f"{how}: {s['env_steps']} env steps, {s['grad_steps']} gradient steps in {s['wall_s']:.0f} s "
-          f"({sps:.0f} env steps/s); final greedy test return {s['final_test_return']}")
+          f"({sps:.0f} env steps/s)")
+    from services.run_plot import finish
+
+    for line in finish(run.path, s, cfg.env.name == "smax"):
+        print(line)
     print(f"curve: {run.curves}")
     print(f"summary: {run.path / 'summary.json'}")
     if s["interrupted"] or not s["completed"]:

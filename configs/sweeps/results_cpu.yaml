@@ -15,20 +15,23 @@ environments:
   3m:
     config: smoke/smax_3m
     overrides:
-      train.total_timesteps: 120000
+      train.total_timesteps: 100000
       train.test_interval: 20000
-      train.test_episodes: 64
-  2s3z:
-    config: smoke/smax_3m
-    overrides:
-      env.map: 2s3z
-      train.total_timesteps: 200000
-      train.test_interval: 25000
       train.test_episodes: 64
   cramped_room:
     config: smoke/overcooked_v2_cramped_room
     overrides:
       train.test_episodes: 16
+      # A greedy policy on this deterministic layout plays one episode in every env; the
+      # ε-test (ε = the behaviour policy's final 0.05) is reported beside it (docs/testing.md).
+      train.test_eps: 0.05
+  2s3z:
+    config: smoke/smax_3m
+    overrides:
+      env.map: 2s3z
+      train.total_timesteps: 150000
+      train.test_interval: 25000
+      train.test_episodes: 64
 mode: fused
 concurrency: 2
 resources:
