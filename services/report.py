@@ -1,7 +1,7 @@
 """`decadqn report SWEEP_DIR`: learning curves, tables and robust statistics of a sweep, from its run files.
 
     decadqn report runs/sweeps/ci [--out DIR] [--include-unfinished] [--reps 2000] [--seed 0]
-                                  [--norm TASK=RANDOM:REFERENCE ...]
+                                  [--norm TASK=RANDOM:REFERENCE ...] [--pairs all|first]
 
 Reads every run directory under SWEEP_DIR (config.yaml + curves.jsonl; finished when
 summary.json exists) and groups them by **task**: the sweep's environment name, the <task> of
@@ -261,10 +261,13 @@ def results(groups: dict) -> dict:
     return out
 
 
-def robust(groups: dict, reps: int, seed: int, norm: dict[str, tuple[float, float]] | None = None) -> dict:
+def robust(groups: dict, reps: int, seed: int, norm: dict[str, tuple[float, float]] | None = None,
+           pairs: str = "all") -> dict:
     """The robust statistics (services/robust_stats.py) of the runs' final values: each task's
     normalization and normalized scores, each task's IQM, and across the tasks on which every
-    algorithm has a final value, IQM / mean / performance profiles / probability of improvement.
+    algorithm has a final value, IQM / mean / performance profiles / probability of improvement
+    (pairs "all": every pair of algorithms; "first": the first algorithm, Dec-ADQN when it
+    ran, against each other).
     An algorithm with more runs on some tasks than on others takes its lowest seeds, as many as
     its fewest on a task, so that its scores form a runs x tasks matrix."""
     from services import robust_stats as S
@@ -278,7 +281,8 @@ def robust(groups: dict, reps: int, seed: int, norm: dict[str, tuple[float, floa
         finals[task] = vals
         everything = [x for v in vals.values() for _, x in v]
         n = S.normalization(first.config.get("env", {}), first.metric, everything, norm.get(task))
-        tasks[task] = {"environment": first.label, "metric": first.metric, **dataclasses.asdict(n),
+        values = {k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in dataclasses.asdict(n).items()}
+        tasks[task] = {"environment": first.label, "metric": first.metric, **values,
                        "normalized": {a: {str(sd): float(n.apply(x)) for sd, x in v} for a, v in vals.items()}}
     algos = _sorted_algos({a for v in finals.values() for a in v})
     common = [t for t in finals if finals[t] and all(a in finals[t] for a in algos)]
@@ -299,8 +303,8 @@ def robust(groups: dict, reps: int, seed: int, norm: dict[str, tuple[float, floa
                 cols.append(S.Normalization(tasks[t]["random"], tasks[t]["reference"], "", "").apply(
                     [x for _, x in kept]))
             mats[a] = np.stack(cols, axis=1)
-        pairs = [(x, y) for i, x in enumerate(algos) for y in algos[i + 1:]]
-        agg = S.aggregate(mats, common, reps, seed, pairs)
+        chosen = [(x, y) for i, x in enumerate(algos) for y in algos[i + 1:] if pairs == "all" or i == 0]
+        agg = S.aggregate(mats, common, reps, seed, chosen)
         agg["seeds_used"] = seeds_used
     return {"reps": reps, "seed": seed, "confidence": 0.95, "tasks": tasks, "aggregate": agg,
             "left_out": left_out, "per_task_iqm": per_task}
@@ -337,8 +341,9 @@ def robust_markdown(rob: dict) -> list[str]:
              "| task | environment | metric | random (→ 0) | reference (→ 1) | random from | reference from |",
              "|---|---|---|---|---|---|---|"]
     for t, n in rob["tasks"].items():
-        lines.append(f"| {t} | {n['environment']} | {METRIC_LABEL[n['metric']]} | {n['random']:.4g} | "
-                     f"{n['reference']:.4g} | {n['random_source']} | {n['reference_source']} |")
+        low, high = ("–" if v is None else f"{v:.4g}" for v in (n["random"], n["reference"]))
+        lines.append(f"| {t} | {n['environment']} | {METRIC_LABEL[n['metric']]} | {low} | {high} | "
+                     f"{n['random_source']} | {n['reference_source']} |")
     agg = rob["aggregate"]
     ci_text = (f"95% confidence intervals: percentile stratified bootstrap (runs resampled within each task), "
                f"{rob['reps']} resamples, seed {rob['seed']} (rliable).")
@@ -446,7 +451,8 @@ def _rel(path: Path, root: Path) -> str:
 
 
 def report(root: str | Path, out: str | Path | None = None, include_unfinished: bool = False,
-           reps: int = 2000, seed: int = 0, norm: dict[str, tuple[float, float]] | None = None) -> dict:
+           reps: int = 2000, seed: int = 0, norm: dict[str, tuple[float, float]] | None = None,
+           pairs: str = "all") -> dict:
     """Write the report of the runs under root (see the module docstring); reps = 0 leaves
     out the robust statistics."""
     root = Path(root)
@@ -464,7 +470,7 @@ def report(root: str | Path, out: str | Path | None = None, include_unfinished: 
     if reps > 0 and groups:
         from services import robust_stats as S
 
-        rob = robust(groups, reps, seed, norm)
+        rob = robust(groups, reps, seed, norm, pairs)
         pngs += S.plot(rob["aggregate"], rob["per_task_iqm"], ALGO_NAMES, ALGO_COLORS, out)
     (out / "results.md").write_text(markdown(res, counts, finished, unfinished, root, rob))
     (out / "results.json").write_text(json.dumps({"results": res, "robust": rob, "params": counts}, indent=2))
@@ -492,6 +498,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0, help="seed of the bootstrap (default 0)")
     ap.add_argument("--norm", type=_norm_arg, action="append", default=[], metavar="TASK=RANDOM:REFERENCE",
                     help="the scores that normalize to 0 and 1 on TASK, instead of the defaults (repeatable)")
+    ap.add_argument("--pairs", choices=("all", "first"), default="all",
+                    help="probability of improvement of every pair of algorithms (default), or only of the "
+                         "first (Dec-ADQN) against each other: fewer bootstraps")
     args = ap.parse_args(sys.argv[1:] if argv is None else argv)
     if not Path(args.sweep_dir).is_dir():
         print(f"decadqn report: {args.sweep_dir}: not a directory", file=sys.stderr)
@@ -499,7 +508,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.reps < 0:
         print("decadqn report: --reps must be >= 0", file=sys.stderr)
         return 2
-    r = report(args.sweep_dir, args.out, args.include_unfinished, args.reps, args.seed, dict(args.norm))
+    r = report(args.sweep_dir, args.out, args.include_unfinished, args.reps, args.seed, dict(args.norm), args.pairs)
     if r["runs"] == 0:
         print(f"decadqn report: no finished runs under {args.sweep_dir} "
               f"({r['unfinished']} unfinished)", file=sys.stderr)

@@ -166,6 +166,10 @@ def plot(agg: dict | None, per_task: dict, names: dict, colors: dict, out) -> li
     def name(a):
         return names.get(a, a)
 
+    def below(n_rows):
+        # plot_interval_estimates puts its x label at a figure fraction: under the tick labels.
+        return {"row_height": 0.45, "xlabel_y_coordinate": -0.55 / (0.45 * n_rows)}
+
     if agg:
         algos = list(agg["iqm"])
         color = {name(a): colors.get(a, "#555555") for a in algos}
@@ -174,7 +178,8 @@ def plot(agg: dict | None, per_task: dict, names: dict, colors: dict, out) -> li
                                  [agg["iqm"][a]["ci"][1], agg["mean"][a]["ci"][1]]]) for a in algos}
         fig, _ = plot_utils.plot_interval_estimates(point, ci, metric_names=["IQM", "Mean"],
                                                     algorithms=[name(a) for a in algos], colors=color,
-                                                    xlabel=f"normalized final score ({len(agg['tasks'])} tasks)")
+                                                    xlabel=f"normalized final score ({len(agg['tasks'])} tasks)",
+                                                    **below(len(algos)))
         save(fig, "iqm.png")
 
         prof = agg["profile"]
@@ -208,6 +213,7 @@ def plot(agg: dict | None, per_task: dict, names: dict, colors: dict, out) -> li
               for a in algos}
         fig, _ = plot_utils.plot_interval_estimates(point, ci, metric_names=tasks, algorithms=list(point),
                                                     colors={name(a): colors.get(a, "#555555") for a in algos},
-                                                    xlabel="IQM of the final score (each task's metric)")
+                                                    xlabel="IQM of the final score (each task's metric)",
+                                                    **below(len(algos)))
         save(fig, "iqm_per_task.png")
     return written

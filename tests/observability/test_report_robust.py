@@ -160,6 +160,8 @@ def test_same_seed_same_intervals_and_uneven_seeds(tmp_path):
     assert a["per_task_iqm"]["penalty"]["vdn"]["n"] == 3
     md = "\n".join(R.robust_markdown(a))
     assert "VDN: more runs on some tasks than others; the lowest seeds are used" in md
+    first = R.robust(groups, 20, 7, pairs="first")["aggregate"]["probability_of_improvement"]
+    assert [(p["x"], p["y"]) for p in first] == [("dec_adqn", "iql"), ("dec_adqn", "vdn")]
 
 
 def test_normalization_rules():
