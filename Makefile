@@ -15,7 +15,7 @@ $(STAMP): pyproject.toml constraints.txt
 install: $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/decadqn train --mode local --config configs/smoke/overcooked_v2_cramped_room.yaml
+	$(BIN)/decadqn train --mode local --config configs/smoke/demo_smax_3m.yaml
 
 test: $(STAMP) check-prometheus
 	$(BIN)/ruff check .

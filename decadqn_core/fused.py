@@ -221,6 +221,8 @@ class FusedTrainer:
             "final_test_return": tests[-1]["test_return"] if tests else None,
             "final_test_win_rate": tests[-1]["test_win_rate"] if tests else None,
         }
+        if tests and "test_eps_return" in tests[-1]:
+            summary.update(final_test_eps_return=tests[-1]["test_eps_return"], test_eps=t.test_eps)
         if t.test_interval > 0:
             summary.update(self.random_baseline(state))
         if run is not None:

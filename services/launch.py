@@ -455,6 +455,8 @@ class DistributedRun:
             "final_test_return": final.get("test_return"), "final_test_win_rate": final.get("test_win_rate"),
             "final_test_shaped_return": final.get("test_shaped_return"),
             **baseline,
+            **({"final_test_eps_return": final["test_eps_return"], "test_eps": t.test_eps}
+               if "test_eps_return" in final else {}),
             "num_actors": self.sc.num_actors, "learner_wait_frac": _frac(learner_status.get("wait_s", 0.0),
                                                                          learner_status.get("busy_s", 0.0)),
             "policy_lag_mean": self._lag_sum / self._lag_n if self._lag_n else None,

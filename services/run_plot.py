@@ -59,13 +59,16 @@ def plot_run(run_path: str | Path, out: str | Path | None = None) -> Path:
 
 
 def headline(summary: dict, smax: bool) -> str:
-    """The end of `decadqn train`: the learned result beside the random policy's."""
-    key = "test_win_rate" if smax else "test_return"
-    name = "test win rate" if smax else "test return"
-    learned, rand = summary.get(f"final_{key}"), summary.get(f"random_{key}")
-    text = f"final greedy {name} {_fmt(learned)}"
-    if rand is not None:
-        text += f" (random policy {_fmt(rand)}, same test episodes)"
+    """The end of `decadqn train`: the learned result beside the random policy's under the
+    same test episodes (SMAX: win rate and return)."""
+    keys = [("test_win_rate", "win rate"), ("test_return", "return")] if smax else [("test_return", "return")]
+    learned = ", ".join(f"{name} {_fmt(summary.get('final_' + k))}" for k, name in keys)
+    text = f"final greedy test {learned}"
+    if summary.get("final_test_eps_return") is not None:
+        text += f"; ε-greedy test (ε={summary.get('test_eps')}) return {_fmt(summary['final_test_eps_return'])}"
+    if any(summary.get("random_" + k) is not None for k, _ in keys):
+        rand = ", ".join(f"{name} {_fmt(summary.get('random_' + k))}" for k, name in keys)
+        text += f" | random policy: {rand} (same test episodes)"
     return text
 
 
