@@ -280,7 +280,8 @@ def robust(groups: dict, reps: int, seed: int, norm: dict[str, tuple[float, floa
         vals = {a: v for a, v in vals.items() if v}
         finals[task] = vals
         everything = [x for v in vals.values() for _, x in v]
-        n = S.normalization(first.config.get("env", {}), first.metric, everything, norm.get(task))
+        measured = [r.summary.get("random_" + first.metric) for runs in by_algo.values() for r in runs if r.summary]
+        n = S.normalization(first.config.get("env", {}), first.metric, everything, norm.get(task), measured)
         values = {k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in dataclasses.asdict(n).items()}
         tasks[task] = {"environment": first.label, "metric": first.metric, **values,
                        "normalized": {a: {str(sd): float(n.apply(x)) for sd, x in v} for a, v in vals.items()}}
@@ -335,8 +336,10 @@ def robust_markdown(rob: dict) -> list[str]:
              "Final values (each run's last greedy test) normalized per task as "
              "(score − random) / (reference − random): 0 is a uniform random policy, 1 the reference "
              "(SMAX: win rate as it is; matrix games: random = mean payoff, reference = max payoff; "
-             "OvercookedV2: random = 0 deliveries, reference = the best final score of any run of the task "
-             "in this report; otherwise the lowest and highest final score of the task). "
+             "OvercookedV2: random = the random policy's test return measured by the runs (random_test_return "
+             "in their summaries), else 0 deliveries, reference = the best final score of any run of the task "
+             "in this report; otherwise random as for OvercookedV2, else the lowest final score, and reference "
+             "the highest). "
              "A task whose reference is not above its random value scores 0 throughout.", "",
              "| task | environment | metric | random (→ 0) | reference (→ 1) | random from | reference from |",
              "|---|---|---|---|---|---|---|"]

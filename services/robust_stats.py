@@ -11,10 +11,12 @@ per task, with
 * SMAX (test win rate): random = 0, reference = 1, so the normalized score is the win rate;
 * matrix games (test return = the payoff of the greedy joint action): random = the mean payoff
   (a uniform random joint action), reference = the maximum payoff (the known optimum);
-* OvercookedV2 / Overcooked (sparse test return, no known maximum): random = 0 (no delivery,
-  what a uniform random policy scores), reference = the best final score of any run of that
-  task in the report (so the best run scores 1 and the rest are relative to it);
-* any other environment: the lowest and the highest final score of the task's runs (min-max);
+* OvercookedV2 / Overcooked (sparse test return, no known maximum): random = the uniform random
+  policy's test return that the runs' summaries measured (random_test_return, the mean over
+  the task's runs), or 0 (no delivery) where no summary has it; reference = the best final
+  score of any run of that task in the report (so the best run scores 1);
+* any other environment: random = the measured random_test_return as above, else the lowest
+  final score of the task's runs; reference = the highest final score (min-max);
 * `--norm TASK=RANDOM:REFERENCE` overrides both for one task.
 
 When reference <= random (e.g. no Overcooked run ever delivered) the task's normalized scores
@@ -51,10 +53,11 @@ class Normalization:
         return (scores - self.random) / scale
 
 
-def normalization(env: dict, metric: str, finals: list[float], override: tuple[float, float] | None = None
-                  ) -> Normalization:
+def normalization(env: dict, metric: str, finals: list[float], override: tuple[float, float] | None = None,
+                  measured_random: list[float] | None = None) -> Normalization:
     """How one task's final scores are normalized (see the module docstring). `env` is the
-    runs' env section, `finals` every final score of the task (all algorithms)."""
+    runs' env section, `finals` every final score of the task (all algorithms),
+    `measured_random` the random policy's test value from each run's summary that has one."""
     if override is not None:
         return Normalization(override[0], override[1], "--norm", "--norm")
     name = env.get("name")
@@ -65,10 +68,14 @@ def normalization(env: dict, metric: str, finals: list[float], override: tuple[f
         return Normalization(float(table.mean()), float(table.max()), "mean payoff (uniform random joint action)",
                              "max payoff (optimum)")
     best = max(finals) if finals else math.nan
-    if name in ("overcooked_v2", "overcooked"):
-        return Normalization(0.0, best, "0 (no delivery)", "best final score in the report")
-    return Normalization(min(finals) if finals else math.nan, best, "lowest final score in the report",
-                         "best final score in the report")
+    measured = [float(v) for v in measured_random or [] if v is not None and math.isfinite(v)]
+    if measured:
+        low, low_source = float(np.mean(measured)), f"random policy's test (mean of {len(measured)} runs' summaries)"
+    elif name in ("overcooked_v2", "overcooked"):
+        low, low_source = 0.0, "0 (no delivery)"
+    else:
+        low, low_source = (min(finals) if finals else math.nan), "lowest final score in the report"
+    return Normalization(low, best, low_source, "best final score in the report")
 
 
 @contextlib.contextmanager

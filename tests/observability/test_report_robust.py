@@ -17,6 +17,7 @@ import yaml
 
 from decadqn_core import config as C
 from decadqn_core import presets
+from decadqn_core.networks import param_table
 from services import report as R
 from services import robust_stats as S
 from services.cli import main as cli
@@ -63,7 +64,10 @@ def swept(tmp_path_factory):
     root = tmp_path_factory.mktemp("robust") / "sweep"
     norm = write_sweep(root)
     out = root / "report"
-    assert cli(["report", str(root), "--reps", str(REPS), "--seed", "1"]) == 0
+    with pytest.MonkeyPatch.context() as mp:
+        # Parameter counts are test_report.py's; here they would only cost JAX traces.
+        mp.setattr(param_table, "count_params", lambda cfg: {"agent": {"total": 1}, "critic": {}})
+        assert cli(["report", str(root), "--reps", str(REPS), "--seed", "1"]) == 0
     return root, out, norm, json.loads((out / "results.json").read_text())
 
 
@@ -174,6 +178,13 @@ def test_normalization_rules():
     smax = S.normalization({"name": "smax"}, "test_win_rate", [0.1])
     assert smax.apply([0.3]).tolist() == pytest.approx([0.3])
     assert (S.normalization({"name": "overcooked_v2"}, "test_return", [5.0], (0.0, 20.0)).reference) == 20.0
+    # The random policy's test return that the summaries measured, where they have one.
+    measured = S.normalization({"name": "dpomdp"}, "test_return", [2.0, 6.0], None, [1.0, 3.0, None])
+    assert (measured.random, measured.reference) == (2.0, 6.0) and "random policy" in measured.random_source
+    # SMAX stays the win rate; a matrix game keeps its exact uniform-random value.
+    assert S.normalization({"name": "smax"}, "test_win_rate", [0.5], None, [0.2]).random == 0.0
+    climb = S.normalization({"name": "matrix_game", "payoff": CLIMB}, "test_return", [11.0], None, [-5.0])
+    assert climb.random == pytest.approx(-31 / 9)
 
 
 def test_task_names_outside_a_sweep_layout_and_from_a_sweep_summary(tmp_path):
