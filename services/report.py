@@ -408,10 +408,14 @@ def robust_markdown(rob: dict) -> list[str]:
 
 
 def markdown(res: dict, counts: dict, runs: list[Run], unfinished: list[Run], root: Path,
-             rob: dict | None = None) -> str:
+             rob: dict | None = None, include_unfinished: bool = False) -> str:
     algos = _sorted_algos({a for env in res.values() for a in env})
+    extra = ""
+    if unfinished:
+        extra = (f" {len(unfinished)} unfinished, " + ("included with their last test so far"
+                                                       if include_unfinished else "left out (listed under Runs)") + ".")
     lines = ["# Results", "",
-             f"{len(runs)} finished runs. Final greedy test value (last test of each run), "
+             f"{len(runs)} finished runs.{extra} Final greedy test value (last test of each run), "
              "mean ± standard error over seeds; SMAX: win rate, otherwise episodic return. "
              "A task is an environment of the sweep (its directory).", "",
              "| task | environment | metric | " + " | ".join(ALGO_NAMES.get(a, a) for a in algos) + " |",
@@ -475,7 +479,7 @@ def report(root: str | Path, out: str | Path | None = None, include_unfinished: 
 
         rob = robust(groups, reps, seed, norm, pairs)
         pngs += S.plot(rob["aggregate"], rob["per_task_iqm"], ALGO_NAMES, ALGO_COLORS, out)
-    (out / "results.md").write_text(markdown(res, counts, finished, unfinished, root, rob))
+    (out / "results.md").write_text(markdown(res, counts, finished, unfinished, root, rob, include_unfinished))
     (out / "results.json").write_text(json.dumps({"results": res, "robust": rob, "params": counts}, indent=2))
     return {"out": out, "pngs": pngs, "results": res, "robust": rob, "params": counts, "runs": len(used),
             "unfinished": len(unfinished)}

@@ -156,7 +156,7 @@ def test_same_seed_same_intervals_and_uneven_seeds(tmp_path):
     write_sweep(root, draw_seed=5, seeds=3)
     (root / "climb" / "vdn" / "seed2" / "summary.json").unlink()  # unfinished: left out
     groups = R.group([r for r in R.find_runs(root) if r.finished])
-    a, b = R.robust(groups, 50, 7), R.robust(groups, 50, 7)
+    a, b = R.robust(groups, 20, 7), R.robust(groups, 20, 7)
     assert a["aggregate"] == b["aggregate"] and a["per_task_iqm"] == b["per_task_iqm"]
     # VDN has 2 runs on climb and 3 elsewhere: seeds 0 and 1 of every task.
     assert a["aggregate"]["runs"]["vdn"] == 2 and a["aggregate"]["runs"]["dec_adqn"] == 3
@@ -164,6 +164,9 @@ def test_same_seed_same_intervals_and_uneven_seeds(tmp_path):
     assert a["per_task_iqm"]["penalty"]["vdn"]["n"] == 3
     md = "\n".join(R.robust_markdown(a))
     assert "VDN: more runs on some tasks than others; the lowest seeds are used" in md
+    # --include-unfinished: the unfinished run's last test counts, VDN has 3 runs everywhere.
+    everything = R.robust(R.group(R.find_runs(root)), 20, 7)
+    assert everything["per_task_iqm"]["climb"]["vdn"]["n"] == 3 and everything["aggregate"]["runs"]["vdn"] == 3
     first = R.robust(groups, 20, 7, pairs="first")["aggregate"]["probability_of_improvement"]
     assert [(p["x"], p["y"]) for p in first] == [("dec_adqn", "iql"), ("dec_adqn", "vdn")]
 
