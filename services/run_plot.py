@@ -1,8 +1,9 @@
 """curves.png of one run: what `decadqn train` shows at its end, beside the curves file.
 
-Two panels from curves.jsonl: the training episodes' return (ε-greedy, sparse and shaped)
-and the tests' return (SMAX: win rate), with the random policy's value under the same test
-protocol as a dashed line when the summary has one, so "learned" reads against a baseline.
+Panels from curves.jsonl: the training episodes' return (ε-greedy, sparse and shaped), the
+tests' return (and on SMAX their win rate), greedy and, with train.test_eps, ε-greedy,
+with the random policy's value under the same test episodes as a dashed line, so
+"learned" reads against a baseline.
 """
 from __future__ import annotations
 
@@ -19,17 +20,21 @@ def plot_run(run_path: str | Path, out: str | Path | None = None) -> Path:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    import yaml
 
     run_path = Path(run_path)
     rows = _rows(run_path / "curves.jsonl")
     summary_file = run_path / "summary.json"
     summary = json.loads(summary_file.read_text()) if summary_file.exists() else {}
+    config_file = run_path / "config.yaml"
+    config = yaml.safe_load(config_file.read_text()) if config_file.exists() else None
+    env_name = (config or {}).get("env", {}).get("name")
     train = [r for r in rows if r.get("kind") == "train" and "train_return" in r]
     tests = sorted((r for r in rows if r.get("kind") == "test"), key=lambda r: r["env_steps"])
-    smax = any(r.get("test_win_rate") for r in tests) or "win" in str(summary.get("test_metric", ""))
-    metric, label = ("test_win_rate", "test win rate") if smax else ("test_return", "test return")
+    metrics = [("test_return", "return")] + ([("test_win_rate", "win rate")] if env_name == "smax" else [])
 
-    fig, (ax_train, ax_test) = plt.subplots(1, 2, figsize=(10, 3.6))
+    fig, axes = plt.subplots(1, 1 + len(metrics), figsize=(5 * (1 + len(metrics)), 3.6))
+    ax_train = axes[0]
     if train:
         steps = [r["env_steps"] for r in train]
         ax_train.plot(steps, [r["train_return"] for r in train], label="return")
@@ -37,19 +42,18 @@ def plot_run(run_path: str | Path, out: str | Path | None = None) -> Path:
             ax_train.plot(steps, [r["train_shaped_return"] for r in train], label="shaped return", alpha=0.7)
         ax_train.legend(fontsize=8)
     ax_train.set(title="training episodes (ε-greedy)", xlabel="env steps", ylabel="return per episode")
-    if tests:
-        ax_test.plot([r["env_steps"] for r in tests], [r.get(metric, 0.0) for r in tests], marker="o",
-                     label=f"greedy {label}")
-        if any("test_eps_return" in r for r in tests):
-            eps = summary.get("test_eps")
-            ax_test.plot([r["env_steps"] for r in tests if "test_eps_return" in r],
-                         [r["test_eps_return"] for r in tests if "test_eps_return" in r], marker="s",
-                         label=f"ε-test return (ε={eps})" if eps is not None else "ε-test return")
-    random_value = summary.get("random_test_win_rate" if smax else "random_test_return")
-    if random_value is not None:
-        ax_test.axhline(random_value, color="k", linestyle="--", linewidth=1, label="random policy")
-    ax_test.set(title="tests", xlabel="env steps", ylabel=label)
-    ax_test.legend(fontsize=8)
+    for ax, (key, name) in zip(axes[1:], metrics):
+        if tests:
+            ax.plot([r["env_steps"] for r in tests], [r.get(key, 0.0) for r in tests], marker="o", label="greedy")
+            eps_key = key.replace("test_", "test_eps_")
+            eps_rows = [r for r in tests if eps_key in r]
+            if eps_rows:
+                ax.plot([r["env_steps"] for r in eps_rows], [r[eps_key] for r in eps_rows], marker="s",
+                        label=f"ε-greedy (ε={summary.get('test_eps', '?')})")
+        if summary.get("random_" + key) is not None:
+            ax.axhline(summary["random_" + key], color="k", linestyle="--", linewidth=1, label="random policy")
+        ax.set(title=f"test {name}", xlabel="env steps", ylabel=name)
+        ax.legend(fontsize=8)
     fig.suptitle(run_path.name, fontsize=9)
     fig.tight_layout()
     out = Path(out) if out is not None else run_path / "curves.png"
