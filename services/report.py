@@ -57,10 +57,11 @@ class Run:
     tests: list[dict]
     summary: dict | None
     label: str = ""     # curves.env_label of its config (matrix_game, smax-3m, ...)
+    metric_key: str = ""  # --metric TASK=KEY: report this test column instead of the default
 
     @property
     def metric(self) -> str:
-        return metric_for(self.config)
+        return self.metric_key or metric_for(self.config)
 
 
 def metric_for(config: dict) -> str:
@@ -68,7 +69,10 @@ def metric_for(config: dict) -> str:
     return "test_win_rate" if config["env"]["name"] == "smax" else "test_return"
 
 
-METRIC_LABEL = {"test_win_rate": "test win rate", "test_return": "test return"}
+METRIC_LABEL = {"test_win_rate": "test win rate", "test_return": "test return",
+                # train.test_eps > 0: the same test episodes played ε-greedy (labelled as such)
+                "test_eps_return": "ε-test return", "test_eps_win_rate": "ε-test win rate"}
+METRICS = tuple(METRIC_LABEL)
 
 
 SWEEP_SUMMARY = "sweep_summary.json"
@@ -280,7 +284,9 @@ def robust(groups: dict, reps: int, seed: int, norm: dict[str, tuple[float, floa
         vals = {a: v for a, v in vals.items() if v}
         finals[task] = vals
         everything = [x for v in vals.values() for _, x in v]
-        measured = [r.summary.get("random_" + first.metric) for runs in by_algo.values() for r in runs if r.summary]
+        # The random policy is the same for the greedy and the ε-test columns.
+        random_key = "random_" + first.metric.replace("test_eps_", "test_")
+        measured = [r.summary.get(random_key) for runs in by_algo.values() for r in runs if r.summary]
         n = S.normalization(first.config.get("env", {}), first.metric, everything, norm.get(task), measured)
         values = {k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in dataclasses.asdict(n).items()}
         tasks[task] = {"environment": first.label, "metric": first.metric, **values,
@@ -459,9 +465,9 @@ def _rel(path: Path, root: Path) -> str:
 
 def report(root: str | Path, out: str | Path | None = None, include_unfinished: bool = False,
            reps: int = 2000, seed: int = 0, norm: dict[str, tuple[float, float]] | None = None,
-           pairs: str = "all") -> dict:
+           pairs: str = "all", metric: dict[str, str] | None = None) -> dict:
     """Write the report of the runs under root (see the module docstring); reps = 0 leaves
-    out the robust statistics."""
+    out the robust statistics; `metric` maps a task to the test column it is reported by."""
     root = Path(root)
     out = Path(out) if out else root / "report"
     out.mkdir(parents=True, exist_ok=True)
@@ -469,6 +475,8 @@ def report(root: str | Path, out: str | Path | None = None, include_unfinished: 
     finished = [r for r in all_runs if r.finished]
     unfinished = [r for r in all_runs if not r.finished]
     used = all_runs if include_unfinished else finished
+    for r in all_runs:
+        r.metric_key = (metric or {}).get(r.environment, "")
     groups = group(used)
     res = results(groups)
     counts = param_counts(groups)
@@ -494,6 +502,13 @@ def _norm_arg(text: str) -> tuple[str, tuple[float, float]]:
     return task, (low, high)
 
 
+def _metric_arg(text: str) -> tuple[str, str]:
+    task, sep, key = text.partition("=")
+    if not sep or not task or key not in METRICS:
+        raise argparse.ArgumentTypeError(f"expected TASK=KEY with KEY one of {', '.join(METRICS)}, got {text!r}")
+    return task, key
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="decadqn report", description=__doc__.splitlines()[0])
     ap.add_argument("sweep_dir", help="a sweep directory (or any directory holding run directories)")
@@ -505,6 +520,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0, help="seed of the bootstrap (default 0)")
     ap.add_argument("--norm", type=_norm_arg, action="append", default=[], metavar="TASK=RANDOM:REFERENCE",
                     help="the scores that normalize to 0 and 1 on TASK, instead of the defaults (repeatable)")
+    ap.add_argument("--metric", type=_metric_arg, action="append", default=[], metavar="TASK=KEY",
+                    help="report TASK by another test column, e.g. cramped_room=test_eps_return (the ε-test "
+                         f"of runs with train.test_eps > 0); one of {', '.join(METRICS)} (repeatable)")
     ap.add_argument("--pairs", choices=("all", "first"), default="all",
                     help="probability of improvement of every pair of algorithms (default), or only of the "
                          "first (Dec-ADQN) against each other: fewer bootstraps")
@@ -515,7 +533,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.reps < 0:
         print("decadqn report: --reps must be >= 0", file=sys.stderr)
         return 2
-    r = report(args.sweep_dir, args.out, args.include_unfinished, args.reps, args.seed, dict(args.norm), args.pairs)
+    r = report(args.sweep_dir, args.out, args.include_unfinished, args.reps, args.seed, dict(args.norm), args.pairs,
+               dict(args.metric))
     if r["runs"] == 0:
         print(f"decadqn report: no finished runs under {args.sweep_dir} "
               f"({r['unfinished']} unfinished)", file=sys.stderr)

@@ -212,3 +212,26 @@ def test_task_names_outside_a_sweep_layout_and_from_a_sweep_summary(tmp_path):
     assert sorted(r.environment for r in R.find_runs(tmp_path / "all")) == ["ci/climb", "other/penalty"]
     # Run from inside a sweep's task directory: the directory names the task.
     assert [r.environment for r in R.find_runs(tmp_path / "all" / "ci" / "climb")] == ["climb"]
+
+
+def test_a_task_reported_by_its_eps_test(tmp_path):
+    """--metric TASK=test_eps_return reports that task by the ε-test column its runs logged
+    (train.test_eps > 0), labelled as such; the others keep the greedy test; a bad key is refused."""
+    root = tmp_path / "sweep"
+    write_sweep(root, seeds=2)
+    for d in (root / "climb").glob("*/seed*"):
+        rows = [json.loads(line) for line in (d / "curves.jsonl").read_text().splitlines()]
+        for r in rows:
+            r["test_eps_return"] = r["test_return"] + 1.0
+        (d / "curves.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    greedy = {a: R.results(R.group(R.find_runs(root)))["climb"][a]["mean"] for a in DISTS}
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(param_table, "count_params", lambda cfg: {"agent": {"total": 1}, "critic": {}})
+        r = R.report(root, tmp_path / "rep", reps=0, metric={"climb": "test_eps_return"})
+    for algo in DISTS:
+        assert r["results"]["climb"][algo]["metric"] == "test_eps_return"
+        assert r["results"]["climb"][algo]["mean"] == pytest.approx(greedy[algo] + 1.0)
+        assert r["results"]["penalty"][algo]["metric"] == "test_return"
+    assert "| climb | matrix_game | ε-test return |" in (tmp_path / "rep" / "results.md").read_text()
+    with pytest.raises(SystemExit):
+        R.main([str(root), "--metric", "climb=loss"])
