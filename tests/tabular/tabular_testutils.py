@@ -6,16 +6,11 @@ import itertools
 from pathlib import Path
 
 from decadqn_core.tabular import problems
+from decadqn_core.tabular.problems import PUBLISHED_OPTIMA as PUBLISHED  # noqa: F401 - the tests' name
 
 # The problem files shipped as package data (decadqn_core/tabular/problems/).
 DPOMDP = Path(problems.path("dectiger")).parent
 
-# Undiscounted finite-horizon optima (rounded); sources in docs/reference.md, "Finite Dec-POMDPs".
-PUBLISHED = {
-    ("dectiger", 2): -4.0, ("dectiger", 3): 5.190812, ("dectiger", 4): 4.802755,
-    ("broadcastChannel", 2): 2.0, ("broadcastChannel", 3): 2.99, ("broadcastChannel", 4): 3.89,
-    ("recycling", 2): 7.0, ("recycling", 3): 10.660125, ("recycling", 4): 13.38,
-}
 PUBLISHED_DISCOUNTED_DECTIGER = {2: -3.8, 3: 3.644558}  # γ = 0.9
 
 

@@ -8,6 +8,15 @@ from __future__ import annotations
 from importlib import resources
 from pathlib import Path
 
+# Undiscounted finite-horizon optima of the shipped problems (rounded), (name, horizon) ->
+# value; sources in docs/reference.md, "Finite Dec-POMDPs". The tests check DAPI against
+# them and benchmarks/neural_vs_exact.py reports them beside the learned policies.
+PUBLISHED_OPTIMA = {
+    ("dectiger", 2): -4.0, ("dectiger", 3): 5.190812, ("dectiger", 4): 4.802755,
+    ("broadcastChannel", 2): 2.0, ("broadcastChannel", 3): 2.99, ("broadcastChannel", 4): 3.89,
+    ("recycling", 2): 7.0, ("recycling", 3): 10.660125, ("recycling", 4): 13.38,
+}
+
 
 def names() -> list[str]:
     """The shipped problems' names (file names without `.dpomdp`)."""
