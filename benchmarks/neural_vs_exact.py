@@ -43,7 +43,9 @@ NAMES = {"dec_adqn": "Dec-ADQN", "iql": "IQL", "vdn": "VDN", "qmix": "QMIX", "qp
 
 def problem_config(problem: str, horizon: int, algo: str, overrides: list[str]) -> C.Config:
     return C.load(PRESET, [f"env.problem={problem}", f"env.horizon={horizon}", f"train.num_steps={2 * horizon}",
-                           f"algo.name={algo}", "run.progress_bar=false", *overrides])
+                           f"algo.name={algo}", "run.progress_bar=false",
+                           "train.test_interval=0",  # sampled tests are not needed: the value is exact
+                           *overrides])
 
 
 def train_seeds(cfg: C.Config, seeds: list[int], model, horizon: int) -> list[dict]:

@@ -29,5 +29,6 @@ train:
   eps_finish: 0.02
   gamma: 1.0               # the finite-horizon objective is undiscounted (the published optima are)
   target_update_interval: 10
-  test_interval: 0         # the benchmark evaluates the greedy policy exactly instead
+  test_interval: 20000     # (the benchmark turns tests off: it evaluates the greedy policy exactly)
+  test_episodes: 256
   log_interval: 9600
