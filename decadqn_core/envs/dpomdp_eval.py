@@ -39,7 +39,7 @@ def greedy_observation_tables(agent: AgentNetwork, params, model: DecPOMDP, hori
     num_actions = agent.module.num_actions
     leaves = [observation_histories(o, horizon - 1) for o in model.n_observations]  # (O_i^(h-1), h-1)
     b = max(len(x) for x in leaves)
-    # Slot i of the batch carries agent i's longest histories (padded with its first one when
+    # Slot i of the batch carries agent i's longest histories (padded with its last one when
     # the agents have different observation counts), start input first: the network, with
     # its own parameters or id for slot i, sees exactly what agent i sees.
     seq = np.stack([np.concatenate([np.full((b, 1), -1), x[np.minimum(np.arange(b), len(x) - 1)]], 1)
