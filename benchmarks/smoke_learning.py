@@ -1,5 +1,6 @@
-"""The cramped_room learning test's statistic for any overrides of the smoke preset, e.g. to
-compare optimizers or agent sharing on the same seed (docs/algorithms.md, smoke presets):
+"""How the cramped_room smoke preset learns, for any overrides, e.g. to compare optimizers or
+agent sharing on the same seed (docs/algorithms.md, smoke presets); until issue 12 this was
+the CI learning test's statistic (the test now runs the demo's SMAX 3m, in a third of the time):
 
     .venv/bin/python benchmarks/smoke_learning.py train.optimizer=radam
     .venv/bin/python benchmarks/smoke_learning.py network.share_agent_params=false

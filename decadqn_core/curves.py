@@ -139,7 +139,7 @@ def train_row(m: dict, env_steps: int, grad_steps: int, sps: float) -> dict:
 
 
 def learning_summary(rows: list[dict], total_timesteps: int) -> dict:
-    """What the cramped_room learning test and benchmarks/smoke_learning.py judge a run by:
+    """What benchmarks/smoke_learning.py judges a cramped_room run by:
     the best mean shaped training return over 3 consecutive train rows, and the sparse return
     per finished episode over the second half of the run."""
     rows = [r for r in rows if "train_shaped_return" in r]

@@ -53,7 +53,8 @@ def plot_run(run_path: str | Path, out: str | Path | None = None) -> Path:
         if summary.get("random_" + key) is not None:
             ax.axhline(summary["random_" + key], color="k", linestyle="--", linewidth=1, label="random policy")
         ax.set(title=f"test {name}", xlabel="env steps", ylabel=name)
-        ax.legend(fontsize=8)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=8)
     fig.suptitle(run_path.name, fontsize=9)
     fig.tight_layout()
     out = Path(out) if out is not None else run_path / "curves.png"
