@@ -39,10 +39,29 @@ class QMixMixer(nn.Module):
         return jnp.sum(hidden * w2, -1) + b2
 
 
+class TorchLinear(nn.Module):
+    """A Dense layer initialised as torch's `nn.Linear`: kernel and bias both U(-1/sqrt(fan_in),
+    1/sqrt(fan_in)) (kaiming_uniform with a=sqrt(5) for the kernel). QPLEX's reference code
+    (pymarl `dmaq_general`, `DMAQ_SI_Weight`) keeps that default everywhere; flax's Dense
+    default (lecun_normal kernel, zero bias) has sqrt(3) times the kernel's spread, which
+    compounds through the products of the weighted head and the attention weights."""
+
+    features: int
+
+    @nn.compact
+    def __call__(self, x):
+        fan_in = x.shape[-1]
+        bound = 1.0 / float(fan_in) ** 0.5
+        init = lambda key, shape, dtype=jnp.float32: jax.random.uniform(key, shape, dtype, -bound, bound)
+        kernel = self.param("kernel", init, (fan_in, self.features))
+        bias = self.param("bias", init, (self.features,))
+        return x @ kernel + bias
+
+
 def _mlp(x, widths, name):
     for i, w in enumerate(widths[:-1]):
-        x = nn.relu(nn.Dense(w, name=f"{name}_{i}")(x))
-    return nn.Dense(widths[-1], name=f"{name}_{len(widths) - 1}")(x)
+        x = nn.relu(TorchLinear(w, name=f"{name}_{i}")(x))
+    return TorchLinear(widths[-1], name=f"{name}_{len(widths) - 1}")(x)
 
 
 class QPlexSIWeight(nn.Module):
@@ -87,8 +106,9 @@ class QPlexMixer(nn.Module):
 
     def setup(self):
         n, e = self.num_agents, self.hypernet_embed
-        self.hyper_w_final = [nn.Dense(e, name="hyper_w_final_0"), nn.Dense(n, name="hyper_w_final_1")]
-        self.hyper_v = [nn.Dense(e, name="V_0"), nn.Dense(n, name="V_1")]
+        # Every layer starts as torch's nn.Linear default, as the reference's (TorchLinear).
+        self.hyper_w_final = [TorchLinear(e, name="hyper_w_final_0"), TorchLinear(n, name="hyper_w_final_1")]
+        self.hyper_v = [TorchLinear(e, name="V_0"), TorchLinear(n, name="V_1")]
         self.si_weight = QPlexSIWeight(n, self.num_kernel, self.adv_hypernet_layers, self.adv_hypernet_embed)
 
     def transform(self, state, lead_ndim):

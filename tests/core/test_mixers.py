@@ -82,3 +82,25 @@ def test_qmix_hypernetworks_start_as_jaxmarl_orthogonal_at_the_init_scale():
         gram = k.T @ k if k.shape[0] >= k.shape[1] else k @ k.T
         np.testing.assert_allclose(gram, 1e-6 * np.eye(len(gram)), atol=1e-9, err_msg=name)
         np.testing.assert_array_equal(np.asarray(params[name]["bias"]), 0.0)
+
+
+def test_qplex_layers_start_as_torch_linear_defaults():
+    # The reference (pymarl dmaq_general / DMAQ_SI_Weight) keeps nn.Linear's default init:
+    # kernel and bias U(-1/sqrt(fan_in), 1/sqrt(fan_in)). flax's Dense default (lecun_normal
+    # kernel, zero bias) made SMAX 3m's initial QPLEX loss ~260x larger (docs/algorithms.md).
+    mixer = QPlexMixer(3, 5, num_kernel=2, adv_hypernet_layers=3, adv_hypernet_embed=64, hypernet_embed=64)
+    n = 3
+    params = mixer.init(jax.random.PRNGKey(0), jnp.zeros((1, n)), jnp.zeros((1, n)), jnp.zeros((1, 40)),
+                        jnp.zeros((1, n), jnp.int32))["params"]
+    flat = jax.tree_util.tree_flatten_with_path(params)[0]
+    kernels = {jax.tree_util.keystr(p[:-1]): np.asarray(x) for p, x in flat if p[-1].key == "kernel"}
+    assert len(kernels) == 2 * 2 + 2 * 3 * 3  # weight head and V, 3 extractors x 3 layers per kernel
+    for path, kernel in kernels.items():
+        fan_in = kernel.shape[0]
+        bound = 1.0 / np.sqrt(fan_in)
+        bias = np.asarray(dict((jax.tree_util.keystr(p[:-1]), x) for p, x in flat if p[-1].key == "bias")[path])
+        for x in (kernel, bias):
+            assert np.all(np.abs(x) <= bound), path
+        assert np.any(bias != 0.0), path
+        if kernel.size >= 1000:  # uniform on [-bound, bound]: variance bound^2 / 3
+            np.testing.assert_allclose(kernel.var(), bound**2 / 3, rtol=0.15, err_msg=path)
