@@ -29,8 +29,8 @@ environments:
     config: smoke/smax_3m
     overrides:
       env.map: 2s3z
-      train.total_timesteps: 150000
-      train.test_interval: 25000
+      train.total_timesteps: 100000
+      train.test_interval: 20000
       train.test_episodes: 64
 mode: fused
 concurrency: 2
