@@ -1,7 +1,8 @@
 """`decadqn report SWEEP_DIR`: learning curves, tables and robust statistics of a sweep, from its run files.
 
     decadqn report runs/sweeps/ci [--out DIR] [--include-unfinished] [--reps 2000] [--seed 0]
-                                  [--norm TASK=RANDOM:REFERENCE ...] [--pairs all|first]
+                                  [--norm TASK=RANDOM:REFERENCE ...] [--metric TASK=KEY ...]
+                                  [--pairs all|first]
 
 Reads every run directory under SWEEP_DIR (config.yaml + curves.jsonl; finished when
 summary.json exists) and groups them by **task**: the sweep's environment name, the <task> of
@@ -277,7 +278,7 @@ def robust(groups: dict, reps: int, seed: int, norm: dict[str, tuple[float, floa
     from services import robust_stats as S
 
     norm = norm or {}
-    tasks, finals = {}, {}
+    tasks, finals, norms = {}, {}, {}
     for task, by_algo in groups.items():
         first = next(iter(by_algo.values()))[0]
         vals = {a: [(r.seed, v) for r in runs if (v := final_value(r)) is not None] for a, runs in by_algo.items()}
@@ -287,7 +288,8 @@ def robust(groups: dict, reps: int, seed: int, norm: dict[str, tuple[float, floa
         # The random policy is the same for the greedy and the ε-test columns.
         random_key = "random_" + first.metric.replace("test_eps_", "test_")
         measured = [r.summary.get(random_key) for runs in by_algo.values() for r in runs if r.summary]
-        n = S.normalization(first.config.get("env", {}), first.metric, everything, norm.get(task), measured)
+        n = norms[task] = S.normalization(first.config.get("env", {}), first.metric, everything, norm.get(task),
+                                          measured)
         values = {k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in dataclasses.asdict(n).items()}
         tasks[task] = {"environment": first.label, "metric": first.metric, **values,
                        "normalized": {a: {str(sd): float(n.apply(x)) for sd, x in v} for a, v in vals.items()}}
@@ -307,8 +309,7 @@ def robust(groups: dict, reps: int, seed: int, norm: dict[str, tuple[float, floa
             for t in common:
                 kept = sorted(finals[t][a])[:n_runs]
                 seeds_used.setdefault(a, {})[t] = [sd for sd, _ in kept]
-                cols.append(S.Normalization(tasks[t]["random"], tasks[t]["reference"], "", "").apply(
-                    [x for _, x in kept]))
+                cols.append(norms[t].apply([x for _, x in kept]))
             mats[a] = np.stack(cols, axis=1)
         chosen = [(x, y) for i, x in enumerate(algos) for y in algos[i + 1:] if pairs == "all" or i == 0]
         agg = S.aggregate(mats, common, reps, seed, chosen)

@@ -10,9 +10,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-
-def _rows(path: Path) -> list[dict]:
-    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+from decadqn_core.curves import RunDir
 
 
 def plot_run(run_path: str | Path, out: str | Path | None = None) -> Path:
@@ -23,7 +21,7 @@ def plot_run(run_path: str | Path, out: str | Path | None = None) -> Path:
     import yaml
 
     run_path = Path(run_path)
-    rows = _rows(run_path / "curves.jsonl")
+    rows = RunDir(run_path).read_curves()
     summary_file = run_path / "summary.json"
     summary = json.loads(summary_file.read_text()) if summary_file.exists() else {}
     config_file = run_path / "config.yaml"
