@@ -39,12 +39,13 @@ def init_critic(critic, key, spec):
 
 
 def critic_values(model, critic_params, tm, alt_action):
-    """(U at taken actions, U at alt_action) over the post-burn-in window, each [T', B]."""
+    """(U at taken actions, U at alt_action) over the post-burn-in window, each [T', B]; the
+    second is None when alt_action is."""
     b = model.burn_in
     h = tm["h0_critic"]
     args = lambda sl, alt: (tm["obs"][sl], tm["state"][sl], tm["action"][sl], alt, tm["first"][sl])
     if b > 0:
-        h, _, _ = model.critic.apply(critic_params, h, *args(slice(0, b), tm["action"][:b]))
+        h, _, _ = model.critic.apply(critic_params, h, *args(slice(0, b), None))
         h = jax.lax.stop_gradient(h)
     _, u, u_alt = model.critic.apply(critic_params, h, *args(slice(b, None), alt_action))
     return u, u_alt
@@ -81,6 +82,6 @@ def loss(model, params, target, tm):
     q_sel = C.take(q, w["action"])
     q_src = q if algo.greedy_from == "online" else C.agent_q(model, target["agent"], tm)
     pi_hat = jax.lax.stop_gradient(C.greedy(q_src, w["avail"]))
-    u, _ = critic_values(model, params["critic"], tm, w["action"])
+    u, _ = critic_values(model, params["critic"], tm, None)
     _, u_next = critic_values(model, target["critic"], tm, pi_hat)
     return loss_from_values(w, u, u_next, q_sel, model.gamma, algo.variance_reduced)

@@ -42,7 +42,8 @@ class CriticU(nn.Module):
         """h0 [B, W]; obs [T, B, N, *obs]; state [T, B, *s]; action, alt_action [T, B, N]; first [T, B].
 
         Returns (h_T, U(tau_t, s_t, action_t) [T, B], U(tau_t, s_t, alt_action_t) [T, B]); the
-        alternative shares the history of taken actions up to t-1.
+        alternative shares the history of taken actions up to t-1, and is None when
+        alt_action is.
         """
         T, B = first.shape
         e = embedder(self.obs_kind, self.hidden, self.conv_channels, "obs_embedder")(obs)
@@ -54,18 +55,23 @@ class CriticU(nn.Module):
             a = act_dense(onehot)
             return nn.relu(a) if self.action_relu else a
 
-        a, a_alt = embed_action(action), embed_action(alt_action)
+        # The alternative is optional: the online U of the loss needs only the taken actions,
+        # and skipping it saves a GRU's worth of gates per step.
+        a = embed_action(action)
+        a_alt = None if alt_action is None else embed_action(alt_action)
         s = embedder(self.state_kind, self.state_width, self.conv_channels, "state_embedder")(state)
         if self.action_into_rnn:
-            h, (y, y_alt) = ResetGRU(self.width, alt=True, name="rnn")(
-                h0, jnp.concatenate([e, a], -1), first, jnp.concatenate([e, a_alt], -1)
-            )
-            z, z_alt = jnp.concatenate([y, s], -1), jnp.concatenate([y_alt, s], -1)
+            x_alt = None if a_alt is None else jnp.concatenate([e, a_alt], -1)
+            h, ys = ResetGRU(self.width, name="rnn")(h0, jnp.concatenate([e, a], -1), first, x_alt)
+            y, y_alt = ys if x_alt is not None else (ys, None)
+            z = jnp.concatenate([y, s], -1)
+            z_alt = None if y_alt is None else jnp.concatenate([y_alt, s], -1)
         else:
             h, y = ResetGRU(self.width, name="rnn")(h0, e, first)
-            z, z_alt = jnp.concatenate([y, s, a], -1), jnp.concatenate([y, s, a_alt], -1)
+            z = jnp.concatenate([y, s, a], -1)
+            z_alt = None if a_alt is None else jnp.concatenate([y, s, a_alt], -1)
         mixer = _Mixer(self.mixer_layers, self.mixer_hidden, name="mixer")
-        return h, mixer(z)[..., 0], mixer(z_alt)[..., 0]
+        return h, mixer(z)[..., 0], (None if z_alt is None else mixer(z_alt)[..., 0])
 
 
 class _Mixer(nn.Module):

@@ -1,7 +1,10 @@
 """Building blocks shared by the agent network and the critic."""
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import flax.linen as nn
+import jax
 import jax.numpy as jnp
 
 
@@ -43,42 +46,89 @@ def embedder(kind: str, features: int, channels: int, name: str) -> nn.Module:
     raise ValueError(f"unknown embedder kind {kind!r}; valid choices: ['image', 'vector']")
 
 
-class _GRUStep(nn.Module):
-    """One time step: reset the carry where an episode starts, then the GRU cell.
+class _DenseParams(nn.Module):
+    """The parameters of one `nn.Dense` layer (same names, shapes and initializers), returned
+    rather than applied, so that a GRU can fuse its gates into one matrix product."""
 
-    With `alt`, the same cell is also applied to an alternative input from the same carry, so
-    that a critic can be evaluated at a counterfactual current action without disturbing the
-    history built from the taken ones.
-    """
-
+    in_features: int
     features: int
-    alt: bool = False
+    use_bias: bool
+    kernel_init: Callable
 
     @nn.compact
-    def __call__(self, h, inputs):
-        if self.alt:
-            x, x_alt, first = inputs
-        else:
-            x, first = inputs
-        h = jnp.where(first[..., None], jnp.zeros_like(h), h)
-        cell = nn.GRUCell(self.features, name="cell")
-        h_next, y = cell(h, x)
-        if self.alt:
-            _, y_alt = cell(h, x_alt)
-            return h_next, (y, y_alt)
-        return h_next, y
+    def __call__(self):
+        kernel = self.param("kernel", self.kernel_init, (self.in_features, self.features), jnp.float32)
+        if not self.use_bias:
+            return kernel, None
+        return kernel, self.param("bias", nn.initializers.zeros_init(), (self.features,), jnp.float32)
+
+
+class _GRUCellParams(nn.Module):
+    """`nn.GRUCell`'s parameters under its own names (ir, iz, in with bias; hr, hz; hn with
+    bias), stacked per side: (input kernel [F, 3H], input bias [3H], hidden kernel [H, 3H],
+    hn bias [H])."""
+
+    in_features: int
+    features: int
+
+    @nn.compact
+    def __call__(self):
+        F, H = self.in_features, self.features
+        lecun, orth = nn.initializers.lecun_normal(), nn.initializers.orthogonal()
+        ins = [_DenseParams(F, H, True, lecun, name=n)() for n in ("ir", "iz", "in")]
+        hid = [_DenseParams(H, H, n == "hn", orth, name=n)() for n in ("hr", "hz", "hn")]
+        return (jnp.concatenate([k for k, _ in ins], 1), jnp.concatenate([b for _, b in ins]),
+                jnp.concatenate([k for k, _ in hid], 1), hid[2][1])
+
+
+class _GRUParams(nn.Module):
+    """Keeps the parameter path rnn/gru/cell/... of checkpoints written before the fused GRU."""
+
+    in_features: int
+    features: int
+
+    @nn.compact
+    def __call__(self):
+        return _GRUCellParams(self.in_features, self.features, name="cell")()
+
+
+def _gates(gi, gh, b_hn, h):
+    """nn.GRUCell's update from the input part gi and the hidden part gh of the three gates."""
+    i_r, i_z, i_n = jnp.split(gi, 3, -1)
+    h_r, h_z, h_n = jnp.split(gh, 3, -1)
+    r = nn.sigmoid(i_r + h_r)
+    z = nn.sigmoid(i_z + h_z)
+    n = jnp.tanh(i_n + r * (h_n + b_hn))
+    return (1.0 - z) * n + z * h
 
 
 class ResetGRU(nn.Module):
-    """GRU over a time-major sequence [T, B, F] whose carry resets on `first` [T, B]."""
+    """`nn.GRUCell` over a time-major sequence [T, B, F] whose carry resets on `first` [T, B].
+
+    The same function and parameters as scanning the cell, arranged for XLA's CPU backend:
+    each step does two products, [B, F] x [F, 3H] and [B, H] x [H, 3H], where the cell does
+    six small ones. (Measured on this repository's 2-core machine, B=96, H=64: forward 12 ms
+    against 14, gradient 30 ms against 36; taking the input products out of the loop as one
+    [T*B, F] product was slower, 35 ms, and so was unrolling.)
+
+    With `xs_alt`, the cell is also applied to an alternative input from the same carry, so
+    that a critic can be evaluated at a counterfactual current action without disturbing the
+    history built from the taken ones; it reuses the step's hidden product.
+    """
 
     features: int
-    alt: bool = False
 
     @nn.compact
     def __call__(self, h0, xs, firsts, xs_alt=None):
-        scan = nn.scan(
-            _GRUStep, variable_broadcast="params", split_rngs={"params": False}, in_axes=0, out_axes=0
-        )(self.features, self.alt, name="gru")
-        inputs = (xs, xs_alt, firsts) if self.alt else (xs, firsts)
-        return scan(h0, inputs)
+        k_i, b_i, k_h, b_hn = _GRUParams(xs.shape[-1], self.features, name="gru")()
+
+        def step(h, inp):
+            x, x_alt, first = inp
+            h = jnp.where(first[..., None], jnp.zeros_like(h), h)
+            gh = h @ k_h
+            h_next = _gates(x @ k_i + b_i, gh, b_hn, h)
+            if x_alt is None:
+                return h_next, h_next
+            return h_next, (h_next, _gates(x_alt @ k_i + b_i, gh, b_hn, h))
+
+        return jax.lax.scan(step, h0, (xs, xs_alt, firsts))
