@@ -141,6 +141,13 @@ class TrainConfig:
     # every env, and a stall there reads 0 (docs/testing.md). 0: greedy only (the paper's test).
     test_eps: float = 0.0
     log_interval: int = 10_000
+    # Independent seeds (seed, seed+1, ...) trained in one fused program, vmapped (JaxMARL's
+    # NUM_SEEDS): each gets its own run directory and curves. Fused mode only.
+    num_seeds: int = 1
+    # How the fused trainer runs the iterations between two log rows: "scan" as one jitted
+    # lax.scan, "host" as one jitted call per rollout and per update. "auto": scan, except on
+    # XLA:CPU with convolutions, whose gradients run ~10x slower inside a loop there.
+    loop: Literal["auto", "scan", "host"] = "auto"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -297,6 +304,8 @@ def validate(cfg: Config) -> Config:
     for key in ("critic_width", "critic_state_embed", "critic_action_embed", "mixer_layers", "mixer_hidden"):
         if getattr(n, key) < 0:
             raise ConfigError(f"network.{key}: must be >= 0, got {getattr(n, key)}")
+    if t.num_seeds < 1:
+        raise ConfigError(f"train.num_seeds: must be >= 1, got {t.num_seeds}")
     if not 0.0 < t.gamma <= 1.0:
         raise ConfigError(f"train.gamma: must be in (0, 1], got {t.gamma}")
     if not 0.0 < t.tau <= 1.0:

@@ -30,6 +30,15 @@ def eval_key(cfg: Config, env_step: int):
     return jax.random.fold_in(jax.random.PRNGKey(cfg.train.seed + 7919), env_step)
 
 
+def scans(cfg: Config, spec) -> bool:
+    """Whether a run's updates go in one jitted scan (train.loop; see config.py): the fused
+    trainer's chunks and the distributed learner's update groups make the same choice."""
+    if cfg.train.loop != "auto":
+        return cfg.train.loop == "scan"
+    convolutional = "image" in (spec.obs_kind, spec.state_kind)
+    return jax.default_backend() != "cpu" or not convolutional
+
+
 @flax.struct.dataclass
 class FusedState:
     train: TrainState
@@ -117,18 +126,22 @@ class FusedTrainer:
         size = min((iteration + 1) * t.num_envs, t.buffer_size)
         return env_step >= t.learning_starts and size >= t.batch_size
 
+    def scans(self) -> bool:
+        return scans(self.cfg, self.spec)
+
     def make_chunk(self, n: int):
         """A function running n iterations, their metrics stacked on a leading axis.
 
-        Accelerators run them as one lax.scan. On CPU the host drives them: XLA's CPU backend
-        runs gradient ops nested in a loop or conditional about ten times slower than at top
-        level (measured here: two updates 2.1 s inside lax.scan, 0.2 s outside), so there
+        As one lax.scan where `scans()`. Otherwise the host drives them: XLA's CPU backend
+        runs convolution gradients nested in a loop or conditional about ten times slower than
+        at top level (measured here: two updates 2.1 s inside lax.scan, 0.2 s outside), so there
         the rollout and each update are separate jitted calls, the same update the
-        distributed learner calls.
+        distributed learner calls. Without convolutions (SMAX, matrix games) the scan is
+        faster on CPU too (SMAX 3m VDN: 3.4k against 2.8k env steps/s, docs/benchmarks.md).
         """
         if n in self._chunks:
             return self._chunks[n]
-        if jax.default_backend() != "cpu":
+        if self.scans():
             self._chunks[n] = jax.jit(lambda s: jax.lax.scan(lambda x, _: self.iteration(x), s, None, length=n),
                                       donate_argnums=0)
             return self._chunks[n]

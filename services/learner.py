@@ -29,6 +29,7 @@ import yaml
 
 from decadqn_core import config as C
 from decadqn_core.envs import make_env
+from decadqn_core.fused import scans
 from decadqn_core.update import build
 from services import checkpoint as ckpt
 from services import run_config as RC
@@ -63,8 +64,7 @@ class LearnerCore:
         self.counters = {"grad_steps": 0, "sequences": 0, "staleness_sum": 0, "staleness_max": 0,
                          "restores": 0}
         self.restored: dict | None = None
-        # The fused trainer's choice of program per backend (FusedTrainer.make_chunk).
-        self.scan_group = jax.default_backend() != "cpu"
+        self.scan_group = scans(cfg, self.env_spec)
         if self.scan_group:
             self._update = jax.jit(update_many(self.learner), donate_argnums=0)
         else:

@@ -7,8 +7,10 @@ from __future__ import annotations
 import jax
 import numpy as np
 import pytest
-from svc_helpers import smoke_cfg
+from svc_helpers import REPO, smoke_cfg
 
+from decadqn_core import config as C
+from decadqn_core import presets
 from decadqn_core import sequences as S
 from decadqn_core.fused import FusedTrainer
 from services.learner import LearnerCore
@@ -38,15 +40,21 @@ def leaves_equal(a, b) -> list[str]:
     return bad
 
 
-@pytest.mark.parametrize("overrides", [
-    # OvercookedV2 smoke preset; learning from the second rollout, targets synced every 4 steps.
-    ("train.learning_starts=256", "train.target_update_interval=2"),
+@pytest.mark.parametrize("config,overrides", [
+    # OvercookedV2 smoke preset (on CPU: host-driven updates); learning from the second
+    # rollout, targets synced every 4 steps.
+    (None, ("train.learning_starts=256", "train.target_update_interval=2")),
+    # SMAX (no convolutions: one jitted scan per chunk in the fused trainer, one per update
+    # group in the learner, on every backend); Dec-ADQN with the authors' SMAX U.
+    ("configs/smoke/smax_3m.yaml", ("train.learning_starts=256", "train.target_update_interval=1",
+                                    "train.num_envs=4", "train.batch_size=4", "train.num_steps=32")),
 ])
-def test_learner_state_equals_fused_after_n_updates(overrides):
-    cfg = smoke_cfg(*overrides)
+def test_learner_state_equals_fused_after_n_updates(config, overrides):
+    cfg = smoke_cfg(*overrides) if config is None else C.load(presets.resolve(str(REPO / config)), list(overrides))
     t = cfg.train
     fused = FusedTrainer(cfg)
     core = LearnerCore(cfg)
+    assert fused.scans() == core.scan_group == (config is not None or jax.default_backend() != "cpu")
     state = fused.init()
     assert not leaves_equal(state.train, core.state), "both modes must start from the same parameters"
 
