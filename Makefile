@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test lint install lock clean
+.PHONY: demo test lint install lock clean bench-deps
 
 $(STAMP): pyproject.toml constraints.txt
 	test -d $(VENV) || $(PY) -m venv $(VENV)
@@ -20,6 +20,10 @@ demo: $(STAMP)
 test: $(STAMP) check-prometheus
 	$(BIN)/ruff check .
 	$(BIN)/python -m pytest -q --durations=25 tests
+
+# What benchmarks/vs_jaxmarl.py needs to run JaxMARL's own QLearning scripts beside ours.
+bench-deps: $(STAMP)
+	$(BIN)/pip install -q -c constraints.txt -e '.[jaxmarl-bench]'
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
