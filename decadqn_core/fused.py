@@ -4,10 +4,13 @@ Each iteration rolls K steps in E envs, cuts E sequences into an on-device ring 
 once learning has started, runs `num_epochs` calls of the shared `update` on uniformly
 sampled batches. Several iterations run per host call; the host only logs, evaluates and
 draws the progress bar.
+
+With `train.num_seeds` = S > 1 the whole state gains a leading seed axis and every step is
+vmapped over it: S independent runs (seeds seed, seed+1, ...) in one program, each with the
+keys, curves and tests it would have alone.
 """
 from __future__ import annotations
 
-from collections.abc import Callable
 import time
 
 import flax.struct
@@ -17,17 +20,24 @@ import jax.numpy as jnp
 from decadqn_core import sequences as S
 from decadqn_core.acting import epsilon
 from decadqn_core.config import Config
-from decadqn_core.curves import RunDir, train_row
+from decadqn_core.curves import train_row
 from decadqn_core.envs import make_env
 from decadqn_core.optim import num_updates
 from decadqn_core.rollout import Carry, episode_summary, init_carry, make_evaluate, make_rollout, make_test, random_keys
 from decadqn_core.update import TrainState, build, critic_hidden_size
 
 
-def eval_key(cfg: Config, env_step: int):
+def eval_key(cfg: Config, env_step: int, seed_index: int = 0):
     """The key of the greedy test at env_step: the same in every mode, so equal parameters
-    give equal test returns."""
-    return jax.random.fold_in(jax.random.PRNGKey(cfg.train.seed + 7919), env_step)
+    give equal test returns; seed_index i is the run of seed train.seed + i."""
+    return jax.random.fold_in(jax.random.PRNGKey(cfg.train.seed + seed_index + 7919), env_step)
+
+
+def seed_config(cfg: Config, i: int) -> Config:
+    """The config of seed i of a vmapped run, as the run it stands for: train.seed + i alone."""
+    from decadqn_core.config import replace
+
+    return replace(cfg, train={"seed": cfg.train.seed + i, "num_seeds": 1})
 
 
 def scans(cfg: Config, spec) -> bool:
@@ -62,19 +72,36 @@ class FusedTrainer:
         self.seq_spec = S.sequence_spec(self.spec, cfg.network.hidden, self.critic_hidden, t.num_steps, t.burn_in,
                                         t.reset_every_rollout)
         self.rollout = make_rollout(self.env, self.agent, cfg, t.num_steps)
-        self.evaluate = jax.jit(make_test(self.env, self.agent, t.test_episodes, t.test_eps))
+        self.num_seeds = t.num_seeds
+        self.evaluate = jax.jit(self._per_seed(make_test(self.env, self.agent, t.test_episodes, t.test_eps)))
         # Compiled only when a run asks for the baseline (at its end).
-        self.evaluate_random = jax.jit(make_evaluate(self.env, self.agent, t.test_episodes, eps=1.0))
+        self.evaluate_random = jax.jit(self._per_seed(make_evaluate(self.env, self.agent, t.test_episodes, eps=1.0)))
         self.steps_per_iteration = t.num_envs * t.num_steps
         self.total_iterations = num_updates(cfg)
         # Compiled once per trainer and shared by every chunk size.
-        self._collect_jit = jax.jit(self._collect, donate_argnums=0)
-        self._learn_step_jit = jax.jit(self._learn_step, donate_argnums=0)
+        self._collect_jit = jax.jit(self._per_seed(self._collect), donate_argnums=0)
+        self._learn_step_jit = jax.jit(self._per_seed(self._learn_step), donate_argnums=0)
+        self._epoch_keys = jax.jit(self._per_seed(lambda k: jax.random.split(k, t.num_epochs)))
         self._chunks: dict = {}
+
+    def _per_seed(self, f):
+        """f over the seed axis of a vmapped run; f itself with one seed."""
+        return jax.vmap(f) if self.num_seeds > 1 else f
+
+    def _seed(self, tree, i: int):
+        """Seed i's part of a (host) tree of the vmapped run."""
+        return tree if self.num_seeds == 1 else jax.tree_util.tree_map(lambda x: x[i], tree)
 
     def init(self, key=None) -> FusedState:
         t = self.cfg.train
-        key = jax.random.PRNGKey(t.seed) if key is None else key
+        if self.num_seeds > 1:
+            # Seed i starts where a run of train.seed + i alone would.
+            keys = jnp.stack([jax.random.PRNGKey(t.seed + i) for i in range(self.num_seeds)])
+            return jax.vmap(self._init)(keys)
+        return self._init(jax.random.PRNGKey(t.seed) if key is None else key)
+
+    def _init(self, key) -> FusedState:
+        t = self.cfg.train
         k_train, k_env, k_run = jax.random.split(key, 3)
         state = FusedState(
             train=self.learner.init(k_train),
@@ -111,12 +138,17 @@ class FusedTrainer:
     def iteration(self, state: FusedState) -> tuple[FusedState, dict]:
         """One rollout, then num_epochs updates once learning has started; all on device."""
         t = self.cfg.train
-        state, stats, k_learn = self._collect(state)
-        can_learn = (state.env_step >= t.learning_starts) & (state.buffer.size >= t.batch_size)
-        shapes = jax.eval_shape(self._learn, state.train, state.buffer, k_learn)[1]
+        state, stats, k_learn = self._per_seed(self._collect)(state)
+        # Every seed has stepped as far and filled as much: one condition for all, so that a
+        # vmapped run does not compute the updates it would discard before learning starts.
+        env_step, size = jnp.ravel(state.env_step)[0], jnp.ravel(state.buffer.size)[0]
+        can_learn = (env_step >= t.learning_starts) & (size >= t.batch_size)
+        learn = self._per_seed(self._learn)
+        shapes = jax.eval_shape(learn, state.train, state.buffer, k_learn)[1]
         skip = lambda tr, b, k: (tr, jax.tree_util.tree_map(lambda x: jnp.zeros(x.shape, x.dtype), shapes))
-        train, metrics = jax.lax.cond(can_learn, self._learn, skip, state.train, state.buffer, k_learn)
-        return state.replace(train=train), dict(metrics, **stats, learned=can_learn.astype(jnp.float32))
+        train, metrics = jax.lax.cond(can_learn, learn, skip, state.train, state.buffer, k_learn)
+        learned = jnp.broadcast_to(can_learn.astype(jnp.float32), jnp.shape(state.env_step))
+        return state.replace(train=train), dict(metrics, **stats, learned=learned)
 
     def learns_after(self, iteration: int) -> bool:
         """Whether iteration number `iteration` (0-based) updates: the host twin of `iteration`'s
@@ -153,35 +185,45 @@ class FusedTrainer:
             nonlocal zeros
             rows = []
             for _ in range(n):
-                learn = self.learns_after(int(state.iteration))
+                learn = self.learns_after(int(jnp.ravel(state.iteration)[0]))
                 state, stats, k_learn = collect(state)
                 train, per_epoch = state.train, []
                 if learn:
-                    for k in jax.random.split(k_learn, epochs):
-                        train, m = learn_step(train, state.buffer, k)
+                    keys = self._epoch_keys(k_learn)  # [epochs, 2], or [S, epochs, 2]
+                    for e in range(epochs):
+                        train, m = learn_step(train, state.buffer, keys[..., e, :])
                         per_epoch.append(m)
                     metrics = jax.tree_util.tree_map(lambda *x: jnp.mean(jnp.stack(x), 0), *per_epoch)
                     if zeros is None:
                         zeros = jax.tree_util.tree_map(jnp.zeros_like, metrics)
                 else:
                     if zeros is None:
-                        shapes = jax.eval_shape(self._learn_step, train, state.buffer, k_learn)[1]
+                        shapes = jax.eval_shape(self._per_seed(self._learn_step), train, state.buffer, k_learn)[1]
                         zeros = jax.tree_util.tree_map(lambda x: jnp.zeros(x.shape, x.dtype), shapes)
                     metrics = zeros
                 state = state.replace(train=train)
-                rows.append(dict(metrics, **stats, learned=jnp.float32(learn)))
+                learned = jnp.full(jnp.shape(state.env_step), float(learn), jnp.float32)
+                rows.append(dict(metrics, **stats, learned=learned))
             return state, jax.tree_util.tree_map(lambda *x: jnp.stack(x), *rows)
 
         self._chunks[n] = chunk
         return chunk
 
-    def train(self, run: RunDir | None = None, progress: bool | None = None,
-              on_row: Callable[[dict], None] | None = None) -> dict:
+    def train(self, run=None, progress: bool | None = None, on_row=None):
         """Run to total_timesteps; log a curve row every log_interval and test every test_interval.
 
         `on_row` sees every train and test row as it is written (the services export them as
-        Prometheus metrics); the core itself stays free of any exporter.
+        Prometheus metrics); the core itself stays free of any exporter. Returns
+        {"summary", "rows", "tests"}. A vmapped run (train.num_seeds > 1) takes a list of
+        run directories and of on_row callbacks, one per seed (None for none), and returns
+        the list of each seed's result.
         """
+        S_ = self.num_seeds
+        runs = list(run) if isinstance(run, (list, tuple)) else [run]
+        hooks = list(on_row) if isinstance(on_row, (list, tuple)) else [on_row]
+        if len(runs) != S_ or len(hooks) != S_:
+            raise ValueError(f"train.num_seeds={S_}: give one run directory and one on_row per seed "
+                             f"(got {len(runs)} and {len(hooks)})")
         cfg, t = self.cfg, self.cfg.train
         progress = cfg.run.progress_bar if progress is None else progress
         chunk_iters = max(1, min(t.log_interval // self.steps_per_iteration, self.total_iterations))
@@ -192,70 +234,100 @@ class FusedTrainer:
             from tqdm import tqdm
             bar = tqdm(total=self.total_iterations * self.steps_per_iteration, unit="step", unit_scale=True,
                        dynamic_ncols=True)
-        rows, tests = [], []
+        rows, tests = [[] for _ in range(S_)], [[] for _ in range(S_)]
+
+        def emit(i, row, into):
+            into[i].append(row)
+            if runs[i] is not None:
+                runs[i].log(row)
+            if hooks[i] is not None:
+                hooks[i](row)
+
+        def test():
+            for i, row in enumerate(self._test_rows(state)):
+                emit(i, row, tests)
+
         next_test = 0
         t_start = time.perf_counter()
         done_iters = 0
         last_row_time, last_row_steps = t_start, 0
         while done_iters < self.total_iterations:
-            if t.test_interval > 0 and int(state.env_step) >= next_test:
-                tests.append(self._test(state, run))
+            if t.test_interval > 0 and self._env_step(state) >= next_test:
+                test()
                 next_test += t.test_interval
-                if on_row is not None:
-                    on_row(tests[-1])
             state, metrics = chunk(state)
             done_iters += chunk_iters
             m = jax.device_get(metrics)
+            host = jax.device_get((state.env_step, state.train.grad_steps))
             now = time.perf_counter()
-            steps = int(state.env_step)
-            row = self._row(m, state, steps, (steps - last_row_steps) / max(now - last_row_time, 1e-9))
+            steps = self._env_step(state)
+            sps = (steps - last_row_steps) / max(now - last_row_time, 1e-9)
             last_row_time, last_row_steps = now, steps
-            rows.append(row)
-            if run is not None:
-                run.log(row)
-            if on_row is not None:
-                on_row(row)
+            for i in range(S_):
+                m_i = m if S_ == 1 else jax.tree_util.tree_map(lambda x: x[:, i], m)  # noqa: B023
+                env_i, grad_i = self._seed(host, i)
+                emit(i, train_row(m_i, int(env_i), int(grad_i), sps), rows)
             if bar is not None:
                 bar.update(chunk_iters * self.steps_per_iteration)
+                row = rows[0][-1]
                 post = {"ret": row.get("train_return"), "upd": row["grad_steps"], "sps": int(row["env_steps_per_s"])}
-                if tests:
-                    post["test"] = round(tests[-1]["test_return"], 2)
+                if tests[0]:
+                    post["test"] = round(tests[0][-1]["test_return"], 2)
                 bar.set_postfix({k: v for k, v in post.items() if v is not None})
         if t.test_interval > 0:
-            tests.append(self._test(state, run))
-            if on_row is not None:
-                on_row(tests[-1])
+            test()
         if bar is not None:
             bar.close()
         elapsed = time.perf_counter() - t_start
-        summary = {
-            "env_steps": int(state.env_step), "grad_steps": int(state.train.grad_steps), "wall_s": elapsed,
-            "env_steps_per_s": int(state.env_step) / elapsed,
-            "final_test_return": tests[-1]["test_return"] if tests else None,
-            "final_test_win_rate": tests[-1]["test_win_rate"] if tests else None,
-        }
-        if tests and "test_eps_return" in tests[-1]:
-            summary.update(final_test_eps_return=tests[-1]["test_eps_return"], test_eps=t.test_eps)
-        if t.test_interval > 0:
-            summary.update(self.random_baseline(state))
-        if run is not None:
-            run.write_summary(summary)
+        baselines = self.random_baselines(state) if t.test_interval > 0 else [{}] * S_
+        host = jax.device_get((state.env_step, state.train.grad_steps))
+        out = []
+        for i in range(S_):
+            env_i, grad_i = (int(x) for x in self._seed(host, i))
+            last = tests[i][-1] if tests[i] else None
+            summary = {
+                "env_steps": env_i, "grad_steps": grad_i, "wall_s": elapsed,
+                # Each seed's own rate; the program's is num_seeds times as many.
+                "env_steps_per_s": env_i / elapsed,
+                "final_test_return": last["test_return"] if last else None,
+                "final_test_win_rate": last["test_win_rate"] if last else None,
+            }
+            if S_ > 1:
+                summary.update(num_seeds_vmapped=S_, seed_index=i)
+            if last and "test_eps_return" in last:
+                summary.update(final_test_eps_return=last["test_eps_return"], test_eps=t.test_eps)
+            summary.update(baselines[i])
+            if runs[i] is not None:
+                runs[i].write_summary(summary)
+            out.append({"summary": summary, "rows": rows[i], "tests": tests[i]})
         self.final_state = state
-        return {"summary": summary, "rows": rows, "tests": tests}
+        return out if S_ > 1 else out[0]
 
-    def _test(self, state: FusedState, run: RunDir | None) -> dict:
-        k = eval_key(self.cfg, int(state.env_step))
-        res = {k2: float(v) for k2, v in jax.device_get(self.evaluate(state.train.params["agent"], k)).items()}
-        row = {"kind": "test", "env_steps": int(state.env_step), "grad_steps": int(state.train.grad_steps), **res}
-        if run is not None:
-            run.log(row)
-        return row
+    def _env_step(self, state: FusedState) -> int:
+        return int(jnp.ravel(state.env_step)[0])
+
+    def _keys(self, env_step: int):
+        """The test key of every seed at env_step (one key with one seed)."""
+        if self.num_seeds == 1:
+            return eval_key(self.cfg, env_step)
+        return jnp.stack([eval_key(self.cfg, env_step, i) for i in range(self.num_seeds)])
+
+    def _test_rows(self, state: FusedState) -> list[dict]:
+        steps = self._env_step(state)
+        res = jax.device_get(self.evaluate(state.train.params["agent"], self._keys(steps)))
+        grads = jax.device_get(state.train.grad_steps)
+        rows = []
+        for i in range(self.num_seeds):
+            r_i = self._seed(res, i)
+            rows.append({"kind": "test", "env_steps": steps, "grad_steps": int(self._seed(grads, i)),
+                         **{k: float(v) for k, v in r_i.items()}})
+        return rows
+
+    def random_baselines(self, state: FusedState) -> list[dict]:
+        """The uniformly random policy under the final test's protocol and key, per seed: what a
+        learned test return is read against (random_test_return, random_test_win_rate, ...)."""
+        res = jax.device_get(self.evaluate_random(state.train.params["agent"], self._keys(self._env_step(state))))
+        return [random_keys(self._seed(res, i)) for i in range(self.num_seeds)]
 
     def random_baseline(self, state: FusedState) -> dict:
-        """The uniformly random policy under the final test's protocol and key: what a
-        learned test return is read against (random_test_return, random_test_win_rate, ...)."""
-        res = jax.device_get(self.evaluate_random(state.train.params["agent"], eval_key(self.cfg, int(state.env_step))))
-        return random_keys(res)
-
-    def _row(self, m: dict, state: FusedState, steps: int, sps: float) -> dict:
-        return train_row(m, steps, int(state.train.grad_steps), sps)
+        return self.random_baselines(state)[0]

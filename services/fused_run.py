@@ -5,49 +5,68 @@ fused run exports the same metrics and announces itself to Prometheus the same w
 """
 from __future__ import annotations
 
-from pathlib import Path
-
 from decadqn_core import config as C
 from decadqn_core.curves import RunDir
 
 
-def train(cfg: C.Config, run: RunDir, *, run_label: str | None = None, progress: bool | None = None) -> dict:
+def train(cfg: C.Config, run, *, run_label: str | None = None, progress: bool | None = None):
     """Train cfg into `run`, exporting its curve rows as metrics (services.metrics of cfg) and
     to the loggers of cfg.logging, with the run's provenance.json.
 
     Returns the fused trainer's summary. `run_label` is the `run` label of the metrics
-    (default: the run directory's name).
+    (default: the run directory's name). With train.num_seeds = S > 1, `run` is the list of
+    the S seeds' run directories (each written as the run of its seed alone, with its own
+    metrics endpoint) and the list of their summaries is returned.
     """
-    from decadqn_core.fused import FusedTrainer
+    from decadqn_core.fused import FusedTrainer, seed_config
     from services import metrics as M
 
-    served = M.serve_run_metrics(cfg, run_label or run.path.name, role="fused")
-    on_row = None
-    if served is not None:
-        served.set_staleness(0)  # one program: the agents always act with the newest parameters
-
-        def on_row(row: dict) -> None:
-            served.observe_row(row)
-            if row.get("kind") == "train":
-                # Every gradient step is a new parameter version in fused mode.
-                served.set_param_version(row["grad_steps"])
-
-        print(f"metrics: http://{served.exporter.address}/metrics (discovery file {served.target.path})",
-              flush=True)
+    seeds = cfg.train.num_seeds
+    runs = list(run) if isinstance(run, (list, tuple)) else [run]
+    if len(runs) != seeds:
+        raise ValueError(f"train.num_seeds={seeds} needs {seeds} run directories, got {len(runs)}")
+    served_all, hooks = [], []
     try:
-        run.begin(cfg, "fused")
-        out = FusedTrainer(cfg).train(run, progress=progress, on_row=on_row)
+        for i, r in enumerate(runs):
+            cfg_i = seed_config(cfg, i) if seeds > 1 else cfg
+            label = run_label if (run_label and seeds == 1) else (f"{run_label}-seed{i}" if run_label else r.path.name)
+            served = M.serve_run_metrics(cfg_i, label, role="fused")
+            served_all.append(served)
+            hooks.append(_exporting(served))
+            r.begin(cfg_i, "fused")
+        out = FusedTrainer(cfg).train(runs if seeds > 1 else runs[0], progress=progress,
+                                      on_row=hooks if seeds > 1 else hooks[0])
     finally:
-        if served is not None:
-            served.close()
-        run.end()
-    return out["summary"]
+        for served in served_all:
+            if served is not None:
+                served.close()
+        for r in runs:
+            r.end()
+    return [o["summary"] for o in out] if seeds > 1 else out["summary"]
+
+
+def _exporting(served):
+    """The on_row hook that exports a run's rows to its metrics endpoint (None without one)."""
+    if served is None:
+        return None
+    served.set_staleness(0)  # one program: the agents always act with the newest parameters
+    print(f"metrics: http://{served.exporter.address}/metrics (discovery file {served.target.path})", flush=True)
+
+    def on_row(row: dict) -> None:
+        served.observe_row(row)
+        if row.get("kind") == "train":
+            # Every gradient step is a new parameter version in fused mode.
+            served.set_param_version(row["grad_steps"])
+
+    return on_row
 
 
 def run_fused(cfg: C.Config) -> int:
-    """What `decadqn train --mode fused` does: a new run directory, training, a short report."""
+    """What `decadqn train --mode fused` does: a new run directory (one per seed of a vmapped
+    run), training, a short report."""
     import sys
 
+    from decadqn_core.fused import seed_config
     from services import metrics as M
     from services.run_plot import finish
 
@@ -56,24 +75,34 @@ def run_fused(cfg: C.Config) -> int:
     except C.ConfigError as exc:
         print(f"decadqn train: {exc}", file=sys.stderr)
         return 2
-    run = RunDir.create(cfg, "fused")
-    print(f"run directory: {run.path}", flush=True)
-    s = train(cfg, run)
-    print(f"done: {s['env_steps']} env steps, {s['grad_steps']} gradient steps in {s['wall_s']:.0f} s "
-          f"({s['env_steps_per_s']:.0f} env steps/s)")
-    for line in finish(run.path, s, cfg.env.name == "smax"):
-        print(line)
-    print(f"curve: {run.curves}")
-    print(f"summary: {run.path / 'summary.json'}")
+    seeds = cfg.train.num_seeds
+    runs = [RunDir.create(seed_config(cfg, i) if seeds > 1 else cfg, "fused") for i in range(seeds)]
+    for run in runs:
+        print(f"run directory: {run.path}", flush=True)
+    summaries = train(cfg, runs if seeds > 1 else runs[0])
+    for run, s in zip(runs, summaries if seeds > 1 else [summaries]):
+        seed = f"seed {cfg.train.seed + s.get('seed_index', 0)}: " if seeds > 1 else ""
+        print(f"{seed}done: {s['env_steps']} env steps, {s['grad_steps']} gradient steps in {s['wall_s']:.0f} s "
+              f"({s['env_steps_per_s']:.0f} env steps/s{f' per seed, {seeds} vmapped' if seeds > 1 else ''})")
+        for line in finish(run.path, s, cfg.env.name == "smax"):
+            print(line)
+        print(f"curve: {run.curves}")
+        print(f"summary: {run.path / 'summary.json'}")
     return 0
 
 
-def train_into(cfg: C.Config, path: str | Path, *, run_label: str | None = None,
-               progress: bool | None = False) -> dict:
+def train_into(cfg: C.Config, path, *, run_label: str | None = None, progress: bool | None = False):
     """Train into exactly `path` (the sweep's deterministic run directories): a stale
-    curves file of an interrupted attempt is dropped first, so curves hold one attempt."""
-    run = RunDir(path)
-    for name in ("curves.jsonl", "summary.json"):
-        (run.path / name).unlink(missing_ok=True)
-    run.write_config(cfg)
-    return train(cfg, run, run_label=run_label, progress=progress)
+    curves file of an interrupted attempt is dropped first, so curves hold one attempt.
+    A vmapped run (train.num_seeds > 1) takes the list of its seeds' paths."""
+    from decadqn_core.fused import seed_config
+
+    paths = list(path) if isinstance(path, (list, tuple)) else [path]
+    runs = []
+    for i, p in enumerate(paths):
+        run = RunDir(p)
+        for name in ("curves.jsonl", "summary.json"):
+            (run.path / name).unlink(missing_ok=True)
+        run.write_config(seed_config(cfg, i) if len(paths) > 1 else cfg)
+        runs.append(run)
+    return train(cfg, runs if len(runs) > 1 else runs[0], run_label=run_label, progress=progress)

@@ -72,6 +72,9 @@ def main(argv: list[str]) -> int:
             cfg = C.load(presets.resolve(args.config), args.overrides)
         if args.no_progress:
             cfg = C.replace(cfg, run={"progress_bar": False})
+        if mode != "fused" and cfg.train.num_seeds > 1:
+            raise C.ConfigError(f"train.num_seeds: {cfg.train.num_seeds} vmapped seeds run in one fused program; "
+                                f"--mode {mode} trains one seed per run (use a sweep's seeds for several)")
         if mode != "fused":
             from services import run_config
 
