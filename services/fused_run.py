@@ -29,7 +29,7 @@ def train(cfg: C.Config, run, *, run_label: str | None = None, progress: bool | 
     try:
         for i, r in enumerate(runs):
             cfg_i = seed_config(cfg, i) if seeds > 1 else cfg
-            label = run_label if (run_label and seeds == 1) else (f"{run_label}-seed{i}" if run_label else r.path.name)
+            label = _label(run_label, i, r)
             served = M.serve_run_metrics(cfg_i, label, role="fused")
             served_all.append(served)
             hooks.append(_exporting(served))
@@ -43,6 +43,13 @@ def train(cfg: C.Config, run, *, run_label: str | None = None, progress: bool | 
         for r in runs:
             r.end()
     return [o["summary"] for o in out] if seeds > 1 else out["summary"]
+
+
+def _label(run_label, i: int, run: RunDir) -> str:
+    """Seed i's `run` label: given one per seed (a packed sweep task), or one for the run."""
+    if isinstance(run_label, (list, tuple)):
+        return run_label[i]
+    return run_label or run.path.name
 
 
 def _exporting(served):

@@ -11,6 +11,10 @@ skipped. A run that fails is recorded (state failed, the end of its error) and t
 go on; SWEEP_DIR/sweep_summary.json lists every run's state and is rewritten as runs end.
 The exit status is 0 when every run finished, 1 when some failed, 2 for a bad sweep file.
 
+With `pack_seeds: K` (or --pack-seeds K) a fused sweep trains up to K consecutive seeds of
+one environment and algorithm as one task, vmapped in one program (train.num_seeds); each
+seed still gets its own directory, files and entry, as if it had run alone.
+
 Inside a Ray job the tasks go to the job's cluster; elsewhere `--address` (or RAY_ADDRESS)
 names one, and without either a local Ray instance is started.
 """
@@ -73,6 +77,9 @@ class SweepConfig:
     jax_threads: int = 0
     # JAX persistent compilation cache shared by the runs ("" disables).
     compile_cache: str = "/tmp/decadqn-jax-cache"
+    # Fused sweeps: up to this many consecutive seeds of one environment and algorithm train
+    # as one task, vmapped (train.num_seeds); 0 or 1: a task per run.
+    pack_seeds: int = 0
 
 
 @dataclasses.dataclass
@@ -127,8 +134,11 @@ def load(path: str | Path, out: str | None = None) -> SweepConfig:
         raise C.ConfigError("algorithms and seeds: entries must be distinct")
     if sc.mode not in MODES:
         raise C.ConfigError(f"mode: {sc.mode!r} is not one of {list(MODES)}")
-    if sc.concurrency < 0 or sc.max_retries < 0 or sc.jax_threads < 0:
-        raise C.ConfigError("concurrency, max_retries, jax_threads: must be >= 0")
+    if sc.concurrency < 0 or sc.max_retries < 0 or sc.jax_threads < 0 or sc.pack_seeds < 0:
+        raise C.ConfigError("concurrency, max_retries, jax_threads, pack_seeds: must be >= 0")
+    if sc.pack_seeds > 1 and sc.mode != "fused":
+        raise C.ConfigError(f"pack_seeds: vmapped seeds train in one fused program; mode {sc.mode!r} runs a "
+                            "program per run (set pack_seeds: 0)")
     if sc.resources.num_cpus < 0 or sc.resources.num_gpus < 0:
         raise C.ConfigError("resources: num_cpus and num_gpus must be >= 0")
     sc = dataclasses.replace(sc, environments=envs)
@@ -218,35 +228,63 @@ def _prepare_process(num_cpus: float, num_gpus: float, jax_threads: int, compile
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 
 
-def execute(job: dict) -> dict:
-    """Run one planned run and report; never raises for a failure of the run itself."""
+def execute(job: dict) -> list[dict]:
+    """Run the planned runs of one task (one, or the packed seeds of one program) and report
+    each; never raises for a failure of the runs themselves."""
     started = time.time()
-    path = Path(job["path"])
-    result = {"key": job["key"], "state": "failed", "wall_s": 0.0, "summary": None, "error": None, "files": {}}
+    paths = [Path(p) for p in job["paths"]]
+    results = [{"key": k, "state": "failed", "wall_s": 0.0, "summary": None, "error": None, "files": {}}
+               for k in job["keys"]]
     try:
-        path.mkdir(parents=True, exist_ok=True)
-        (path / ERROR_FILE).unlink(missing_ok=True)
+        for path in paths:
+            path.mkdir(parents=True, exist_ok=True)
+            (path / ERROR_FILE).unlink(missing_ok=True)
         _prepare_process(job["num_cpus"], job["num_gpus"], job["jax_threads"], job["compile_cache"])
         cfg = C.from_dict(job["config"])
         if job["mode"] == "fused":
             from services.fused_run import train_into
 
-            summary = train_into(cfg, path, run_label=job["label"])
+            if len(paths) > 1:
+                summaries = train_into(C.replace(cfg, train={"num_seeds": len(paths)}), paths,
+                                       run_label=job["labels"])
+            else:
+                summaries = [train_into(cfg, paths[0], run_label=job["labels"][0])]
         else:
-            summary = _train_distributed(cfg, path, job)
-        result.update(state="finished", summary=summary)
+            summaries = [_train_distributed(cfg, paths[0], job)]
+        for result, summary in zip(results, summaries):
+            result.update(state="finished", summary=summary)
     except Exception:  # noqa: BLE001 -- any failure of a run is that run's result, not the sweep's
-        result["error"] = traceback.format_exc()[-ERROR_TAIL:]
-        try:
-            (path / ERROR_FILE).write_text(result["error"])
-        except OSError:
-            pass
-    result["wall_s"] = time.time() - started
-    # The driver may not share this node's filesystem: it gets the files to write itself.
-    for name in ("config.yaml", "curves.jsonl", "summary.json", ERROR_FILE):
-        if (path / name).exists():
-            result["files"][name] = (path / name).read_text()
-    return result
+        error = traceback.format_exc()[-ERROR_TAIL:]
+        for result, path in zip(results, paths):
+            result["error"] = error
+            try:
+                (path / ERROR_FILE).write_text(error)
+            except OSError:
+                pass
+    for result, path in zip(results, paths):
+        result["wall_s"] = time.time() - started
+        # The driver may not share this node's filesystem: it gets the files to write itself.
+        for name in ("config.yaml", "curves.jsonl", "summary.json", ERROR_FILE):
+            if (path / name).exists():
+                result["files"][name] = (path / name).read_text()
+    return results
+
+
+def pack(todo: list, size: int) -> list[list]:
+    """Tasks of the runs to do: runs of one environment and algorithm whose seeds follow each
+    other (k, k+1, ...) go together, up to `size` a task; otherwise one run a task."""
+    if size <= 1:
+        return [[item] for item in todo]
+    tasks: list[list] = []
+    for item in todo:
+        run = item[0]
+        last = tasks[-1][-1][0] if tasks else None
+        if (last is not None and len(tasks[-1]) < size and (last.environment, last.algorithm)
+                == (run.environment, run.algorithm) and run.seed == last.seed + 1):
+            tasks[-1].append(item)
+        else:
+            tasks.append([item])
+    return tasks
 
 
 def _train_distributed(cfg: C.Config, path: Path, job: dict) -> dict:
@@ -343,38 +381,43 @@ def run_sweep(sc: SweepConfig, runs: list[PlannedRun], address: str | None = Non
     gcs = ray.get_runtime_context().gcs_address
     task = ray.remote(max_calls=1)(execute)  # a fresh worker per run: JAX state and GPU memory go with it
     res = sc.resources
-    limit = sc.concurrency or len(todo)
-    pending = list(todo)
+    pending = pack(todo, sc.pack_seeds)
+    limit = sc.concurrency or len(pending)
     in_flight: dict = {}
     finished = 0
     while pending or in_flight:
         while pending and len(in_flight) < limit:
-            r, entry = pending.pop(0)
-            # A new attempt: an earlier one's error must not mark this one failed on a shared disk.
-            (r.path / ERROR_FILE).unlink(missing_ok=True)
-            job = {"key": r.key, "path": str(r.path), "config": r.config, "label": r.label, "mode": sc.mode,
+            group = pending.pop(0)
+            for r, entry in group:
+                # A new attempt: an earlier one's error must not mark this one failed on a shared disk.
+                (r.path / ERROR_FILE).unlink(missing_ok=True)
+                _record(entry, state="running", skipped=False)
+            first = group[0][0]
+            job = {"keys": [r.key for r, _ in group], "paths": [str(r.path) for r, _ in group],
+                   "labels": [r.label for r, _ in group], "config": first.config, "mode": sc.mode,
                    "num_cpus": res.num_cpus, "num_gpus": res.num_gpus, "jax_threads": sc.jax_threads,
                    "compile_cache": sc.compile_cache, "ray_address": gcs}
+            name = first.key if len(group) == 1 else f"{first.key}+{len(group) - 1}"
             ref = task.options(num_cpus=res.num_cpus, num_gpus=res.num_gpus, max_retries=sc.max_retries,
-                               retry_exceptions=False, name=f"decadqn-run:{r.key}").remote(job)
-            in_flight[ref] = (r, entry)
-            _record(entry, state="running", skipped=False)
+                               retry_exceptions=False, name=f"decadqn-run:{name}").remote(job)
+            in_flight[ref] = group
         _write_summary(sc, entries, started, done=False)
         ready, _ = ray.wait(list(in_flight), num_returns=1)
         for ref in ready:
-            r, entry = in_flight.pop(ref)
+            group = in_flight.pop(ref)
             try:
-                result = ray.get(ref)
+                results = ray.get(ref)
             except (ray.exceptions.RayError, OSError) as exc:
-                # The worker or its node died (after the retries): the run failed, the sweep goes on.
-                result = {"key": r.key, "state": "failed", "wall_s": 0.0, "summary": None,
-                          "error": f"{type(exc).__name__}: {exc}"[-ERROR_TAIL:], "files": {}}
-            _adopt_files(r.path, result)
-            _record(entry, result)
-            finished += 1
-            tail = "" if result["state"] == "finished" else f": {(result['error'] or '').strip().splitlines()[-1:]}"
-            print(f"[{finished}/{len(todo)}] {result['state']} {r.key} in {result['wall_s']:.0f} s"
-                  f" (final test return {entry.get('final_test_return')}){tail}", flush=True)
+                # The worker or its node died (after the retries): its runs failed, the sweep goes on.
+                results = [{"key": r.key, "state": "failed", "wall_s": 0.0, "summary": None,
+                            "error": f"{type(exc).__name__}: {exc}"[-ERROR_TAIL:], "files": {}} for r, _ in group]
+            for (r, entry), result in zip(group, results):
+                _adopt_files(r.path, result)
+                _record(entry, result)
+                finished += 1
+                tail = "" if result["state"] == "finished" else f": {(result['error'] or '').strip().splitlines()[-1:]}"
+                print(f"[{finished}/{len(todo)}] {result['state']} {r.key} in {result['wall_s']:.0f} s"
+                      f" (final test return {entry.get('final_test_return')}){tail}", flush=True)
         _write_summary(sc, entries, started, done=not pending and not in_flight)
     return entries
 
@@ -404,12 +447,18 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--only", metavar="REGEX", help="only the runs whose key (env/algo/seedK) matches")
     ap.add_argument("--address", help="Ray cluster address (default: the job's cluster, $RAY_ADDRESS, else local)")
     ap.add_argument("--local-cpus", type=float, help="CPUs of a local Ray instance started for the sweep")
+    ap.add_argument("--pack-seeds", type=int, dest="pack_seeds", metavar="K",
+                    help="fused sweeps: train up to K consecutive seeds of a run vmapped in one task")
     ap.add_argument("--dry-run", action="store_true", help="print the runs and their states; start nothing")
     args = ap.parse_args(sys.argv[1:] if argv is None else argv)
     try:
         sc = load(args.sweep_file, args.out)
         if args.concurrency is not None:
             sc = dataclasses.replace(sc, concurrency=args.concurrency)
+        if args.pack_seeds is not None:
+            if args.pack_seeds < 0 or (args.pack_seeds > 1 and sc.mode != "fused"):
+                raise C.ConfigError(f"--pack-seeds {args.pack_seeds}: needs a fused sweep and K >= 0")
+            sc = dataclasses.replace(sc, pack_seeds=args.pack_seeds)
         if args.num_cpus is not None or args.num_gpus is not None:
             sc = dataclasses.replace(sc, resources=Resources(
                 num_cpus=sc.resources.num_cpus if args.num_cpus is None else args.num_cpus,

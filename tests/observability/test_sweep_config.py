@@ -119,3 +119,37 @@ def test_summary_table_lists_every_state():
                 "final_test_return": None, "final_test_win_rate": None}]
     table = S.format_table(entries)
     assert "finished (skipped)" in table and "failed" in table and "3072" in table
+
+
+def test_packed_seeds_train_as_one_task_and_read_as_separate_runs(tmp_path):
+    path = write(tmp_path, seeds=[0, 1, 2, 4], pack_seeds=2,
+                 overrides={"train.total_timesteps": 1024, "train.test_interval": 512, "train.log_interval": 512})
+    sc = S.load(path, str(tmp_path / "out"))
+    runs = S.plan(sc, path)
+    todo = [(r, {}) for r in runs]
+    tasks = [[r.key for r, _ in t] for t in S.pack(todo, sc.pack_seeds)]
+    # Consecutive seeds of one environment and algorithm, at most two a task; seed 4 alone.
+    assert tasks == [["climb/dec_adqn/seed0", "climb/dec_adqn/seed1"], ["climb/dec_adqn/seed2"],
+                     ["climb/dec_adqn/seed4"], ["climb/vdn/seed0", "climb/vdn/seed1"], ["climb/vdn/seed2"],
+                     ["climb/vdn/seed4"]]
+    assert [len(t) for t in S.pack(todo, 0)] == [1] * len(runs)
+
+    # The task of the first two runs, as a Ray worker runs it (without Ray).
+    pair = runs[:2]
+    job = {"keys": [r.key for r in pair], "paths": [str(r.path) for r in pair], "labels": [r.label for r in pair],
+           "config": pair[0].config, "mode": "fused", "num_cpus": 1, "num_gpus": 0, "jax_threads": 0,
+           "compile_cache": ""}
+    results = S.execute(job)
+    assert [r["state"] for r in results] == ["finished", "finished"], [r["error"] for r in results]
+    assert [r["summary"]["num_seeds_vmapped"] for r in results] == [2, 2]
+    assert results[0]["summary"]["final_test_return"] is not None
+    # Each seed's directory is that seed's run: a rerun of the sweep skips both.
+    assert [S.existing_state(r) for r in pair] == ["finished", "finished"]
+    assert S.existing_state(runs[2]) == "new"
+    assert results[0]["files"]["curves.jsonl"] != results[1]["files"]["curves.jsonl"]
+
+
+def test_pack_seeds_needs_a_fused_sweep(tmp_path):
+    with pytest.raises(C.ConfigError, match="pack_seeds"):
+        S.load(write(tmp_path, pack_seeds=2, mode="local"))
+    assert S.main([str(write(tmp_path, mode="local")), "--pack-seeds", "4", "--dry-run"]) == 2
