@@ -32,6 +32,10 @@ RECORD_FIELDS = ("obs", "state", "avail", "first", "action", "reward", "terminat
 
 def init_carry(env: EnvAdapter, agent: AgentNetwork, key, num_envs: int) -> Carry:
     env_state, ts = jax.vmap(env.reset)(jax.random.split(key, num_envs))
+    # Strongly typed: SMAX's reset returns a weakly typed int (the heuristic enemy's
+    # last_attacked_enemy) that a step returns strong, so the second call of a jitted rollout
+    # or fused chunk saw a new signature and compiled again (~20 s per SMAX run on CPU).
+    env_state, ts = jax.tree_util.tree_map(lambda x: jnp.asarray(x, x.dtype), (env_state, ts))
     zeros = jnp.zeros((num_envs,), jnp.float32)
     return Carry(env_state, ts, agent.initial_state((num_envs,)), zeros, zeros, jnp.zeros((num_envs,), jnp.int32))
 
