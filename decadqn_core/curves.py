@@ -15,8 +15,8 @@ import time
 import numpy as np
 import yaml
 
-from decadqn_core.atomic_file import write_atomic
 from decadqn_core.config import Config, to_dict
+from decadqn_files.atomic import write_atomic
 
 log = logging.getLogger("decadqn.curves")
 

@@ -15,7 +15,7 @@ import subprocess
 import sys
 import time
 
-from decadqn_core.atomic_file import write_atomic
+from decadqn_files.atomic import write_atomic
 
 FILE = "provenance.json"
 # The source tree of this package: a checkout's root, or site-packages for an installed wheel.

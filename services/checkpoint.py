@@ -18,7 +18,7 @@ from flax import serialization
 import jax
 import numpy as np
 
-from decadqn_core.atomic_file import write_atomic
+from decadqn_files.atomic import write_atomic
 
 log = logging.getLogger(__name__)
 

@@ -30,7 +30,7 @@ from typing import Any, Iterable, Mapping
 
 from prometheus_client import CollectorRegistry, Counter, Gauge, start_http_server
 
-from decadqn_core.atomic_file import write_atomic
+from decadqn_files.atomic import write_atomic
 
 log = logging.getLogger(__name__)
 

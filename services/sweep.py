@@ -35,7 +35,7 @@ from typing import Any
 import yaml
 
 from decadqn_core import config as C
-from decadqn_core.atomic_file import write_atomic
+from decadqn_files.atomic import write_atomic
 
 MODES = ("fused", "local", "cluster")
 SUMMARY = "sweep_summary.json"

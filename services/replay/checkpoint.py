@@ -19,7 +19,7 @@ import zipfile
 
 import numpy as np
 
-from decadqn_core.atomic_file import fsync_dir, temporary_name
+from decadqn_files.atomic import fsync_dir, open_exclusive, remove_stale_temporaries, temporary_name
 from services.replay.spec import TableSpec
 from services.replay.table import Table
 from services.replay.validation import Rejection, check_arrays
@@ -42,6 +42,11 @@ class Checkpointer:
         self.directory = Path(directory)
         self.keep = keep
         self._lock = threading.Lock()  # numbering and pruning, across tables and callers
+        # A crash mid-checkpoint leaves a temporary as large as the table; nobody else would remove it.
+        if self.directory.is_dir():
+            for d in self.directory.iterdir():
+                for stale in remove_stale_temporaries(d, _NAME):
+                    log.warning("removed %s, left by a checkpoint that did not finish", stale)
 
     def _table_dir(self, table: str) -> Path:
         return self.directory / table
@@ -67,7 +72,8 @@ class Checkpointer:
                     if state["spec"] is None:
                         raise CheckpointError(f"table {table.name} has no spec yet: nothing to checkpoint")
                     meta = _meta(state)
-                    with open(tmp, "wb") as f:
+                    tmp.unlink(missing_ok=True)
+                    with open_exclusive(tmp) as f:
                         with zipfile.ZipFile(f, "w", zipfile.ZIP_STORED, allowZip64=True) as zf:
                             zf.writestr("meta.json", json.dumps(meta))
                             for field in state["spec"].fields:
@@ -86,13 +92,20 @@ class Checkpointer:
             return final, meta
 
     def restore_latest(self, table: Table) -> Path | None:
-        """Restore the newest readable checkpoint; an unreadable one is set aside (renamed
-        *.corrupt) and the next older tried, so a bad file cannot stop the service."""
-        for path in reversed(self.list(table.name)):
+        """Restore the newest valid checkpoint. One whose bytes fail their checks (format,
+        CRC, shapes) is set aside (renamed *.corrupt) and the next older tried. A file that
+        cannot be *read* (permission, I/O error) is no evidence against its contents: that
+        raises, and the service does not start, rather than start empty and lose the table.
+        So does a directory whose every checkpoint is corrupt."""
+        candidates = self.list(table.name)
+        for path in reversed(candidates):
             try:
                 meta, spec, arrays = load(path)
-            except (CheckpointError, OSError, ValueError, KeyError, zipfile.BadZipFile) as err:
-                log.error("table %s: cannot read checkpoint %s (%s); setting it aside", table.name, path, err)
+            except OSError as err:
+                raise CheckpointError(f"table {table.name}: cannot read checkpoint {path}: {err}; fix the file's "
+                                      "access (nothing was set aside or lost)") from err
+            except (CheckpointError, ValueError, KeyError, zipfile.BadZipFile) as err:
+                log.error("table %s: checkpoint %s is corrupt (%s); setting it aside", table.name, path, err)
                 path.rename(path.with_suffix(".npz.corrupt"))
                 continue
             table.restore(meta, spec, arrays)
@@ -100,6 +113,11 @@ class Checkpointer:
             log.info("table %s: restored %s: %d sequences, %d inserts, %d samples",
                      table.name, path, table.size, meta["inserts"], meta["samples"])
             return path
+        if candidates:
+            raise CheckpointError(
+                f"table {table.name}: all {len(candidates)} checkpoints in {self._table_dir(table.name)} are "
+                "corrupt (set aside as *.corrupt); refusing to start with an empty table. Move the directory "
+                "away to start afresh.")
         return None
 
 
@@ -135,6 +153,7 @@ def _meta(state: dict) -> dict:
                          for k in ("min_size", "samples_per_insert", "error_buffer", "cursor")},
         "stats": {"inserted_bytes": stats.inserted_bytes, "sampled_bytes": stats.sampled_bytes},
         "rng": state["rng"],
+        "writers": state["writers"],  # idempotency keys: a resend after a restore is still a duplicate
     }
 
 

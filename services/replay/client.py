@@ -18,11 +18,13 @@ from __future__ import annotations
 
 from collections import deque
 from collections.abc import Iterator, Mapping, Sequence
+import itertools
 import logging
 import math
 import queue
 import threading
 import time
+import uuid
 
 import grpc
 import numpy as np
@@ -82,6 +84,7 @@ class ReplayClient(grpc_common.ChannelClient):
         super().__init__(target, token=token, token_file=token_file, root_cert=root_cert, server_name=server_name,
                          timeout=timeout, max_message_bytes=max_message_bytes)
         self.table, self.retries = table, retries
+        self._numbering = _Numbering()
         self._stub = replay_pb2_grpc.ReplayServiceStub(self._channel)
         # The bulk RPCs bypass the generated classes (see messages.py); same wire bytes.
         self._insert = self._channel.stream_stream(
@@ -117,7 +120,8 @@ class ReplayClient(grpc_common.ChannelClient):
         """Store K sequences (a dict of [K, ...] arrays, or a list of per-sequence dicts)
         all-or-nothing; returns their keys."""
         timeout = timeout or self.timeout
-        request = make_insert_request(_as_batch(batch), table or self.table, spec, timeout)
+        # Retries resend the same numbered request: stored once even when an ack was lost.
+        request = make_insert_request(_as_batch(batch), table or self.table, spec, timeout, self._numbering.next())
 
         def call():
             (ack,) = list(self._insert(iter([request]), timeout=timeout + _MARGIN_S))
@@ -151,9 +155,24 @@ class ReplayClient(grpc_common.ChannelClient):
             return next(it)
 
 
-def make_insert_request(batch: Batch, table: str, spec: TableSpec | None, timeout: float | None) -> bytes:
-    """An encoded InsertRequest (one copy of the arrays, into the message bytes)."""
-    return encode_insert(table, batch, None if spec is None else spec.to_proto(), _ms(timeout))
+def make_insert_request(batch: Batch, table: str, spec: TableSpec | None, timeout: float | None,
+                        idempotency: tuple[str, int] = ("", 0)) -> bytes:
+    """An encoded InsertRequest (one copy of the arrays, into the message bytes). Its
+    idempotency key (writer id, number) travels with every resend of these bytes."""
+    return encode_insert(table, batch, None if spec is None else spec.to_proto(), _ms(timeout), *idempotency)
+
+
+class _Numbering:
+    """A writer id and its request numbers 1, 2, 3, ...: the idempotency keys of one writer."""
+
+    def __init__(self):
+        self.writer_id = uuid.uuid4().hex
+        self._next = itertools.count(1)
+        self._lock = threading.Lock()
+
+    def next(self) -> tuple[str, int]:
+        with self._lock:
+            return self.writer_id, next(self._next)
 
 
 class ReplayWriter:
@@ -175,6 +194,8 @@ class ReplayWriter:
         self._client, self.table, self.batch_sequences = client, table, batch_sequences
         self.max_in_flight_bytes, self.timeout = max_in_flight_bytes, timeout
         self._spec = spec  # sent once with the first request, so a spec-less table adopts it
+        self._numbering = _Numbering()  # resends after a reconnect are stored once
+        self.duplicates = 0  # acknowledgements of resends the server had already stored
         self._buffer: list[Mapping[str, np.ndarray]] = []
         self._cond = threading.Condition()
         self._pending: deque[tuple[bytes, int, int]] = deque()  # encoded request, sequences, bytes
@@ -204,7 +225,7 @@ class ReplayWriter:
             self._send(batch)
 
     def _send(self, batch: Batch) -> None:
-        request = make_insert_request(batch, self.table, self._spec, self.timeout)
+        request = make_insert_request(batch, self.table, self._spec, self.timeout, self._numbering.next())
         self._spec = None
         size = len(request)
         deadline = time.monotonic() + self.timeout + _MARGIN_S
@@ -300,6 +321,7 @@ class ReplayWriter:
                         _, count, size = self._pending.popleft()
                         self._in_flight -= size
                         self.acked_sequences += count
+                        self.duplicates += ack.count if ack.duplicate else 0
                         self.acked_keys.append((ack.first_key, ack.count))
                         self._cond.notify_all()
                     delays = None

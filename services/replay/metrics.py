@@ -18,6 +18,9 @@ class ReplayMetrics:
         self.size = Gauge(p + "size", "Sequences stored.", ["table"], registry=r)
         self.max_size = Gauge(p + "max_size", "Capacity in sequences.", ["table"], registry=r)
         self.inserted = Counter(p + "inserted_sequences", "Sequences inserted.", ["table"], registry=r)
+        self.duplicates = Counter(p + "duplicate_sequences",
+                                  "Sequences of resent inserts recognised by their idempotency key, not stored again.",
+                                  ["table"], registry=r)
         self.sampled = Counter(p + "sampled_sequences", "Sequences sampled.", ["table"], registry=r)
         self.inserted_bytes = Counter(p + "inserted_bytes", "Payload bytes inserted.", ["table"], registry=r)
         self.sampled_bytes = Counter(p + "sampled_bytes", "Payload bytes sampled.", ["table"], registry=r)

@@ -5,6 +5,7 @@ from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 import logging
+import os
 import queue
 import re
 import threading
@@ -55,6 +56,10 @@ class ServerConfig:
     max_insert_sequences: int = 4096
     max_batch_size: int = 4096
     workers: int = 64  # every blocked or streaming call holds one
+    # What all tables' rings may take together (bytes). A table started without a spec
+    # allocates max_size x the first insert's sequence size, a size the client chooses:
+    # beyond the budget that insert gets RESOURCE_EXHAUSTED. None: half the machine's memory.
+    memory_budget_bytes: int | None = None
 
 
 class Malformed:
@@ -201,24 +206,28 @@ class ReplayServicer:
         self._check_parsed(request, context)
         table = self._table(request.table, context)
         try:
-            spec = self._spec_for(table, request)
+            spec, settled = self._spec_for(table, request)
             arrays, count = validate_insert(spec, request.fields, self._s.config.max_insert_sequences)
             reason = table.limiter.never_admits("insert", count)
             if reason:
                 raise Rejection(grpc.StatusCode.INVALID_ARGUMENT, "rate_limit_config", f"table {table.name}: {reason}")
-            if table.spec is None:
-                table.adopt_spec(spec)
+            if not settled:  # adopt, or find that a concurrent first insert set another spec
+                table.adopt_spec(spec, self._s.admit_allocation)
         except Rejection as err:
             self._reject(context, err)
         except SpecMismatch as err:  # another first insert set a different spec meanwhile
             self._reject(context, Rejection(grpc.StatusCode.INVALID_ARGUMENT, "spec_mismatch", str(err)))
         try:
-            first_key, size, waited = table.insert(arrays, count, self._deadline(context, request.timeout_ms),
-                                                   context.is_active)
+            first_key, size, waited, duplicate = table.insert(
+                arrays, count, self._deadline(context, request.timeout_ms), context.is_active,
+                (request.writer_id, request.sequence_number))
         except (WaitTimeout, Cancelled) as err:
             self._wait_failed(context, table, err)
             return None
         m, name = self._s.metrics, table.name
+        if duplicate:
+            m.duplicates.labels(name).inc(count)
+            return replay_pb2.InsertResponse(first_key=first_key, count=count, table_size=size, duplicate=True)
         m.inserted.labels(name).inc(count)
         m.inserted_bytes.labels(name).inc(count * spec.sequence_nbytes)
         m.size.labels(name).set(size)
@@ -228,22 +237,25 @@ class ReplayServicer:
         return replay_pb2.InsertResponse(first_key=first_key, count=count, table_size=size)
 
     @staticmethod
-    def _spec_for(table: Table, request: InsertMessage) -> TableSpec:
-        """The spec to check this request against; adopted by the table only once the data passes."""
+    def _spec_for(table: Table, request: InsertMessage) -> tuple[TableSpec, bool]:
+        """(the spec to check this request against, whether it is already the table's). A
+        spec that is not yet the table's is adopted (under the table's lock) only once the
+        data passes."""
+        current = table.spec  # read once: a concurrent first insert may set it meanwhile
         try:
             if request.spec is not None and request.spec.fields:
                 given = TableSpec.from_proto(request.spec)
-            elif table.spec is not None:
-                return table.spec
+            elif current is not None:
+                return current, True
             else:
-                return TableSpec.infer(request.fields)
+                return TableSpec.infer(request.fields), False
         except ValueError as err:  # TensorError included
             raise Rejection(grpc.StatusCode.INVALID_ARGUMENT, "spec", f"invalid spec: {err}") from err
-        if table.spec is not None and given != table.spec:
+        if current is not None and given != current:
             raise Rejection(grpc.StatusCode.INVALID_ARGUMENT, "spec_mismatch",
                             f"table {table.name}: request spec {given.to_dicts()} differs from the table's "
-                            f"{table.spec.to_dicts()}")
-        return given
+                            f"{current.to_dicts()}")
+        return given, current is not None
 
     def Sample(self, request: replay_pb2.SampleRequest, context):
         self._check_parsed(request, context)
@@ -317,6 +329,13 @@ def _encode_rows(buffers, slots, keys, table_size) -> bytes:
     return encode_sample(rows, keys, table_size)
 
 
+def default_memory_budget() -> int:
+    try:
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") // 2
+    except (ValueError, OSError):
+        return 8 * 2**30
+
+
 def table_info(d: dict) -> replay_pb2.TableInfo:
     lim, stats = d["rate_limiter"], d["stats"]
     info = replay_pb2.TableInfo(
@@ -344,6 +363,10 @@ class ReplayServer:
         if bool(config.tls_cert) != bool(config.tls_key):
             raise ValueError("TLS needs both a certificate and a key")
         self.metrics = ReplayMetrics()
+        self.memory_budget = (config.memory_budget_bytes if config.memory_budget_bytes is not None
+                              else default_memory_budget())
+        self._allocated = 0
+        self._budget_lock = threading.Lock()
         self.tables: dict[str, Table] = {}
         for tc in config.tables:
             if not _TABLE_NAME.match(tc.name):
@@ -351,12 +374,16 @@ class ReplayServer:
             if tc.name in self.tables:
                 raise ValueError(f"duplicate table {tc.name!r}")
             limiter = RateLimiter(tc.min_size, tc.samples_per_insert, tc.error_buffer)
+            if tc.spec is not None:
+                self._admit(tc.max_size * tc.spec.sequence_nbytes, f"table {tc.name}", ValueError)
             self.tables[tc.name] = Table(tc.name, tc.max_size, limiter, tc.spec, tc.seed)
         self.checkpointer = None
         if config.checkpoint_dir:
             self.checkpointer = Checkpointer(config.checkpoint_dir, config.checkpoint_keep)
-            for table in self.tables.values():
+            for tc, table in zip(config.tables, self.tables.values()):
                 self.checkpointer.restore_latest(table)
+                if tc.spec is None and table.spec is not None:  # the checkpoint's spec allocated the ring
+                    self._admit(table.max_size * table.spec.sequence_nbytes, f"table {tc.name}", ValueError)
         self._saved_at: dict[str, tuple[int, int]] = {
             name: (t.limiter.inserts, t.limiter.samples) for name, t in self.tables.items()}
         for name, table in self.tables.items():
@@ -369,6 +396,21 @@ class ReplayServer:
         self._ticker: threading.Thread | None = None
         self.port: int | None = None
         self.metrics_port: int | None = None
+
+    def _admit(self, nbytes: int, what: str, error=None) -> None:
+        with self._budget_lock:
+            if self._allocated + nbytes > self.memory_budget:
+                message = (f"{what}: its ring needs {nbytes / 2**20:.1f} MiB, the server's memory budget "
+                           f"has {(self.memory_budget - self._allocated) / 2**20:.1f} MiB left of "
+                           f"{self.memory_budget / 2**20:.1f} MiB (memory_budget_bytes)")
+                if error is not None:
+                    raise error(message)
+                raise Rejection(grpc.StatusCode.RESOURCE_EXHAUSTED, "memory_budget", message)
+            self._allocated += nbytes
+
+    def admit_allocation(self, nbytes: int) -> None:
+        """Reserve a spec-less table's ring in the budget, or raise RESOURCE_EXHAUSTED."""
+        self._admit(nbytes, "first insert")
 
     def start(self) -> int:
         cfg = self.config

@@ -7,6 +7,7 @@ half-written sequence, and an insert is stored whole or not at all.
 """
 from __future__ import annotations
 
+from collections import OrderedDict
 from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -47,6 +48,50 @@ class Stats:
     last_checkpoint_path: str = ""
 
 
+class WriterLog:
+    """Per writer, the number of its last stored request and the first keys of its newest
+    ones: what makes resent inserts exactly-once. Bounded: the least recently seen writers
+    are forgotten first (a writer lives for an actor's life; a run has a few hundred)."""
+
+    def __init__(self, max_writers: int = 4096, window: int = 64):
+        self.max_writers, self.window = max_writers, window
+        self._log: OrderedDict[str, tuple[int, OrderedDict[int, int]]] = OrderedDict()
+
+    def seen(self, key: tuple[str, int] | None) -> int | None:
+        """The earlier first key (0 if too old to remember) when `key` was stored, else None."""
+        if not key or not key[0]:
+            return None
+        entry = self._log.get(key[0])
+        if entry is None or key[1] > entry[0]:
+            return None
+        return entry[1].get(key[1], 0)
+
+    def record(self, key: tuple[str, int] | None, first_key: int) -> None:
+        if not key or not key[0]:
+            return
+        writer, number = key
+        _, recent = self._log.pop(writer, (0, OrderedDict()))
+        recent[number] = first_key
+        while len(recent) > self.window:
+            recent.popitem(last=False)
+        self._log[writer] = (number, recent)
+        while len(self._log) > self.max_writers:
+            self._log.popitem(last=False)
+
+    def __len__(self) -> int:
+        return len(self._log)
+
+    def to_json(self) -> dict:
+        return {w: [last, [[n, k] for n, k in recent.items()]] for w, (last, recent) in self._log.items()}
+
+    @classmethod
+    def from_json(cls, data: Mapping) -> "WriterLog":
+        out = cls()
+        for writer, (last, recent) in data.items():
+            out._log[writer] = (int(last), OrderedDict((int(n), int(k)) for n, k in recent))
+        return out
+
+
 class Table:
     def __init__(self, name: str, max_size: int, limiter: RateLimiter,
                  spec: TableSpec | None = None, seed: int | None = None):
@@ -63,6 +108,7 @@ class Table:
         self._cond = threading.Condition()
         self._frozen = False
         self._closed = False
+        self.writers = WriterLog()
         if spec is not None:
             self._allocate(spec)
 
@@ -77,10 +123,14 @@ class Table:
             self._buffers[f.name] = buf
         self.spec = spec
 
-    def adopt_spec(self, spec: TableSpec) -> TableSpec:
-        """Set the spec of a table created without one; check it against an existing one."""
+    def adopt_spec(self, spec: TableSpec, admit: Callable[[int], None] | None = None) -> TableSpec:
+        """Set the spec of a table created without one; check it against an existing one.
+        Under the lock, so two first inserts of different specs cannot both pass. admit(bytes)
+        raises when the ring the spec needs does not fit the server's memory budget."""
         with self._cond:
             if self.spec is None:
+                if admit is not None:
+                    admit(self.max_size * spec.sequence_nbytes)
                 self._allocate(spec)
             elif spec != self.spec:
                 raise SpecMismatch(f"table {self.name}: spec {spec.to_dicts()} differs from the table's "
@@ -116,13 +166,24 @@ class Table:
 
     # -- data ----------------------------------------------------------------------
     def insert(self, arrays: Mapping[str, np.ndarray], count: int, deadline: float | None = None,
-               is_active: Callable[[], bool] | None = None) -> tuple[int, int, float]:
-        """Store `count` validated sequences; returns (first_key, size, seconds blocked)."""
+               is_active: Callable[[], bool] | None = None,
+               idempotency: tuple[str, int] | None = None) -> tuple[int, int, float, bool]:
+        """Store `count` validated sequences; returns (first_key, size, seconds blocked,
+        duplicate). idempotency (writer id, sequence number): a request numbered at or below
+        the writer's last stored one is not stored again (duplicate True, its earlier first
+        key). Checked again after the wait, under the same lock as the write: a resend on a
+        new stream can race the original still waiting on a dead one."""
         with self._cond:
             if self.spec is None:
                 raise SpecMismatch(f"table {self.name} has no spec yet")
+            earlier = self.writers.seen(idempotency)
+            if earlier is not None:
+                return earlier, self.size, 0.0, True
             waited = self._wait(lambda: not self._frozen and self.limiter.can_insert(count, self.size),
                                 deadline, is_active)
+            earlier = self.writers.seen(idempotency)
+            if earlier is not None:
+                return earlier, self.size, waited, True
             first_key = self.limiter.inserts
             start = first_key % self.max_size
             skip = max(0, count - self.max_size)  # a batch larger than the table keeps its tail
@@ -137,8 +198,9 @@ class Table:
             self.size = min(self.max_size, self.size + count)
             self.stats.inserted_bytes += count * self.spec.sequence_nbytes
             self.stats.insert_blocked_s += waited
+            self.writers.record(idempotency, first_key)
             self._cond.notify_all()
-            return first_key, self.size, waited
+            return first_key, self.size, waited, False
 
     def sample(self, batch_size: int, deadline: float | None = None, is_active: Callable[[], bool] | None = None,
                gather: Callable | None = None) -> tuple[object, np.ndarray, int, float]:
@@ -199,6 +261,7 @@ class Table:
             self._frozen = True
             state = self._describe()
             state["rng"] = self._rng.bit_generator.state
+            state["writers"] = self.writers.to_json()
             start = self.first_key % self.max_size
             head = min(self.size, self.max_size - start)
             views = {name: [buf[start:start + head], buf[:self.size - head]] for name, buf in self._buffers.items()}
@@ -234,6 +297,7 @@ class Table:
             self.stats.sampled_bytes = int(stats.get("sampled_bytes", 0))
             if "rng" in state:
                 self._rng.bit_generator.state = state["rng"]
+            self.writers = WriterLog.from_json(state.get("writers", {}))
             self._cond.notify_all()
 
     def close(self) -> None:

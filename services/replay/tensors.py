@@ -14,7 +14,7 @@ import math
 import numpy as np
 
 from services.proto_gen.decadqn.v1 import tensor_pb2
-from services.replay.wire import LEN, expect, fields, len_prefix, read_int64s, read_str, varint
+from services.replay.wire import LEN, WireError, expect, fields, len_prefix, read_int64s, read_str, varint
 
 # Fixed-size little-endian numeric types: anything else (object, strings, datetimes,
 # complex) has no place in a sequence and no unambiguous byte layout.
@@ -23,6 +23,9 @@ DTYPES = frozenset({
     "float16", "float32", "float64",
 })
 _ALIGN = 8
+# Decoding limits: a tensor's rank and a message's number of fields are small in any real
+# sequence, while an unbounded packed shape costs the server seconds of GIL per megabyte.
+MAX_RANK = 32
 
 
 class TensorError(ValueError):
@@ -158,7 +161,11 @@ def decode_tensor(buf, start: int, end: int) -> TensorView:
             expect(number, wire_type, LEN, "Tensor.dtype")
             t.dtype = read_str(buf, a, b, "Tensor.dtype")
         elif number == 2:
+            if wire_type == LEN and b - a > MAX_RANK * 10:  # ten bytes per varint at most
+                raise WireError(f"Tensor.shape: {b - a} bytes of packed dimensions, the rank limit is {MAX_RANK}")
             shape += read_int64s(buf, wire_type, a, b)
+            if len(shape) > MAX_RANK:
+                raise WireError(f"Tensor.shape: rank {len(shape)} exceeds the limit {MAX_RANK}")
         elif number == 3:
             expect(number, wire_type, LEN, "Tensor.data")
             t.data = buf[a:b]

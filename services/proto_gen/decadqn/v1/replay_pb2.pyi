@@ -28,7 +28,7 @@ class TableSpec(_message.Message):
     def __init__(self, fields: _Optional[_Iterable[_Union[FieldSpec, _Mapping]]] = ...) -> None: ...
 
 class InsertRequest(_message.Message):
-    __slots__ = ("table", "fields", "spec", "timeout_ms")
+    __slots__ = ("table", "fields", "spec", "timeout_ms", "writer_id", "sequence_number")
     class FieldsEntry(_message.Message):
         __slots__ = ("key", "value")
         KEY_FIELD_NUMBER: _ClassVar[int]
@@ -40,21 +40,27 @@ class InsertRequest(_message.Message):
     FIELDS_FIELD_NUMBER: _ClassVar[int]
     SPEC_FIELD_NUMBER: _ClassVar[int]
     TIMEOUT_MS_FIELD_NUMBER: _ClassVar[int]
+    WRITER_ID_FIELD_NUMBER: _ClassVar[int]
+    SEQUENCE_NUMBER_FIELD_NUMBER: _ClassVar[int]
     table: str
     fields: _containers.MessageMap[str, _tensor_pb2.Tensor]
     spec: TableSpec
     timeout_ms: int
-    def __init__(self, table: _Optional[str] = ..., fields: _Optional[_Mapping[str, _tensor_pb2.Tensor]] = ..., spec: _Optional[_Union[TableSpec, _Mapping]] = ..., timeout_ms: _Optional[int] = ...) -> None: ...
+    writer_id: str
+    sequence_number: int
+    def __init__(self, table: _Optional[str] = ..., fields: _Optional[_Mapping[str, _tensor_pb2.Tensor]] = ..., spec: _Optional[_Union[TableSpec, _Mapping]] = ..., timeout_ms: _Optional[int] = ..., writer_id: _Optional[str] = ..., sequence_number: _Optional[int] = ...) -> None: ...
 
 class InsertResponse(_message.Message):
-    __slots__ = ("first_key", "count", "table_size")
+    __slots__ = ("first_key", "count", "table_size", "duplicate")
     FIRST_KEY_FIELD_NUMBER: _ClassVar[int]
     COUNT_FIELD_NUMBER: _ClassVar[int]
     TABLE_SIZE_FIELD_NUMBER: _ClassVar[int]
+    DUPLICATE_FIELD_NUMBER: _ClassVar[int]
     first_key: int
     count: int
     table_size: int
-    def __init__(self, first_key: _Optional[int] = ..., count: _Optional[int] = ..., table_size: _Optional[int] = ...) -> None: ...
+    duplicate: bool
+    def __init__(self, first_key: _Optional[int] = ..., count: _Optional[int] = ..., table_size: _Optional[int] = ..., duplicate: _Optional[bool] = ...) -> None: ...
 
 class SampleRequest(_message.Message):
     __slots__ = ("table", "batch_size", "num_batches", "timeout_ms")

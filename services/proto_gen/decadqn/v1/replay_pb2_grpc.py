@@ -61,8 +61,9 @@ class ReplayServiceServicer:
 
     def Insert(self, request_iterator, context):
         """Client-streamed batches of sequences; each request is acknowledged on the response
-        stream once stored, so a writer knows what is durable in the buffer and can bound
-        its unacknowledged data. The first invalid request ends the call with its status.
+        stream once stored in the table's memory (on disk only from the next checkpoint on),
+        so a writer can bound its unacknowledged data and resend what was not acknowledged.
+        The first invalid request ends the call with its status.
         """
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
         context.set_details('Method not implemented!')

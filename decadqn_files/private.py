@@ -1,0 +1,44 @@
+"""Per-user private directories (0700) for run secrets and caches.
+
+The system temp directory is shared by every user of a machine: a cache or token there can
+be read, replaced or pre-created (as a symlink) by anyone. These live under the user's own
+cache directory instead, and are refused when they exist with another owner or wider
+permissions than asked."""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+import stat
+
+
+def cache_root() -> Path:
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "decadqn"
+
+
+def private_dir(path: str | os.PathLike) -> Path:
+    """Create `path` (and missing parents) mode 0700, or check an existing one: owned by
+    this user, not a symlink, no access for group or others."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        os.mkdir(path, 0o700)
+    except FileExistsError:
+        pass
+    info = os.lstat(path)
+    if stat.S_ISLNK(info.st_mode) or not stat.S_ISDIR(info.st_mode):
+        raise PermissionError(f"{path} is not a directory of its own (a symlink or a file): refusing to use it")
+    if hasattr(os, "getuid") and info.st_uid != os.getuid():
+        raise PermissionError(f"{path} belongs to uid {info.st_uid}, not to this user: refusing to use it")
+    if info.st_mode & 0o077:
+        os.chmod(path, 0o700)  # ours, but too open (e.g. made by an older version): close it
+    return path
+
+
+def default_compile_cache() -> str:
+    return str(cache_root() / "jax")
+
+
+def secrets_dir() -> Path:
+    """Where generated tokens are written (0700; files 0600)."""
+    return private_dir(cache_root() / "secrets")

@@ -1,0 +1,249 @@
+"""What a hostile or unlucky client can do to a replay table, against a real server on
+127.0.0.1: decoding limits, the memory a spec-less table may allocate, two first inserts of
+different specs at once, and resent inserts (exactly-once by idempotency key)."""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+import subprocess
+import sys
+import threading
+
+import grpc
+import numpy as np
+import pytest
+from replaytest_utils import SMALL, batch_of, check_batch, make_sequence, status_of
+
+from services import grpc_common
+from services.proto_gen.decadqn.v1 import replay_pb2
+from services.replay import server as server_mod
+from services.replay.checkpoint import CheckpointError
+from services.replay.client import ReplayClient, make_insert_request
+from services.replay.messages import SERVICE_NAME, encode_insert
+from services.replay.server import ReplayServer, ServerConfig, TableConfig
+from services.replay.wire import len_prefix, varint
+
+
+@pytest.fixture
+def serve():
+    servers = []
+
+    def start(**kw) -> tuple[ReplayServer, str]:
+        tables = kw.pop("tables", None) or [TableConfig(max_size=64, spec=SMALL)]
+        srv = ReplayServer(ServerConfig(host="127.0.0.1", port=0, tables=tables, **kw))
+        port = srv.start()
+        servers.append(srv)
+        return srv, f"127.0.0.1:{port}"
+
+    yield start
+    for srv in servers:
+        srv.stop(grace=1, checkpoint=False)
+
+
+def _raw_insert(target: str):
+    """Insert as bytes, so a test can send exactly what it built (and resend it)."""
+    channel = grpc_common.open_channel(target)
+    call = channel.stream_stream(f"/{SERVICE_NAME}/Insert", response_deserializer=replay_pb2.InsertResponse.FromString)
+    return channel, call
+
+
+def _tensor_entry(name: str, dtype: str, packed_shape: bytes, data: bytes) -> bytes:
+    dt = dtype.encode()
+    tensor = (len_prefix(1, len(dt)) + dt + len_prefix(2, len(packed_shape)) + packed_shape
+              + len_prefix(3, len(data)) + data)
+    key = name.encode()
+    entry = len_prefix(1, len(key)) + key + len_prefix(2, len(tensor)) + tensor
+    return len_prefix(2, len(entry)) + entry
+
+
+# -- decoding limits -------------------------------------------------------------------
+def test_a_megabyte_of_packed_shape_is_refused_by_its_rank(serve):
+    srv, target = serve()
+    huge = varint(1) * (1 << 20)  # rank 1M: before the limit, a million varints decoded under the GIL
+    request = _tensor_entry("obs", "uint8", huge, b"")
+    channel, call = _raw_insert(target)
+    with channel:
+        with pytest.raises(grpc.RpcError) as err:
+            list(call(iter([request]), timeout=30))
+    assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+    assert "rank" in err.value.details(), err.value.details()
+    client = ReplayClient(target)
+    assert client.info().size == 0
+    client.insert(batch_of([1], SMALL))  # still serving
+    assert client.info().size == 1
+
+
+def test_too_many_map_entries_and_spec_fields_are_refused(serve):
+    srv, target = serve(tables=[TableConfig(max_size=64)])
+    many = b"".join(_tensor_entry(f"f{i}", "uint8", varint(1), b"\0") for i in range(300))
+    spec = replay_pb2.TableSpec()
+    for i in range(300):
+        spec.fields.add(name=f"f{i}", dtype="uint8", shape=[1])
+    body = spec.SerializeToString()
+    with_spec = _tensor_entry("f0", "uint8", varint(1), b"\0") + len_prefix(3, len(body)) + body
+    deep_spec = replay_pb2.TableSpec()
+    deep_spec.fields.add(name="f", dtype="uint8", shape=[1] * 40)
+    body = deep_spec.SerializeToString()
+    with_deep = _tensor_entry("f", "uint8", varint(1), b"\0") + len_prefix(3, len(body)) + body
+    channel, call = _raw_insert(target)
+    with channel:
+        for request, text in ((many, "entries"), (with_spec, "fields"), (with_deep, "rank")):
+            with pytest.raises(grpc.RpcError) as err:
+                list(call(iter([request]), timeout=30))
+            assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+            assert text in err.value.details(), err.value.details()
+    client = ReplayClient(target)
+    assert client.info().size == 0 and not client.info().spec.fields  # no spec was adopted
+
+
+# -- memory budget ---------------------------------------------------------------------
+def test_a_spec_less_table_cannot_allocate_past_the_memory_budget(serve):
+    srv, target = serve(tables=[TableConfig(max_size=1000)], memory_budget_bytes=1 << 20)
+    client = ReplayClient(target)
+    big = {"x": np.zeros((1, 4096), np.uint8)}  # 1000 x 4 KiB = 3.9 MiB of ring
+    code = status_of(lambda: client.insert(big))
+    assert code == grpc.StatusCode.RESOURCE_EXHAUSTED
+    info = client.info()
+    assert info.size == 0 and not info.spec.fields
+    small = {"x": np.ones((1, 512), np.uint8)}  # 0.5 MiB fits
+    client.insert(small)
+    assert client.info().size == 1
+
+
+def test_a_configured_table_over_the_budget_fails_at_start():
+    with pytest.raises(ValueError, match="memory_budget_bytes"):
+        ReplayServer(ServerConfig(tables=[TableConfig(max_size=10_000, spec=SMALL)], memory_budget_bytes=1 << 20))
+
+
+# -- spec adoption ---------------------------------------------------------------------
+def test_two_first_inserts_of_different_specs_cannot_both_be_stored(serve, monkeypatch):
+    """A's insert is held after validation until B's insert of another spec is stored: A
+    must then be refused, not written into B's ring (before: A saw the spec set, skipped
+    adoption and its [1, 1] rows were broadcast into the [N, 4] buffer)."""
+    srv, target = serve(tables=[TableConfig(max_size=16)])
+    real, held, release = server_mod.validate_insert, threading.Event(), threading.Event()
+
+    def validate(spec, tensors, max_sequences):
+        out = real(spec, tensors, max_sequences)
+        if spec["x"].shape == (1,):
+            held.set()
+            assert release.wait(60), "the test never released insert A"
+        return out
+
+    monkeypatch.setattr(server_mod, "validate_insert", validate)
+    client = ReplayClient(target, retries=1)
+    result = {}
+
+    def insert_a():
+        try:
+            client.insert({"x": np.full((1, 1), 7, np.float32)})
+            result["a"] = "stored"
+        except grpc.RpcError as err:
+            result["a"] = err.code()
+
+    thread = threading.Thread(target=insert_a)
+    thread.start()
+    assert held.wait(60), "insert A never reached validation"
+    client.insert({"x": np.zeros((1, 4), np.float32)})  # B: adopts [4]
+    release.set()
+    thread.join(60)
+    assert result["a"] == grpc.StatusCode.INVALID_ARGUMENT
+    assert client.info().size == 1
+    batch = client.sample_batch(1)
+    np.testing.assert_array_equal(batch["x"], np.zeros((1, 4), np.float32))
+
+
+# -- exactly-once ----------------------------------------------------------------------
+def test_a_resent_insert_is_stored_once_and_acknowledged_as_before(serve, tmp_path):
+    srv, target = serve(checkpoint_dir=str(tmp_path))
+    first = make_insert_request(batch_of([1, 2], SMALL), "replay", None, 5.0, ("writer-a", 1))
+    second = make_insert_request(batch_of([3], SMALL), "replay", None, 5.0, ("writer-a", 2))
+    channel, call = _raw_insert(target)
+    with channel:
+        acks = list(call(iter([first, second, first, second]), timeout=30))
+    assert [(a.first_key, a.count, a.duplicate) for a in acks] == [(0, 2, False), (2, 1, False),
+                                                                     (0, 2, True), (2, 1, True)]
+    client = ReplayClient(target)
+    assert client.info().size == 3 and client.info().inserts == 3
+    assert sorted(check_batch(client.sample_batch(3))) == [1, 2, 3]
+
+    # Kept through a checkpoint: a server restored from it still knows writer-a's numbers.
+    client.checkpoint()
+    srv.stop(grace=1, checkpoint=False)
+    again, target = serve(checkpoint_dir=str(tmp_path))
+    channel, call = _raw_insert(target)
+    third = make_insert_request(batch_of([4], SMALL), "replay", None, 5.0, ("writer-a", 3))
+    with channel:
+        acks = list(call(iter([second, third]), timeout=30))
+    assert [(a.first_key, a.duplicate) for a in acks] == [(2, True), (3, False)]
+    info = ReplayClient(target).info()
+    assert info.size == 4 and info.inserts == 4
+
+
+def test_inserts_without_a_writer_id_stay_at_least_once(serve):
+    srv, target = serve()
+    plain = encode_insert("replay", batch_of([1], SMALL))
+    channel, call = _raw_insert(target)
+    with channel:
+        acks = list(call(iter([plain, plain]), timeout=30))
+    assert [a.duplicate for a in acks] == [False, False]
+    assert ReplayClient(target).info().size == 2
+
+
+def test_the_writer_numbers_its_requests_so_its_resends_are_duplicates(serve):
+    srv, target = serve()
+    client = ReplayClient(target)
+    with client.writer(batch_sequences=1) as writer:
+        for uid in range(5):
+            writer.append(make_sequence(uid, SMALL))
+    assert client.info().size == 5 and writer.duplicates == 0
+    # A resend of the writer's last request, by its key: a duplicate.
+    wid = writer._numbering.writer_id
+    again = make_insert_request(batch_of([4], SMALL), "replay", None, 5.0, (wid, 5))
+    channel, call = _raw_insert(target)
+    with channel:
+        (ack,) = list(call(iter([again]), timeout=30))
+    assert ack.duplicate and ack.first_key == 4
+    assert client.info().size == 5
+
+
+
+# -- checkpoints that cannot be read -----------------------------------------------------
+def _one_checkpoint(serve, tmp_path) -> Path:
+    srv, target = serve(checkpoint_dir=str(tmp_path))
+    ReplayClient(target).insert(batch_of([1, 2, 3], SMALL))
+    path = Path(ReplayClient(target).checkpoint().last_checkpoint_path)
+    srv.stop(grace=1, checkpoint=False)
+    return path
+
+
+def test_a_checkpoint_that_cannot_be_read_stops_the_server_and_is_not_set_aside(serve, tmp_path):
+    good = _one_checkpoint(serve, tmp_path)
+    unreadable = good.with_name("ckpt-0000000009.npz")
+    unreadable.mkdir()  # reading it fails with an OSError, which says nothing about its bytes
+    with pytest.raises(CheckpointError, match="cannot read"):
+        ReplayServer(ServerConfig(tables=[TableConfig(max_size=64, spec=SMALL)], checkpoint_dir=str(tmp_path)))
+    assert unreadable.is_dir() and not list(good.parent.glob("*.corrupt"))  # nothing set aside
+    unreadable.rmdir()
+    srv, target = serve(checkpoint_dir=str(tmp_path))
+    assert ReplayClient(target).info().size == 3
+
+
+def test_only_corrupt_checkpoints_stop_the_server_instead_of_an_empty_start(serve, tmp_path):
+    good = _one_checkpoint(serve, tmp_path)
+    good.write_bytes(b"not a zip")
+    with pytest.raises(CheckpointError, match="all 1 checkpoints"):
+        ReplayServer(ServerConfig(tables=[TableConfig(max_size=64, spec=SMALL)], checkpoint_dir=str(tmp_path)))
+    assert good.with_suffix(".npz.corrupt").exists()
+
+
+def test_temporaries_of_a_crashed_checkpoint_are_removed_at_start(serve, tmp_path):
+    good = _one_checkpoint(serve, tmp_path)
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    stale = good.with_name(f".ckpt-0000000002.npz.tmp-{int(dead.stdout)}")
+    stale.write_bytes(b"\0" * 1000)
+    alive = good.with_name(f".ckpt-0000000003.npz.tmp-{os.getppid()}")  # a live process's: not ours to remove
+    alive.write_bytes(b"\0")
+    srv, target = serve(checkpoint_dir=str(tmp_path))
+    assert not stale.exists() and alive.exists()
+    assert ReplayClient(target).info().size == 3
