@@ -42,3 +42,20 @@ def default_compile_cache() -> str:
 def secrets_dir() -> Path:
     """Where generated tokens are written (0700; files 0600)."""
     return private_dir(cache_root() / "secrets")
+
+
+USER_CACHE = "user"  # the value of services.compile_cache meaning default_compile_cache()
+
+
+def resolve_compile_cache(value: str) -> str:
+    """A compile_cache setting as a directory: "" (off) stays "", "user" is this user's
+    private cache (0700); any other path is taken as given (e.g. a cache a team shares on
+    purpose), created 0700 if missing."""
+    if not value:
+        return ""
+    if value == USER_CACHE:
+        return str(private_dir(default_compile_cache()))
+    path = Path(value).expanduser()
+    if not path.exists():
+        private_dir(path)
+    return str(path)

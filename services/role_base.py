@@ -10,6 +10,8 @@ import threading
 import time
 import traceback
 
+from decadqn_files.private import resolve_compile_cache
+
 
 def jax_env(threads: int, compile_cache: str) -> dict[str, str]:
     """Environment variables for a role process: one XLA host device, `threads` threads,
@@ -23,6 +25,7 @@ def jax_env(threads: int, compile_cache: str) -> dict[str, str]:
         "OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads),
         "OPENBLAS_NUM_THREADS": str(threads), "TF_CPP_MIN_LOG_LEVEL": "2",
     }
+    compile_cache = resolve_compile_cache(compile_cache)
     if compile_cache:
         env.update({
             "JAX_COMPILATION_CACHE_DIR": compile_cache,

@@ -60,8 +60,10 @@ class ServicesConfig:
     reconnect_timeout_s: float = 180.0
     # Threads each role's XLA may use; roles share the machine.
     jax_threads: int = 1
-    # Directory of a JAX persistent compilation cache shared by the roles ("" disables).
-    compile_cache: str = "/tmp/decadqn-jax-cache"
+    # JAX persistent compilation cache shared by the roles and runs: "user" is this user's
+    # private $XDG_CACHE_HOME/decadqn/jax (0700; the system temp directory is shared by every
+    # user), "" disables, any other path is used as given.
+    compile_cache: str = "user"
     # Seconds between polls of the roles by the driver (progress bar, curve rows).
     poll_interval_s: float = 1.0
     # Ray actor restarts per role after a crash (-1: unlimited).

@@ -36,6 +36,7 @@ import yaml
 
 from decadqn_core import config as C
 from decadqn_files.atomic import write_atomic
+from decadqn_files.private import resolve_compile_cache
 
 MODES = ("fused", "local", "cluster")
 SUMMARY = "sweep_summary.json"
@@ -75,8 +76,10 @@ class SweepConfig:
     out: str = ""
     # XLA threads per CPU run (0: as many as num_cpus).
     jax_threads: int = 0
-    # JAX persistent compilation cache shared by the runs ("" disables).
-    compile_cache: str = "/tmp/decadqn-jax-cache"
+    # JAX persistent compilation cache shared by the roles and runs: "user" is this user's
+    # private $XDG_CACHE_HOME/decadqn/jax (0700; the system temp directory is shared by every
+    # user), "" disables, any other path is used as given.
+    compile_cache: str = "user"
     # Fused sweeps: up to this many consecutive seeds of one environment and algorithm train
     # as one task, vmapped (train.num_seeds); 0 or 1: a task per run.
     pack_seeds: int = 0
@@ -221,6 +224,7 @@ def _prepare_process(num_cpus: float, num_gpus: float, jax_threads: int, compile
     if 0 < num_gpus < 1:
         # Runs sharing a GPU must not each preallocate most of its memory.
         os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
+    compile_cache = resolve_compile_cache(compile_cache)
     if compile_cache:
         import jax
 

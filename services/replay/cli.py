@@ -5,10 +5,13 @@ import argparse
 import json
 import logging
 from pathlib import Path
+import secrets
 import signal
 import sys
 import threading
 
+from decadqn_files.atomic import write_atomic
+from decadqn_files.private import secrets_dir
 from services import grpc_common
 from services.replay.messages import DEFAULT_TABLE
 from services.replay.server import ReplayServer, ServerConfig, TableConfig
@@ -20,7 +23,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--host", default="127.0.0.1",
                    help="address to bind (default 127.0.0.1; a non-loopback address needs a token)")
     p.add_argument("--port", type=int, default=0, help="port to bind; 0 picks a free one (printed)")
-    p.add_argument("--token-file", help=f"file holding the bearer token (default: ${grpc_common.TOKEN_ENV}, if set)")
+    p.add_argument("--token-file", help=f"file holding the bearer token (default: ${grpc_common.TOKEN_ENV}, if set; "
+                                        "else a new token is generated and its file's path printed)")
+    p.add_argument("--no-auth", action="store_true",
+                   help="serve without a token (loopback only): any local user can then insert and sample")
     p.add_argument("--tls-cert", help="PEM certificate (chain) of the server; enables TLS with --tls-key")
     p.add_argument("--tls-key", help="PEM private key of the server")
     p.add_argument("--table", default=DEFAULT_TABLE, help=f"table name (default {DEFAULT_TABLE})")
@@ -60,8 +66,14 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(sys.argv[1:] if argv is None else argv)
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     try:
+        token = grpc_common.load_token(args.token_file)
+        if args.no_auth and token:
+            raise ValueError("--no-auth with a token (--token-file or $DECADQN_TOKEN): choose one")
+        generated = token is None and not args.no_auth
+        if generated:
+            token = secrets.token_urlsafe(32)
         config = ServerConfig(
-            host=args.host, port=args.port, token=grpc_common.load_token(args.token_file),
+            host=args.host, port=args.port, token=token,
             tls_cert=args.tls_cert, tls_key=args.tls_key,
             tables=[TableConfig(name=args.table, max_size=args.max_size, min_size=args.min_size,
                                 samples_per_insert=args.samples_per_insert, error_buffer=args.error_buffer,
@@ -73,6 +85,9 @@ def main(argv: list[str] | None = None) -> int:
         )
         server = ReplayServer(config)
         port = server.start()
+        token_file = None
+        if generated:
+            token_file = write_atomic(secrets_dir() / f"replay-{port}.token", token + "\n", mode=0o600)
     except (ValueError, PermissionError, OSError, RuntimeError) as err:
         print(f"decadqn replay: {err}", file=sys.stderr)
         return 2
@@ -90,10 +105,14 @@ def main(argv: list[str] | None = None) -> int:
     details = ["tls" if args.tls_cert else "plaintext", "token auth" if config.token else "no auth"]
     if server.metrics_port:
         details.append(f"metrics on {grpc_common.host_port(args.metrics_host, server.metrics_port)}")
+    if token_file is not None:
+        details.append(f"token in {token_file} (clients: --token-file or ${grpc_common.TOKEN_ENV})")
     print(f"replay: {', '.join(details)}", flush=True)
     while not stop.wait(0.2):  # a timed wait, so the signal handler gets to run promptly
         pass
     server.stop()
+    if token_file is not None:
+        token_file.unlink(missing_ok=True)
     print("replay stopped", flush=True)
     return 0
 

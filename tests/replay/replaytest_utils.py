@@ -34,10 +34,13 @@ class ServerProcess:
 
     def __init__(self, *args: str, env: dict | None = None, port: int = 0, ready_timeout: float = 120.0):
         self.port = port
-        self.args = ["--port", str(port), *args]
         # A token in the developer's environment must not leak into servers meant to run without one.
         inherited = {k: v for k, v in os.environ.items() if k != "DECADQN_TOKEN"}
         self.env = {**inherited, **(env or {})}
+        # Tests that are not about auth run without it (the default would generate a token).
+        no_auth = "--token-file" not in args and "DECADQN_TOKEN" not in self.env and "--auth" not in args
+        args = tuple(a for a in args if a != "--auth")
+        self.args = ["--port", str(port), *args, *(["--no-auth"] if no_auth else [])]
         self.lines: list[str] = []
         self.proc = subprocess.Popen([sys.executable, "-m", "services.replay.cli", *self.args],
                                      stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=self.env)

@@ -1,7 +1,9 @@
 """Bearer-token auth, TLS, the loopback-only default and the standard health service."""
 import datetime
 import ipaddress
+from pathlib import Path
 import shutil
+import stat
 import subprocess
 
 import grpc
@@ -94,7 +96,7 @@ def test_token_comes_from_env_or_file(tmp_path, monkeypatch):
 
 
 def test_public_bind_needs_a_token(tmp_path):
-    result = run_cli("--host", "0.0.0.0", "--port", "0")
+    result = run_cli("--host", "0.0.0.0", "--port", "0", "--no-auth")
     assert result.returncode == 2 and "without a token" in result.stderr
     with ServerProcess("--host", "0.0.0.0", "--log-level", "WARNING", env={"DECADQN_TOKEN": "t0ken"}) as server:
         port = server.port
@@ -136,3 +138,22 @@ def test_health_serving_on_plaintext_loopback():
             _health(channel, "no.such.Service")
         assert err.value.code() == grpc.StatusCode.NOT_FOUND
         channel.close()
+
+
+def test_a_standalone_server_without_a_token_generates_one_in_a_private_file(tmp_path):
+    """Before: no token on loopback meant no auth, so any local user could insert and sample."""
+    env = {"XDG_CACHE_HOME": str(tmp_path / "cache")}
+    with ServerProcess("--spec", spec_file(tmp_path, SMALL), "--auth", "--log-level", "WARNING", env=env) as server:
+        line = next(l for l in server.lines if l.startswith("replay: "))
+        assert "token auth" in line and "token in " in line, line
+        path = Path(line.split("token in ", 1)[1].split(" (", 1)[0])
+        assert path.is_relative_to(tmp_path / "cache" / "decadqn" / "secrets")
+        assert stat.S_IMODE(path.stat().st_mode) == 0o600
+        assert stat.S_IMODE(path.parent.stat().st_mode) == 0o700
+        with ReplayClient(server.target, timeout=60, retries=1) as anonymous:
+            assert status_of(anonymous.info) == grpc.StatusCode.UNAUTHENTICATED
+        with ReplayClient(server.target, token_file=str(path), timeout=60) as client:
+            client.insert(batch_of([1], SMALL))
+            assert client.info().size == 1
+        assert server.stop() == 0
+    assert not path.exists(), "the token file outlives the server"

@@ -1,0 +1,50 @@
+"""Per-user private directories and exclusive temporary files (decadqn_files)."""
+import os
+import stat
+
+import pytest
+
+from decadqn_files.atomic import open_exclusive, write_atomic
+from decadqn_files.private import private_dir, resolve_compile_cache
+from services.role_base import jax_env
+
+
+def test_the_default_compile_cache_is_private_to_the_user(tmp_path, monkeypatch):
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    env = jax_env(1, "user")
+    path = env["JAX_COMPILATION_CACHE_DIR"]
+    assert path == str(tmp_path / "cache" / "decadqn" / "jax")
+    assert stat.S_IMODE(os.stat(path).st_mode) == 0o700
+    assert "JAX_COMPILATION_CACHE_DIR" not in jax_env(1, "")
+    assert resolve_compile_cache(str(tmp_path / "team")) == str(tmp_path / "team")
+
+
+def test_a_private_dir_refuses_a_symlink_or_another_owner_and_closes_a_wide_one(tmp_path):
+    target = tmp_path / "elsewhere"
+    target.mkdir()
+    (tmp_path / "link").symlink_to(target)
+    with pytest.raises(PermissionError, match="symlink"):
+        private_dir(tmp_path / "link")
+    wide = tmp_path / "wide"
+    wide.mkdir(mode=0o777)
+    os.chmod(wide, 0o777)
+    assert stat.S_IMODE(os.stat(private_dir(wide)).st_mode) == 0o700
+    if os.getuid() == 0:  # only root can hand a directory to another user
+        theirs = tmp_path / "theirs"
+        theirs.mkdir()
+        os.chown(theirs, 65534, 65534)
+        with pytest.raises(PermissionError, match="belongs to uid 65534"):
+            private_dir(theirs)
+
+
+def test_temporary_files_are_opened_exclusively_and_never_through_a_symlink(tmp_path):
+    victim = tmp_path / "victim"
+    victim.write_text("keep me")
+    planted = tmp_path / "planted"
+    planted.symlink_to(victim)
+    with pytest.raises(FileExistsError):
+        with open_exclusive(planted) as f:
+            f.write(b"overwritten")
+    assert victim.read_text() == "keep me"
+    out = write_atomic(tmp_path / "token", "secret\n", mode=0o600)
+    assert out.read_text() == "secret\n" and stat.S_IMODE(out.stat().st_mode) == 0o600
