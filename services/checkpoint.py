@@ -23,7 +23,10 @@ from decadqn_files.atomic import write_atomic
 log = logging.getLogger(__name__)
 
 FORMAT = "decadqn-learner-checkpoint"
-VERSION = 1
+# v2: the state is a msgpack body stored beside its sha256, so a flipped bit is found at
+# load instead of training on from corrupt parameters. v1 files (no checksum) still load.
+VERSION = 2
+_READABLE = (1, 2)
 _NAME = re.compile(r"^ckpt-(\d{10})\.msgpack$")
 
 
@@ -33,6 +36,11 @@ class CheckpointError(RuntimeError):
 
 class CheckpointMismatch(CheckpointError):
     """A readable checkpoint of other networks (a different config): never set aside."""
+
+
+class CheckpointUnreadable(CheckpointError):
+    """The file could not be read (permission, I/O error): says nothing against its bytes,
+    so it is never set aside; the role fails instead of starting from step 0."""
 
 
 def _host(tree: Any) -> Any:
@@ -61,13 +69,13 @@ def save(directory: str | os.PathLike, train_state: Any, key: Any, counters: dic
     d = Path(directory)
     d.mkdir(parents=True, exist_ok=True)
     step = int(counters["grad_steps"])
-    payload = {
-        "format": FORMAT, "version": VERSION,
+    body = serialization.msgpack_serialize({
         "train": serialization.to_state_dict(_host(train_state)),
         "key": np.asarray(jax.device_get(key)),
         "counters": {k: int(v) for k, v in counters.items()},
         "config": config_yaml,
-    }
+    })
+    payload = {"format": FORMAT, "version": VERSION, "sha256": hashlib.sha256(body).hexdigest(), "body": body}
     final = write_atomic(d / f"ckpt-{step:010d}.msgpack", serialization.msgpack_serialize(payload), durable=True)
     for old in list_checkpoints(d)[:-keep]:
         old.unlink(missing_ok=True)
@@ -77,11 +85,23 @@ def save(directory: str | os.PathLike, train_state: Any, key: Any, counters: dic
 def load(path: str | os.PathLike, train_template: Any) -> tuple[Any, np.ndarray, dict, str]:
     """(train_state shaped like train_template, key, counters, config yaml). Raises CheckpointError."""
     try:
-        payload = serialization.msgpack_restore(Path(path).read_bytes())
-    except (OSError, ValueError, TypeError) as err:
-        raise CheckpointError(f"{path}: unreadable: {err}") from err
-    if not isinstance(payload, dict) or payload.get("format") != FORMAT or payload.get("version") != VERSION:
-        raise CheckpointError(f"{path}: not a {FORMAT} v{VERSION} file")
+        data = Path(path).read_bytes()
+    except OSError as err:
+        raise CheckpointUnreadable(f"{path}: cannot be read: {err}") from err
+    try:
+        payload = serialization.msgpack_restore(data)
+    except (ValueError, TypeError, KeyError) as err:  # msgpack raises several kinds on garbage
+        raise CheckpointError(f"{path}: not msgpack: {err}") from err
+    if not isinstance(payload, dict) or payload.get("format") != FORMAT or payload.get("version") not in _READABLE:
+        raise CheckpointError(f"{path}: not a {FORMAT} v{'/v'.join(map(str, _READABLE))} file")
+    if payload["version"] >= 2:
+        body = payload.get("body")
+        if not isinstance(body, bytes) or hashlib.sha256(body).hexdigest() != payload.get("sha256"):
+            raise CheckpointError(f"{path}: checksum mismatch (sha256 of the state differs from the stored one)")
+        try:
+            payload = serialization.msgpack_restore(body)
+        except (ValueError, TypeError, KeyError) as err:
+            raise CheckpointError(f"{path}: state body is not msgpack: {err}") from err
     try:
         train = serialization.from_state_dict(train_template, payload["train"])
     except (ValueError, KeyError, TypeError) as err:
@@ -98,14 +118,21 @@ def _check_shapes(template: Any, restored: Any, path) -> None:
 
 
 def load_latest(directory: str | os.PathLike, train_template: Any):
-    """The newest readable checkpoint as load() returns it plus its path, or None. An
-    unreadable file is set aside (*.corrupt) and the next older one tried."""
-    for path in reversed(list_checkpoints(directory)):
+    """The newest valid checkpoint as load() returns it plus its path, or None when there
+    is none. A file whose bytes fail their checks (format, checksum) is set aside
+    (*.corrupt) and the next older one tried; a file that cannot be read, or one of other
+    networks, raises. So does a directory whose every checkpoint is corrupt: starting from
+    step 0 (and resetting replay's limiter to match) would silently throw the run away."""
+    candidates = list_checkpoints(directory)
+    for path in reversed(candidates):
         try:
             return (*load(path, train_template), path)
-        except CheckpointMismatch:
+        except (CheckpointMismatch, CheckpointUnreadable):
             raise
         except CheckpointError as err:
             log.error("%s; setting it aside", err)
             path.rename(path.with_name(path.name + ".corrupt"))
+    if candidates:
+        raise CheckpointError(f"{directory}: all {len(candidates)} learner checkpoints are corrupt (set aside as "
+                              "*.corrupt); refusing to start from step 0. Move them away to start afresh.")
     return None

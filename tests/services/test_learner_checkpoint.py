@@ -83,8 +83,9 @@ def test_restore_continues_exactly(trained, tmp_path):
 def test_checkpoint_holds_the_config_and_no_temporary_files(trained, tmp_path):
     path = trained.save(tmp_path)
     payload = serialization.msgpack_restore(path.read_bytes())
-    assert payload["format"] == ckpt.FORMAT
-    assert yaml.safe_load(payload["config"])["train"]["lr"] == trained.cfg.train.lr
+    assert payload["format"] == ckpt.FORMAT and payload["version"] == 2
+    body = serialization.msgpack_restore(payload["body"])
+    assert yaml.safe_load(body["config"])["train"]["lr"] == trained.cfg.train.lr
     assert [p.name for p in tmp_path.iterdir()] == [path.name]
 
 
@@ -108,3 +109,36 @@ def test_checkpoint_of_other_networks_is_refused_and_kept(trained, tmp_path):
     with pytest.raises(ckpt.CheckpointMismatch, match="ckpt-"):
         other.restore(tmp_path)
     assert path.exists()
+
+
+def test_a_flipped_bit_fails_the_checksum_and_the_file_is_set_aside(trained, tmp_path):
+    """Before the checksum, a bit flipped inside a parameter array restored silently."""
+    older = trained.save(tmp_path / "a")
+    data = bytearray(older.read_bytes())
+    data[len(data) // 2] ^= 0x10  # inside the parameters
+    newer = older.with_name("ckpt-9999999999.msgpack")
+    newer.write_bytes(bytes(data))
+    with pytest.raises(ckpt.CheckpointError, match="checksum"):
+        ckpt.load(newer, jax.device_get(trained.state))
+    fresh = LearnerCore(trained.cfg)
+    assert fresh.restore(tmp_path / "a") == older
+    assert (newer.parent / (newer.name + ".corrupt")).exists()
+
+
+def test_a_checkpoint_that_cannot_be_read_fails_the_restore_and_stays(trained, tmp_path):
+    """Before: a read error (permission, I/O) set the file aside and the learner started
+    from step 0. A directory in the checkpoint's place reads with an OSError even as root."""
+    good = trained.save(tmp_path)
+    unreadable = good.with_name("ckpt-9999999999.msgpack")
+    unreadable.mkdir()
+    fresh = LearnerCore(trained.cfg)
+    with pytest.raises(ckpt.CheckpointUnreadable, match="cannot be read"):
+        fresh.restore(tmp_path)
+    assert unreadable.is_dir() and good.exists() and not list(tmp_path.glob("*.corrupt"))
+
+
+def test_only_corrupt_checkpoints_refuse_a_start_from_step_0(trained, tmp_path):
+    path = trained.save(tmp_path)
+    path.write_bytes(b"garbage")
+    with pytest.raises(ckpt.CheckpointError, match="all 1 learner checkpoints are corrupt"):
+        LearnerCore(trained.cfg).restore(tmp_path)
