@@ -8,7 +8,11 @@ retry the old address reconnect too.
 """
 from __future__ import annotations
 
+import json
+import os
 import time
+
+from decadqn_files.atomic import write_atomic
 
 REGISTRY_NAME = "decadqn-registry"
 # claim()'s answer while the run is held (hold()): not spent, ask again later.
@@ -16,14 +20,31 @@ HELD = -1
 
 
 class Registry:
-    """Run as a Ray actor (num_cpus=0): role -> address, and start counts per role."""
+    """Run as a Ray actor (num_cpus=0): role -> address, and start counts per role.
 
-    def __init__(self):
+    With a state_path (a file in the run directory) every change is written there and a
+    registry that Ray restarts (its process or its node lost) reads it back: without it the
+    restarted registry would forget the addresses, the start counts and the rollout budget
+    spent, and every actor's next claim would fail."""
+
+    _FIELDS = ("_addresses", "_starts", "_claimed", "_hold", "_held_claims")
+
+    def __init__(self, state_path: str | None = None):
         self._addresses: dict[str, str] = {}
         self._starts: dict[str, int] = {}
         self._claimed: int | None = None
         self._hold: int | None = None
         self._held_claims = 0
+        self._path = state_path
+        if state_path and os.path.exists(state_path):
+            with open(state_path) as f:
+                saved = json.load(f)
+            for name in self._FIELDS:
+                setattr(self, name, saved[name.lstrip("_")])
+
+    def _save(self) -> None:
+        if self._path:
+            write_atomic(self._path, json.dumps({name.lstrip("_"): getattr(self, name) for name in self._FIELDS}))
 
     # Rollout budget: an actor claims its next rollout's sequences before running it, so
     # that all actors together run exactly the run's env steps, as the fused trainer does.
@@ -33,6 +54,7 @@ class Registry:
         steps the actors took count even when a crash lost their sequences."""
         if self._claimed is None:
             self._claimed = inserted
+            self._save()
 
     def claim(self, n: int, limit: int) -> int | None:
         """Reserve n sequences; returns how many were claimed before (the global step the
@@ -45,6 +67,7 @@ class Registry:
             self._held_claims += 1
             return HELD
         before, self._claimed = self._claimed, self._claimed + n
+        self._save()
         return before
 
     def claimed(self) -> int:
@@ -57,6 +80,7 @@ class Registry:
         """Refuse claims beyond `at` sequences (HELD) until hold(None)."""
         self._hold = at
         self._held_claims = 0
+        self._save()
 
     def held(self) -> bool:
         """Whether an actor has been refused at the hold since it was set."""
@@ -64,6 +88,7 @@ class Registry:
 
     def set(self, role: str, address: str) -> None:
         self._addresses[role] = address
+        self._save()
 
     def get(self, role: str) -> str | None:
         return self._addresses.get(role)
@@ -71,6 +96,7 @@ class Registry:
     def started(self, role: str) -> int:
         """Count one start of `role`; returns how many there were (1 on the first)."""
         self._starts[role] = self._starts.get(role, 0) + 1
+        self._save()
         return self._starts[role]
 
     def starts(self) -> dict[str, int]:

@@ -31,6 +31,7 @@ log = logging.getLogger("decadqn.driver")
 
 RUN_FILE = "run.json"
 TOKEN_FILE = "token"
+REGISTRY_STATE = "registry.json"
 
 
 class RoleFailed(RuntimeError):
@@ -72,9 +73,12 @@ class Poller:
     ref: object = None
     status: dict = field(default_factory=dict)
     failures: int = 0
+    last_error: str | None = None
 
     def collect(self):
-        """The role's answer if the last poll finished, else None; a new poll is sent."""
+        """The role's answer if the last poll finished, else None; a new poll is sent. A
+        poll that failed with the actor (crashed, restarting, or dead for good) keeps its
+        error as the role's last; RestartWatch decides when that fails the run."""
         answer = None
         if self.ref is not None:
             ready, _ = ray.wait([self.ref], timeout=0)
@@ -85,9 +89,48 @@ class Poller:
                 self.status = answer["status"]
             except ray.exceptions.RayActorError as err:
                 self.failures += 1
+                self.last_error = str(err)
                 log.warning("%s: %s", self.name, str(err).splitlines()[0])
+                if _dead_for_good(self.handle):
+                    raise RoleFailed(f"{self.name} is dead and Ray will not restart it "
+                                     f"(services.max_restarts); its last error:\n{self.last_error}") from None
         self.ref = self.handle.poll.remote()
         return answer
+
+
+def _dead_for_good(handle) -> bool:
+    """Whether Ray has given up on the actor (state DEAD, not RESTARTING)."""
+    try:
+        from ray._private.state import actors
+
+        return actors(handle._actor_id.hex()).get("State") == "DEAD"
+    except Exception:  # noqa: BLE001 - a private API: without it only the restart window applies
+        return False
+
+
+class RestartWatch:
+    """Fails the run when a role starts more than `limit` times within `window_s` seconds:
+    a role that crashes as it starts (a bad checkpoint, a port it cannot bind) would
+    otherwise be restarted by Ray for ever while the run makes no progress. Counts come
+    from the registry, which every role tells when it starts."""
+
+    def __init__(self, limit: int, window_s: float):
+        self.limit, self.window_s = limit, window_s
+        self._seen: dict[str, int] = {}
+        self._times: dict[str, collections.deque] = {}
+
+    def update(self, starts: dict[str, int], now: float) -> list[tuple[str, int]]:
+        """(role, restarts within the window) for each role over the limit."""
+        over = []
+        for name, count in starts.items():
+            times = self._times.setdefault(name, collections.deque())
+            times.extend([now] * max(0, count - self._seen.get(name, 1)))
+            self._seen[name] = max(count, self._seen.get(name, 1))
+            while times and times[0] < now - self.window_s:
+                times.popleft()
+            if self.limit >= 0 and len(times) > self.limit:
+                over.append((name, len(times)))
+        return over
 
 
 class DistributedRun:
@@ -106,6 +149,7 @@ class DistributedRun:
         self.actors: list = []
         self.evaluator = None
         self.pollers: dict[str, Poller] = {}
+        self._restarts = RestartWatch(self.sc.restart_limit, self.sc.restart_window_s)
         self.tests: list[dict] = []
         self._held_logged = False
         self._pending = {"rollouts": [], "updates": {}}
@@ -128,7 +172,10 @@ class DistributedRun:
         env = make_env(cfg.env)
         spec = table_spec(cfg, env.spec, critic_hidden_size(build(cfg, env.spec)))
         common = dict(namespace=self.namespace, mode=self.mode, token=self.token, run_dir=str(self.run.path))
-        self.registry = ray_roles.start_registry(self.namespace, self._opts("registry"))
+        # The registry's state lives for one session (a resumed run starts its budget from replay).
+        state = self.run.path / REGISTRY_STATE
+        state.unlink(missing_ok=True)
+        self.registry = ray_roles.start_registry(self.namespace, self._opts("registry"), str(state))
         if sc.replay_address:
             from services.replay.client import ReplayClient
 
@@ -200,7 +247,16 @@ class DistributedRun:
         return max(1, t.log_interval // per_it) * per_it
 
     # -- poll ----------------------------------------------------------------------
+    def _check_restarts(self) -> None:
+        starts = ray.get(self.registry.starts.remote(), timeout=60)
+        for name, count in self._restarts.update(starts, time.monotonic()):
+            p = self.pollers.get(name)
+            last = (p.last_error if p is not None else None) or "(no error reached the driver)"
+            raise RoleFailed(f"{name} restarted {count} times within {self.sc.restart_window_s:g}s "
+                             f"(services.restart_limit={self.sc.restart_limit}); its last error:\n{last}")
+
     def _collect(self) -> None:
+        self._check_restarts()
         for name, p in self.pollers.items():
             answer = p.collect()
             if answer is None:

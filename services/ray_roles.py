@@ -137,9 +137,9 @@ def role_env(sc: RC.ServicesConfig, threads: int | None = None) -> dict:
     return {"env_vars": env}
 
 
-def start_registry(namespace: str, options: dict | None = None):
+def start_registry(namespace: str, options: dict | None = None, state_path: str | None = None):
     return ray.remote(Registry).options(name=REGISTRY_NAME, namespace=namespace, num_cpus=0, max_restarts=-1,
-                                        **(options or {})).remote()
+                                        **(options or {})).remote(state_path)
 
 
 def start_loop_role(kind: str, cfg: C.Config, *, namespace: str, mode: str, token: str, run_dir: str,

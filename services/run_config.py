@@ -66,8 +66,12 @@ class ServicesConfig:
     compile_cache: str = "user"
     # Seconds between polls of the roles by the driver (progress bar, curve rows).
     poll_interval_s: float = 1.0
-    # Ray actor restarts per role after a crash (-1: unlimited).
+    # Ray actor restarts per role after a crash (-1: unlimited; a lost node's roles restart too).
     max_restarts: int = -1
+    # The run fails, with the role's last error, when a role restarts more than
+    # restart_limit times within restart_window_s (a crash loop); -1: never.
+    restart_limit: int = 5
+    restart_window_s: float = 600.0
     # Prometheus exporter settings of every role; parsed and checked by services.metrics.
     metrics: dict = dataclasses.field(default_factory=dict)
 
@@ -98,7 +102,9 @@ def validate(sc: ServicesConfig, cfg: Config) -> ServicesConfig:
         raise ConfigError(
             f"services.error_buffer_rollouts: must be >= 1 (the learner's last updates need one rollout of "
             f"slack), got {sc.error_buffer_rollouts}")
-    for key in ("connect_timeout_s", "reconnect_timeout_s", "poll_interval_s"):
+    if sc.restart_limit < -1:
+        raise ConfigError(f"services.restart_limit: must be >= -1 (-1: no limit), got {sc.restart_limit}")
+    for key in ("connect_timeout_s", "reconnect_timeout_s", "poll_interval_s", "restart_window_s"):
         if not getattr(sc, key) > 0:
             raise ConfigError(f"services.{key}: must be > 0, got {getattr(sc, key)}")
     for role in ("learner", "actor", "replay", "evaluator"):
