@@ -51,7 +51,8 @@ class ActorLoop(Worker):
         # run until stopped).
         self._claim = claim
         self._replay_resolve, self._token = replay_resolve, token
-        self.params = VariableClient(params_resolve, token=token, timeout=self.sc.connect_timeout_s)
+        self.params = VariableClient(params_resolve, token=token, timeout=self.sc.connect_timeout_s,
+                                     **RC.client_tls(self.sc))
         self._stats: collections.deque = collections.deque(maxlen=100_000)
         self._stats_lock = threading.Lock()
         self.rollouts = 0
@@ -90,7 +91,8 @@ class ActorLoop(Worker):
         return jax.jit(act, donate_argnums=(1, 2)), copy(carry), copy(tail), key
 
     def _connect_replay(self):
-        client = ReplayClient(self._replay_resolve(), token=self._token, timeout=self.sc.connect_timeout_s)
+        client = ReplayClient(self._replay_resolve(), token=self._token, timeout=self.sc.connect_timeout_s,
+                              **RC.client_tls(self.sc))
         self._client = client
         info = client.info()
         self.global_inserts = max(self.global_inserts, int(info.inserts))

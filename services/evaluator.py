@@ -29,7 +29,8 @@ class EvaluatorLoop(Worker):
         self.log = role_logger(run_dir, "evaluator")
         super().__init__("evaluator", self.log)
         self.cfg, self.sc = cfg, RC.parse(cfg)
-        self.params = VariableClient(params_resolve, token=token, timeout=self.sc.connect_timeout_s)
+        self.params = VariableClient(params_resolve, token=token, timeout=self.sc.connect_timeout_s,
+                                     **RC.client_tls(self.sc))
         self.next_test = next_test
         self.state = "starting"
         self._rows: list[dict] = []

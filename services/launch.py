@@ -74,6 +74,7 @@ class Poller:
     status: dict = field(default_factory=dict)
     failures: int = 0
     last_error: str | None = None
+    nodes: list = field(default_factory=list)  # the nodes it ran on, in order (a restart may move it)
 
     def collect(self):
         """The role's answer if the last poll finished, else None; a new poll is sent. A
@@ -87,6 +88,9 @@ class Poller:
             try:
                 answer = ray.get(self.ref)
                 self.status = answer["status"]
+                node = self.status.get("node")
+                if node and (not self.nodes or self.nodes[-1] != node):
+                    self.nodes.append(node)
             except ray.exceptions.RayActorError as err:
                 self.failures += 1
                 self.last_error = str(err)
@@ -179,7 +183,8 @@ class DistributedRun:
         if sc.replay_address:
             from services.replay.client import ReplayClient
 
-            with ReplayClient(sc.replay_address, token=self.token, timeout=sc.connect_timeout_s) as client:
+            with ReplayClient(sc.replay_address, token=self.token, timeout=sc.connect_timeout_s,
+                              **RC.client_tls(sc)) as client:
                 ray.get(self.registry.init_claims.remote(int(client.info().inserts)))
             ray.get(self.registry.set.remote("replay", sc.replay_address))
         else:
@@ -520,6 +525,7 @@ class DistributedRun:
             "sample_age_max": learner_status.get("staleness_max"),
             "target_grad_steps": learner_status.get("target"), "completed": bool(learner_status.get("done")),
             "interrupted": interrupted, "failure": failure, "role_starts": starts,
+            "role_nodes": {name: p.nodes for name, p in self.pollers.items()},
             "learner_checkpoint": learner_status.get("last_checkpoint"),
             "replay": {k: replay_status.get(k) for k in ("size", "inserts", "samples")} if replay_status else None,
         }
@@ -593,15 +599,16 @@ def read_run_file(path: str | Path) -> dict:
 
 
 class Placement:
-    """Ray options per role: the bundles of one placement group (cluster mode)."""
+    """Ray options per role: its bundle of a placement group (cluster mode)."""
 
-    def __init__(self, pg, index: dict[str, int]):
-        self.pg, self.index = pg, index
+    def __init__(self, index: dict[str, tuple[object, int]]):
+        self.index = index
 
     def options(self, role: str) -> dict:
         from ray.util.scheduling_strategies import PlacementGroupSchedulingStrategy
 
         if role not in self.index:
             return {}
+        pg, bundle = self.index[role]
         return {"scheduling_strategy": PlacementGroupSchedulingStrategy(
-            placement_group=self.pg, placement_group_bundle_index=self.index[role])}
+            placement_group=pg, placement_group_bundle_index=bundle)}

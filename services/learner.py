@@ -138,8 +138,8 @@ class BatchStream:
     groups ahead. Reconnects (re-resolving the address) when replay goes away."""
 
     def __init__(self, resolve, token: str | None, batch_size: int, group: int, prefetch: int, depth: int,
-                 reconnect_timeout_s: float, connect_timeout_s: float, log):
-        self._resolve, self._token = resolve, token
+                 reconnect_timeout_s: float, connect_timeout_s: float, log, tls: dict | None = None):
+        self._resolve, self._token, self._tls = resolve, token, tls or {}
         self.batch_size, self.group, self.prefetch = batch_size, group, prefetch
         self._reconnect_timeout, self._connect_timeout = reconnect_timeout_s, connect_timeout_s
         self.log = log
@@ -174,7 +174,7 @@ class BatchStream:
         down_since = None
         while not self._stop.is_set():
             try:
-                client = ReplayClient(self._resolve(), token=self._token, timeout=self._connect_timeout)
+                client = ReplayClient(self._resolve(), token=self._token, timeout=self._connect_timeout, **self._tls)
                 # A batch may wait for the rate limiter as long as it takes (actors restarting, a
                 # held run): math.inf, not None, which would mean the client's short default and
                 # end the run after reconnect_timeout_s of normal waiting.
@@ -268,24 +268,26 @@ class LearnerLoop(Worker):
             if change:
                 self.log.info("replay's rate limiter aligned to %d updates (%+d sequences)", core.grad_steps, change)
         self.core = core
-        self.server = ParameterServer(self.host, self._port, token=self._token)
+        self.server = ParameterServer(self.host, self._port, token=self._token, **RC.server_tls(sc))
         try:
             self.server.start()
         except (RuntimeError, OSError):  # the previous port is taken: any free one, found again through the registry
-            self.server = ParameterServer(self.host, 0, token=self._token)
+            self.server = ParameterServer(self.host, 0, token=self._token, **RC.server_tls(sc))
             self.server.start()
         self.address = self.server.address
         self._publish()
         if self._on_address is not None:
             self._on_address(self.address)
         self.log.info("parameters served on %s (epoch %d)", self.address, self.server.epoch)
-        self._info = ReplayClient(self._replay_resolve(), token=self._token, timeout=sc.connect_timeout_s)
+        self._info = ReplayClient(self._replay_resolve(), token=self._token, timeout=sc.connect_timeout_s,
+                                  **RC.client_tls(sc))
         self._refresh_env_steps()
         publish_every = RC.publish_every(cfg, sc)
         last_publish, last_ckpt = core.grad_steps, time.monotonic()
         self.state = "waiting for data"
         self._stream = BatchStream(self._replay_resolve, self._token, cfg.train.batch_size, core.group,
-                                   sc.prefetch, 1, sc.reconnect_timeout_s, sc.connect_timeout_s, self.log)
+                                   sc.prefetch, 1, sc.reconnect_timeout_s, sc.connect_timeout_s, self.log,
+                                   tls=RC.client_tls(sc))
         first = True
         last_batch = time.monotonic()
         starved, waited = False, 0.0

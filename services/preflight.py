@@ -13,17 +13,30 @@ class PreflightError(RuntimeError):
     pass
 
 
+def check_exposure(sc, hosts) -> None:
+    """Refuse services reachable beyond loopback without TLS, unless services.plaintext
+    says so: the run's token and every trajectory would cross the network in clear."""
+    exposed = sorted({h for h in hosts if h and not grpc_common.is_loopback(h)})
+    if exposed and not sc.tls_cert and not sc.plaintext:
+        raise PreflightError(
+            f"the run's services would listen on {', '.join(exposed)} (not loopback) without TLS: set "
+            f"services.tls_cert, services.tls_key and services.tls_ca, or services.plaintext=true on a trusted "
+            f"network")
+
+
 def check_replay(address: str, token: str | None, spec: TableSpec | None, timeout: float,
-                 token_source: str = "the run's token") -> replay_pb2.TableInfo:
+                 token_source: str = "the run's token", tls: dict | None = None) -> replay_pb2.TableInfo:
     """One connection attempt and one Info call, no retries: a run pointed at the wrong
     place should say so in seconds, not after minutes of backoff."""
-    channel = grpc_common.open_channel(address, token=token)
+    channel = grpc_common.open_channel(address, token=token, **(tls or {}))
     try:
         try:
             grpc.channel_ready_future(channel).result(timeout=timeout)
         except grpc.FutureTimeoutError:
             raise PreflightError(f"services.replay_address: replay service at {address} is unreachable "
-                                 f"(no connection within {timeout:g}s)") from None
+                                 f"(no connection within {timeout:g}s"
+                                 f"{'; with TLS: does its certificate verify with services.tls_ca?' if tls else ''})"
+                                 ) from None
         stub = replay_pb2_grpc.ReplayServiceStub(channel)
         try:
             info = stub.Info(replay_pb2.InfoRequest(), timeout=timeout)

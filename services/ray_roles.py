@@ -66,11 +66,13 @@ class LoopRole:
         else:
             raise ValueError(f"unknown role {kind!r}")
         self.incarnation = incarnation
+        self.loop.log.info("%s start %d on node %s", name, incarnation, _node())
         self.loop.start()
 
     def poll(self) -> dict:
         """Status plus what accumulated since the last poll (curve material)."""
-        return {"status": {**self.loop.status(), "incarnation": self.incarnation}, "data": self.loop.drain()}
+        return {"status": {**self.loop.status(), "incarnation": self.incarnation, "node": _node()},
+                "data": self.loop.drain()}
 
     def call(self, method: str, *args):
         return getattr(self.loop, method)(*args)
@@ -96,11 +98,13 @@ class ReplayRole:
                                port=previous_port(namespace, "replay", host), token=token,
                                checkpoint_dir=os.path.join(run_dir, "checkpoints", "replay"), run_dir=run_dir,
                                metrics_name=os.path.basename(run_dir.rstrip("/")))
+        self.host.log.info("replay start %d on node %s", self.incarnation, _node())
         ray.get(reg.init_claims.remote(self.host.info()["inserts"]))
         ray.get(reg.set.remote("replay", self.host.address))
 
     def poll(self) -> dict:
-        return {"status": {**self.host.info(), "incarnation": self.incarnation, "error": None}, "data": None}
+        return {"status": {**self.host.info(), "incarnation": self.incarnation, "error": None, "node": _node()},
+                "data": None}
 
     def checkpoint(self) -> str | None:
         return self.host.checkpoint()
@@ -111,6 +115,11 @@ class ReplayRole:
     def stop(self, timeout: float = 60.0) -> dict:
         self.host.stop()
         return {"status": self.host.info(), "data": None}
+
+
+def _node() -> str:
+    """The address of the node this role runs on (where it was placed)."""
+    return ray.util.get_node_ip_address()
 
 
 def _align_replay(namespace: str, consumed: int) -> int | None:

@@ -24,7 +24,8 @@ def server_config(cfg: C.Config, spec: TableSpec, *, host: str, port: int, token
                         samples_per_insert=RC.samples_per_insert(cfg, sc), error_buffer=RC.error_buffer(cfg, sc),
                         spec=spec, seed=t.seed)
     return ServerConfig(host=host, port=port, tables=[table], token=token, checkpoint_dir=checkpoint_dir,
-                        checkpoint_interval_s=sc.replay_checkpoint_interval_s, checkpoint_keep=sc.keep_checkpoints)
+                        checkpoint_interval_s=sc.replay_checkpoint_interval_s, checkpoint_keep=sc.keep_checkpoints,
+                        **RC.server_tls(sc))
 
 
 class ReplayHost:

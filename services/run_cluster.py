@@ -3,9 +3,11 @@
     ray job submit --working-dir . -- decadqn train --mode cluster --config ... \\
         --set run.run_dir=/shared/runs
 
-The roles are placed through one placement group (a bundle per role; PACK by default, so
-a small cluster keeps gRPC traffic on one node when it can), they bind the address of the
-node they land on, and they find each other through the run's registry actor (named Ray
+The roles are placed through placement groups, a bundle per role (services.placement: one
+PACK group by default, so a small cluster keeps gRPC traffic on one node when it can;
+learner and replay can get a STRICT_PACK group of their own, actors can SPREAD, and custom
+node resources pin either side to chosen nodes). They bind the address of the node they
+land on, and they find each other through the run's registry actor (named Ray
 actors), never through hard-coded addresses. The run directory must be reachable by the
 roles that write it (learner and replay checkpoints, logs): a shared filesystem, or the
 head node for a single-node cluster.
@@ -26,16 +28,24 @@ from services.run_local import namespace_for
 PLACEMENT_TIMEOUT_S = 120.0
 
 
-def bundles(cfg: C.Config) -> tuple[list[dict], dict[str, int]]:
+def groups(cfg: C.Config) -> list[tuple[str, list[tuple[str, dict]]]]:
+    """The run's placement groups: (strategy, [(role, bundle)]), per services.placement."""
     sc = RC.parse(cfg)
-    roles = [("learner", sc.cpus.learner)]
+    pl = sc.placement
+
+    def bundle(cpus: float, resource: str) -> dict:
+        # A bundle cannot be empty: a role that reserves no CPU still gets a token share.
+        return {"CPU": max(cpus, 0.01), **({resource: 0.01} if resource else {})}
+
+    services = [("learner", bundle(sc.cpus.learner, pl.services_resource))]
     if not sc.replay_address:
-        roles.append(("replay", sc.cpus.replay))
-    roles += [(f"actor{i}", sc.cpus.actor) for i in range(sc.num_actors)]
+        services.append(("replay", bundle(sc.cpus.replay, pl.services_resource)))
+    workers = [(f"actor{i}", bundle(sc.cpus.actor, pl.actors_resource)) for i in range(sc.num_actors)]
     if cfg.train.test_interval > 0:
-        roles.append(("evaluator", sc.cpus.evaluator))
-    # A bundle cannot be empty: a role that reserves no CPU still gets a token share.
-    return [{"CPU": max(cpus, 0.01)} for _, cpus in roles], {name: i for i, (name, _) in enumerate(roles)}
+        workers.append(("evaluator", bundle(sc.cpus.evaluator, pl.actors_resource)))
+    if pl.learner_with_replay:
+        return [("STRICT_PACK", services), (pl.strategy, workers)]
+    return [(pl.strategy, services + workers)]
 
 
 def probe_cluster(address: str | None = None, timeout: float = 30.0) -> str:
@@ -80,6 +90,15 @@ def probe_cluster(address: str | None = None, timeout: float = 30.0) -> str:
     return gcs
 
 
+def service_hosts(sc: RC.ServicesConfig) -> list[str]:
+    """The addresses the run's services will bind: services.host, or every live node's."""
+    import ray
+
+    if sc.host:
+        return [sc.host]
+    return [n["NodeManagerAddress"] for n in ray.nodes() if n.get("Alive")]
+
+
 def connect() -> None:
     """Join the running cluster (inside `ray job submit`, RAY_ADDRESS points at it). Named
     actors are always looked up with the run's namespace, so none is set here."""
@@ -101,19 +120,29 @@ def run(cfg: C.Config, run: RunDir, progress: bool | None = None, hold_at_env_st
     namespace = namespace_for(run)
     if not ray.is_initialized():
         connect()
-    pg = None
+    pgs = []
     try:
-        specs, index = bundles(cfg)
-        pg = placement_group(specs, strategy="PACK", name=f"{namespace}-roles")
-        ready, _ = ray.wait([pg.ready()], timeout=PLACEMENT_TIMEOUT_S)
-        if not ready:
-            need = sum(b["CPU"] for b in specs)
-            raise PreflightError(f"cluster mode: the cluster cannot place the run's roles ({len(specs)} bundles, "
-                                 f"{need:g} CPUs; it has {ray.cluster_resources().get('CPU', 0):g}); lower "
-                                 f"services.num_actors or services.cpus.*")
-        return DistributedRun(cfg, run, mode="cluster", namespace=namespace, placement=Placement(pg, index),
+        index = {}
+        for g, (strategy, roles) in enumerate(groups(cfg)):
+            pg = placement_group([b for _, b in roles], strategy=strategy, name=f"{namespace}-roles-{g}")
+            pgs.append(pg)
+            index.update({role: (pg, i) for i, (role, _) in enumerate(roles)})
+            ready, _ = ray.wait([pg.ready()], timeout=PLACEMENT_TIMEOUT_S)
+            if not ready:
+                need = sum(b["CPU"] for _, b in roles)
+                raise PreflightError(
+                    f"cluster mode: the cluster cannot place {', '.join(r for r, _ in roles)} ({strategy}, "
+                    f"{need:g} CPUs{_extra(roles)}; it has {ray.cluster_resources().get('CPU', 0):g} CPUs on "
+                    f"{len([n for n in ray.nodes() if n.get('Alive')])} nodes); lower services.num_actors or "
+                    f"services.cpus.*, or check services.placement")
+        return DistributedRun(cfg, run, mode="cluster", namespace=namespace, placement=Placement(index),
                               progress=progress, hold_at_env_steps=hold_at_env_steps).train()
     finally:
-        if pg is not None:
+        for pg in pgs:
             remove_placement_group(pg)
         ray.shutdown()
+
+
+def _extra(roles) -> str:
+    names = sorted({k for _, b in roles for k in b if k != "CPU"})
+    return f" and resource {', '.join(names)}" if names else ""

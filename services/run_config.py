@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 from typing import Optional
 
 from decadqn_core import config as C
@@ -23,6 +24,27 @@ class RoleCpus:
     actor: float = 0.3
     replay: float = 0.2
     evaluator: float = 0.2
+
+
+PLACEMENT_STRATEGIES = ("PACK", "SPREAD", "STRICT_SPREAD")
+
+
+@dataclasses.dataclass(frozen=True)
+class PlacementConfig:
+    """Where cluster mode puts the roles (Ray placement groups; see docs/distributed.md)."""
+    # Strategy of the actors' and evaluator's group (and of every role's when learner and
+    # replay are not grouped): PACK fills a node before the next, so a small cluster keeps
+    # gRPC traffic local; SPREAD puts each on another node when it can (a lost node then
+    # takes fewer of them); STRICT_SPREAD insists, and fails to place with too few nodes.
+    strategy: str = "PACK"
+    # Learner and replay on one node (their own STRICT_PACK group): the sample stream, the
+    # run's heaviest link, stays inside it.
+    learner_with_replay: bool = False
+    # Custom Ray resources (`ray start --resources='{"name": 1}'`) that the learner's and
+    # replay's bundles, or the actors' and evaluator's, require: they land only on nodes
+    # offering them (a GPU node for the learner, cheap nodes for actors). "": any node.
+    services_resource: str = ""
+    actors_resource: str = ""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -51,9 +73,23 @@ class ServicesConfig:
     token_file: Optional[str] = None
     # host:port of a replay service that is already running (else the run starts its own).
     replay_address: Optional[str] = None
+    # TLS of every link of the run (replay and parameter service, all their clients): the
+    # servers' certificate chain and key (PEM; in cluster mode the same paths on every node,
+    # with the nodes' addresses among the certificate's names: hostnames are verified), and
+    # the CA the clients verify it with. All three, or none.
+    tls_cert: Optional[str] = None
+    tls_key: Optional[str] = None
+    tls_ca: Optional[str] = None
+    # The name clients check the certificate for, instead of the address they dial.
+    tls_server_name: Optional[str] = None
+    # Services reachable beyond loopback (cluster mode, or a non-loopback services.host)
+    # refuse to start without TLS: the token and every trajectory would cross the network
+    # in clear. true says that is intended (a trusted network).
+    plaintext: bool = False
     # Local mode: CPUs Ray may use (0: all of this machine's).
     num_cpus: float = 0
     cpus: RoleCpus = RoleCpus()
+    placement: PlacementConfig = PlacementConfig()
     # How long a role waits for a service to answer at start before the run fails.
     connect_timeout_s: float = 15.0
     # How long roles keep reconnecting to a service that went away before giving up.
@@ -102,6 +138,9 @@ def validate(sc: ServicesConfig, cfg: Config) -> ServicesConfig:
         raise ConfigError(
             f"services.error_buffer_rollouts: must be >= 1 (the learner's last updates need one rollout of "
             f"slack), got {sc.error_buffer_rollouts}")
+    if sc.placement.strategy not in PLACEMENT_STRATEGIES:
+        raise ConfigError(f"services.placement.strategy: one of {', '.join(PLACEMENT_STRATEGIES)}, "
+                          f"got {sc.placement.strategy!r}")
     if sc.restart_limit < -1:
         raise ConfigError(f"services.restart_limit: must be >= -1 (-1: no limit), got {sc.restart_limit}")
     for key in ("connect_timeout_s", "reconnect_timeout_s", "poll_interval_s", "restart_window_s"):
@@ -110,6 +149,16 @@ def validate(sc: ServicesConfig, cfg: Config) -> ServicesConfig:
     for role in ("learner", "actor", "replay", "evaluator"):
         if getattr(sc.cpus, role) < 0:
             raise ConfigError(f"services.cpus.{role}: must be >= 0, got {getattr(sc.cpus, role)}")
+    tls = {k: getattr(sc, k) for k in ("tls_cert", "tls_key", "tls_ca")}
+    if any(tls.values()) and not all(tls.values()):
+        missing = sorted(k for k, v in tls.items() if not v)
+        raise ConfigError(f"services.{missing[0]}: TLS needs tls_cert, tls_key and tls_ca together "
+                          f"(missing: {', '.join('services.' + m for m in missing)})")
+    for key, path in tls.items():
+        if path and not os.path.isfile(path):
+            raise ConfigError(f"services.{key}: no such file {path!r}")
+    if sc.plaintext and sc.tls_cert:
+        raise ConfigError("services.plaintext: true together with services.tls_cert: choose one")
     if sc.replay_address is not None and ":" not in sc.replay_address:
         raise ConfigError(f"services.replay_address: expected host:port, got {sc.replay_address!r}")
     from services import metrics as M
@@ -120,6 +169,19 @@ def validate(sc: ServicesConfig, cfg: Config) -> ServicesConfig:
             f"train.buffer_size: {t.buffer_size} sequences cannot hold the {min_size(cfg)} that learning_starts="
             f"{t.learning_starts} and batch_size={t.batch_size} need before the first update")
     return sc
+
+
+# -- TLS -----------------------------------------------------------------------------------
+def server_tls(sc: ServicesConfig) -> dict:
+    """Keyword arguments of ReplayServer/ParameterServer configs for the run's TLS."""
+    return {"tls_cert": sc.tls_cert, "tls_key": sc.tls_key} if sc.tls_cert else {}
+
+
+def client_tls(sc: ServicesConfig) -> dict:
+    """Keyword arguments of every client (ReplayClient, ParameterClient, open_channel)."""
+    if not sc.tls_ca:
+        return {}
+    return {"root_cert": sc.tls_ca, **({"server_name": sc.tls_server_name} if sc.tls_server_name else {})}
 
 
 # -- numbers derived from train: (the fused trainer's schedule) -----------------------------

@@ -19,6 +19,9 @@ def preflight(cfg: C.Config) -> None:
     """Before Ray starts or a run directory exists: a replay service the run was pointed at
     must answer, accept the token and hold sequences of this config's shape."""
     sc = RC.parse(cfg)
+    from services.preflight import check_exposure
+
+    check_exposure(sc, [sc.host or "127.0.0.1"])
     if not sc.replay_address:
         return
     from decadqn_core.envs import make_env
@@ -34,7 +37,7 @@ def preflight(cfg: C.Config) -> None:
     except (OSError, ValueError) as err:
         raise C.ConfigError(f"services.token_file: {err}") from None
     source = f"the token in services.token_file={sc.token_file}" if sc.token_file else "no token"
-    check_replay(sc.replay_address, token, spec, sc.connect_timeout_s, source)
+    check_replay(sc.replay_address, token, spec, sc.connect_timeout_s, source, tls=RC.client_tls(sc))
 
 
 def namespace_for(run: RunDir) -> str:

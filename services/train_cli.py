@@ -105,9 +105,14 @@ def run_distributed(cfg: C.Config, mode: str, run_dir: Path | None, hold_at_env_
 
         preflight(cfg)
         if mode == "cluster":
-            from services.run_cluster import connect
+            from services.run_cluster import connect, service_hosts
 
             connect()
+            from services import run_config as RC
+            from services.preflight import check_exposure
+
+            sc = RC.parse(cfg)
+            check_exposure(sc, service_hosts(sc))
     except (PreflightError, C.ConfigError) as exc:
         return _fail(str(exc))
     if run_dir is None:

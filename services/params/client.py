@@ -60,8 +60,9 @@ class VariableClient:
     `resolve()` returns the service address; it is asked again after a failed fetch, so a
     learner that came back elsewhere (a new port, another node) is found again."""
 
-    def __init__(self, resolve: Callable[[], str], *, token: str | None = None, timeout: float = 10.0):
-        self._resolve, self._token, self._timeout = resolve, token, timeout
+    def __init__(self, resolve: Callable[[], str], *, token: str | None = None, timeout: float = 10.0, **tls):
+        """tls: root_cert (and server_name), as ParameterClient takes them."""
+        self._resolve, self._token, self._timeout, self._tls = resolve, token, timeout, tls
         self._client: ParameterClient | None = None
         self._lock = threading.Lock()
         self._in_flight = False
@@ -73,7 +74,7 @@ class VariableClient:
 
     def _connect(self) -> ParameterClient:
         if self._client is None:
-            self._client = ParameterClient(self._resolve(), token=self._token, timeout=self._timeout)
+            self._client = ParameterClient(self._resolve(), token=self._token, timeout=self._timeout, **self._tls)
         return self._client
 
     def fetch(self) -> Answer:

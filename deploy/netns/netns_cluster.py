@@ -1,0 +1,239 @@
+"""A real multi-host Ray cluster on one Linux machine: each host is a network namespace
+with its own address on a private bridge, running its own Ray node.
+
+    sudo python deploy/netns/netns_cluster.py up --hosts 3        # prints the hosts and the job address
+    sudo ip netns exec dq-h0 ray job submit --address http://10.213.7.1:8265 ...
+    sudo python deploy/netns/netns_cluster.py down
+
+Needs root (ip netns, a bridge, veth pairs). Traffic stays on the bridge: the hosts get
+addresses of one /24 that no route of the machine uses, and the root namespace gets none.
+Every host shares the machine's filesystem, as a cluster with a shared filesystem would.
+`down` (and the test fixture, however its test ends) kills every process in the
+namespaces and removes them, the veths and the bridge.
+"""
+from __future__ import annotations
+
+import argparse
+import ipaddress
+import json
+import os
+from pathlib import Path
+import random
+import shutil
+import signal
+import subprocess
+import sys
+import time
+
+RAY_PORT, DASHBOARD_PORT = 6379, 8265
+STATE = Path(os.environ.get("DECADQN_NETNS_STATE", "/run/decadqn-netns.json"))
+
+
+def _ip(*args: str, check: bool = True) -> subprocess.CompletedProcess:
+    return subprocess.run(["ip", *args], capture_output=True, text=True, check=check, timeout=30)
+
+
+def _free_subnet() -> ipaddress.IPv4Network:
+    """A /24 inside 10.200.0.0/13 that overlaps none of the machine's addresses or routes."""
+    used = []
+    for line in (_ip("-o", "-4", "addr").stdout + _ip("-4", "route").stdout).splitlines():
+        for word in line.split():
+            try:
+                used.append(ipaddress.ip_network(word, strict=False))
+            except ValueError:
+                continue
+    rng = random.Random()
+    for _ in range(1000):
+        net = ipaddress.ip_network(f"10.{rng.randint(200, 207)}.{rng.randint(0, 255)}.0/24")
+        if not any(net.overlaps(u) for u in used if u.prefixlen > 0):
+            return net
+    raise RuntimeError("no free /24 in 10.200.0.0/13")
+
+
+class NetnsCluster:
+    def __init__(self, prefix: str = "dq", hosts: int = 3, workdir: str | os.PathLike | None = None,
+                 subnet: str | None = None):
+        if not 2 <= hosts <= 8:
+            raise ValueError("hosts: 2 to 8")
+        self.prefix, self.count = prefix, hosts
+        self.subnet = ipaddress.ip_network(subnet) if subnet else None
+        self.workdir = Path(workdir or f"/tmp/{prefix}-netns")
+        self.bridge = f"{prefix}-br"
+        self.procs: dict[int, subprocess.Popen] = {}
+        self.logs: dict[int, Path] = {}
+
+    # -- names ---------------------------------------------------------------------
+    def ns(self, i: int) -> str:
+        return f"{self.prefix}-h{i}"
+
+    def address(self, i: int) -> str:
+        return str(self.subnet.network_address + i + 1)
+
+    @property
+    def addresses(self) -> list[str]:
+        return [self.address(i) for i in range(self.count)]
+
+    @property
+    def gcs(self) -> str:
+        return f"{self.address(0)}:{RAY_PORT}"
+
+    @property
+    def dashboard(self) -> str:
+        return f"http://{self.address(0)}:{DASHBOARD_PORT}"
+
+    # -- network -------------------------------------------------------------------
+    def create(self) -> "NetnsCluster":
+        self.subnet = self.subnet or _free_subnet()
+        self.workdir.mkdir(parents=True, exist_ok=True)
+        _ip("link", "add", self.bridge, "type", "bridge")
+        _ip("link", "set", self.bridge, "up")
+        for i in range(self.count):
+            ns, outside, inside = self.ns(i), f"{self.prefix}-v{i}", f"{self.prefix}-p{i}"
+            _ip("netns", "add", ns)
+            _ip("link", "add", outside, "type", "veth", "peer", "name", inside)
+            _ip("link", "set", inside, "netns", ns)
+            _ip("link", "set", outside, "master", self.bridge)
+            _ip("link", "set", outside, "up")
+            _ip("-n", ns, "link", "set", inside, "name", "eth0")
+            _ip("-n", ns, "addr", "add", f"{self.address(i)}/{self.subnet.prefixlen}", "dev", "eth0")
+            _ip("-n", ns, "link", "set", "eth0", "up")
+            _ip("-n", ns, "link", "set", "lo", "up")
+        return self
+
+    def exec(self, i: int, args: list[str], **kw) -> list[str]:
+        """The command line that runs args on host i."""
+        return ["ip", "netns", "exec", self.ns(i), *args]
+
+    def run(self, i: int, args: list[str], timeout: float, **kw) -> subprocess.CompletedProcess:
+        return subprocess.run(self.exec(i, args), capture_output=True, text=True, timeout=timeout, **kw)
+
+    def link(self, i: int, up: bool) -> None:
+        """Take host i's link down (a pulled cable: its processes live on, unreachable) or up."""
+        _ip("link", "set", f"{self.prefix}-v{i}", "up" if up else "down")
+
+    # -- Ray -----------------------------------------------------------------------
+    def start_ray(self, env: dict, ray: str = "ray", cpus: list[float] | None = None,
+                  resources: list[dict] | None = None, object_store_bytes: int = 100 << 20) -> None:
+        cpus = cpus or [2] * self.count
+        resources = resources or [{}] * self.count
+        for i in range(self.count):
+            args = [ray, "start", "--block", f"--node-ip-address={self.address(i)}", f"--num-cpus={cpus[i]:g}",
+                    f"--object-store-memory={object_store_bytes}", f"--temp-dir={self.workdir / f'ray{i}'}",
+                    "--disable-usage-stats"]
+            if resources[i]:
+                args.append(f"--resources={json.dumps(resources[i])}")
+            if i == 0:
+                args += ["--head", f"--port={RAY_PORT}", "--include-dashboard=true",
+                         f"--dashboard-host={self.address(0)}", f"--dashboard-port={DASHBOARD_PORT}"]
+            else:
+                args.append(f"--address={self.gcs}")
+            self.logs[i] = self.workdir / f"ray{i}.log"
+            self.procs[i] = subprocess.Popen(self.exec(i, args), env=env, stdout=self.logs[i].open("w"),
+                                             stderr=subprocess.STDOUT, start_new_session=True, cwd=self.workdir)
+            if i == 0:
+                self.wait_nodes(env, ray, 1, 300)
+
+    def alive_nodes(self, env: dict, python: str = sys.executable) -> list[str]:
+        """Addresses of the nodes the GCS counts alive, asked from the head host."""
+        code = ("import json, ray; ray.init(address=%r, log_to_driver=False, configure_logging=False); "
+                "print(json.dumps(sorted(n['NodeManagerAddress'] for n in ray.nodes() if n['Alive'])))" % self.gcs)
+        r = self.run(0, [python, "-c", code], timeout=120, env=env)
+        if r.returncode != 0:
+            raise RuntimeError(f"asking the head for its nodes failed:\n{r.stdout[-2000:]}{r.stderr[-2000:]}")
+        return json.loads(r.stdout.strip().splitlines()[-1])
+
+    def wait_nodes(self, env: dict, ray: str, count: int, timeout: float) -> list[str]:
+        deadline = time.monotonic() + timeout
+        last = None
+        while time.monotonic() < deadline:
+            for i, p in self.procs.items():
+                if p.poll() is not None:
+                    raise RuntimeError(f"ray start on {self.ns(i)} exited {p.returncode}:\n{self.tail(i)}")
+            try:
+                last = self.alive_nodes(env, str(Path(ray).with_name("python")))
+                if len(last) >= count:
+                    return last
+            except (RuntimeError, subprocess.TimeoutExpired) as err:
+                last = str(err)[-300:]
+            time.sleep(2)
+        raise RuntimeError(f"waited {timeout:g}s for {count} Ray nodes; last: {last}\n" +
+                           "\n".join(self.tail(i) for i in self.procs))
+
+    def tail(self, i: int, lines: int = 30) -> str:
+        path = self.logs.get(i)
+        text = path.read_text(errors="replace") if path and path.exists() else ""
+        return f"--- ray start on {self.ns(i)} ---\n" + "\n".join(text.splitlines()[-lines:])
+
+    def kill_host(self, i: int) -> None:
+        """Host i is lost: every process in its namespace killed at once (raylet, workers, ...)."""
+        self._kill_namespace(self.ns(i))
+
+    @staticmethod
+    def _kill_namespace(ns: str) -> None:
+        r = _ip("netns", "pids", ns, check=False)
+        for pid in r.stdout.split():
+            try:
+                os.kill(int(pid), signal.SIGKILL)
+            except (ProcessLookupError, ValueError):
+                pass
+
+    # -- teardown ------------------------------------------------------------------
+    def destroy(self) -> None:
+        for i in range(self.count):
+            self._kill_namespace(self.ns(i))
+        for p in self.procs.values():
+            try:
+                os.killpg(p.pid, signal.SIGKILL)
+            except (ProcessLookupError, PermissionError):
+                pass
+            try:
+                p.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                pass
+        for i in range(self.count):
+            _ip("netns", "del", self.ns(i), check=False)  # takes its veth end, and so the pair
+            _ip("link", "del", f"{self.prefix}-v{i}", check=False)
+        _ip("link", "del", self.bridge, check=False)
+        shutil.rmtree(self.workdir, ignore_errors=True)
+
+    def leftovers(self) -> list[str]:
+        names = _ip("netns", "list", check=False).stdout + _ip("link", check=False).stdout
+        return sorted({w.split("@")[0].rstrip(":") for w in names.split() if w.startswith(self.prefix + "-")})
+
+    def describe(self) -> dict:
+        return {"prefix": self.prefix, "hosts": self.count, "subnet": str(self.subnet),
+                "workdir": str(self.workdir), "namespaces": [self.ns(i) for i in range(self.count)],
+                "addresses": self.addresses, "gcs": self.gcs, "dashboard": self.dashboard}
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    sub = p.add_subparsers(dest="cmd", required=True)
+    up = sub.add_parser("up", help="create the hosts and start Ray on them")
+    up.add_argument("--hosts", type=int, default=3)
+    up.add_argument("--prefix", default="dq")
+    up.add_argument("--cpus", type=float, default=2, help="logical CPUs of each Ray node")
+    sub.add_parser("down", help="kill everything on the hosts and remove them")
+    args = p.parse_args(argv)
+    if args.cmd == "up":
+        cluster = NetnsCluster(args.prefix, args.hosts).create()
+        ray = str(Path(sys.executable).with_name("ray"))
+        try:
+            cluster.start_ray(dict(os.environ), ray, [args.cpus] * args.hosts)
+            cluster.wait_nodes(dict(os.environ), ray, args.hosts, 300)
+        except Exception:
+            cluster.destroy()
+            raise
+        STATE.write_text(json.dumps(cluster.describe()))
+        print(json.dumps(cluster.describe(), indent=2))
+        return 0
+    saved = json.loads(STATE.read_text())
+    cluster = NetnsCluster(saved["prefix"], saved["hosts"], saved["workdir"], saved["subnet"])
+    cluster.destroy()
+    STATE.unlink(missing_ok=True)
+    print(f"removed {', '.join(saved['namespaces'])} and {cluster.bridge}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
