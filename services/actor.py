@@ -27,6 +27,7 @@ from decadqn_core.acting import epsilon
 from decadqn_core.envs import make_env
 from decadqn_core.rollout import episode_summary, init_carry, make_rollout
 from decadqn_core.update import build, critic_hidden_size
+from services import grpc_common
 from services import run_config as RC
 from services.addresses import HELD
 from services.params.client import VariableClient
@@ -206,8 +207,8 @@ class ActorLoop(Worker):
                 self._note_acks(n)
                 return
             except grpc.RpcError as err:
-                if err.code() not in (grpc.StatusCode.UNAVAILABLE, grpc.StatusCode.CANCELLED,
-                                      grpc.StatusCode.DEADLINE_EXCEEDED, grpc.StatusCode.INTERNAL):
+                if not grpc_common.is_retryable(err) and err.code() not in (
+                        grpc.StatusCode.CANCELLED, grpc.StatusCode.DEADLINE_EXCEEDED, grpc.StatusCode.INTERNAL):
                     raise
                 failure = err.code().name
             except (RuntimeError, TimeoutError) as err:  # the stream ended with requests unacknowledged

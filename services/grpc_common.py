@@ -232,6 +232,18 @@ def add_health(server: grpc.Server, service_names: Iterable[str]):
 
 
 RETRYABLE = frozenset({grpc.StatusCode.UNAVAILABLE})
+# What grpc's server answers when every slot of maximum_concurrent_rpcs is taken: a busy
+# server, worth retrying, unlike our own RESOURCE_EXHAUSTED (a request over a limit).
+_BUSY = "Concurrent RPC limit exceeded"
+
+
+def is_retryable(err: grpc.RpcError) -> bool:
+    """UNAVAILABLE (a server restarting, a connection refused), or a server at its limit
+    of concurrent calls: both pass with time, so the client backs off and tries again."""
+    code = err.code()
+    if code in RETRYABLE:
+        return True
+    return code == grpc.StatusCode.RESOURCE_EXHAUSTED and _BUSY in (err.details() or "")
 
 
 def backoff_delays(attempts: int, base_s: float = 0.1, max_s: float = 5.0) -> Iterable[float]:
@@ -241,15 +253,15 @@ def backoff_delays(attempts: int, base_s: float = 0.1, max_s: float = 5.0) -> It
 
 
 def with_retries(call: Callable[[], T], attempts: int = 5, base_s: float = 0.1, max_s: float = 5.0) -> T:
-    """Run call(); retry on UNAVAILABLE (server restarting, connection refused) with backoff.
-    Every other status is the caller's to handle."""
+    """Run call(); retry what is_retryable() with backoff. Every other status is the
+    caller's to handle."""
     delays = iter(backoff_delays(attempts - 1, base_s, max_s))
     while True:
         try:
             return call()
         except grpc.RpcError as err:
             delay = next(delays, None)
-            if err.code() not in RETRYABLE or delay is None:
+            if not is_retryable(err) or delay is None:
                 raise
             log.info("retrying after %s in %.2fs", err.code().name, delay)
             time.sleep(delay)

@@ -32,6 +32,7 @@ from decadqn_core.envs import make_env
 from decadqn_core.fused import scans
 from decadqn_core.update import build
 from services import checkpoint as ckpt
+from services import grpc_common
 from services import run_config as RC
 from services.params.server import ParameterServer
 from services.replay.client import ReplayClient
@@ -193,12 +194,16 @@ class BatchStream:
                 if self._stop.is_set():
                     return
                 code = err.code() if isinstance(err, grpc.RpcError) else None
-                if code is not None and code not in (grpc.StatusCode.UNAVAILABLE, grpc.StatusCode.CANCELLED,
-                                                     grpc.StatusCode.DEADLINE_EXCEEDED):
+                if code is not None and not grpc_common.is_retryable(err) and code not in (
+                        grpc.StatusCode.CANCELLED, grpc.StatusCode.DEADLINE_EXCEEDED):
                     self._put(err)
                     return
-                down_since = down_since or time.monotonic()
-                if time.monotonic() - down_since > self._reconnect_timeout:
+                if code == grpc.StatusCode.DEADLINE_EXCEEDED and "rate limiter" in (err.details() or ""):
+                    # Waiting for data is normal (actors compiling or restarting), never "unreachable".
+                    down_since = None
+                else:
+                    down_since = down_since or time.monotonic()
+                if down_since is not None and time.monotonic() - down_since > self._reconnect_timeout:
                     self._put(RuntimeError(f"replay unreachable for {self._reconnect_timeout:.0f}s: {err}"))
                     return
                 self.reconnects += 1
@@ -268,11 +273,12 @@ class LearnerLoop(Worker):
             if change:
                 self.log.info("replay's rate limiter aligned to %d updates (%+d sequences)", core.grad_steps, change)
         self.core = core
-        self.server = ParameterServer(self.host, self._port, token=self._token, **RC.server_tls(sc))
+        serving = dict(token=self._token, workers=RC.params_workers(sc), **RC.server_tls(sc))
+        self.server = ParameterServer(self.host, self._port, **serving)
         try:
             self.server.start()
         except (RuntimeError, OSError):  # the previous port is taken: any free one, found again through the registry
-            self.server = ParameterServer(self.host, 0, token=self._token, **RC.server_tls(sc))
+            self.server = ParameterServer(self.host, 0, **serving)
             self.server.start()
         self.address = self.server.address
         self._publish()

@@ -25,7 +25,7 @@ def server_config(cfg: C.Config, spec: TableSpec, *, host: str, port: int, token
                         spec=spec, seed=t.seed)
     return ServerConfig(host=host, port=port, tables=[table], token=token, checkpoint_dir=checkpoint_dir,
                         checkpoint_interval_s=sc.replay_checkpoint_interval_s, checkpoint_keep=sc.keep_checkpoints,
-                        **RC.server_tls(sc))
+                        workers=RC.replay_workers(sc), **RC.server_tls(sc))
 
 
 class ReplayHost:

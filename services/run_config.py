@@ -171,6 +171,25 @@ def validate(sc: ServicesConfig, cfg: Config) -> ServicesConfig:
     return sc
 
 
+# -- server sizes ----------------------------------------------------------------------------
+# Each open stream holds one of a gRPC server's threads for its whole life. Beyond the
+# streams the run keeps open, room for unary calls (Info of learner, driver, actors at
+# connect; preflight) and for a reconnecting client's old stream that the server has not
+# yet seen close.
+RPC_MARGIN = 16
+
+
+def replay_workers(sc: ServicesConfig) -> int:
+    """Threads (= concurrent calls) of the run's replay server: one insert stream per
+    actor (two while it reconnects), the learner's sample stream, and the margin."""
+    return 2 * sc.num_actors + 1 + RPC_MARGIN
+
+
+def params_workers(sc: ServicesConfig) -> int:
+    """Threads of the parameter service: every actor's and the evaluator's pull at once."""
+    return sc.num_actors + 1 + RPC_MARGIN
+
+
 # -- TLS -----------------------------------------------------------------------------------
 def server_tls(sc: ServicesConfig) -> dict:
     """Keyword arguments of ReplayServer/ParameterServer configs for the run's TLS."""

@@ -60,6 +60,7 @@ class NetnsCluster:
         self.workdir = Path(workdir or f"/tmp/{prefix}-netns")
         self.bridge = f"{prefix}-br"
         self.procs: dict[int, subprocess.Popen] = {}
+        self.env: dict = dict(os.environ)  # what start_ray ran Ray with (its auth token included)
         self.logs: dict[int, Path] = {}
 
     # -- names ---------------------------------------------------------------------
@@ -116,6 +117,14 @@ class NetnsCluster:
                   resources: list[dict] | None = None, object_store_bytes: int = 100 << 20) -> None:
         cpus = cpus or [2] * self.count
         resources = resources or [{}] * self.count
+        if not env.get("RAY_AUTH_TOKEN") and not env.get("RAY_AUTH_TOKEN_PATH"):
+            # Token authentication on every node and client: one token, made here.
+            token = self.workdir / "ray_auth_token"
+            token.write_text(os.urandom(24).hex())
+            token.chmod(0o600)
+            env = {**env, "RAY_AUTH_TOKEN_PATH": str(token)}
+        env = {**env, "RAY_AUTH_MODE": "token"}
+        self.env = env
         for i in range(self.count):
             args = [ray, "start", "--block", f"--node-ip-address={self.address(i)}", f"--num-cpus={cpus[i]:g}",
                     f"--object-store-memory={object_store_bytes}", f"--temp-dir={self.workdir / f'ray{i}'}",
@@ -131,18 +140,18 @@ class NetnsCluster:
             self.procs[i] = subprocess.Popen(self.exec(i, args), env=env, stdout=self.logs[i].open("w"),
                                              stderr=subprocess.STDOUT, start_new_session=True, cwd=self.workdir)
             if i == 0:
-                self.wait_nodes(env, ray, 1, 300)
+                self.wait_nodes(ray, 1, 300)
 
-    def alive_nodes(self, env: dict, python: str = sys.executable) -> list[str]:
+    def alive_nodes(self, python: str = sys.executable) -> list[str]:
         """Addresses of the nodes the GCS counts alive, asked from the head host."""
         code = ("import json, ray; ray.init(address=%r, log_to_driver=False, configure_logging=False); "
                 "print(json.dumps(sorted(n['NodeManagerAddress'] for n in ray.nodes() if n['Alive'])))" % self.gcs)
-        r = self.run(0, [python, "-c", code], timeout=120, env=env)
+        r = self.run(0, [python, "-c", code], timeout=120, env=self.env)
         if r.returncode != 0:
             raise RuntimeError(f"asking the head for its nodes failed:\n{r.stdout[-2000:]}{r.stderr[-2000:]}")
         return json.loads(r.stdout.strip().splitlines()[-1])
 
-    def wait_nodes(self, env: dict, ray: str, count: int, timeout: float) -> list[str]:
+    def wait_nodes(self, ray: str, count: int, timeout: float) -> list[str]:
         deadline = time.monotonic() + timeout
         last = None
         while time.monotonic() < deadline:
@@ -150,7 +159,7 @@ class NetnsCluster:
                 if p.poll() is not None:
                     raise RuntimeError(f"ray start on {self.ns(i)} exited {p.returncode}:\n{self.tail(i)}")
             try:
-                last = self.alive_nodes(env, str(Path(ray).with_name("python")))
+                last = self.alive_nodes(str(Path(ray).with_name("python")))
                 if len(last) >= count:
                     return last
             except (RuntimeError, subprocess.TimeoutExpired) as err:
@@ -202,6 +211,7 @@ class NetnsCluster:
 
     def describe(self) -> dict:
         return {"prefix": self.prefix, "hosts": self.count, "subnet": str(self.subnet),
+                "ray_auth_token_path": self.env.get("RAY_AUTH_TOKEN_PATH"),
                 "workdir": str(self.workdir), "namespaces": [self.ns(i) for i in range(self.count)],
                 "addresses": self.addresses, "gcs": self.gcs, "dashboard": self.dashboard}
 
@@ -220,11 +230,12 @@ def main(argv: list[str] | None = None) -> int:
         ray = str(Path(sys.executable).with_name("ray"))
         try:
             cluster.start_ray(dict(os.environ), ray, [args.cpus] * args.hosts)
-            cluster.wait_nodes(dict(os.environ), ray, args.hosts, 300)
+            cluster.wait_nodes(ray, args.hosts, 300)
         except Exception:
             cluster.destroy()
             raise
-        STATE.write_text(json.dumps(cluster.describe()))
+        STATE.write_text(json.dumps({**cluster.describe(), "env": {k: v for k, v in cluster.env.items()
+                                                                  if k.startswith("RAY_AUTH")}}))
         print(json.dumps(cluster.describe(), indent=2))
         return 0
     saved = json.loads(STATE.read_text())

@@ -334,7 +334,7 @@ class ReplayWriter:
             except grpc.RpcError as err:
                 if err.code() == grpc.StatusCode.CANCELLED and self._closed:
                     return
-                if err.code() in grpc_common.RETRYABLE:
+                if grpc_common.is_retryable(err):
                     delays = delays or iter(grpc_common.backoff_delays(self._client.retries))
                     delay = next(delays, None)
                     if delay is not None:
@@ -442,7 +442,7 @@ class SampleIterator:
             except grpc.RpcError as err:
                 if self._closed.is_set():
                     return
-                if err.code() in grpc_common.RETRYABLE:
+                if grpc_common.is_retryable(err):
                     delays = delays or iter(grpc_common.backoff_delays(self._client.retries))
                     delay = next(delays, None)
                     if delay is not None:

@@ -247,3 +247,38 @@ def test_temporaries_of_a_crashed_checkpoint_are_removed_at_start(serve, tmp_pat
     srv, target = serve(checkpoint_dir=str(tmp_path))
     assert not stale.exists() and alive.exists()
     assert ReplayClient(target).info().size == 3
+
+
+# -- concurrent streams --------------------------------------------------------------------
+def test_more_writer_streams_than_server_slots_all_land(serve):
+    """Each stream holds a server slot for its life. Before: the writers beyond the slots got
+    RESOURCE_EXHAUSTED ("Concurrent RPC limit exceeded") and nothing retried it."""
+    srv, target = serve(workers=3)
+    errors, done = [], []
+
+    def write(w: int) -> None:
+        try:
+            client = ReplayClient(target, retries=12)
+            with client.writer(batch_sequences=1) as writer:
+                for k in range(3):
+                    writer.append(make_sequence(100 * w + k, SMALL))
+            done.append(w)
+        except Exception as err:  # noqa: BLE001 - collected for the assertion
+            errors.append(f"writer {w}: {err!r}")
+
+    threads = [threading.Thread(target=write, args=(w,)) for w in range(8)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(120)
+    assert not errors, errors
+    assert sorted(done) == list(range(8))
+    assert ReplayClient(target).info().size == 24
+
+
+def test_a_run_sizes_its_servers_for_its_actors():
+    from services import run_config as RC
+
+    sc = RC.ServicesConfig(num_actors=100)
+    assert RC.replay_workers(sc) >= 2 * 100 + 1  # a stream per actor, twice while reconnecting, the learner's
+    assert RC.params_workers(sc) >= 100 + 1

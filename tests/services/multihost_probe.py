@@ -1,0 +1,52 @@
+"""Run on a host of the test's cluster (`ip netns exec`): what a second run's driver or
+any process on the cluster's network can see and do. Prints one JSON line.
+
+    registry GCS NAMESPACE        the run's registry: addresses, starts, claimed sequences
+    release GCS NAMESPACE         release the run's hold
+    connect ADDRESS replay|params TOKEN|- CA|-   one call; its status code name, or OK
+"""
+from __future__ import annotations
+
+import json
+import sys
+
+
+def main(argv: list[str]) -> dict:
+    cmd = argv[0]
+    if cmd in ("registry", "release"):
+        import ray
+
+        from services.addresses import REGISTRY_NAME
+
+        ray.init(address=argv[1], log_to_driver=False, configure_logging=False)
+        reg = ray.get_actor(REGISTRY_NAME, namespace=argv[2])
+        if cmd == "release":
+            ray.get(reg.hold.remote(None), timeout=60)
+            return {"released": True}
+        return {"replay": ray.get(reg.get.remote("replay"), timeout=60),
+                "params": ray.get(reg.get.remote("params"), timeout=60),
+                "starts": ray.get(reg.starts.remote(), timeout=60),
+                "claimed": ray.get(reg.claimed.remote(), timeout=60)}
+    import grpc
+
+    address, service, token, ca = argv[1], argv[2], argv[3], argv[4]
+    tls = {} if ca == "-" else {"root_cert": ca}
+    token = None if token == "-" else token
+    try:
+        if service == "replay":
+            from services.replay.client import ReplayClient
+
+            with ReplayClient(address, token=token, timeout=20, retries=1, **tls) as client:
+                info = client.info()
+                return {"status": "OK", "inserts": int(info.inserts)}
+        from services.params.client import ParameterClient
+
+        with ParameterClient(address, token=token, timeout=20, **tls) as client:
+            answer = client.get()
+            return {"status": "OK", "version": answer.version}
+    except grpc.RpcError as err:
+        return {"status": err.code().name}
+
+
+if __name__ == "__main__":
+    print(json.dumps(main(sys.argv[1:])), flush=True)

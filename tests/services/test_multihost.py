@@ -1,0 +1,215 @@
+"""Cluster mode across three real hosts: network namespaces on a private bridge, each
+running its own Ray node (`ray start --head` on one, `ray start --address` on two), Ray's
+token authentication on, every link of the run under TLS.
+
+One run, submitted with `ray job submit`, with learner and replay on the head (the only
+node offering the `decadqn_services` resource) and the actors spread over the other two
+hosts. While the run is held in flight, the test checks what the cluster's network can
+reach (the run's token and CA are needed: a client with another run's token is refused,
+one without the CA cannot connect), then loses a whole worker host (every process in its
+namespace killed), releases the hold and lets the run finish: the lost actor is
+rescheduled on the remaining host and nothing acknowledged is lost (replay holds every
+sequence of the run, the learner made every update without restarting).
+
+Needs root (ip netns); the namespaces, veths and bridge are removed however the test ends.
+"""
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+import re
+import shutil
+import subprocess
+import sys
+import time
+
+import pytest
+from svc_helpers import REPO, SMOKE, read_rows, run_dirs, train_env
+from tls_certs import make_ca_and_server
+
+from decadqn_core import config as C
+from services import run_config as RC
+
+sys.path.insert(0, str(REPO / "deploy" / "netns"))
+from netns_cluster import NetnsCluster  # noqa: E402
+
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(2400)]
+
+BIN = Path(sys.executable).parent
+RAY, PYTHON = str(BIN / "ray"), sys.executable
+PROBE = str(Path(__file__).with_name("multihost_probe.py"))
+# Limits for what will happen: each wait returns as soon as it has; a loaded 2-core machine
+# running three Ray nodes may take many times longer than an idle one.
+CLUSTER_UP_S, CLI_S, HELD_S, RESCHEDULE_S, FINISH_S = 300, 180, 900, 600, 900
+TOTAL, HOLD = 7680, 3840  # env steps: 30 rollouts of 16 envs x 16 steps, held after 15
+
+
+def _can_make_namespaces() -> str | None:
+    if os.geteuid() != 0:
+        return "needs root for ip netns"
+    if shutil.which("ip") is None:
+        return "needs the ip command (iproute2)"
+    return None
+
+
+@pytest.fixture(scope="module")
+def cluster(tmp_path_factory):
+    why = _can_make_namespaces()
+    if why:
+        pytest.skip(why)
+    work = tmp_path_factory.mktemp("multihost")
+    prefix = f"dq{os.getpid() % 100000}"
+    c = NetnsCluster(prefix, 3, workdir=f"/tmp/{prefix}")  # short: Ray puts unix sockets under it
+    env = train_env(work)
+    env["PATH"] = f"{BIN}{os.pathsep}{env.get('PATH', '')}"  # `decadqn` for the job's entrypoint
+    try:
+        c.create()
+        certs = make_ca_and_server(work / "tls", c.addresses)
+        # Head: 1 CPU and the services resource; workers: 2 CPUs each, for the actors.
+        c.start_ray(env, RAY, cpus=[1, 2, 2], resources=[{"decadqn_services": 1}, {}, {}])
+        c.wait_nodes(RAY, 3, CLUSTER_UP_S)
+        yield {"cluster": c, "certs": certs, "env": c.env}
+    finally:
+        c.destroy()
+        assert not c.leftovers(), f"left behind: {c.leftovers()}"
+
+
+def _on(c: NetnsCluster, host: int, args: list[str], timeout: float = CLI_S, **kw) -> subprocess.CompletedProcess:
+    return c.run(host, args, timeout=timeout, env={**c.env, "PYTHONPATH": str(REPO)}, cwd=REPO, **kw)
+
+
+def _probe(c: NetnsCluster, host: int, *args: str) -> dict:
+    r = _on(c, host, [PYTHON, PROBE, *args])
+    assert r.returncode == 0, f"probe {args} on host {host} failed:\n{r.stdout[-2000:]}\n{r.stderr[-3000:]}"
+    return json.loads(r.stdout.strip().splitlines()[-1])
+
+
+def _logs(runs: Path) -> str:
+    out = []
+    for run in run_dirs(runs) if runs.exists() else []:
+        for p in sorted((run / "logs").glob("*.log")):
+            out.append(f"--- {p.name} ---\n" + "\n".join(p.read_text(errors="replace").splitlines()[-15:]))
+    return "\n".join(out)
+
+
+def _wait(predicate, timeout: float, what: str, show):
+    deadline = time.monotonic() + timeout
+    while True:
+        value = predicate()
+        if value:
+            return value
+        if time.monotonic() > deadline:
+            pytest.fail(f"timed out after {timeout:g}s waiting for {what}\n{show()}")
+        time.sleep(2)
+
+
+def _node_of(log: Path, role: str, start: int) -> str | None:
+    if not log.exists():
+        return None
+    m = re.search(rf"{role} start {start} on node (\S+)", log.read_text(errors="replace"))
+    return m[1] if m else None
+
+
+def test_job_submit_without_the_ray_token_is_refused(cluster):
+    """The token is what stands between the cluster and anyone who can reach its port."""
+    c = cluster["cluster"]
+    env = {k: v for k, v in c.env.items() if not k.startswith("RAY_AUTH_TOKEN")}
+    r = c.run(1, [RAY, "job", "list", "--address", c.dashboard], timeout=CLI_S,
+              env={**env, "RAY_AUTH_TOKEN": "not-the-token"})
+    said = r.stdout + r.stderr
+    assert r.returncode != 0
+    assert "401" in said or "nauthori" in said or "token" in said.lower(), said[-2000:]
+
+
+def test_cluster_mode_beyond_loopback_refuses_plaintext(cluster, tmp_path):
+    """Before TLS settings existed, the run's token and trajectories crossed the bridge in clear."""
+    c = cluster["cluster"]
+    r = c.run(0, [str(BIN / "decadqn"), "train", "--mode", "cluster", "--config", SMOKE, "--no-progress",
+                  "--set", f"run.run_dir={tmp_path / 'runs'}"], timeout=CLI_S, cwd=REPO,
+              env={**c.env, "RAY_ADDRESS": c.gcs})
+    assert r.returncode == 2, r.stdout[-2000:] + r.stderr[-2000:]
+    assert "without TLS" in r.stderr and "services.plaintext" in r.stderr, r.stderr[-2000:]
+
+
+def test_a_run_across_three_hosts_survives_losing_one(cluster, tmp_path):
+    c, certs = cluster["cluster"], cluster["certs"]
+    runs = tmp_path / "runs"
+    sets = [f"train.total_timesteps={TOTAL}", "train.test_interval=0", f"run.run_dir={runs}",
+            f"services.tls_cert={certs['cert']}", f"services.tls_key={certs['key']}",
+            f"services.tls_ca={certs['ca']}", "services.placement.strategy=SPREAD",
+            "services.placement.learner_with_replay=true", "services.placement.services_resource=decadqn_services",
+            "services.learner_checkpoint_interval_s=5", "services.replay_checkpoint_interval_s=5",
+            "services.reconnect_timeout_s=600"]
+    submit = [RAY, "job", "submit", "--address", c.dashboard, "--working-dir", ".", "--no-wait", "--",
+              "decadqn", "train", "--mode", "cluster", "--config", SMOKE, "--no-progress",
+              "--hold-at-env-steps", str(HOLD), *[a for s in sets for a in ("--set", s)]]
+    r = _on(c, 0, submit)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    job = re.search(r"raysubmit_\w+", r.stdout + r.stderr)[0]
+
+    def job_logs() -> str:
+        out = _on(c, 0, [RAY, "job", "logs", "--address", c.dashboard, job])
+        return "\n".join((out.stdout + out.stderr).splitlines()[-40:]) + "\n" + _logs(runs)
+
+    def job_status() -> str:
+        out = _on(c, 0, [RAY, "job", "status", "--address", c.dashboard, job])
+        m = re.search(r"status: (\w+)|'(\w+)'|(PENDING|RUNNING|SUCCEEDED|FAILED|STOPPED)", out.stdout + out.stderr)
+        return next(g for g in m.groups() if g) if m else "?"
+
+    def run_dir() -> Path | None:
+        found = run_dirs(runs) if runs.exists() else []
+        return found[0] if found else None
+
+    def held() -> bool:
+        if job_status() in ("FAILED", "STOPPED", "SUCCEEDED"):
+            pytest.fail(f"the job ended before it was held:\n{job_logs()}")
+        rd = run_dir()
+        return rd is not None and "held at" in (rd / "logs" / "driver.log").read_text(errors="replace")
+
+    _wait(held, HELD_S, f"the run to be held at {HOLD} env steps", job_logs)
+    run = run_dir()
+    namespace = f"decadqn-{run.name}"
+    reg = _probe(c, 0, "registry", c.gcs, namespace)
+    per_rollout_seq = 16
+    # Quiescent: every claimed rollout inserted and acknowledged, so none is in flight.
+    _wait(lambda: _probe(c, 0, "connect", reg["replay"], "replay", (run / "token").read_text().strip(),
+                         certs["ca"]).get("inserts") == _probe(c, 0, "registry", c.gcs, namespace)["claimed"]
+          == HOLD // 16, 300, "replay to hold every claimed sequence", job_logs)
+
+    # Placement: learner and replay on the head (services resource), the actors on the other two hosts.
+    head, first, second = c.addresses
+    assert reg["replay"].startswith(head + ":") and reg["params"].startswith(head + ":"), reg
+    nodes = {a: _node_of(run / "logs" / f"{a}.log", a, 1) for a in ("actor0", "actor1")}
+    assert set(nodes.values()) == {first, second}, nodes
+
+    # Security, from another host of the cluster: what a second run's driver could try.
+    token = (run / "token").read_text().strip()
+    for address, service in ((reg["replay"], "replay"), (reg["params"], "params")):
+        assert _probe(c, 1, "connect", address, service, token, certs["ca"])["status"] == "OK"
+        assert _probe(c, 1, "connect", address, service, "another-runs-token", certs["ca"])["status"] \
+            == "UNAUTHENTICATED"
+        assert _probe(c, 1, "connect", address, service, "-", certs["ca"])["status"] == "UNAUTHENTICATED"
+        assert _probe(c, 1, "connect", address, service, token, "-")["status"] == "UNAVAILABLE"  # no CA, no TLS
+
+    # Lose a whole worker host: the one running actor1.
+    lost = c.addresses.index(nodes["actor1"])
+    other = first if nodes["actor1"] == second else second
+    c.kill_host(lost)
+    _wait(lambda: _node_of(run / "logs" / "actor1.log", "actor1", 2), RESCHEDULE_S,
+          "actor1 to be restarted on the remaining host", job_logs)
+    assert _node_of(run / "logs" / "actor1.log", "actor1", 2) == other
+    _probe(c, 0, "release", c.gcs, namespace)
+    _wait(lambda: job_status() in ("SUCCEEDED", "FAILED", "STOPPED"), FINISH_S, "the job to finish", job_logs)
+    assert job_status() == "SUCCEEDED", job_logs()
+
+    summary = json.loads((run / "summary.json").read_text())
+    cfg = C.load(run / "config.yaml")
+    assert summary["completed"] and summary["failure"] is None, summary
+    assert summary["env_steps"] == TOTAL
+    assert summary["replay"]["inserts"] == RC.total_inserts(cfg) == TOTAL // per_rollout_seq, summary["replay"]
+    assert summary["grad_steps"] == RC.target_grad_steps(cfg)
+    starts = summary["role_starts"]
+    assert starts["learner"] == 1 and starts["replay"] == 1 and starts["actor1"] == 2 and starts["actor0"] == 1
+    assert summary["role_nodes"]["actor1"] == [nodes["actor1"], other]
+    assert read_rows(run, "train")
