@@ -32,17 +32,10 @@ class ReplayHost:
     def __init__(self, cfg: C.Config, spec: TableSpec, *, host: str, port: int, token: str | None,
                  checkpoint_dir: str | None, run_dir: str | None = None, metrics_name: str | None = None):
         self.log = role_logger(run_dir, "replay")
-        try:
-            self.server = ReplayServer(server_config(cfg, spec, host=host, port=port, token=token,
-                                                     checkpoint_dir=checkpoint_dir))
-            self.server.start()
-        except (RuntimeError, OSError):
-            if port == 0:
-                raise
-            self.log.warning("previous port %d is taken; binding a free one", port)
-            self.server = ReplayServer(server_config(cfg, spec, host=host, port=0, token=token,
-                                                     checkpoint_dir=checkpoint_dir))
-            self.server.start()
+        self.server = ReplayServer(server_config(cfg, spec, host=host, port=port, token=token,
+                                                 checkpoint_dir=checkpoint_dir))
+        # The previous port if it is free, else any: the restored table is not restored twice.
+        self.server.start(any_port_if_taken=True)
         table = next(iter(self.server.tables.values()))
         self.restored = table.stats.last_checkpoint_path or None
         self.address = f"{host}:{self.server.port}"

@@ -21,8 +21,8 @@ import numpy as np
 
 from decadqn_files.atomic import fsync_dir, open_exclusive, remove_stale_temporaries, temporary_name
 from services.replay.spec import TableSpec
-from services.replay.table import Table
-from services.replay.validation import Rejection, check_arrays
+from services.replay.table import SpecMismatch, Table
+from services.replay.validation import Rejection, check_arrays, check_values
 
 log = logging.getLogger(__name__)
 
@@ -100,7 +100,9 @@ class Checkpointer:
         candidates = self.list(table.name)
         for path in reversed(candidates):
             try:
-                meta, spec, arrays = load(path)
+                meta = restore_into(path, table)
+            except SpecMismatch:  # a valid checkpoint of another table: the configuration is wrong, not the file
+                raise
             except OSError as err:
                 raise CheckpointError(f"table {table.name}: cannot read checkpoint {path}: {err}; fix the file's "
                                       "access (nothing was set aside or lost)") from err
@@ -108,7 +110,6 @@ class Checkpointer:
                 log.error("table %s: checkpoint %s is corrupt (%s); setting it aside", table.name, path, err)
                 path.rename(path.with_suffix(".npz.corrupt"))
                 continue
-            table.restore(meta, spec, arrays)
             table.stats.last_checkpoint_path = str(path)
             log.info("table %s: restored %s: %d sequences, %d inserts, %d samples",
                      table.name, path, table.size, meta["inserts"], meta["samples"])
@@ -121,13 +122,68 @@ class Checkpointer:
         return None
 
 
+_CHUNK_BYTES = 4 << 20  # what a restore holds of a field at a time (twice, while zipfile joins it)
+
+
+def restore_into(path: str | os.PathLike, table: Table) -> dict:
+    """Restore a checkpoint into `table`, streaming each field from the file into the ring
+    in chunks (checked as they arrive) rather than reading whole fields first: a table that
+    fills half the machine's memory can be restored. Returns the meta. Raises
+    CheckpointError (format, shapes, values, CRC), OSError (the file cannot be read)."""
+    with zipfile.ZipFile(path) as zf:
+        meta = _read_meta(zf, path)
+        spec = TableSpec.from_dicts(meta["spec"])
+        saved = int(meta["size"])
+
+        def fill(buffers, skip: int, slots) -> None:
+            for field in spec.fields:
+                with zf.open(f"{field.name}.npy") as f:
+                    _stream_field(f, field, saved, skip, buffers[field.name], slots, path)
+
+        try:
+            table.restore(meta, spec, fill=fill)
+        except Rejection as err:
+            raise CheckpointError(f"{path}: {err.message}") from err
+    return meta
+
+
+def _stream_field(f, field, saved: int, skip: int, buf: np.ndarray, slots: np.ndarray, path) -> None:
+    version = np.lib.format.read_magic(f)
+    if version == (1, 0):
+        shape, fortran, dtype = np.lib.format.read_array_header_1_0(f)
+    else:
+        shape, fortran, dtype = np.lib.format.read_array_header_2_0(f)
+    if dtype != field.np_dtype or tuple(shape) != (saved, *field.shape) or fortran:
+        raise CheckpointError(f"{path}: {field.name}.npy holds {dtype} {list(shape)}, the meta says "
+                              f"{field.dtype} {[saved, *field.shape]}")
+    row = max(1, field.nbytes)
+    per_chunk = max(1, _CHUNK_BYTES // row)
+    for start in range(0, saved, per_chunk):
+        n = min(per_chunk, saved - start)
+        data = f.read(n * field.nbytes)
+        if len(data) != n * field.nbytes:
+            raise CheckpointError(f"{path}: {field.name}.npy ends after {start} of {saved} sequences")
+        chunk = np.frombuffer(data, field.np_dtype).reshape((n, *field.shape))
+        check_values(field, chunk)
+        lo, hi = max(start, skip), start + n
+        if hi > lo:
+            buf[slots[lo - skip:hi - skip]] = chunk[lo - start:]
+    if f.read(1):  # reading to the end is also what makes zipfile check the member's CRC
+        raise CheckpointError(f"{path}: {field.name}.npy is longer than {saved} sequences")
+
+
+def _read_meta(zf: zipfile.ZipFile, path) -> dict:
+    meta = json.loads(zf.read("meta.json"))
+    if meta.get("format") != FORMAT or meta.get("version") != VERSION:
+        raise CheckpointError(f"{path}: not a {FORMAT} v{VERSION} file "
+                              f"({meta.get('format')} v{meta.get('version')})")
+    return meta
+
+
 def load(path: str | os.PathLike) -> tuple[dict, TableSpec, dict[str, np.ndarray]]:
     """Read a checkpoint: (meta, spec, arrays oldest-first). Raises CheckpointError."""
     with zipfile.ZipFile(path) as zf:
-        meta = json.loads(zf.read("meta.json"))
-        if meta.get("format") != FORMAT or meta.get("version") != VERSION:
-            raise CheckpointError(f"{path}: not a {FORMAT} v{VERSION} file "
-                                  f"({meta.get('format')} v{meta.get('version')})")
+        meta = _read_meta(zf, path)
         spec = TableSpec.from_dicts(meta["spec"])
         arrays = {}
         for field in spec.fields:

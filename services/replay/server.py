@@ -412,7 +412,26 @@ class ReplayServer:
         """Reserve a spec-less table's ring in the budget, or raise RESOURCE_EXHAUSTED."""
         self._admit(nbytes, "first insert")
 
-    def start(self) -> int:
+    def start(self, any_port_if_taken: bool = False) -> int:
+        """Bind and serve; returns the port. any_port_if_taken: when the configured port is
+        taken (a restarted replay asking for its previous one), bind a free one instead:
+        only the gRPC server is built again, the tables (restored, allocated) stay."""
+        try:
+            self._serve(self.config.port)
+        except (RuntimeError, OSError):
+            if not any_port_if_taken or self.config.port == 0:
+                raise
+            log.warning("port %d is taken; binding a free one", self.config.port)
+            self._serve(0)
+        cfg = self.config
+        if cfg.metrics_port:
+            self.metrics_port = self.metrics.serve(cfg.metrics_port, cfg.metrics_host)
+        if self.checkpointer and cfg.checkpoint_interval_s > 0:
+            self._ticker = threading.Thread(target=self._checkpoint_loop, name="replay-checkpoints", daemon=True)
+            self._ticker.start()
+        return self.port
+
+    def _serve(self, port: int) -> None:
         cfg = self.config
         interceptors = []
         if cfg.token:
@@ -425,7 +444,7 @@ class ReplayServer:
         )
         self._grpc.add_generic_rpc_handlers((ReplayServicer(self).handlers(),))
         self._health = grpc_common.add_health(self._grpc, [SERVICE_NAME])
-        address = grpc_common.host_port(cfg.host, cfg.port)
+        address = grpc_common.host_port(cfg.host, port)
         if cfg.tls_cert:
             self.port = self._grpc.add_secure_port(address, grpc_common.server_credentials(cfg.tls_cert, cfg.tls_key))
         else:
@@ -433,12 +452,6 @@ class ReplayServer:
         if not self.port:
             raise OSError(f"cannot bind {address}")
         self._grpc.start()
-        if cfg.metrics_port:
-            self.metrics_port = self.metrics.serve(cfg.metrics_port, cfg.metrics_host)
-        if self.checkpointer and cfg.checkpoint_interval_s > 0:
-            self._ticker = threading.Thread(target=self._checkpoint_loop, name="replay-checkpoints", daemon=True)
-            self._ticker.start()
-        return self.port
 
     def checkpoint_table(self, table: Table) -> replay_pb2.TableInfo:
         started = time.monotonic()

@@ -272,9 +272,13 @@ class Table:
                 self._frozen = False
                 self._cond.notify_all()
 
-    def restore(self, state: Mapping, spec: TableSpec, arrays: Mapping[str, np.ndarray]) -> None:
+    def restore(self, state: Mapping, spec: TableSpec, arrays: Mapping[str, np.ndarray] | None = None,
+                fill: Callable | None = None) -> None:
         """Load contents (oldest first) and counters saved by a checkpoint. A smaller
-        max_size keeps the newest sequences."""
+        max_size keeps the newest sequences. Either `arrays` (whole fields in memory) or
+        fill(buffers, skip, slots): copy each field's saved rows skip.. into buffers[name][slots],
+        streamed from the file, so the restore needs no second copy of the table. If fill
+        raises, the table stays empty."""
         with self._cond:
             if self.limiter.inserts or self.size:
                 raise RuntimeError(f"table {self.name}: restore into a table that already holds data")
@@ -288,8 +292,11 @@ class Table:
             keep = min(saved, self.max_size)
             keys = np.arange(inserts - keep, inserts, dtype=np.int64)
             slots = keys % self.max_size
-            for name, buf in self._buffers.items():
-                buf[slots] = arrays[name][saved - keep:]
+            if fill is not None:
+                fill(self._buffers, saved - keep, slots)
+            else:
+                for name, buf in self._buffers.items():
+                    buf[slots] = arrays[name][saved - keep:]
             self.size = keep
             self.limiter.inserts, self.limiter.samples = inserts, int(state["samples"])
             stats = state.get("stats", {})

@@ -62,7 +62,7 @@ def validate_insert(spec: TableSpec, tensors: Mapping, max_sequences: int) -> tu
             a = from_tensor(tensors[f.name], f.name)
         except TensorError as err:
             raise _invalid(err.reason, f"field {f.name}: {err}") from err
-        _check_values(f, a)
+        check_values(f, a)
         arrays[f.name] = a
     return arrays, count
 
@@ -76,13 +76,13 @@ def check_arrays(spec: TableSpec, arrays: Mapping[str, np.ndarray]) -> int:
         if a.dtype != f.np_dtype or a.shape[1:] != f.shape:
             raise _invalid("shape", f"field {f.name}: {a.dtype} {list(a.shape)}, expected {f.dtype} {_expected(f)}")
         counts.add(a.shape[0])
-        _check_values(f, a)
+        check_values(f, a)
     if len(counts) != 1:
         raise _invalid("batch_size", f"fields disagree on the number of sequences: {sorted(counts)}")
     return counts.pop()
 
 
-def _check_values(f, a: np.ndarray) -> None:
+def check_values(f, a: np.ndarray) -> None:
     if a.size == 0:
         return
     kind = a.dtype.kind

@@ -5,9 +5,11 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+import socket
 import subprocess
 import sys
 import threading
+import tracemalloc
 
 import grpc
 import numpy as np
@@ -21,6 +23,7 @@ from services.replay.checkpoint import CheckpointError
 from services.replay.client import ReplayClient, make_insert_request
 from services.replay.messages import SERVICE_NAME, encode_insert
 from services.replay.server import ReplayServer, ServerConfig, TableConfig
+from services.replay.spec import FieldSpec, TableSpec
 from services.replay.wire import len_prefix, varint
 
 
@@ -282,3 +285,53 @@ def test_a_run_sizes_its_servers_for_its_actors():
     sc = RC.ServicesConfig(num_actors=100)
     assert RC.replay_workers(sc) >= 2 * 100 + 1  # a stream per actor, twice while reconnecting, the learner's
     assert RC.params_workers(sc) >= 100 + 1
+
+
+# -- restore ---------------------------------------------------------------------------------
+def test_restore_streams_into_the_ring_without_a_second_copy(serve, tmp_path):
+    """Before: every field was read whole (np.load) while the ring was allocated, twice the
+    table's memory at start; a table of half the machine could not be restored."""
+    spec = TableSpec((FieldSpec("x", "uint8", (64 << 10,)),))
+    rows = 768  # a 48 MiB ring
+    tables = [TableConfig(max_size=rows, spec=spec)]
+    srv, target = serve(tables=tables, checkpoint_dir=str(tmp_path))
+    client = ReplayClient(target)
+    for start in range(0, rows, 32):
+        client.insert({"x": np.full((32, 64 << 10), start // 32, np.uint8)})
+    client.checkpoint()
+    srv.stop(grace=1, checkpoint=False)
+    ring = rows * (64 << 10)
+    tracemalloc.start()
+    try:
+        restored = ReplayServer(ServerConfig(tables=tables, checkpoint_dir=str(tmp_path)))
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < 1.6 * ring, f"restore peaked at {peak / ring:.2f}x the ring"
+    table = restored.tables["replay"]
+    assert table.size == rows and table.limiter.inserts == rows
+    batch = table.sample(rows)[0]["x"]
+    assert sorted(set(batch[:, 0].tolist())) == list(range(rows // 32))
+
+
+def test_a_taken_port_rebinds_without_restoring_again(serve, tmp_path):
+    srv, target = serve(checkpoint_dir=str(tmp_path))
+    ReplayClient(target).insert(batch_of([1, 2], SMALL))
+    ReplayClient(target).checkpoint()
+    port = srv.port
+    srv.stop(grace=1, checkpoint=False)
+    holder = socket.socket()
+    holder.bind(("127.0.0.1", port))
+    holder.listen()
+    try:
+        again = ReplayServer(ServerConfig(port=port, tables=[TableConfig(max_size=64, spec=SMALL)],
+                                          checkpoint_dir=str(tmp_path)))
+        restores = again.tables["replay"].limiter.inserts
+        new_port = again.start(any_port_if_taken=True)
+        try:
+            assert new_port != port and restores == 2
+            assert ReplayClient(f"127.0.0.1:{new_port}").info().size == 2
+        finally:
+            again.stop(grace=1, checkpoint=False)
+    finally:
+        holder.close()
