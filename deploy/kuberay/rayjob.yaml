@@ -1,17 +1,25 @@
 # A KubeRay RayJob that runs a decadqn sweep on its own Ray cluster and tears it down.
 #
-#   docker build -f deploy/kuberay/Dockerfile -t decadqn:0.1.0 .            # CPU pods
-#   docker build -f deploy/kuberay/Dockerfile -t decadqn:0.1.0-gpu \
-#     --build-arg BASE=rayproject/ray:2.60.0-py311-gpu --build-arg JAX_EXTRA=cuda12 .
+# The images are parameters: build them, push them to a registry the cluster pulls from,
+# and substitute their names when applying (${DECADQN_IMAGE} and ${DECADQN_IMAGE_GPU} are
+# the only variables in this file):
+#
+#   export DECADQN_IMAGE=registry.example.com/team/decadqn:0.1.0 DECADQN_IMAGE_GPU=registry.example.com/team/decadqn:0.1.0-gpu
+#   docker build -f deploy/kuberay/Dockerfile -t $DECADQN_IMAGE . && docker push $DECADQN_IMAGE
+#   docker build -f deploy/kuberay/Dockerfile -t $DECADQN_IMAGE_GPU \
+#     --build-arg BASE=rayproject/ray:2.60.0-py311-gpu --build-arg JAX_EXTRA=cuda12 . && docker push $DECADQN_IMAGE_GPU
 #   kubectl create secret generic decadqn-ray-token --from-literal=token="$(openssl rand -hex 32)"
-#   kubectl apply -f deploy/kuberay/rayjob.yaml
+#   envsubst '$DECADQN_IMAGE $DECADQN_IMAGE_GPU' < deploy/kuberay/rayjob.yaml | kubectl apply -f -
 #   kubectl logs -f job/decadqn-sweep-paper-overcooked-v2     # the submitter: the sweep's output
 #
 # Runs write to the shared volume /runs (sweep directory, curves, summaries, Prometheus
 # discovery files); `decadqn report /runs/sweeps/paper_overcooked_v2` reads it afterwards.
 # Every Ray pod exports Ray's metrics on port 8080 ("metrics"); decadqn's run exporters bind
-# 0.0.0.0 on free ports and announce their pod IP in /runs/prometheus_sd (see
-# docs/observability.md for the Prometheus side).
+# 0.0.0.0 on free ports (several runs share a pod) and announce their pod IP in
+# /runs/prometheus_sd. The PodMonitor below scrapes Ray's port; the ScrapeConfig the runs'
+# exporters, from those discovery files (the Prometheus pod mounts the PVC read-only at
+# /runs). The metrics are not authenticated: the NetworkPolicy admits only this job's pods
+# and Prometheus (see docs/observability.md).
 apiVersion: v1
 kind: PersistentVolumeClaim
 metadata:
@@ -46,11 +54,13 @@ spec:
   ttlSecondsAfterFinished: 3600
   # The submitter talks to the head's dashboard, which wants Ray's auth token.
   submitterPodTemplate:
+    metadata:
+      labels: {app.kubernetes.io/name: decadqn, app.kubernetes.io/component: submitter}
     spec:
       restartPolicy: Never
       containers:
         - name: submitter
-          image: decadqn:0.1.0
+          image: ${DECADQN_IMAGE}
           env:
             - name: RAY_AUTH_MODE
               value: token
@@ -72,7 +82,7 @@ spec:
         spec:
           containers:
             - name: ray-head
-              image: decadqn:0.1.0
+              image: ${DECADQN_IMAGE}
               workingDir: /home/ray/decadqn
               ports:
                 - {containerPort: 6379, name: gcs-server}
@@ -110,7 +120,7 @@ spec:
           spec:
             containers:
               - name: ray-worker
-                image: decadqn:0.1.0
+                image: ${DECADQN_IMAGE}
                 workingDir: /home/ray/decadqn
                 ports:
                   - {containerPort: 8080, name: metrics}
@@ -137,7 +147,7 @@ spec:
               - {key: nvidia.com/gpu, operator: Exists, effect: NoSchedule}
             containers:
               - name: ray-worker
-                image: decadqn:0.1.0-gpu
+                image: ${DECADQN_IMAGE_GPU}
                 workingDir: /home/ray/decadqn
                 ports:
                   - {containerPort: 8080, name: metrics}
@@ -162,3 +172,48 @@ spec:
   podMetricsEndpoints:
     - port: metrics
       interval: 15s
+---
+# For the Prometheus Operator: the runs' own exporters, from the discovery files they write
+# to the shared volume. The Prometheus resource must mount the PVC decadqn-runs read-only at
+# /runs (spec.volumes / spec.volumeMounts).
+apiVersion: monitoring.coreos.com/v1alpha1
+kind: ScrapeConfig
+metadata:
+  name: decadqn-runs
+  labels:
+    app.kubernetes.io/name: decadqn
+spec:
+  fileSDConfigs:
+    - files: [/runs/prometheus_sd/*.json]
+      refreshInterval: 30s
+  scrapeInterval: 15s
+---
+# /metrics (Ray's and the runs') carries no token: only this job's pods (Ray, gRPC) and
+# Prometheus (namespace "monitoring", pods labelled app.kubernetes.io/name: prometheus) may
+# connect to its pods. Adjust the Prometheus selector to your installation.
+apiVersion: networking.k8s.io/v1
+kind: NetworkPolicy
+metadata:
+  name: decadqn-ingress
+  labels:
+    app.kubernetes.io/name: decadqn
+spec:
+  podSelector:
+    matchLabels:
+      app.kubernetes.io/name: decadqn
+  policyTypes: [Ingress]
+  ingress:
+    - from:
+        - podSelector:
+            matchLabels:
+              app.kubernetes.io/name: decadqn
+    - from:
+        - namespaceSelector:
+            matchLabels:
+              kubernetes.io/metadata.name: monitoring
+          podSelector:
+            matchLabels:
+              app.kubernetes.io/name: prometheus
+      ports:
+        - {protocol: TCP, port: 8080}
+        - {protocol: TCP, port: 1024, endPort: 65535}

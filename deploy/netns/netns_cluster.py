@@ -216,6 +216,28 @@ class NetnsCluster:
                 "addresses": self.addresses, "gcs": self.gcs, "dashboard": self.dashboard}
 
 
+def remove_stale_clusters() -> list[str]:
+    """Remove the hosts of test clusters (prefix dq<pid>) whose process is gone: a session
+    killed before its teardown ran leaves them behind."""
+    hosts: dict[str, int] = {}
+    for line in _ip("netns", "list", check=False).stdout.splitlines():
+        prefix, _, host = (line.split() or [""])[0].rpartition("-h")
+        if prefix.startswith("dq") and prefix[2:].isdigit() and host.isdigit():
+            hosts[prefix] = max(hosts.get(prefix, 0), int(host) + 1)
+    removed = []
+    for prefix, count in sorted(hosts.items()):
+        try:
+            os.kill(int(prefix[2:]), 0)
+            continue  # its session still runs
+        except ProcessLookupError:
+            pass
+        except PermissionError:
+            continue
+        NetnsCluster(prefix, max(2, count), workdir=f"/tmp/{prefix}").destroy()
+        removed.append(prefix)
+    return removed
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     sub = p.add_subparsers(dest="cmd", required=True)

@@ -17,8 +17,16 @@ KUBERAY = ROOT / "deploy" / "kuberay"
 IMAGE_DIR = "/home/ray/decadqn"  # where the Dockerfile puts the project
 
 
+IMAGES = {"DECADQN_IMAGE": "registry.example.com/team/decadqn:0.1.0",
+          "DECADQN_IMAGE_GPU": "registry.example.com/team/decadqn:0.1.0-gpu"}
+
+
 def manifests() -> dict[str, dict]:
-    return {d["kind"]: d for d in yaml.safe_load_all((KUBERAY / "rayjob.yaml").read_text())}
+    """The manifests as `envsubst` makes them (the images are the file's only parameters)."""
+    text = (KUBERAY / "rayjob.yaml").read_text()
+    for name, value in IMAGES.items():
+        text = text.replace("${" + name + "}", value)
+    return {d["kind"]: d for d in yaml.safe_load_all(text)}
 
 
 def pod_specs(job: dict):
@@ -68,7 +76,7 @@ def test_rayjob_groups_images_ports_and_auth():
         params = group["rayStartParams"]
         assert params["metrics-export-port"] == "8080", name
         (container,) = group["template"]["spec"]["containers"]
-        assert re.fullmatch(r"decadqn:\d+\.\d+\.\d+(-gpu)?", container["image"]), container["image"]
+        assert container["image"] in IMAGES.values(), container["image"]
         ports = {p["containerPort"]: p["name"] for p in container["ports"]}
         assert ports.get(8080) == "metrics", name
         env = env_of(container)
@@ -80,7 +88,7 @@ def test_rayjob_groups_images_ports_and_auth():
         if "nvidia.com/gpu" in limits:
             gpu_groups.append(name)
             assert params["num-gpus"] == str(limits["nvidia.com/gpu"])
-            assert container["image"].endswith("-gpu")
+            assert container["image"] == IMAGES["DECADQN_IMAGE_GPU"]
     assert gpu_groups == ["gpu-learners"]
     head = groups["head"]["template"]["spec"]["containers"][0]
     assert {6379, 8265, 10001, 8080} <= {p["containerPort"] for p in head["ports"]}
@@ -102,7 +110,7 @@ def test_dockerfile_matches_the_installed_ray_and_python():
     py = f"py{sys.version_info.major}{sys.version_info.minor}"
     assert base == f"rayproject/ray:{ray.__version__}-{py}"
     assert f"WORKDIR {IMAGE_DIR}" in text and "-c constraints.txt" in text
-    for path in ("decadqn_core", "services", "configs", "proto"):
+    for path in ("decadqn_core", "decadqn_files", "services", "configs", "proto"):
         assert re.search(rf"^COPY .*\b{path} {path}$", text, re.M), path
     ignored = (ROOT / ".dockerignore").read_text().split()
     assert {".venv", "runs", ".git"} <= set(ignored)
@@ -116,3 +124,101 @@ def test_ray_runtime_env_uploads_the_repo_without_venv_and_runs():
     for sweep in re.findall(r"configs/sweeps/\S+\.yaml", examples):
         assert (ROOT / sweep).exists(), sweep
     assert "--runtime-env deploy/ray/runtime_env.yaml --working-dir ." in examples
+
+
+def test_images_are_parameters_not_a_local_tag():
+    """Before: `image: decadqn:0.1.0`, a tag only the machine that built it has."""
+    text = (KUBERAY / "rayjob.yaml").read_text()
+    images = re.findall(r"^\s*image:\s*(\S+)", text, re.M)
+    assert images and set(images) <= {"${DECADQN_IMAGE}", "${DECADQN_IMAGE_GPU}"}, images
+    variables = set(re.findall(r"\$\{(\w+)\}", text))
+    assert variables == set(IMAGES), variables  # what the documented envsubst call substitutes
+    assert "envsubst '$DECADQN_IMAGE $DECADQN_IMAGE_GPU'" in text
+
+
+def _pod_templates(docs):
+    job = docs["RayJob"]
+    yield "submitter", job["spec"]["submitterPodTemplate"]
+    for name, group in pod_specs(job):
+        yield name, group["template"]
+
+
+def test_only_the_jobs_pods_and_prometheus_reach_the_unauthenticated_metrics():
+    docs = manifests()
+    policy = docs["NetworkPolicy"]
+    selected = policy["spec"]["podSelector"]["matchLabels"]
+    assert policy["spec"]["policyTypes"] == ["Ingress"]
+    for name, template in _pod_templates(docs):
+        labels = template["metadata"]["labels"]
+        assert selected.items() <= labels.items(), f"{name} is not covered by the NetworkPolicy"
+    peers = [rule["from"] for rule in policy["spec"]["ingress"]]
+    assert [{"podSelector": {"matchLabels": selected}}] in peers  # Ray and gRPC among the job's pods
+    prometheus = next(r for r in policy["spec"]["ingress"] if "namespaceSelector" in r["from"][0])
+    assert prometheus["from"][0]["podSelector"]["matchLabels"]["app.kubernetes.io/name"] == "prometheus"
+    assert all(r["from"] for r in policy["spec"]["ingress"]), "a rule without peers admits everyone"
+
+
+def test_prometheus_reads_the_discovery_files_the_runs_write():
+    """Before: the runs wrote /runs/prometheus_sd, which nothing scraped (the PodMonitor covered
+    only Ray's port, the shipped prometheus.yml reads /tmp/decadqn/prometheus_sd)."""
+    docs = manifests()
+    runtime_env = yaml.safe_load(docs["RayJob"]["spec"]["runtimeEnvYAML"])
+    sd_dir = runtime_env["env_vars"]["DECADQN_PROM_SD_DIR"]
+    files = [f for c in docs["ScrapeConfig"]["spec"]["fileSDConfigs"] for f in c["files"]]
+    assert f"{sd_dir}/*.json" in files
+    assert docs["ScrapeConfig"]["apiVersion"] == "monitoring.coreos.com/v1alpha1"
+
+
+def _check(value, type_name: str, path: str, errors: list) -> None:
+    """value against a type of the kubernetes client's OpenAPI models (the Kubernetes API
+    schema as the `kubernetes` package ships it): unknown fields and wrong types fail."""
+    import kubernetes.client.models as km
+
+    if type_name.startswith(("List[", "list[")):
+        if not isinstance(value, list):
+            errors.append(f"{path}: expected a list, got {type(value).__name__}")
+            return
+        for i, item in enumerate(value):
+            _check(item, type_name[5:-1], f"{path}[{i}]", errors)
+    elif type_name.startswith(("Dict[", "dict(")):
+        if not isinstance(value, dict):
+            errors.append(f"{path}: expected a mapping")
+            return
+        inner = type_name[5:-1].split(", ", 1)[1]
+        for k, v in value.items():
+            _check(v, inner, f"{path}.{k}", errors)
+    elif type_name in ("str", "int", "bool", "float", "object", "datetime"):
+        # The client types quantities and int-or-string fields (cpu: 2, nvidia.com/gpu: 1) as str.
+        ok = {"str": (str, int, float), "int": (int,), "bool": (bool,), "float": (int, float), "object": (object,),
+              "datetime": (str,)}[type_name]
+        if not isinstance(value, ok) or (type_name == "int" and isinstance(value, bool)):
+            errors.append(f"{path}: expected {type_name}, got {value!r}")
+    else:
+        model = getattr(km, type_name)
+        if not isinstance(value, dict):
+            errors.append(f"{path}: expected a {type_name} mapping, got {value!r}")
+            return
+        fields = {json_key: model.openapi_types[attr] for attr, json_key in model.attribute_map.items()}
+        for key, item in value.items():
+            if key not in fields:
+                errors.append(f"{path}.{key}: not a field of {type_name}")
+            else:
+                _check(item, fields[key], f"{path}.{key}", errors)
+
+
+def test_pods_and_policies_match_the_kubernetes_api_schema():
+    pytest.importorskip("kubernetes", reason="installed by `make install` (the test extra)")
+    docs = manifests()
+    errors: list[str] = []
+    for name, template in _pod_templates(docs):
+        _check(template, "V1PodTemplateSpec", f"RayJob {name}", errors)
+    _check({k: v for k, v in docs["NetworkPolicy"].items()}, "V1NetworkPolicy", "NetworkPolicy", errors)
+    _check(docs["PersistentVolumeClaim"], "V1PersistentVolumeClaim", "PersistentVolumeClaim", errors)
+    assert not errors, "\n".join(errors)
+    # The check itself catches what it should: a misspelt field and a wrong type.
+    broken = yaml.safe_load(yaml.safe_dump(dict(_pod_templates(docs))["head"]))
+    broken["spec"]["containers"][0]["imagePullPolice"] = "Always"
+    broken["spec"]["containers"][0]["ports"][0]["containerPort"] = "6379"
+    caught: list[str] = []
+    _check(broken, "V1PodTemplateSpec", "broken", caught)
+    assert len(caught) == 2, caught

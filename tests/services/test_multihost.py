@@ -32,7 +32,7 @@ from decadqn_core import config as C
 from services import run_config as RC
 
 sys.path.insert(0, str(REPO / "deploy" / "netns"))
-from netns_cluster import NetnsCluster  # noqa: E402
+from netns_cluster import NetnsCluster, remove_stale_clusters  # noqa: E402
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(2400)]
 
@@ -59,7 +59,8 @@ def cluster(tmp_path_factory):
     if why:
         pytest.skip(why)
     work = tmp_path_factory.mktemp("multihost")
-    prefix = f"dq{os.getpid() % 100000}"
+    remove_stale_clusters()  # of test sessions killed before their teardown ran
+    prefix = f"dq{os.getpid()}"
     c = NetnsCluster(prefix, 3, workdir=f"/tmp/{prefix}")  # short: Ray puts unix sockets under it
     env = train_env(work)
     env["PATH"] = f"{BIN}{os.pathsep}{env.get('PATH', '')}"  # `decadqn` for the job's entrypoint
@@ -154,8 +155,13 @@ def test_a_run_across_three_hosts_survives_losing_one(cluster, tmp_path):
 
     def job_status() -> str:
         out = _on(c, 0, [RAY, "job", "status", "--address", c.dashboard, job])
-        m = re.search(r"status: (\w+)|'(\w+)'|(PENDING|RUNNING|SUCCEEDED|FAILED|STOPPED)", out.stdout + out.stderr)
-        return next(g for g in m.groups() if g) if m else "?"
+        said = out.stdout + out.stderr
+        for pattern, status in ((r"Job '[^']+' succeeded", "SUCCEEDED"), (r"Job '[^']+' failed", "FAILED"),
+                                (r"Job '[^']+' was stopped", "STOPPED")):
+            if re.search(pattern, said):
+                return status
+        m = re.search(r"Status for job '[^']+': (?:JobStatus\.)?(\w+)", said)
+        return m[1] if m else "?"
 
     def run_dir() -> Path | None:
         found = run_dirs(runs) if runs.exists() else []
