@@ -22,7 +22,11 @@ from decadqn_core import config as C
 from services import run_config as RC
 
 # A safety net, not a speed check (the head fixture's start counts in the first test's time).
-pytestmark = [pytest.mark.slow, pytest.mark.timeout(2400)]
+# Where network namespaces can be made (root), test_multihost.py runs the same and more on
+# three hosts; this single-host version is for the machines where it cannot.
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(2400),
+              pytest.mark.skipif(os.geteuid() == 0 and shutil.which("ip") is not None,
+                                 reason="covered by test_multihost.py (three netns hosts) on this machine")]
 
 RAY = str(Path(os.sys.executable).with_name("ray"))
 # Limits for what will happen: generous, each wait returns as soon as it has happened, and a
