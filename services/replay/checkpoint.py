@@ -57,8 +57,10 @@ class Checkpointer:
             return []
         return sorted((p for p in d.iterdir() if _NAME.match(p.name)), key=lambda p: p.name)
 
-    def save(self, table: Table) -> tuple[Path, dict]:
-        """Write a checkpoint of table; returns (path, the state it holds)."""
+    def save(self, table: Table, hold_inserts: bool = False) -> tuple[Path, dict]:
+        """Write a checkpoint of table; returns (path, the state it holds). Inserts go on
+        while it is written (the table's copy-on-write snapshot); hold_inserts=True makes
+        them wait for the whole write instead, as before (kept for benchmarks/checkpoint_stall.py)."""
         with self._lock:
             d = self._table_dir(table.name)
             d.mkdir(parents=True, exist_ok=True)
@@ -68,7 +70,7 @@ class Checkpointer:
             tmp = temporary_name(final)
             started = time.monotonic()
             try:
-                with table.frozen() as (state, views):
+                with (table.frozen() if hold_inserts else table.snapshot()) as (state, contents):
                     if state["spec"] is None:
                         raise CheckpointError(f"table {table.name} has no spec yet: nothing to checkpoint")
                     meta = _meta(state)
@@ -77,8 +79,9 @@ class Checkpointer:
                         with zipfile.ZipFile(f, "w", zipfile.ZIP_STORED, allowZip64=True) as zf:
                             zf.writestr("meta.json", json.dumps(meta))
                             for field in state["spec"].fields:
-                                _write_npy(zf, field.name, field.np_dtype, (state["size"], *field.shape),
-                                           views[field.name])
+                                chunks = (contents[field.name] if hold_inserts
+                                          else _snapshot_chunks(contents, field, state["size"]))
+                                _write_npy(zf, field.name, field.np_dtype, (state["size"], *field.shape), chunks)
                         f.flush()
                         os.fsync(f.fileno())
                 os.replace(tmp, final)
@@ -211,6 +214,14 @@ def _meta(state: dict) -> dict:
         "rng": state["rng"],
         "writers": state["writers"],  # idempotency keys: a resend after a restore is still a duplicate
     }
+
+
+def _snapshot_chunks(read, field, size: int):
+    """A field of a snapshot in chunks of _CHUNK_BYTES, each copied out under the table's lock
+    and written outside it."""
+    per_chunk = max(1, _CHUNK_BYTES // max(1, field.nbytes))
+    for lo in range(0, size, per_chunk):
+        yield read(field.name, lo, min(size, lo + per_chunk))
 
 
 def _write_npy(zf: zipfile.ZipFile, name: str, dtype: np.dtype, shape: tuple, chunks) -> None:

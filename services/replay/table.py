@@ -108,6 +108,11 @@ class Table:
         self._cond = threading.Condition()
         self._frozen = False
         self._closed = False
+        # While a snapshot is written: (its first key, its size), and the rows inserts have
+        # overwritten since, as they were (copy on write): slot -> {field: row}.
+        self._snap: tuple[int, int] | None = None
+        self._cow: dict[int, dict[str, np.ndarray]] = {}
+        self._snapshotting = False
         self.writers = WriterLog()
         if spec is not None:
             self._allocate(spec)
@@ -185,6 +190,8 @@ class Table:
             if earlier is not None:
                 return earlier, self.size, waited, True
             first_key = self.limiter.inserts
+            if self._snap is not None:
+                self._copy_on_write(first_key, count)
             start = first_key % self.max_size
             skip = max(0, count - self.max_size)  # a batch larger than the table keeps its tail
             start = (start + skip) % self.max_size
@@ -250,13 +257,58 @@ class Table:
         }
 
     # -- checkpoints ---------------------------------------------------------------
+    def _copy_on_write(self, first_key: int, count: int) -> None:
+        """Keep the rows of the snapshot that this insert is about to overwrite (the oldest,
+        in a full table): the snapshot goes on reading them as they were."""
+        snap_first, snap_size = self._snap
+        old_keys = np.arange(first_key, first_key + count, dtype=np.int64) - self.max_size
+        keep = old_keys[(old_keys >= snap_first) & (old_keys < snap_first + snap_size)]
+        for slot in (keep % self.max_size).tolist():
+            if slot not in self._cow:
+                self._cow[slot] = {name: buf[slot].copy() for name, buf in self._buffers.items()}
+
+    @contextmanager
+    def snapshot(self) -> Iterator[tuple[dict, Callable[[str, int, int], np.ndarray]]]:
+        """(state, read) of the table as of now, while inserts and samples go on: read(field,
+        lo, hi) copies rows lo..hi (oldest first) of the snapshot out, under the lock for
+        that copy only. Rows that inserts overwrite meanwhile are copied aside first (copy on
+        write), so the snapshot stays one consistent state at the cost of the rows inserted
+        while it is read, not of the table."""
+        with self._cond:
+            while self._snapshotting or self._frozen:
+                self._cond.wait()
+            self._snapshotting = True
+            state = self._describe()
+            state["rng"] = self._rng.bit_generator.state
+            state["writers"] = self.writers.to_json()
+            self._snap, self._cow = (self.first_key, self.size), {}
+        first = state["first_key"]
+
+        def read(name: str, lo: int, hi: int) -> np.ndarray:
+            with self._cond:
+                slots = (first + np.arange(lo, hi, dtype=np.int64)) % self.max_size
+                rows = self._buffers[name][slots]  # a copy (fancy indexing)
+                if self._cow:
+                    for j, slot in enumerate(slots.tolist()):
+                        saved = self._cow.get(slot)
+                        if saved is not None:
+                            rows[j] = saved[name]
+                return rows
+
+        try:
+            yield state, read
+        finally:
+            with self._cond:
+                self._snap, self._cow, self._snapshotting = None, {}, False
+                self._cond.notify_all()
+
     @contextmanager
     def frozen(self) -> Iterator[tuple[dict, dict[str, list[np.ndarray]]]]:
         """Hold inserts off and yield (state, contents) as of now: contents per field as
         contiguous ring slices, oldest first. Samples go on (they only read the buffers);
         the state is the counters they had when the freeze began."""
         with self._cond:
-            while self._frozen:
+            while self._frozen or self._snapshotting:
                 self._cond.wait()
             self._frozen = True
             state = self._describe()

@@ -335,3 +335,42 @@ def test_a_taken_port_rebinds_without_restoring_again(serve, tmp_path):
             again.stop(grace=1, checkpoint=False)
     finally:
         holder.close()
+
+
+# -- checkpoints while inserting ---------------------------------------------------------------
+def test_inserts_go_on_while_a_checkpoint_is_written_and_it_keeps_one_state(serve, tmp_path, monkeypatch):
+    """The checkpoint is held after its first field is written; inserts into the full table
+    (overwriting the oldest rows the checkpoint has yet to write in other fields) must
+    complete meanwhile. Before: they waited for the whole write. The file must still hold
+    the table as it was when the checkpoint began."""
+    from services.replay import checkpoint as ck
+
+    srv, target = serve(tables=[TableConfig(max_size=8, spec=SMALL)], checkpoint_dir=str(tmp_path))
+    client = ReplayClient(target, timeout=60)
+    client.insert(batch_of(range(8), SMALL))  # full: the next inserts overwrite uids 0, 1, ...
+    real, held, release = ck._write_npy, threading.Event(), threading.Event()
+
+    def write_npy(zf, name, *args):
+        real(zf, name, *args)
+        if not held.is_set():
+            held.set()
+            assert release.wait(60), "the test never released the checkpoint"
+
+    monkeypatch.setattr(ck, "_write_npy", write_npy)
+    result = {}
+    saving = threading.Thread(target=lambda: result.update(info=client.checkpoint()))
+    saving.start()
+    assert held.wait(60), "the checkpoint never started writing"
+    inserted = threading.Thread(target=lambda: result.update(keys=client.insert(batch_of([100, 101, 102], SMALL))))
+    inserted.start()
+    inserted.join(30)
+    done_meanwhile = not inserted.is_alive()
+    release.set()
+    saving.join(60)
+    inserted.join(60)
+    assert done_meanwhile, "the insert waited for the checkpoint"
+    assert list(result["keys"]) == [8, 9, 10]
+    meta, _spec, arrays = ck.load(result["info"].last_checkpoint_path)
+    assert meta["inserts"] == 8 and meta["size"] == 8
+    assert check_batch(arrays) == list(range(8))  # every field as it was, none torn by the inserts
+    assert sorted(check_batch(client.sample_batch(8))) == [3, 4, 5, 6, 7, 100, 101, 102]
