@@ -59,3 +59,32 @@ def resolve_compile_cache(value: str) -> str:
     if not path.exists():
         private_dir(path)
     return str(path)
+
+
+def shared_dir(path: str | os.PathLike) -> Path:
+    """A directory several users write into (a machine's Prometheus discovery directory):
+    created sticky and world-writable like /tmp (1777), so each user can add files but
+    none can remove or replace another's; an existing one must not be a symlink, and, if
+    another user owns it, must be sticky. Files go in through write_atomic (exclusive,
+    no-follow temporaries, then a rename that a sticky directory refuses over another
+    user's file)."""
+    path = Path(path)
+    missing = []
+    p = path
+    while not p.exists() and not p.is_symlink():
+        missing.append(p)
+        p = p.parent
+    for d in reversed(missing):
+        try:
+            os.mkdir(d)
+            os.chmod(d, 0o1777)
+        except FileExistsError:
+            pass
+    info = os.lstat(path)
+    if stat.S_ISLNK(info.st_mode) or not stat.S_ISDIR(info.st_mode):
+        raise PermissionError(f"{path} is a symlink or not a directory: refusing to write into it")
+    if hasattr(os, "getuid") and info.st_uid != os.getuid() and not info.st_mode & stat.S_ISVTX \
+            and info.st_mode & 0o022:
+        raise PermissionError(f"{path} belongs to uid {info.st_uid} and others may replace files in it "
+                              "(not sticky): refusing to write into it")
+    return path

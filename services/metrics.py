@@ -31,6 +31,7 @@ from typing import Any, Iterable, Mapping
 from prometheus_client import CollectorRegistry, Counter, Gauge, start_http_server
 
 from decadqn_files.atomic import write_atomic
+from decadqn_files.private import shared_dir
 
 log = logging.getLogger(__name__)
 
@@ -350,8 +351,7 @@ class TargetFile:
     """
 
     def __init__(self, sd_dir: str | Path, target: str, labels: Mapping[str, str], role: str):
-        self.sd_dir = Path(sd_dir)
-        self.sd_dir.mkdir(parents=True, exist_ok=True)
+        self.sd_dir = shared_dir(sd_dir)  # several users' runs may announce themselves here
         prune_stale(self.sd_dir)
         port = target.rsplit(":", 1)[-1]
         host = _UNSAFE.sub("_", socket.gethostname())
@@ -380,7 +380,7 @@ def prune_stale(sd_dir: str | Path) -> list[Path]:
             try:
                 path.unlink()
                 removed.append(path)
-            except FileNotFoundError:
+            except (FileNotFoundError, PermissionError):  # PermissionError: another user's, in a sticky dir
                 pass
     return removed
 

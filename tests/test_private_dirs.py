@@ -48,3 +48,26 @@ def test_temporary_files_are_opened_exclusively_and_never_through_a_symlink(tmp_
     assert victim.read_text() == "keep me"
     out = write_atomic(tmp_path / "token", "secret\n", mode=0o600)
     assert out.read_text() == "secret\n" and stat.S_IMODE(out.stat().st_mode) == 0o600
+
+
+def test_a_shared_discovery_dir_is_sticky_and_never_a_symlink(tmp_path):
+    from decadqn_files.private import shared_dir
+
+    made = shared_dir(tmp_path / "decadqn" / "prometheus_sd")
+    for d in (made, made.parent):
+        mode = os.stat(d).st_mode
+        assert mode & stat.S_ISVTX and stat.S_IMODE(mode) == 0o1777, oct(mode)
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    (tmp_path / "planted").symlink_to(elsewhere)
+    with pytest.raises(PermissionError, match="symlink"):
+        shared_dir(tmp_path / "planted")
+    if os.getuid() == 0:
+        theirs = tmp_path / "theirs"
+        theirs.mkdir()
+        os.chmod(theirs, 0o777)
+        os.chown(theirs, 65534, 65534)
+        with pytest.raises(PermissionError, match="not sticky"):
+            shared_dir(theirs)
+        os.chmod(theirs, 0o1777)
+        assert shared_dir(theirs) == theirs
