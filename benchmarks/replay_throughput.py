@@ -22,10 +22,10 @@ import time
 import grpc
 import numpy as np
 
-from services import grpc_common
 from services.replay.client import ReplayClient, make_insert_request, stack
 from services.replay.messages import encode_sample
 from services.replay.spec import overcooked_paper_spec
+from services.rpc import grpc_common
 
 _SINK, _SOURCE = "/bench.Raw/Sink", "/bench.Raw/Source"
 

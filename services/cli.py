@@ -7,12 +7,12 @@ import sys
 # subcommand -> (module, function, one-line help); imported only when chosen so that
 # `decadqn tabular` does not pay for Ray or gRPC.
 COMMANDS = {
-    "train": ("services.train_cli", "main", "train an algorithm (--mode fused|local|cluster)"),
+    "train": ("services.launch.train_cli", "main", "train an algorithm (--mode fused|local|cluster)"),
     "params": ("decadqn_core.networks.param_table", "main", "per-component parameter counts"),
     "tabular": ("decadqn_core.tabular.cli", "main", "exact decentralized asymmetric policy iteration on a .dpomdp"),
     "replay": ("services.replay.cli", "main", "run the replay service standalone"),
-    "sweep": ("services.sweep", "main", "algorithms x environments x seeds over a Ray cluster"),
-    "report": ("services.report", "main", "learning-curve plots and result tables of a sweep directory"),
+    "sweep": ("services.launch.sweep", "main", "algorithms x environments x seeds over a Ray cluster"),
+    "report": ("services.observe.report", "main", "learning-curve plots and result tables of a sweep directory"),
 }
 
 

@@ -6,7 +6,7 @@ import pytest
 
 from decadqn_files.atomic import open_exclusive, write_atomic
 from decadqn_files.private import private_dir, resolve_compile_cache
-from services.role_base import jax_env
+from services.roles.role_base import jax_env
 
 
 def test_the_default_compile_cache_is_private_to_the_user(tmp_path, monkeypatch):

@@ -19,6 +19,6 @@ RUN pip install --no-cache-dir -c constraints.txt -e . \
  && if [ -n "$JAX_EXTRA" ]; then \
       pip install --no-cache-dir -c constraints.txt "jax[$JAX_EXTRA]==$(python -c 'import jax; print(jax.__version__)')"; \
     fi \
- && python -c "import ray, services.sweep; assert ray.__version__ == '2.60.0', ray.__version__"
+ && python -c "import ray, services.launch.sweep; assert ray.__version__ == '2.60.0', ray.__version__"
 # Sweep runs resolve presets (configs/) relative to the package; entrypoints run from here.
 ENV PYTHONUNBUFFERED=1

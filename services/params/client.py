@@ -15,11 +15,11 @@ import time
 
 import grpc
 
-from services import grpc_common
 from services.params import codec
 from services.params.server import SERVICE_NAME
 from services.proto_gen.decadqn.v1 import params_pb2
 from services.replay.tensors import from_map
+from services.rpc import grpc_common
 
 log = logging.getLogger(__name__)
 

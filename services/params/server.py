@@ -14,10 +14,10 @@ import threading
 
 import grpc
 
-from services import grpc_common
 from services.params import codec
 from services.proto_gen.decadqn.v1 import params_pb2
 from services.replay.tensors import fill_map
+from services.rpc import grpc_common
 
 log = logging.getLogger(__name__)
 

@@ -12,10 +12,10 @@ import threading
 
 from decadqn_files.atomic import write_atomic
 from decadqn_files.private import secrets_dir
-from services import grpc_common
 from services.replay.messages import DEFAULT_TABLE
 from services.replay.server import ReplayServer, ServerConfig, TableConfig
 from services.replay.spec import TableSpec, overcooked_paper_spec
+from services.rpc import grpc_common
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -29,10 +29,10 @@ import uuid
 import grpc
 import numpy as np
 
-from services import grpc_common
 from services.proto_gen.decadqn.v1 import replay_pb2, replay_pb2_grpc
 from services.replay.messages import DEFAULT_TABLE, SERVICE_NAME, decode_sample, encode_insert
 from services.replay.spec import TableSpec
+from services.rpc import grpc_common
 
 log = logging.getLogger(__name__)
 

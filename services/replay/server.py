@@ -13,7 +13,6 @@ import time
 
 import grpc
 
-from services import grpc_common
 from services.proto_gen.decadqn.v1 import replay_pb2
 from services.replay.checkpoint import Checkpointer, CheckpointError
 from services.replay.messages import DEFAULT_TABLE, SERVICE_NAME, InsertMessage, decode_insert, encode_sample
@@ -22,6 +21,7 @@ from services.replay.rate_limiter import RateLimiter
 from services.replay.spec import TableSpec
 from services.replay.table import Cancelled, SpecMismatch, Table, WaitTimeout
 from services.replay.validation import Rejection, validate_insert
+from services.rpc import grpc_common
 
 log = logging.getLogger(__name__)
 

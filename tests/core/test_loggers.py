@@ -66,7 +66,7 @@ def test_missing_package_names_the_field(monkeypatch):
 
 
 def test_fused_run_logs_its_curve_rows_and_provenance(tmp_path):
-    from services.fused_run import train
+    from services.launch.fused_run import train
 
     before = head_commit()
     cfg = C.load(CLIMB, [*BOTH, f"run.run_dir={tmp_path / 'runs'}", "train.total_timesteps=10240",

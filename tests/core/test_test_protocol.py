@@ -9,7 +9,7 @@ from decadqn_core import config as C
 from decadqn_core.curves import RunDir
 from decadqn_core.fused import FusedTrainer
 from decadqn_core.presets import CONFIG_DIR
-from services.run_plot import finish
+from services.observe.run_plot import finish
 
 PAYOFF = np.array([[11, -30, 0], [-30, 7, 6], [0, 0, 5]], float)
 

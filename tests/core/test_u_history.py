@@ -50,7 +50,7 @@ def test_episode_aligned_sequences_start_at_an_episodes_first_step():
 
 
 def test_the_actor_cuts_the_same_episode_aligned_sequences():
-    from services.actor import ActorLoop  # the distributed path: its own jitted act function
+    from services.roles.actor import ActorLoop  # the distributed path: its own jitted act function
 
     cfg = C.load(CONFIG_DIR / "smoke" / "smax_3m.yaml", SMALL)
     actor = ActorLoop(cfg, 0, replay_resolve=lambda: "127.0.0.1:1", params_resolve=lambda: "127.0.0.1:1", token=None)

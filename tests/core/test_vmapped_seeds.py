@@ -9,7 +9,7 @@ import yaml
 
 from decadqn_core import config as C
 from decadqn_core.presets import CONFIG_DIR
-from services.fused_run import train_into
+from services.launch.fused_run import train_into
 
 SEEDS = 2
 NUMERIC = ("train_return", "loss", "loss_u", "q_mean", "target_mean", "grad_norm", "eps", "episodes")

@@ -18,7 +18,7 @@ from obs_helpers import (
 import pytest
 import yaml
 
-from services import metrics as M
+from services.observe import metrics as M
 
 pytestmark = pytest.mark.timeout(60)
 GRAFANA = ROOT / "deploy" / "grafana"

@@ -10,7 +10,7 @@ import pytest
 import ray
 import yaml
 
-from services import sweep as S
+from services.launch import sweep as S
 
 pytestmark = pytest.mark.timeout(60)
 KUBERAY = ROOT / "deploy" / "kuberay"

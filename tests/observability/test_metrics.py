@@ -1,4 +1,4 @@
-"""services.metrics: curve rows to metrics, the HTTP exporter, discovery files, config."""
+"""services.observe.metrics: curve rows to metrics, the HTTP exporter, discovery files, config."""
 from __future__ import annotations
 
 import json
@@ -12,7 +12,7 @@ import pytest
 
 from decadqn_core import config as C
 from decadqn_core import presets
-from services import metrics as M
+from services.observe import metrics as M
 
 pytestmark = pytest.mark.timeout(600)
 

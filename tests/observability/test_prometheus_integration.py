@@ -68,7 +68,7 @@ def empty_queries(prom) -> dict:
 
 
 def test_dashboards_have_data_from_a_scraped_distributed_run(tmp_path, prometheus_bin):
-    from services import metrics as M
+    from services.observe import metrics as M
 
     sd = tmp_path / "sd"
     env = {k: v for k, v in os.environ.items() if k not in ("DECADQN_TOKEN", "RAY_ADDRESS")}

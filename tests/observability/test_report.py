@@ -11,8 +11,8 @@ import yaml
 from decadqn_core import config as C
 from decadqn_core import presets
 from decadqn_core.networks.param_table import count_params
-from services import report as R
 from services.cli import main as cli
+from services.observe import report as R
 
 pytestmark = pytest.mark.timeout(120)
 

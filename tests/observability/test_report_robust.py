@@ -18,9 +18,9 @@ import yaml
 from decadqn_core import config as C
 from decadqn_core import presets
 from decadqn_core.networks import param_table
-from services import report as R
-from services import robust_stats as S
 from services.cli import main as cli
+from services.observe import report as R
+from services.observe import robust_stats as S
 
 pytestmark = pytest.mark.timeout(120)
 

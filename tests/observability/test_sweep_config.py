@@ -7,7 +7,7 @@ import yaml
 
 from decadqn_core import config as C
 from decadqn_core.curves import RunDir
-from services import sweep as S
+from services.launch import sweep as S
 
 pytestmark = pytest.mark.timeout(120)
 SWEEPS = ROOT / "configs" / "sweeps"

@@ -95,7 +95,7 @@ def test_writer_and_calls_survive_a_server_restart(tmp_path, caplog):
         except BaseException as err:  # checked below
             result["error"] = err
 
-    caplog.set_level(logging.INFO, logger="services.grpc_common")
+    caplog.set_level(logging.INFO, logger="services.rpc.grpc_common")
     info_thread = threading.Thread(target=info)
     info_thread.start()
     # Restart only once the call has failed against the stopped server and is retrying.

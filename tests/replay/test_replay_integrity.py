@@ -16,7 +16,6 @@ import numpy as np
 import pytest
 from replaytest_utils import SMALL, batch_of, check_batch, make_sequence, status_of
 
-from services import grpc_common
 from services.proto_gen.decadqn.v1 import replay_pb2
 from services.replay import server as server_mod
 from services.replay.checkpoint import CheckpointError
@@ -25,6 +24,7 @@ from services.replay.messages import SERVICE_NAME, encode_insert
 from services.replay.server import ReplayServer, ServerConfig, TableConfig
 from services.replay.spec import FieldSpec, TableSpec
 from services.replay.wire import len_prefix, varint
+from services.rpc import grpc_common
 
 
 @pytest.fixture
@@ -280,7 +280,7 @@ def test_more_writer_streams_than_server_slots_all_land(serve):
 
 
 def test_a_run_sizes_its_servers_for_its_actors():
-    from services import run_config as RC
+    from services.launch import run_config as RC
 
     sc = RC.ServicesConfig(num_actors=100)
     assert RC.replay_workers(sc) >= 2 * 100 + 1  # a stream per actor, twice while reconnecting, the learner's

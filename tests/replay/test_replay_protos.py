@@ -1,7 +1,7 @@
-"""The committed stubs are exactly what services/protos.py generates from proto/."""
+"""The committed stubs are exactly what services/rpc/protos.py generates from proto/."""
 import importlib
 
-from services import protos
+from services.rpc import protos
 
 
 def test_committed_stubs_match_the_protos(tmp_path):
@@ -9,9 +9,9 @@ def test_committed_stubs_match_the_protos(tmp_path):
     fresh = {p.relative_to(tmp_path / "proto_gen"): p.read_text() for p in written}
     committed = {p.relative_to(protos.OUT_DIR): p.read_text()
                  for p in protos.OUT_DIR.rglob("*") if p.suffix in (".py", ".pyi")}
-    assert set(fresh) == set(committed), "stub files differ: run `python -m services.protos` and commit"
+    assert set(fresh) == set(committed), "stub files differ: run `python -m services.rpc.protos` and commit"
     stale = [str(path) for path in fresh if fresh[path] != committed[path]]
-    assert not stale, f"stubs out of date with proto/: {stale}; run `python -m services.protos` and commit"
+    assert not stale, f"stubs out of date with proto/: {stale}; run `python -m services.rpc.protos` and commit"
 
 
 def test_every_proto_has_importable_stubs():

@@ -11,8 +11,8 @@ from grpc_health.v1 import health_pb2, health_pb2_grpc
 import pytest
 from replaytest_utils import SMALL, ServerProcess, batch_of, run_cli, spec_file, status_of
 
-from services.grpc_common import load_token
 from services.replay.client import ReplayClient
+from services.rpc.grpc_common import load_token
 
 pytestmark = pytest.mark.timeout(600)
 UNAUTH = grpc.StatusCode.UNAUTHENTICATED

@@ -16,7 +16,7 @@ def main(argv: list[str]) -> dict:
     if cmd in ("registry", "release"):
         import ray
 
-        from services.addresses import REGISTRY_NAME
+        from services.rpc.addresses import REGISTRY_NAME
 
         ray.init(address=argv[1], log_to_driver=False, configure_logging=False)
         reg = ray.get_actor(REGISTRY_NAME, namespace=argv[2])

@@ -26,10 +26,10 @@ from run_waits import wait_for as svc_wait_for
 from svc_helpers import smoke_cfg
 
 from decadqn_core.curves import RunDir
-from services import checkpoint as ckpt
-from services import run_config as RC
-from services.launch import DistributedRun, write_run_file
-from services.learner import LearnerCore
+from services.launch import run_config as RC
+from services.launch.driver import DistributedRun, write_run_file
+from services.roles import checkpoint as ckpt
+from services.roles.learner import LearnerCore
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(2400),
               # ray.init forks+execs Ray's processes from this JAX-importing process: harmless.

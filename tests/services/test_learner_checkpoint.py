@@ -13,9 +13,9 @@ import yaml
 from decadqn_core import config as C
 from decadqn_core import presets
 from decadqn_core.update import critic_hidden_size
-from services import checkpoint as ckpt
-from services.learner import LearnerCore
-from services.specs import table_spec
+from services.roles import checkpoint as ckpt
+from services.roles.learner import LearnerCore
+from services.roles.specs import table_spec
 
 # A safety net, not a speed check: compiling the learner takes ~1 min on an idle 2-core
 # machine and several times that on a loaded one (the module fixture's time counts here).

@@ -13,10 +13,10 @@ from decadqn_core import config as C
 from decadqn_core import presets
 from decadqn_core import sequences as S
 from decadqn_core.fused import FusedTrainer
-from services.learner import LearnerCore
 from services.replay.client import ReplayClient
 from services.replay.server import ReplayServer, ServerConfig, TableConfig
-from services.specs import table_spec
+from services.roles.learner import LearnerCore
+from services.roles.specs import table_spec
 
 # A safety net, not a speed check: the compiles take minutes on a shared 2-core machine and
 # several times that on a loaded one.

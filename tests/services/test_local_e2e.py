@@ -22,7 +22,7 @@ from decadqn_core import config as C
 from decadqn_core.envs import make_env
 from decadqn_core.rollout import episode_summary, init_carry, make_rollout
 from decadqn_core.update import build
-from services import run_config as RC
+from services.launch import run_config as RC
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(2400)]
 

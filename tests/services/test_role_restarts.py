@@ -10,8 +10,8 @@ import time
 import pytest
 import ray
 
-from services.addresses import Registry
-from services.launch import Poller, RestartWatch, RoleFailed
+from services.launch.driver import Poller, RestartWatch, RoleFailed
+from services.rpc.addresses import Registry
 
 # Ray's workers cannot import this test module: ship its classes by value.
 ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])

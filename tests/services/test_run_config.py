@@ -8,7 +8,7 @@ from svc_helpers import smoke_cfg
 
 from decadqn_core import config as C
 from decadqn_core.fused import FusedTrainer
-from services import run_config as RC
+from services.launch import run_config as RC
 from services.replay.rate_limiter import RateLimiter
 
 pytestmark = pytest.mark.timeout(120)

@@ -9,9 +9,9 @@ import pytest
 
 from decadqn_core import config as C
 from decadqn_core.presets import CONFIG_DIR
-from services.actor import ActorLoop
-from services.learner import LearnerCore, LearnerLoop
 from services.params.server import ParameterServer
+from services.roles.actor import ActorLoop
+from services.roles.learner import LearnerCore, LearnerLoop
 
 pytestmark = pytest.mark.timeout(900)
 

@@ -161,7 +161,7 @@ def validate(sc: ServicesConfig, cfg: Config) -> ServicesConfig:
         raise ConfigError("services.plaintext: true together with services.tls_cert: choose one")
     if sc.replay_address is not None and ":" not in sc.replay_address:
         raise ConfigError(f"services.replay_address: expected host:port, got {sc.replay_address!r}")
-    from services import metrics as M
+    from services.observe import metrics as M
 
     M.parse_config(cfg)
     if min_size(cfg) > t.buffer_size:

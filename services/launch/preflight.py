@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import grpc
 
-from services import grpc_common
 from services.proto_gen.decadqn.v1 import replay_pb2, replay_pb2_grpc
 from services.replay.spec import TableSpec
+from services.rpc import grpc_common
 
 
 class PreflightError(RuntimeError):

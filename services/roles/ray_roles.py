@@ -13,9 +13,9 @@ import os
 import ray
 
 from decadqn_core import config as C
-from services import run_config as RC
-from services.addresses import REGISTRY_NAME, Registry, previous_port, registry, resolver
-from services.role_base import jax_env
+from services.launch import run_config as RC
+from services.roles.role_base import jax_env
+from services.rpc.addresses import REGISTRY_NAME, Registry, previous_port, registry, resolver
 
 
 def node_host(mode: str, sc: RC.ServicesConfig) -> str:
@@ -35,12 +35,12 @@ class LoopRole:
         incarnation = ray.get(reg.started.remote(name))
         replay = resolver(namespace, "replay", sc.reconnect_timeout_s)
         params = resolver(namespace, "params", sc.reconnect_timeout_s)
-        from services import metrics as M
+        from services.observe import metrics as M
 
         # Every role exports what it is the source of (ROLE_METRICS), on its own port.
         self.metrics = M.serve_run_metrics(cfg, os.path.basename(run_dir.rstrip("/")), kind, index)
         if kind == "learner":
-            from services.learner import LearnerLoop
+            from services.roles.learner import LearnerLoop
 
             host = node_host(mode, sc)
             total = RC.total_inserts(cfg)
@@ -51,7 +51,7 @@ class LoopRole:
                                     all_claimed=lambda: ray.get(reg.claimed.remote()) >= total,
                                     metrics=self.metrics, on_restore=lambda n: _align_replay(namespace, n))
         elif kind == "actor":
-            from services.actor import ActorLoop
+            from services.roles.actor import ActorLoop
 
             total = RC.total_inserts(cfg)
             self.loop = ActorLoop(cfg, index, replay_resolve=replay, params_resolve=params, token=token,
@@ -59,7 +59,7 @@ class LoopRole:
                                   claim=lambda n: ray.get(reg.claim.remote(n, total), timeout=sc.reconnect_timeout_s),
                                   metrics=self.metrics)
         elif kind == "evaluator":
-            from services.evaluator import EvaluatorLoop
+            from services.roles.evaluator import EvaluatorLoop
 
             self.loop = EvaluatorLoop(cfg, params_resolve=params, token=token, next_test=next_test, run_dir=run_dir,
                                       metrics=self.metrics)
@@ -88,7 +88,7 @@ class LoopRole:
 class ReplayRole:
     def __init__(self, cfg: C.Config, spec_dicts: list, *, namespace: str, mode: str, token: str, run_dir: str):
         from services.replay.spec import TableSpec
-        from services.replay_host import ReplayHost
+        from services.roles.replay_host import ReplayHost
 
         sc = RC.parse(cfg)
         reg = registry(namespace)
@@ -138,7 +138,7 @@ def _align_replay(namespace: str, consumed: int) -> int | None:
 
 
 def role_env(sc: RC.ServicesConfig, threads: int | None = None) -> dict:
-    from services import metrics as M
+    from services.observe import metrics as M
 
     env = jax_env(threads or sc.jax_threads, sc.compile_cache)
     # An operator's metrics overrides (discovery directory, bind host) reach every role.

@@ -18,7 +18,7 @@ SWEEP_DIR/report):
   algorithm, mean ± standard error over seeds (the paper's Figures 2 and 3), and
   `curves.png` with every task side by side;
 * `iqm.png`, `performance_profile.png`, `probability_of_improvement.png`,
-  `iqm_per_task.png`: robust statistics with rliable (services/robust_stats.py): the
+  `iqm_per_task.png`: robust statistics with rliable (services/observe/robust_stats.py): the
   interquartile mean (and mean) of the normalized final scores across tasks with 95%
   stratified-bootstrap intervals, performance profiles with 95% bands, P(X > Y) for every
   pair of algorithms, and each task's IQM in its own metric;
@@ -268,14 +268,14 @@ def results(groups: dict) -> dict:
 
 def robust(groups: dict, reps: int, seed: int, norm: dict[str, tuple[float, float]] | None = None,
            pairs: str = "all") -> dict:
-    """The robust statistics (services/robust_stats.py) of the runs' final values: each task's
+    """The robust statistics (services/observe/robust_stats.py) of the runs' final values: each task's
     normalization and normalized scores, each task's IQM, and across the tasks on which every
     algorithm has a final value, IQM / mean / performance profiles / probability of improvement
     (pairs "all": every pair of algorithms; "first": the first algorithm, Dec-ADQN when it
     ran, against each other).
     An algorithm with more runs on some tasks than on others takes its lowest seeds, as many as
     its fewest on a task, so that its scores form a runs x tasks matrix."""
-    from services import robust_stats as S
+    from services.observe import robust_stats as S
 
     norm = norm or {}
     tasks, finals, norms = {}, {}, {}
@@ -337,7 +337,7 @@ def _metric_fmt(metric: str):
 
 
 def robust_markdown(rob: dict) -> list[str]:
-    from services.robust_stats import PROFILE_TAUS_SHOWN
+    from services.observe.robust_stats import PROFILE_TAUS_SHOWN
 
     lines = ["## Robust statistics", "",
              "Final values (each run's last greedy test) normalized per task as "
@@ -484,7 +484,7 @@ def report(root: str | Path, out: str | Path | None = None, include_unfinished: 
     pngs = plot(groups, out)
     rob = None
     if reps > 0 and groups:
-        from services import robust_stats as S
+        from services.observe import robust_stats as S
 
         rob = robust(groups, reps, seed, norm, pairs)
         pngs += S.plot(rob["aggregate"], rob["per_task_iqm"], ALGO_NAMES, ALGO_COLORS, out)

@@ -20,10 +20,10 @@ import warnings
 
 from decadqn_core import config as C
 from decadqn_core.curves import RunDir
-from services import run_config as RC
-from services.launch import DistributedRun, Placement, write_run_file
-from services.preflight import PreflightError
-from services.run_local import namespace_for
+from services.launch import run_config as RC
+from services.launch.driver import DistributedRun, Placement, write_run_file
+from services.launch.preflight import PreflightError
+from services.launch.run_local import namespace_for
 
 PLACEMENT_TIMEOUT_S = 120.0
 

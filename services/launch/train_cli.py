@@ -57,7 +57,7 @@ def main(argv: list[str]) -> int:
         return _fail("give exactly one of --config (a new run) or --resume RUN_DIR")
     try:
         if args.resume:
-            from services.launch import read_run_file
+            from services.launch.driver import read_run_file
 
             run_dir = Path(args.resume)
             if not (run_dir / "config.yaml").exists():
@@ -76,7 +76,7 @@ def main(argv: list[str]) -> int:
             raise C.ConfigError(f"train.num_seeds: {cfg.train.num_seeds} vmapped seeds run in one fused program; "
                                 f"--mode {mode} trains one seed per run (use a sweep's seeds for several)")
         if mode != "fused":
-            from services import run_config
+            from services.launch import run_config
 
             run_config.parse(cfg)
         # Environment and algorithm errors surface here, before anything is compiled.
@@ -89,7 +89,7 @@ def main(argv: list[str]) -> int:
     if mode == "fused":
         if args.hold_at_env_steps is not None:
             return _fail("--hold-at-env-steps holds the actors of a local or cluster run; fused mode has none")
-        from services.fused_run import run_fused
+        from services.launch.fused_run import run_fused
 
         return run_fused(cfg)
     return run_distributed(cfg, mode, run_dir, args.hold_at_env_steps)
@@ -97,19 +97,19 @@ def main(argv: list[str]) -> int:
 
 def run_distributed(cfg: C.Config, mode: str, run_dir: Path | None, hold_at_env_steps: int | None = None) -> int:
     from decadqn_core.curves import RunDir
-    from services.launch import RoleFailed
-    from services.preflight import PreflightError
+    from services.launch.driver import RoleFailed
+    from services.launch.preflight import PreflightError
 
     try:
-        from services.run_local import preflight
+        from services.launch.run_local import preflight
 
         preflight(cfg)
         if mode == "cluster":
-            from services.run_cluster import connect, service_hosts
+            from services.launch.run_cluster import connect, service_hosts
 
             connect()
-            from services import run_config as RC
-            from services.preflight import check_exposure
+            from services.launch import run_config as RC
+            from services.launch.preflight import check_exposure
 
             sc = RC.parse(cfg)
             check_exposure(sc, service_hosts(sc))
@@ -123,11 +123,11 @@ def run_distributed(cfg: C.Config, mode: str, run_dir: Path | None, hold_at_env_
     print(f"run directory: {run.path}", flush=True)
     try:
         if mode == "local":
-            from services import run_local
+            from services.launch import run_local
 
             s = run_local.run(cfg, run, hold_at_env_steps=hold_at_env_steps)
         else:
-            from services import run_cluster
+            from services.launch import run_cluster
 
             s = run_cluster.run(cfg, run, hold_at_env_steps=hold_at_env_steps)
     except (PreflightError, C.ConfigError) as exc:
@@ -139,7 +139,7 @@ def run_distributed(cfg: C.Config, mode: str, run_dir: Path | None, hold_at_env_
     sps = s["env_steps_per_s"] or 0.0
     print(f"{how}: {s['env_steps']} env steps, {s['grad_steps']} gradient steps in {s['wall_s']:.0f} s "
           f"({sps:.0f} env steps/s)")
-    from services.run_plot import finish
+    from services.observe.run_plot import finish
 
     for line in finish(run.path, s, cfg.env.name == "smax"):
         print(line)

@@ -27,13 +27,13 @@ from decadqn_core.acting import epsilon
 from decadqn_core.envs import make_env
 from decadqn_core.rollout import episode_summary, init_carry, make_rollout
 from decadqn_core.update import build, critic_hidden_size
-from services import grpc_common
-from services import run_config as RC
-from services.addresses import HELD
+from services.launch import run_config as RC
 from services.params.client import VariableClient
 from services.replay.client import ReplayClient
-from services.role_base import Worker, role_logger
-from services.specs import table_spec
+from services.roles.role_base import Worker, role_logger
+from services.roles.specs import table_spec
+from services.rpc import grpc_common
+from services.rpc.addresses import HELD
 
 # Rate-limiter waits are part of normal operation (the learner sets the pace), so an insert
 # may wait this long before the actor treats the replay service as stuck.

@@ -24,8 +24,8 @@ import ray
 
 from decadqn_core import config as C
 from decadqn_core.curves import RunDir, train_row
-from services import ray_roles
-from services import run_config as RC
+from services.launch import run_config as RC
+from services.roles import ray_roles
 
 log = logging.getLogger("decadqn.driver")
 
@@ -41,7 +41,7 @@ class RoleFailed(RuntimeError):
 def run_token(run: RunDir, sc: RC.ServicesConfig) -> str:
     """The bearer token of the run's services: from services.token_file, else one made for
     this run and kept (0600) in the run directory, so a resumed run uses the same."""
-    from services import grpc_common
+    from services.rpc import grpc_common
 
     if sc.token_file:
         return grpc_common.load_token(sc.token_file)
@@ -170,7 +170,7 @@ class DistributedRun:
     def start(self) -> None:
         from decadqn_core.envs import make_env
         from decadqn_core.update import build, critic_hidden_size
-        from services.specs import table_spec
+        from services.roles.specs import table_spec
 
         cfg, sc, t = self.cfg, self.sc, self.cfg.train
         env = make_env(cfg.env)
@@ -369,7 +369,7 @@ class DistributedRun:
         recent = collections.deque(maxlen=16)  # (time, env steps) of the last polls: the bar's rate
         last_ret = None
         done_at = done_steps = None
-        from services import metrics as M
+        from services.observe import metrics as M
 
         self.metrics = M.serve_run_metrics(cfg, self.run.path.name, role="driver")
         try:

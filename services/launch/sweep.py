@@ -246,7 +246,7 @@ def execute(job: dict) -> list[dict]:
         _prepare_process(job["num_cpus"], job["num_gpus"], job["jax_threads"], job["compile_cache"])
         cfg = C.from_dict(job["config"])
         if job["mode"] == "fused":
-            from services.fused_run import train_into
+            from services.launch.fused_run import train_into
 
             if len(paths) > 1:
                 summaries = train_into(C.replace(cfg, train={"num_seeds": len(paths)}), paths,

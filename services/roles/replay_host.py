@@ -11,10 +11,10 @@ from __future__ import annotations
 import os
 
 from decadqn_core import config as C
-from services import run_config as RC
+from services.launch import run_config as RC
 from services.replay.server import ReplayServer, ServerConfig, TableConfig
 from services.replay.spec import TableSpec
-from services.role_base import role_logger
+from services.roles.role_base import role_logger
 
 
 def server_config(cfg: C.Config, spec: TableSpec, *, host: str, port: int, token: str | None,
@@ -43,7 +43,7 @@ class ReplayHost:
                       table.size, table.limiter.inserts)
         self.metrics = None
         if metrics_name is not None:
-            from services import metrics as M
+            from services.observe import metrics as M
 
             # An exporter of our own on the server's registry: it outlives server.stop() by
             # linger_s, so the final fill and counters are scraped.

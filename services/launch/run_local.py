@@ -11,24 +11,24 @@ import warnings
 
 from decadqn_core import config as C
 from decadqn_core.curves import RunDir
-from services import run_config as RC
-from services.launch import DistributedRun, write_run_file
+from services.launch import run_config as RC
+from services.launch.driver import DistributedRun, write_run_file
 
 
 def preflight(cfg: C.Config) -> None:
     """Before Ray starts or a run directory exists: a replay service the run was pointed at
     must answer, accept the token and hold sequences of this config's shape."""
     sc = RC.parse(cfg)
-    from services.preflight import check_exposure
+    from services.launch.preflight import check_exposure
 
     check_exposure(sc, [sc.host or "127.0.0.1"])
     if not sc.replay_address:
         return
     from decadqn_core.envs import make_env
     from decadqn_core.update import build, critic_hidden_size
-    from services import grpc_common
-    from services.preflight import check_replay
-    from services.specs import table_spec
+    from services.launch.preflight import check_replay
+    from services.roles.specs import table_spec
+    from services.rpc import grpc_common
 
     env = make_env(cfg.env)
     spec = table_spec(cfg, env.spec, critic_hidden_size(build(cfg, env.spec)))

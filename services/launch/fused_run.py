@@ -19,7 +19,7 @@ def train(cfg: C.Config, run, *, run_label: str | None = None, progress: bool | 
     metrics endpoint) and the list of their summaries is returned.
     """
     from decadqn_core.fused import FusedTrainer, seed_config
-    from services import metrics as M
+    from services.observe import metrics as M
 
     seeds = cfg.train.num_seeds
     runs = list(run) if isinstance(run, (list, tuple)) else [run]
@@ -74,8 +74,8 @@ def run_fused(cfg: C.Config) -> int:
     import sys
 
     from decadqn_core.fused import seed_config
-    from services import metrics as M
-    from services.run_plot import finish
+    from services.observe import metrics as M
+    from services.observe.run_plot import finish
 
     try:
         M.parse_config(cfg)  # a bad services.metrics fails before anything is created or compiled

@@ -31,12 +31,12 @@ from decadqn_core import config as C
 from decadqn_core.envs import make_env
 from decadqn_core.fused import scans
 from decadqn_core.update import build
-from services import checkpoint as ckpt
-from services import grpc_common
-from services import run_config as RC
+from services.launch import run_config as RC
 from services.params.server import ParameterServer
 from services.replay.client import ReplayClient
-from services.role_base import Worker, role_logger
+from services.roles import checkpoint as ckpt
+from services.roles.role_base import Worker, role_logger
+from services.rpc import grpc_common
 
 # With every sequence of the run in replay, this long without a batch means the rate
 # limiter will admit none (samples and inserts are both final).

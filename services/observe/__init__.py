@@ -1,0 +1,1 @@
+"""Observability: Prometheus metrics, reports and robust statistics of sweeps, run plots."""
