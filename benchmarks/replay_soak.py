@@ -28,6 +28,14 @@ REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
 
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
 def _rss_mb(pid: int) -> float:
     for line in Path(f"/proc/{pid}/status").read_text().splitlines():
         if line.startswith("VmRSS:"):
@@ -50,7 +58,8 @@ def _sequence(spec, uid: int) -> dict:
     return seq
 
 
-def writer_process(target: str, spec_name: str, threads: int, first: int, deadline: float, out) -> None:
+def writer_process(target: str, spec_name: str, threads: int, first: int, deadline: float, rate: float,
+                   out) -> None:
     from services.replay.client import ReplayClient
     from services.replay.spec import overcooked_paper_spec
 
@@ -64,7 +73,11 @@ def writer_process(target: str, spec_name: str, threads: int, first: int, deadli
             client = ReplayClient(target, timeout=60, retries=12)
             with client.writer(batch_sequences=1, max_in_flight_bytes=1 << 30) as w:
                 k = 0
+                next_at = time.perf_counter()
                 while time.time() < deadline:
+                    if rate > 0:  # paced as an actor is: a rollout's insert, then the next rollout
+                        next_at += 1.0 / rate
+                        time.sleep(max(0.0, next_at - time.perf_counter()))
                     t0 = time.perf_counter()
                     w.append(samples[k % len(samples)])
                     w.flush()
@@ -85,7 +98,7 @@ def writer_process(target: str, spec_name: str, threads: int, first: int, deadli
     out.put(("writer", [(lat.tobytes(), acked, dups, errors) for lat, acked, dups, errors in results]))
 
 
-def sampler_process(target: str, streams: int, batch: int, deadline: float, out) -> None:
+def sampler_process(target: str, streams: int, batch: int, deadline: float, rate: float, out) -> None:
     from services.replay.client import ReplayClient
 
     results = []
@@ -99,10 +112,12 @@ def sampler_process(target: str, streams: int, batch: int, deadline: float, out)
                 for _ in it:
                     now = time.perf_counter()
                     lat.append(now - t0)
-                    t0 = now
                     count += 1
                     if time.time() >= deadline:
                         break
+                    if rate > 0:  # a learner's pace: one batch per update
+                        time.sleep(max(0.0, 1.0 / rate - (time.perf_counter() - now)))
+                    t0 = time.perf_counter()
         except Exception as err:  # noqa: BLE001 - counted and reported
             errors.append(repr(err)[:300])
         results.append((np.asarray(lat, np.float32), count, errors))
@@ -115,13 +130,37 @@ def sampler_process(target: str, streams: int, batch: int, deadline: float, out)
     out.put(("sampler", [(lat.tobytes(), count, errors) for lat, count, errors in results]))
 
 
+def _server_quantiles(metrics_url: str, name: str) -> dict:
+    """p50/p99 (ms, bucket upper bounds) of one of the server's latency histograms: its
+    own time per request, without the clients' and the transport's."""
+    import urllib.request
+
+    text = urllib.request.urlopen(metrics_url, timeout=30).read().decode()
+    buckets = []
+    for line in text.splitlines():
+        if line.startswith(f"{name}_bucket{{"):
+            le = line.split('le="', 1)[1].split('"', 1)[0]
+            buckets.append((float("inf") if le == "+Inf" else float(le), float(line.rsplit(" ", 1)[1])))
+    buckets.sort()
+    total = buckets[-1][1] if buckets else 0
+    out = {}
+    for q in (0.5, 0.99):
+        bound = next((le for le, n in buckets if n >= q * total), float("nan"))
+        out[f"p{int(q * 100)}_ms_at_most"] = round(bound * 1e3, 2)
+    return out
+
+
 def main(argv: list[str] | None = None) -> dict:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--duration", type=float, default=600.0, help="seconds of load (60: the short setting)")
     p.add_argument("--warmup", type=float, default=None, help="seconds before RSS is taken as the start (10%%)")
     p.add_argument("--writers", type=int, default=64)
+    p.add_argument("--rate", type=float, default=0.0,
+                   help="inserts per second of each writer (0: back to back, the server saturated)")
     p.add_argument("--writer-procs", type=int, default=4)
     p.add_argument("--samplers", type=int, default=2)
+    p.add_argument("--sample-rate", type=float, default=0.0,
+                   help="batches per second of each sampler (0: back to back)")
     p.add_argument("--batch-size", type=int, default=128, help="the learner's batch (paper presets: 128)")
     p.add_argument("--max-size", type=int, default=2000, help="table capacity, sequences (78 KB each)")
     p.add_argument("--json", help="also write the result here")
@@ -134,13 +173,16 @@ def main(argv: list[str] | None = None) -> dict:
     server = subprocess.Popen(
         [sys.executable, "-m", "services.replay.cli", "--port", "0", "--no-auth", "--spec", "overcooked-paper",
          "--max-size", str(args.max_size), "--min-size", str(args.batch_size), "--workers", str(workers),
-         "--log-level", "WARNING"], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    target = None
+         "--metrics-port", str(_free_port()), "--log-level", "WARNING"], cwd=REPO, stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT, text=True)
+    target = metrics_url = None
     for line in server.stdout:
         if line.startswith("replay serving on"):
             target = line.split()[3]
+        if line.startswith("replay: ") and "metrics on " in line:
+            metrics_url = f"http://{line.split('metrics on ', 1)[1].split(',')[0].strip()}/metrics"
             break
-    if target is None:
+    if target is None or metrics_url is None:
         raise SystemExit(f"the replay server did not start: {server.stdout.read()}")
     threading.Thread(target=lambda: [None for _ in server.stdout], daemon=True).start()
     try:
@@ -153,9 +195,9 @@ def main(argv: list[str] | None = None) -> dict:
                for i in range(args.writer_procs)]
         for i, n in enumerate(per):
             procs.append(mp.get_context("spawn").Process(
-                target=writer_process, args=(target, "overcooked-paper", n, 1000 * i, deadline, out)))
+                target=writer_process, args=(target, "overcooked-paper", n, 1000 * i, deadline, args.rate, out)))
         procs.append(mp.get_context("spawn").Process(
-            target=sampler_process, args=(target, args.samplers, args.batch_size, deadline, out)))
+            target=sampler_process, args=(target, args.samplers, args.batch_size, deadline, args.sample_rate, out)))
         for pr in procs:
             pr.start()
         rss = []
@@ -169,6 +211,8 @@ def main(argv: list[str] | None = None) -> dict:
         rss.append((elapsed, _rss_mb(server.pid)))
         with ReplayClient(target, timeout=60) as c:
             info = c.info()
+        server_insert = _server_quantiles(metrics_url, "decadqn_replay_insert_latency_seconds")
+        server_sample = _server_quantiles(metrics_url, "decadqn_replay_sample_latency_seconds")
     finally:
         server.terminate()
         server.wait(60)
@@ -192,6 +236,7 @@ def main(argv: list[str] | None = None) -> dict:
     after = [m for t, m in rss if t >= warmup]
     result = {
         "duration_s": round(elapsed, 1), "writers": args.writers, "writer_procs": args.writer_procs,
+        "rate_per_writer": args.rate, "batches_per_s_per_sampler": args.sample_rate,
         "samplers": args.samplers, "batch_size": args.batch_size, "max_size": args.max_size,
         "sequence_bytes": 78_000,
         "inserts_per_s": round(acked / elapsed, 1), "samples_per_s": round(batches * args.batch_size / elapsed, 1),
@@ -199,6 +244,7 @@ def main(argv: list[str] | None = None) -> dict:
         "insert_p99_ms": round(float(np.percentile(w_lat, 99)) * 1e3, 2) if w_lat.size else None,
         "sample_p50_ms": round(float(np.percentile(s_lat, 50)) * 1e3, 2) if s_lat.size else None,
         "sample_p99_ms": round(float(np.percentile(s_lat, 99)) * 1e3, 2) if s_lat.size else None,
+        "server_insert_latency": server_insert, "server_sample_latency": server_sample,
         "rss_mb_before_load": round(rss_start_of_run, 1),
         "rss_mb_after_warmup": round(after[0], 1), "rss_mb_end": round(after[-1], 1),
         "rss_mb_max_after_warmup": round(max(after), 1),
