@@ -253,7 +253,12 @@ class DistributedRun:
 
     # -- poll ----------------------------------------------------------------------
     def _check_restarts(self) -> None:
-        starts = ray.get(self.registry.starts.remote(), timeout=60)
+        try:
+            starts = ray.get(self.registry.starts.remote(), timeout=60)
+        except (ray.exceptions.RayActorError, ray.exceptions.GetTimeoutError) as err:
+            # The registry itself restarting (its node lost): it reads its state back; check next poll.
+            log.warning("registry: %s", str(err).splitlines()[0])
+            return
         for name, count in self._restarts.update(starts, time.monotonic()):
             p = self.pollers.get(name)
             last = (p.last_error if p is not None else None) or "(no error reached the driver)"
