@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import logging
 import os
+import time
 
 import ray
 
@@ -47,8 +48,9 @@ class LoopRole:
             self.loop = LearnerLoop(cfg, replay_resolve=replay, token=token, host=host,
                                     port=previous_port(namespace, "params", host),
                                     checkpoint_dir=os.path.join(run_dir, "checkpoints", "learner"), run_dir=run_dir,
-                                    on_address=lambda address: ray.get(reg.set.remote("params", address)),
-                                    all_claimed=lambda: ray.get(reg.claimed.remote()) >= total,
+                                    on_address=lambda address: _ask(lambda: reg.set.remote("params", address),
+                                                                    sc.reconnect_timeout_s),
+                                    all_claimed=lambda: _ask(reg.claimed.remote, sc.reconnect_timeout_s) >= total,
                                     metrics=self.metrics, on_restore=lambda n: _align_replay(namespace, n))
         elif kind == "actor":
             from services.roles.actor import ActorLoop
@@ -56,7 +58,7 @@ class LoopRole:
             total = RC.total_inserts(cfg)
             self.loop = ActorLoop(cfg, index, replay_resolve=replay, params_resolve=params, token=token,
                                   incarnation=incarnation, run_dir=run_dir,
-                                  claim=lambda n: ray.get(reg.claim.remote(n, total), timeout=sc.reconnect_timeout_s),
+                                  claim=lambda n: _ask(lambda: reg.claim.remote(n, total), sc.reconnect_timeout_s),
                                   metrics=self.metrics)
         elif kind == "evaluator":
             from services.roles.evaluator import EvaluatorLoop
@@ -115,6 +117,20 @@ class ReplayRole:
     def stop(self, timeout: float = 60.0) -> dict:
         self.host.stop()
         return {"status": self.host.info(), "data": None}
+
+
+def _ask(call, timeout: float):
+    """ray.get(call()) on the registry, asked again while Ray restarts it (its node lost):
+    it comes back with its state (Registry's state file). A claim whose answer was lost
+    may count twice; the run then ends one rollout short rather than failing."""
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            return ray.get(call(), timeout=timeout)
+        except ray.exceptions.RayActorError:
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(1.0)
 
 
 def _node() -> str:
