@@ -437,7 +437,7 @@ def parse_config(cfg) -> MetricsConfig:
     raw = services.get("metrics") or {}
     if not isinstance(raw, dict):
         raise C.ConfigError(f"services.metrics: expected a mapping, got {type(raw).__name__}")
-    mc = C.build_typed(MetricsConfig, dict(raw), "services.observe.metrics")
+    mc = C.build_typed(MetricsConfig, dict(raw), "services.metrics")
     env = os.environ
     if ENABLED_ENV in env:
         value = env[ENABLED_ENV].strip().lower()

@@ -166,7 +166,7 @@ def test_exporter_and_discovery_file(tmp_path):
 
 def test_stale_discovery_files_of_dead_processes_are_pruned(tmp_path):
     sd = tmp_path / "sd"
-    code = ("import sys; from services import metrics as M; "
+    code = ("import sys; from services.observe import metrics as M; "
             "t = M.register_target(sys.argv[1], '127.0.0.1', 9999, "
             "{'run': 'gone', 'algorithm': 'a', 'environment': 'e', 'seed': '0'}, 'actor'); "
             "print(t.path, flush=True)")  # flushed: os._exit would drop a buffered line
