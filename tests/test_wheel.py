@@ -74,7 +74,9 @@ def test_the_wheel_carries_its_data(installed):
               "decadqn_core/_shipped/proto/decadqn/v1/replay.proto",
               "decadqn_core/tabular/problems/dectiger.dpomdp",
               "decadqn_core/tabular/problems/NOTICE.md",
-              "services/proto_gen/decadqn/v1/replay_pb2.py"):
+              "services/proto_gen/decadqn/v1/replay_pb2.py",
+              "decadqn_files/atomic.py", "services/launch/driver.py", "services/roles/ray_roles.py",
+              "services/rpc/grpc_common.py", "services/observe/metrics.py"):
         assert f in names, f
     # Every preset and proto of the repository, and nothing else under _shipped.
     ours = {f"decadqn_core/_shipped/{p.relative_to(REPO)}" for d in ("configs", "proto")
