@@ -95,7 +95,9 @@ def head(tmp_path_factory):
 
 def test_ray_job_submit_runs_a_smoke_run(head, tmp_path):
     runs = tmp_path / "runs"
-    sets = ["train.total_timesteps=5120", "train.test_interval=2560", f"run.run_dir={runs}"]
+    # Ray names the node by the machine's address even with --node-ip-address=127.0.0.1:
+    # keep the run's services on loopback (anything else needs TLS, test_multihost.py).
+    sets = ["train.total_timesteps=5120", "train.test_interval=2560", f"run.run_dir={runs}", "services.host=127.0.0.1"]
     cmd = [RAY, "job", "submit", "--address", head["address"], "--working-dir", ".", "--",
            "decadqn", "train", "--mode", "cluster", "--config", SMOKE, *[a for s in sets for a in ("--set", s)],
            "--no-progress"]
