@@ -122,10 +122,7 @@ def test_a_failed_run_does_not_stop_the_sweep(tmp_path, ray_head):
             "busy": {"config": "smoke/matrix_climb", "overrides": {"services.metrics.host": "192.0.2.1"}},
             "climb": {"config": "smoke/matrix_climb"},
         },
-        "overrides": {"train.total_timesteps": 1500, "train.test_interval": 1000, "train.log_interval": 512,
-                      # Ray names this node by the machine's address even when started on
-                      # 127.0.0.1: keep the run's services on loopback (else they need TLS).
-                      "services.host": "127.0.0.1"},
+        "overrides": {"train.total_timesteps": 1500, "train.test_interval": 1000, "train.log_interval": 512},
     }))
     out = tmp_path / "mixed"
     r = submit(ray_head, "python", "-m", "services.cli", "sweep", str(sweep), "--out", str(out))
@@ -149,7 +146,10 @@ def test_a_cluster_mode_sweep_run_joins_the_jobs_cluster(tmp_path, ray_head):
     sweep.write_text(yaml.safe_dump({
         "name": "clu", "algorithms": ["vdn"], "seeds": [0], "mode": "cluster", "resources": {"num_cpus": 0},
         "environments": {"climb": {"config": "smoke/matrix_climb"}},
-        "overrides": {"train.total_timesteps": 1500, "train.test_interval": 1000, "train.log_interval": 512},
+        "overrides": {"train.total_timesteps": 1500, "train.test_interval": 1000, "train.log_interval": 512,
+                      # Ray names this node by the machine's address even when started on
+                      # 127.0.0.1: keep the run's services on loopback (else they need TLS).
+                      "services.host": "127.0.0.1"},
     }))
     out = tmp_path / "clu"
     r = submit(ray_head, "python", "-m", "services.cli", "sweep", str(sweep), "--out", str(out))
