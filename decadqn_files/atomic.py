@@ -66,14 +66,15 @@ def remove_stale_temporaries(directory: str | os.PathLike, final: re.Pattern | N
         m = _TEMPORARY.match(p.name)
         if not m or (final is not None and not final.match(m["final"])):
             continue
-        if int(m["pid"]) != os.getpid() and _alive(int(m["pid"])):
+        if int(m["pid"]) != os.getpid() and pid_alive(int(m["pid"])):
             continue
         p.unlink(missing_ok=True)
         removed.append(p)
     return removed
 
 
-def _alive(pid: int) -> bool:
+def pid_alive(pid: int) -> bool:
+    """Whether a process of this pid exists (one of another user counts as alive)."""
     try:
         os.kill(pid, 0)
     except ProcessLookupError:

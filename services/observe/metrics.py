@@ -30,7 +30,7 @@ from typing import Any, Iterable, Mapping
 
 from prometheus_client import CollectorRegistry, Counter, Gauge, start_http_server
 
-from decadqn_files.atomic import write_atomic
+from decadqn_files.atomic import pid_alive, write_atomic
 from decadqn_files.private import shared_dir
 
 log = logging.getLogger(__name__)
@@ -332,16 +332,6 @@ class Exporter:
 _UNSAFE = re.compile(r"[^A-Za-z0-9_.-]+")
 
 
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
-
-
 class TargetFile:
     """One Prometheus file_sd target file: `[{"targets": [...], "labels": {...}}]`.
 
@@ -376,7 +366,7 @@ def prune_stale(sd_dir: str | Path) -> list[Path]:
         # run.role.host.pid.port.json
         if len(parts) < 6 or parts[-4] != host or not parts[-3].isdigit():
             continue
-        if not _pid_alive(int(parts[-3])):
+        if not pid_alive(int(parts[-3])):
             try:
                 path.unlink()
                 removed.append(path)
