@@ -16,6 +16,14 @@ def cache_root() -> Path:
     return Path(base) / "decadqn"
 
 
+def _directory_itself(path: Path) -> os.stat_result:
+    """lstat of path, which must be a directory itself: never a symlink planted in its place."""
+    info = os.lstat(path)
+    if stat.S_ISLNK(info.st_mode) or not stat.S_ISDIR(info.st_mode):
+        raise PermissionError(f"{path} is a symlink or not a directory: refusing to use it")
+    return info
+
+
 def private_dir(path: str | os.PathLike) -> Path:
     """Create `path` (and missing parents) mode 0700, or check an existing one: owned by
     this user, not a symlink, no access for group or others."""
@@ -25,9 +33,7 @@ def private_dir(path: str | os.PathLike) -> Path:
         os.mkdir(path, 0o700)
     except FileExistsError:
         pass
-    info = os.lstat(path)
-    if stat.S_ISLNK(info.st_mode) or not stat.S_ISDIR(info.st_mode):
-        raise PermissionError(f"{path} is not a directory of its own (a symlink or a file): refusing to use it")
+    info = _directory_itself(path)
     if hasattr(os, "getuid") and info.st_uid != os.getuid():
         raise PermissionError(f"{path} belongs to uid {info.st_uid}, not to this user: refusing to use it")
     if info.st_mode & 0o077:
@@ -80,9 +86,7 @@ def shared_dir(path: str | os.PathLike) -> Path:
             os.chmod(d, 0o1777)
         except FileExistsError:
             pass
-    info = os.lstat(path)
-    if stat.S_ISLNK(info.st_mode) or not stat.S_ISDIR(info.st_mode):
-        raise PermissionError(f"{path} is a symlink or not a directory: refusing to write into it")
+    info = _directory_itself(path)
     if hasattr(os, "getuid") and info.st_uid != os.getuid() and not info.st_mode & stat.S_ISVTX \
             and info.st_mode & 0o022:
         raise PermissionError(f"{path} belongs to uid {info.st_uid} and others may replace files in it "
