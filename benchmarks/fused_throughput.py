@@ -23,12 +23,12 @@ import jax
 
 from decadqn_core import config as C
 from decadqn_core import presets
-from decadqn_core.fused import FusedTrainer
+from decadqn_core.fused import FusedTrainer, first_seed
 
 
 def measure(trainer: FusedTrainer, state, iterations: int):
     chunk = trainer.make_chunk(1)
-    first = lambda x: int(jax.numpy.ravel(x)[0])  # one seed's count (all seeds step alike)
+    first = first_seed
     g0, s0 = first(state.train.grad_steps), first(state.env_step)
     t0 = time.perf_counter()
     for _ in range(iterations):

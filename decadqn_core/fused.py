@@ -33,6 +33,11 @@ def eval_key(cfg: Config, env_step: int, seed_index: int = 0):
     return jax.random.fold_in(jax.random.PRNGKey(cfg.train.seed + seed_index + 7919), env_step)
 
 
+def first_seed(x) -> int:
+    """A counter of the fused state as an int: seed 0's (all vmapped seeds step alike)."""
+    return int(jnp.ravel(x)[0])
+
+
 def seed_config(cfg: Config, i: int) -> Config:
     """The config of seed i of a vmapped run, as the run it stands for: train.seed + i alone."""
     from decadqn_core.config import replace
@@ -185,7 +190,7 @@ class FusedTrainer:
             nonlocal zeros
             rows = []
             for _ in range(n):
-                learn = self.learns_after(int(jnp.ravel(state.iteration)[0]))
+                learn = self.learns_after(first_seed(state.iteration))
                 state, stats, k_learn = collect(state)
                 train, per_epoch = state.train, []
                 if learn:
@@ -304,7 +309,7 @@ class FusedTrainer:
         return out if S_ > 1 else out[0]
 
     def _env_step(self, state: FusedState) -> int:
-        return int(jnp.ravel(state.env_step)[0])
+        return first_seed(state.env_step)
 
     def _keys(self, env_step: int):
         """The test key of every seed at env_step (one key with one seed)."""
