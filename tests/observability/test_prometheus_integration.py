@@ -30,7 +30,10 @@ pytestmark = [pytest.mark.slow, pytest.mark.timeout(1800)]
 
 DECADQN = str(Path(sys.executable).with_name("decadqn"))
 ROOT = Path(__file__).resolve().parents[2]
-ROLES = {"driver", "learner", "actor0", "evaluator", "replay"}
+NUM_ACTORS = 2
+# Every process of the run: the test waits for all of them, since a role it did not name could
+# announce its exporter after the others and be missing from what the test expects.
+ROLES = {"driver", "learner", "evaluator", "replay"} | {f"actor{i}" for i in range(NUM_ACTORS)}
 # Still in flight when the queries run however slow the machine: held at HOLD env steps of a
 # far larger budget, with tests and metrics going on, until the test's Ctrl-C.
 HOLD = 65536
@@ -39,7 +42,8 @@ HOLD = 65536
 # a rate is 0; over the run it is what the run did, whichever moment the query comes.
 WINDOW = "1h"
 OVERRIDES = ["train.total_timesteps=2000000", "train.test_interval=4096", "train.log_interval=1024",
-             "services.metrics.linger_s=600", "run.progress_bar=false"]
+             "services.metrics.linger_s=600", "run.progress_bar=false",
+             f"services.num_actors={NUM_ACTORS}"]
 
 
 @pytest.fixture
@@ -100,10 +104,19 @@ def test_dashboards_have_data_from_a_scraped_distributed_run(tmp_path, prometheu
         n_targets = len({t for g in groups for t in g["targets"]})
         assert n_targets == len(groups) >= len(ROLES)  # one exporter, one port, per process
 
+        seen = {}
+
         def all_up():
-            ups = {t["labels"]["instance"]: t["health"] for t in prom.targets() if t["labels"]["job"] == "decadqn"}
-            return len(ups) == n_targets and set(ups.values()) == {"up"}
-        wait_for(all_up, 300, "every role's target up in Prometheus", alive=alive, tail=tail)
+            # The discovery files are read again each time: what Prometheus must find is what
+            # the run announces now.
+            wanted = {t for g in M.read_targets(sd) for t in g["targets"]}
+            seen.clear()
+            seen.update({t["labels"]["instance"]: (t["health"], t.get("lastError", ""))
+                         for t in prom.targets() if t["labels"]["job"] == "decadqn"})
+            return set(seen) == wanted and all(h == "up" for h, _ in seen.values())
+        wait_for(all_up, 300, "every role's target up in Prometheus", alive=alive,
+                 tail=lambda: f"announced: {sorted(t for g in M.read_targets(sd) for t in g['targets'])}\n"
+                              f"Prometheus: {seen}\n{tail()}")
 
         # While it trains: every panel query and every variable of every shipped dashboard has data.
         boards = dashboards()
