@@ -1,6 +1,7 @@
 """deploy/ray and deploy/kuberay: they parse and hold what a cluster run needs."""
 from __future__ import annotations
 
+import json
 import re
 import shlex
 import sys
@@ -222,3 +223,91 @@ def test_pods_and_policies_match_the_kubernetes_api_schema():
     caught: list[str] = []
     _check(broken, "V1PodTemplateSpec", "broken", caught)
     assert len(caught) == 2, caught
+
+
+CRD_SCHEMA = KUBERAY / "rayjob.schema.json"
+_TYPES = {"object": dict, "array": list, "string": str, "boolean": bool, "integer": int, "number": (int, float)}
+_INT_RANGE = {"int32": 2 ** 31, "int64": 2 ** 63}
+
+
+def _check_crd(value, schema: dict, path: str, errors: list) -> None:
+    """value against a CRD's structural schema as the API server applies it with strict field
+    validation (`kubectl apply --validate=strict`): unknown fields, wrong types, missing required
+    fields, enums, patterns, lengths and integer ranges fail. CEL rules
+    (x-kubernetes-validations) are not evaluated."""
+    if value is None and schema.get("nullable"):
+        return
+    if schema.get("x-kubernetes-int-or-string"):
+        if isinstance(value, bool) or not isinstance(value, (int, str)):
+            errors.append(f"{path}: expected an int or a string, got {value!r}")
+        elif isinstance(value, str) and "pattern" in schema and not re.search(schema["pattern"], value):
+            errors.append(f"{path}: {value!r} does not match {schema['pattern']}")
+        return
+    kind = schema.get("type")
+    if kind is not None:
+        wanted = _TYPES[kind]
+        if not isinstance(value, wanted) or (kind in ("integer", "number") and isinstance(value, bool)):
+            errors.append(f"{path}: expected {kind}, got {value!r}")
+            return
+    if "enum" in schema and value not in schema["enum"]:
+        errors.append(f"{path}: {value!r} is not one of {schema['enum']}")
+    if isinstance(value, str):
+        if "pattern" in schema and not re.search(schema["pattern"], value):
+            errors.append(f"{path}: {value!r} does not match {schema['pattern']}")
+        if len(value) > schema.get("maxLength", len(value)) or len(value) < schema.get("minLength", 0):
+            errors.append(f"{path}: length {len(value)} outside the schema's bounds")
+    if isinstance(value, int) and not isinstance(value, bool):
+        bound = _INT_RANGE.get(schema.get("format"))
+        if (bound and not -bound <= value < bound) or value < schema.get("minimum", value):
+            errors.append(f"{path}: {value} out of range")
+    if isinstance(value, list):
+        if len(value) < schema.get("minItems", 0):
+            errors.append(f"{path}: fewer than {schema['minItems']} items")
+        for i, item in enumerate(value):
+            _check_crd(item, schema.get("items", {}), f"{path}[{i}]", errors)
+    if isinstance(value, dict):
+        props = schema.get("properties")
+        for key in schema.get("required", []):
+            if key not in value:
+                errors.append(f"{path}.{key}: required")
+        for key, item in value.items():
+            if props is not None and key in props:
+                _check_crd(item, props[key], f"{path}.{key}", errors)
+            elif isinstance(schema.get("additionalProperties"), dict):
+                _check_crd(item, schema["additionalProperties"], f"{path}.{key}", errors)
+            elif props is not None and not schema.get("x-kubernetes-preserve-unknown-fields"):
+                errors.append(f"{path}.{key}: not a field of the CRD")
+
+
+def _rayjob_errors(job: dict) -> list[str]:
+    crd = json.loads(CRD_SCHEMA.read_text())
+    errors: list[str] = []
+    if job["apiVersion"] != f"{crd['group']}/{crd['version']}" or job["kind"] != crd["kind"]:
+        errors.append(f"{job['apiVersion']} {job['kind']}: not what the schema describes")
+    _check_crd(job, crd["schema"], "RayJob", errors)
+    return errors
+
+
+def test_rayjob_matches_the_kuberay_crd_schema():
+    """The RayJob's own fields (the pod templates inside it are checked above against the
+    Kubernetes API) against KubeRay's CRD, as `deploy/kuberay/crd_schema.py` cut it."""
+    crd = json.loads(CRD_SCHEMA.read_text())
+    assert "kuberay v1.7.0" in crd["source"]
+    job = manifests()["RayJob"]
+    assert _rayjob_errors(job) == []
+    # The templates the schema leaves to the Kubernetes models are all there are.
+    assert {path for path in crd["pod_templates"]} == {
+        "spec.submitterPodTemplate", "spec.rayClusterSpec.headGroupSpec.template",
+        "spec.rayClusterSpec.workerGroupSpecs[].template"}
+    # The check catches what it should: a misspelt field at each level, a wrong type, a
+    # missing required field and a value outside an enum.
+    broken = json.loads(json.dumps(job))
+    broken["spec"]["shutdownAfterJobFinish"] = True
+    broken["spec"]["rayClusterSpec"]["headGroupSpec"]["rayStartParam"] = {}
+    broken["spec"]["rayClusterSpec"]["workerGroupSpecs"][0]["replicas"] = "2"
+    del broken["spec"]["rayClusterSpec"]["workerGroupSpecs"][0]["groupName"]
+    broken["spec"]["rayClusterSpec"]["authOptions"] = {"mode": "tokens"}
+    errors = _rayjob_errors(broken)
+    assert len(errors) == 5, errors
+    assert any("shutdownAfterJobFinish: not a field" in e for e in errors), errors
+    assert any("workerGroupSpecs[0].groupName: required" in e for e in errors), errors
