@@ -279,6 +279,85 @@ def test_more_writer_streams_than_server_slots_all_land(serve):
     assert ReplayClient(target).info().size == 24
 
 
+def _actor_streams_at_once(workers: int | None, n: int) -> tuple[list[str], int]:
+    """n actor-like writers against the replay server a run of n actors builds
+    (replay_host.server_config), each holding its stream open until every writer has tried,
+    with the learner's sampler streaming beside them; clients do not retry, so only the
+    server's size decides. `workers` replaces the run's size. (errors, sequences stored)"""
+    import dataclasses
+
+    from decadqn_core import config as C
+    from services.roles import replay_host
+
+    root = Path(__file__).resolve().parents[2]
+    cfg = C.load(root / "configs/smoke/matrix_climb.yaml", [f"services.num_actors={n}", "train.buffer_size=1000",
+                                                             "train.learning_starts=0"])
+    config = replay_host.server_config(cfg, SMALL, host="127.0.0.1", port=0, token=None, checkpoint_dir=None)
+    if workers is not None:
+        config = dataclasses.replace(config, workers=workers)
+    srv = ReplayServer(config)
+    target = f"127.0.0.1:{srv.start()}"
+    errors, lock, tried, all_tried = [], threading.Lock(), [0], threading.Event()
+
+    def tried_once() -> None:
+        with lock:
+            tried[0] += 1
+            if tried[0] == n:
+                all_tried.set()
+
+    def actor(w: int) -> None:
+        try:
+            with ReplayClient(target, retries=0, timeout=60).writer(batch_sequences=1) as writer:
+                try:
+                    writer.append(make_sequence(100 * w, SMALL))
+                    writer.flush()
+                finally:
+                    tried_once()
+                assert all_tried.wait(120), "not every writer tried"
+                writer.append(make_sequence(100 * w + 1, SMALL))
+        except Exception as err:  # noqa: BLE001 - collected for the assertion
+            errors.append(f"writer {w}: {err!r}"[:300])
+
+    stop = threading.Event()
+
+    def learner() -> None:
+        try:
+            with ReplayClient(target, retries=0).sample(32, timeout=float("inf")) as batches:
+                for _ in batches:
+                    if stop.is_set():
+                        return
+        except Exception as err:  # noqa: BLE001 - collected for the assertion
+            errors.append(f"sampler: {err!r}"[:300])
+
+    sampler = threading.Thread(target=learner, daemon=True)
+    sampler.start()
+    threads = [threading.Thread(target=actor, args=(w,)) for w in range(n)]
+    try:
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(180)
+        assert not any(t.is_alive() for t in threads), "a writer is still running after 180 s"
+        return errors, ReplayClient(target).info().inserts
+    finally:
+        stop.set()
+        srv.stop(grace=1, checkpoint=False)
+        sampler.join(30)
+
+
+def test_a_run_with_more_actors_than_the_old_limit_serves_every_stream_at_once():
+    """Before: maximum_concurrent_rpcs was 64 whatever the run, each stream holds a slot for
+    its life, and the 64th actor's stream got RESOURCE_EXHAUSTED. 80 actors' streams and the
+    learner's, all open at once, against the server the run sizes, without any retry."""
+    errors, stored = _actor_streams_at_once(None, 80)
+    assert not errors, errors
+    assert stored == 160
+    # The old size under the same load: streams beyond its slots are refused.
+    errors, stored = _actor_streams_at_once(64, 80)
+    assert errors and all("RESOURCE_EXHAUSTED" in e for e in errors), errors
+    assert stored < 160
+
+
 def test_a_run_sizes_its_servers_for_its_actors():
     from services.launch import run_config as RC
 
