@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import json
 import multiprocessing as mp
+import os
 from pathlib import Path
 import subprocess
 import sys
@@ -58,8 +59,25 @@ def _sequence(spec, uid: int) -> dict:
     return seq
 
 
+def _pin(cpus: set[int] | None) -> None:
+    if cpus:
+        os.sched_setaffinity(0, cpus)
+
+
+def _cpus(text: str | None) -> set[int] | None:
+    """"0" or "0,1" or "2-5": the CPUs a side of the benchmark may run on."""
+    if not text:
+        return None
+    out = set()
+    for part in text.split(","):
+        lo, _, hi = part.partition("-")
+        out |= set(range(int(lo), int(hi or lo) + 1))
+    return out
+
+
 def writer_process(target: str, spec_name: str, threads: int, first: int, deadline: float, rate: float,
-                   out) -> None:
+                   out, cpus: set[int] | None = None) -> None:
+    _pin(cpus)
     from services.replay.client import ReplayClient
     from services.replay.spec import overcooked_paper_spec
 
@@ -98,7 +116,9 @@ def writer_process(target: str, spec_name: str, threads: int, first: int, deadli
     out.put(("writer", [(lat.tobytes(), acked, dups, errors) for lat, acked, dups, errors in results]))
 
 
-def sampler_process(target: str, streams: int, batch: int, deadline: float, rate: float, out) -> None:
+def sampler_process(target: str, streams: int, batch: int, deadline: float, rate: float, out,
+                    cpus: set[int] | None = None) -> None:
+    _pin(cpus)
     from services.replay.client import ReplayClient
 
     results = []
@@ -163,6 +183,8 @@ def main(argv: list[str] | None = None) -> dict:
                    help="batches per second of each sampler (0: back to back)")
     p.add_argument("--batch-size", type=int, default=128, help="the learner's batch (paper presets: 128)")
     p.add_argument("--max-size", type=int, default=2000, help="table capacity, sequences (78 KB each)")
+    p.add_argument("--server-cpus", help="CPUs of the server process (e.g. 0); default: any")
+    p.add_argument("--client-cpus", help="CPUs of the writer and sampler processes (e.g. 1); default: any")
     p.add_argument("--json", help="also write the result here")
     args = p.parse_args(argv)
     warmup = args.warmup if args.warmup is not None else 0.1 * args.duration
@@ -170,11 +192,12 @@ def main(argv: list[str] | None = None) -> dict:
     from services.replay.client import ReplayClient
 
     workers = args.writers + args.samplers + 16
+    server_cpus, client_cpus = _cpus(args.server_cpus), _cpus(args.client_cpus)
     server = subprocess.Popen(
         [sys.executable, "-m", "services.replay.cli", "--port", "0", "--no-auth", "--spec", "overcooked-paper",
          "--max-size", str(args.max_size), "--min-size", str(args.batch_size), "--workers", str(workers),
          "--metrics-port", str(_free_port()), "--log-level", "WARNING"], cwd=REPO, stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT, text=True)
+        stderr=subprocess.STDOUT, text=True, preexec_fn=lambda: _pin(server_cpus))
     target = metrics_url = None
     for line in server.stdout:
         if line.startswith("replay serving on"):
@@ -195,9 +218,11 @@ def main(argv: list[str] | None = None) -> dict:
                for i in range(args.writer_procs)]
         for i, n in enumerate(per):
             procs.append(mp.get_context("spawn").Process(
-                target=writer_process, args=(target, "overcooked-paper", n, 1000 * i, deadline, args.rate, out)))
+                target=writer_process,
+                args=(target, "overcooked-paper", n, 1000 * i, deadline, args.rate, out, client_cpus)))
         procs.append(mp.get_context("spawn").Process(
-            target=sampler_process, args=(target, args.samplers, args.batch_size, deadline, args.sample_rate, out)))
+            target=sampler_process,
+            args=(target, args.samplers, args.batch_size, deadline, args.sample_rate, out, client_cpus)))
         for pr in procs:
             pr.start()
         rss = []
@@ -238,6 +263,7 @@ def main(argv: list[str] | None = None) -> dict:
         "duration_s": round(elapsed, 1), "writers": args.writers, "writer_procs": args.writer_procs,
         "rate_per_writer": args.rate, "batches_per_s_per_sampler": args.sample_rate,
         "samplers": args.samplers, "batch_size": args.batch_size, "max_size": args.max_size,
+        "server_cpus": sorted(server_cpus or []), "client_cpus": sorted(client_cpus or []),
         "sequence_bytes": 78_000,
         "inserts_per_s": round(acked / elapsed, 1), "samples_per_s": round(batches * args.batch_size / elapsed, 1),
         "insert_p50_ms": round(float(np.percentile(w_lat, 50)) * 1e3, 2) if w_lat.size else None,
