@@ -108,37 +108,11 @@ def encode_sample(rows: Sequence[tuple[str, str, tuple[int, ...], list, int]], k
     for name, dtype, shape, chunks, nbytes in rows:
         entry, offset = encode_entry(1, name, dtype, shape, chunks, nbytes, offset)
         parts += entry
-    parts.append(_sample_tail(keys, table_size))
-    return b"".join(parts)
-
-
-def _sample_tail(keys: np.ndarray, table_size: int) -> bytes:
     packed = b"".join(varint(int(k)) for k in keys)
-    return len_prefix(2, len(packed)) + packed + (tag(3, VARINT) + varint(table_size) if table_size else b"")
-
-
-def gather_sample(buffers: Mapping[str, np.ndarray], slots: np.ndarray, keys: np.ndarray,
-                  table_size: int) -> np.ndarray:
-    """The SampleResponse of rows `slots` of ring buffers [N, ...], the same bytes as
-    encode_sample, as a uint8 array. The rows are copied by np.take, which runs without the
-    GIL: while a table lock is held for the copy, inserts and other samples keep decoding.
-    The caller's .tobytes() (one contiguous copy) can come after the lock."""
-    batch, heads, offset = len(slots), [], 0
-    for name, buf in buffers.items():
-        per_row = buf[:1].nbytes
-        (head,), end = encode_entry(1, name, buf.dtype.name, (batch, *buf.shape[1:]), (), batch * per_row, offset)
-        heads.append((head, buf.reshape(len(buf), -1).view(np.uint8), per_row))
-        offset = end
-    tail = _sample_tail(keys, table_size)
-    out = np.empty(offset + len(tail), np.uint8)
-    pos = 0
-    for head, rows, per_row in heads:
-        out[pos:pos + len(head)] = np.frombuffer(head, np.uint8)
-        pos += len(head)
-        np.take(rows, slots, axis=0, mode="clip", out=out[pos:pos + batch * per_row].reshape(batch, per_row))
-        pos += batch * per_row
-    out[pos:] = np.frombuffer(tail, np.uint8)
-    return out
+    parts.append(len_prefix(2, len(packed)) + packed)
+    if table_size:
+        parts.append(tag(3, VARINT) + varint(table_size))
+    return b"".join(parts)
 
 
 def decode_sample(data: bytes) -> tuple[dict[str, np.ndarray], np.ndarray, int]:

@@ -15,7 +15,7 @@ import grpc
 
 from services.proto_gen.decadqn.v1 import replay_pb2
 from services.replay.checkpoint import Checkpointer, CheckpointError
-from services.replay.messages import DEFAULT_TABLE, SERVICE_NAME, InsertMessage, decode_insert, gather_sample
+from services.replay.messages import DEFAULT_TABLE, SERVICE_NAME, InsertMessage, decode_insert, encode_sample
 from services.replay.metrics import ReplayMetrics
 from services.replay.rate_limiter import RateLimiter
 from services.replay.spec import TableSpec
@@ -283,14 +283,11 @@ class ReplayServicer:
                     f"{self._s.config.max_message_bytes}"))
             started = time.perf_counter()
             try:
-                # The rows are gathered under the table's lock without the GIL; the bytes
-                # for gRPC are made after it, so inserts wait for one copy, not two.
-                gathered, _, _, waited = table.sample(size, self._deadline(context, request.timeout_ms),
-                                                      context.is_active, gather_sample)
+                response, _, _, waited = table.sample(size, self._deadline(context, request.timeout_ms),
+                                                      context.is_active, _encode_rows)
             except (WaitTimeout, Cancelled) as err:
                 self._wait_failed(context, table, err)
                 return
-            response = gathered.tobytes()
             m.sampled.labels(name).inc(size)
             m.sampled_bytes.labels(name).inc(size * table.spec.sequence_nbytes)
             m.cursor.labels(name).set(table.limiter.cursor)
@@ -319,6 +316,17 @@ class ReplayServicer:
                 context.abort(grpc.StatusCode.INTERNAL, f"table {table.name}: checkpoint failed: {err}")
             response.tables.append(info)
         return response
+
+
+def _encode_rows(buffers, slots, keys, table_size) -> bytes:
+    """Encode a SampleResponse straight from the ring rows (runs under the table lock)."""
+    rows, batch = [], len(slots)
+    for name, buf in buffers.items():
+        per_row = buf[:1].nbytes
+        flat = memoryview(buf.reshape(-1).view("u1"))
+        chunks = [flat[s * per_row:(s + 1) * per_row] for s in slots.tolist()]
+        rows.append((name, buf.dtype.name, (batch, *buf.shape[1:]), chunks, batch * per_row))
+    return encode_sample(rows, keys, table_size)
 
 
 def default_memory_budget() -> int:

@@ -5,7 +5,7 @@ import pytest
 from replaytest_utils import PAPER, SMALL, batch_of, check_batch
 
 from services.proto_gen.decadqn.v1 import replay_pb2
-from services.replay.messages import decode_insert, decode_sample, encode_insert, encode_sample, gather_sample
+from services.replay.messages import decode_insert, decode_sample, encode_insert, encode_sample
 from services.replay.tensors import fill_map, from_map, from_tensor
 from services.replay.wire import WireError, len_prefix, tag, varint
 
@@ -64,20 +64,6 @@ def test_sample_response_roundtrip_both_ways_and_alignment():
     generated = decode_sample(msg.SerializeToString())[0]
     for name in batch:
         np.testing.assert_array_equal(generated[name], batch[name])
-
-
-
-def test_the_servers_gathered_sample_is_the_same_message():
-    """gather_sample (rows copied by np.take, the server's path) makes encode_sample's bytes."""
-    ring = batch_of(range(7))
-    slots = np.array([5, 0, 3, 6])
-    keys = slots + 70
-    rows = [(name, buf.dtype.name, (len(slots), *buf.shape[1:]), [buf[s].tobytes() for s in slots],
-             len(slots) * buf[:1].nbytes) for name, buf in ring.items()]
-    gathered = gather_sample(ring, slots, keys, table_size=7)
-    assert gathered.dtype == np.uint8 and gathered.tobytes() == encode_sample(rows, keys, table_size=7)
-    arrays, got_keys, size = decode_sample(gathered.tobytes())
-    assert check_batch(arrays) == [5, 0, 3, 6] and got_keys.tolist() == keys.tolist() and size == 7
 
 
 def test_garbage_raises_only_wire_errors():
