@@ -338,7 +338,8 @@ def _actor_streams_at_once(workers: int | None, n: int) -> tuple[list[str], int]
         for t in threads:
             t.join(180)
         assert not any(t.is_alive() for t in threads), "a writer is still running after 180 s"
-        return errors, ReplayClient(target).info().inserts
+        # A copy: the sampler's stream ends with the server below, which is not an error.
+        return list(errors), ReplayClient(target).info().inserts
     finally:
         stop.set()
         srv.stop(grace=1, checkpoint=False)
