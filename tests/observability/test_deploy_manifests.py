@@ -240,9 +240,8 @@ def _check_crd(value, schema: dict, path: str, errors: list) -> None:
     if schema.get("x-kubernetes-int-or-string"):
         if isinstance(value, bool) or not isinstance(value, (int, str)):
             errors.append(f"{path}: expected an int or a string, got {value!r}")
-        elif isinstance(value, str) and "pattern" in schema and not re.search(schema["pattern"], value):
-            errors.append(f"{path}: {value!r} does not match {schema['pattern']}")
-        return
+        if not isinstance(value, str):
+            return  # a string goes on to the pattern below
     kind = schema.get("type")
     if kind is not None:
         wanted = _TYPES[kind]
@@ -296,7 +295,7 @@ def test_rayjob_matches_the_kuberay_crd_schema():
     job = manifests()["RayJob"]
     assert _rayjob_errors(job) == []
     # The templates the schema leaves to the Kubernetes models are all there are.
-    assert {path for path in crd["pod_templates"]} == {
+    assert set(crd["pod_templates"]) == {
         "spec.submitterPodTemplate", "spec.rayClusterSpec.headGroupSpec.template",
         "spec.rayClusterSpec.workerGroupSpecs[].template"}
     # The check catches what it should: a misspelt field at each level, a wrong type, a
