@@ -38,10 +38,30 @@ def prometheus_server(request):
 
 
 def pytest_terminal_summary(terminalreporter):
+    tr = terminalreporter
+    cost = suite_cost_hooks.summarise(os.environ["DECADQN_SUITE_COST_DIR"], os.getpid())
+    tr.section("suite cost", sep="-")
+    tr.line("ray clusters started {ray_heads} (other ray nodes {ray_nodes}); processes importing jax: "
+            "{jax_subprocesses} subprocesses + this one; compile cache hits {cache_hits}, misses {cache_misses}; "
+            "backend compiles {backend_compiles} ({backend_compile_s} s)".format(**cost))
     if not _NOT_RUN:
         return
-    tr = terminalreporter
     tr.section(f"NOT RUN: {len(_NOT_RUN)} test(s) need a Prometheus server", sep="!", red=True, bold=True)
     for nodeid, why in _NOT_RUN:
         tr.line(f"{nodeid}: {why}", red=True)
     tr.line(INSTALL_HINT, red=True)
+
+
+# -- what the suite cost ---------------------------------------------------------------
+# Every process the suite starts (CLI runs, Ray roles, Ray heads) loads tests/suite_cost/
+# sitecustomize.py through PYTHONPATH and counts into this session's directory; the totals
+# are printed at the end, so a change that starts more clusters or processes shows.
+_SUITE_COST = Path(__file__).parent / "suite_cost"
+os.environ["DECADQN_SUITE_COST_DIR"] = tempfile.mkdtemp(prefix="decadqn-suite-cost-")
+os.environ["PYTHONPATH"] = os.pathsep.join(p for p in (str(_SUITE_COST), os.environ.get("PYTHONPATH")) if p)
+import sys  # noqa: E402
+
+sys.path.insert(0, str(_SUITE_COST))
+import suite_cost_hooks  # noqa: E402
+
+suite_cost_hooks.install()
