@@ -102,8 +102,9 @@ class FusedTrainer:
         if self.num_seeds > 1:
             # Seed i starts where a run of train.seed + i alone would.
             keys = jnp.stack([jax.random.PRNGKey(t.seed + i) for i in range(self.num_seeds)])
-            return jax.vmap(self._init)(keys)
-        return self._init(jax.random.PRNGKey(t.seed) if key is None else key)
+            return jax.jit(jax.vmap(self._init))(keys)
+        # One program: eagerly, the buffer, carry and tail would be an op (and a compile) each.
+        return jax.jit(self._init)(jax.random.PRNGKey(t.seed) if key is None else key)
 
     def _init(self, key) -> FusedState:
         t = self.cfg.train

@@ -31,6 +31,11 @@ RECORD_FIELDS = ("obs", "state", "avail", "first", "action", "reward", "terminat
 
 
 def init_carry(env: EnvAdapter, agent: AgentNetwork, key, num_envs: int) -> Carry:
+    # One program: run eagerly, the vmapped reset is an op, and an XLA compile, per array.
+    return jax.jit(lambda k: _init_carry(env, agent, k, num_envs))(key)
+
+
+def _init_carry(env: EnvAdapter, agent: AgentNetwork, key, num_envs: int) -> Carry:
     env_state, ts = jax.vmap(env.reset)(jax.random.split(key, num_envs))
     # Strongly typed: SMAX's reset returns a weakly typed int (the heuristic enemy's
     # last_attacked_enemy) that a step returns strong, so the second call of a jitted rollout

@@ -41,6 +41,11 @@ class Learner:
     optimizer: optax.GradientTransformation
 
     def init(self, key) -> TrainState:
+        # One program: run eagerly, every initialiser and optimizer slot is an op of its own,
+        # each compiled for its shape (hundreds of compiles for one run).
+        return jax.jit(self._init)(key)
+
+    def _init(self, key) -> TrainState:
         k_agent, k_critic = jax.random.split(key)
         spec = self.model.spec
         params = {"agent": self.model.agent.init(k_agent, spec.obs_shape), "critic": {}}

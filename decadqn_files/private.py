@@ -42,7 +42,24 @@ def private_dir(path: str | os.PathLike) -> Path:
 
 
 def default_compile_cache() -> str:
-    return str(cache_root() / "jax")
+    """Where compile_cache "user" points: $DECADQN_COMPILE_CACHE when set (e.g. one cache a
+    test session or a node's image shares between every process it starts), else this
+    user's cache directory."""
+    return os.environ.get("DECADQN_COMPILE_CACHE") or str(cache_root() / "jax")
+
+
+def compile_cache_min_secs() -> float:
+    """Programs that compile faster than this are not written to the persistent cache:
+    $DECADQN_COMPILE_CACHE_MIN_SECS, default 1 s. 0 caches every program, which pays where
+    the same small programs are compiled by many short-lived processes (a test suite)."""
+    value = os.environ.get("DECADQN_COMPILE_CACHE_MIN_SECS", "1")
+    try:
+        secs = float(value)
+    except ValueError:
+        raise ValueError(f"DECADQN_COMPILE_CACHE_MIN_SECS must be a number of seconds, not {value!r}") from None
+    if secs < 0:
+        raise ValueError(f"DECADQN_COMPILE_CACHE_MIN_SECS must be >= 0, not {value!r}")
+    return secs
 
 
 def secrets_dir() -> Path:

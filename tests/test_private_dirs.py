@@ -10,6 +10,7 @@ from services.roles.role_base import jax_env
 
 
 def test_the_default_compile_cache_is_private_to_the_user(tmp_path, monkeypatch):
+    monkeypatch.delenv("DECADQN_COMPILE_CACHE", raising=False)  # the test session's own cache
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
     env = jax_env(1, "user")
     path = env["JAX_COMPILATION_CACHE_DIR"]
@@ -17,6 +18,21 @@ def test_the_default_compile_cache_is_private_to_the_user(tmp_path, monkeypatch)
     assert stat.S_IMODE(os.stat(path).st_mode) == 0o700
     assert "JAX_COMPILATION_CACHE_DIR" not in jax_env(1, "")
     assert resolve_compile_cache(str(tmp_path / "team")) == str(tmp_path / "team")
+
+
+def test_one_compile_cache_for_every_process_of_a_session(tmp_path, monkeypatch):
+    monkeypatch.setenv("DECADQN_COMPILE_CACHE", str(tmp_path / "session-cache"))
+    monkeypatch.setenv("DECADQN_COMPILE_CACHE_MIN_SECS", "0")
+    env = jax_env(1, "user")
+    assert env["JAX_COMPILATION_CACHE_DIR"] == str(tmp_path / "session-cache")
+    assert stat.S_IMODE(os.stat(tmp_path / "session-cache").st_mode) == 0o700
+    assert env["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] == "0.0"
+    assert jax_env(1, str(tmp_path / "team"))["JAX_COMPILATION_CACHE_DIR"] == str(tmp_path / "team")
+    monkeypatch.delenv("DECADQN_COMPILE_CACHE_MIN_SECS")
+    assert jax_env(1, "user")["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] == "1.0"
+    monkeypatch.setenv("DECADQN_COMPILE_CACHE_MIN_SECS", "soon")
+    with pytest.raises(ValueError, match="DECADQN_COMPILE_CACHE_MIN_SECS"):
+        jax_env(1, "user")
 
 
 def test_a_private_dir_refuses_a_symlink_or_another_owner_and_closes_a_wide_one(tmp_path):

@@ -58,6 +58,10 @@ class AgentNetwork:
         return self.module.hidden
 
     def init(self, key, obs_shape):
+        # One program instead of an eagerly compiled op per initialiser.
+        return jax.jit(lambda k: self._init(k, tuple(obs_shape)))(key)
+
+    def _init(self, key, obs_shape):
         dummy_obs = self.with_id(jnp.zeros((1, 1, self.num_agents, *obs_shape), jnp.float32))[:, :, 0]
         dummy_h = jnp.zeros((1, self.hidden))
         dummy_first = jnp.zeros((1, 1), bool)

@@ -36,7 +36,7 @@ import yaml
 
 from decadqn_core import config as C
 from decadqn_files.atomic import write_atomic
-from decadqn_files.private import resolve_compile_cache
+from decadqn_files.private import compile_cache_min_secs, resolve_compile_cache
 
 MODES = ("fused", "local", "cluster")
 SUMMARY = "sweep_summary.json"
@@ -229,7 +229,7 @@ def _prepare_process(num_cpus: float, num_gpus: float, jax_threads: int, compile
         import jax
 
         jax.config.update("jax_compilation_cache_dir", compile_cache)
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", compile_cache_min_secs())
 
 
 def execute(job: dict) -> list[dict]:

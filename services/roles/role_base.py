@@ -10,7 +10,7 @@ import threading
 import time
 import traceback
 
-from decadqn_files.private import resolve_compile_cache
+from decadqn_files.private import compile_cache_min_secs, resolve_compile_cache
 
 
 def jax_env(threads: int, compile_cache: str) -> dict[str, str]:
@@ -29,7 +29,7 @@ def jax_env(threads: int, compile_cache: str) -> dict[str, str]:
     if compile_cache:
         env.update({
             "JAX_COMPILATION_CACHE_DIR": compile_cache,
-            "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "1",
+            "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": str(compile_cache_min_secs()),
             "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "0",
         })
     return env

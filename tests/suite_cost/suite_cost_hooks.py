@@ -1,6 +1,6 @@
 """What a test suite costs, counted in every process it starts: processes that import JAX,
 Ray heads (clusters) and other Ray nodes started, and XLA compilations (persistent-cache
-hits, misses, backend compiles and their seconds).
+hits, misses, XLA compile requests and their seconds).
 
 Each process appends one JSON line per event to a file of its own in
 $DECADQN_SUITE_COST_DIR, as the event happens, so a process that is SIGKILLed (as the fault
@@ -42,9 +42,11 @@ def _on_jax(module) -> None:
         elif name.endswith("/cache_misses"):
             _record("cache_miss")
 
-    def duration(name, secs, **_):
+    def duration(name, secs, fun_name="", **_):
+        # Wraps compile_or_get_cached: a persistent-cache hit is counted here too, with the
+        # (short) time it took to load.
         if name == "/jax/core/compile/backend_compile_duration":
-            _record("backend_compile", secs=round(float(secs), 4))
+            _record("backend_compile", secs=round(float(secs), 4), fun=str(fun_name)[:80])
 
     mon.register_event_listener(event)
     mon.register_event_duration_secs_listener(duration)
@@ -109,6 +111,7 @@ def summarise(root: str | os.PathLike, own_pid: int) -> dict:
     """Totals over every process's file; the pytest process itself is not a subprocess."""
     totals = {"jax_processes": 0, "jax_subprocesses": 0, "ray_heads": 0, "ray_nodes": 0,
               "cache_hits": 0, "cache_misses": 0, "backend_compiles": 0, "backend_compile_s": 0.0}
+    by_program: dict[str, list] = {}
     for path in Path(root).glob("*.jsonl"):
         own = path.name.startswith(f"{own_pid}-")
         for line in path.read_text(errors="replace").splitlines():
@@ -131,5 +134,10 @@ def summarise(root: str | os.PathLike, own_pid: int) -> dict:
             elif kind == "backend_compile":
                 totals["backend_compiles"] += 1
                 totals["backend_compile_s"] += rec.get("secs", 0.0)
+                entry = by_program.setdefault(rec.get("fun", "?"), [0, 0.0])
+                entry[0] += 1
+                entry[1] += rec.get("secs", 0.0)
     totals["backend_compile_s"] = round(totals["backend_compile_s"], 1)
+    top = sorted(by_program.items(), key=lambda kv: -kv[1][1])[:8]
+    totals["slowest_programs"] = ", ".join(f"{name} {n}x {secs:.0f} s" for name, (n, secs) in top)
     return totals
