@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test lint install lock clean bench-deps
+.PHONY: demo test check lint install lock clean bench-deps
 
 $(STAMP): pyproject.toml constraints.txt
 	test -d $(VENV) || $(PY) -m venv $(VENV)
@@ -20,6 +20,14 @@ demo: $(STAMP)
 test: $(STAMP) check-prometheus
 	$(BIN)/ruff check .
 	$(BIN)/python -m pytest -q --durations=25 tests
+
+# The edit-test loop (a few minutes): lint, then every test that needs no Ray, no other
+# process of the project, no Prometheus, no network namespaces and no learning run, i.e.
+# pure Python and in-process JAX. A selection by markers (pyproject.toml), not a list.
+CHECK_MARKERS := not (ray or subprocess or prometheus or netns or learning)
+check: $(STAMP)
+	$(BIN)/ruff check .
+	$(BIN)/python -m pytest -q -m "$(CHECK_MARKERS)" tests
 
 # What benchmarks/vs_jaxmarl.py needs to run JaxMARL's own QLearning scripts beside ours.
 bench-deps: $(STAMP)

@@ -4,6 +4,7 @@ from pathlib import Path
 import shutil
 import tempfile
 
+from ci_deps import missing_dependency
 import pytest
 
 # Ray's token authentication (on by default in 2.60) with a token of this test session, set
@@ -14,6 +15,19 @@ _ray_token.write_text("decadqn-tests-" + os.urandom(16).hex())
 os.environ["RAY_AUTH_MODE"] = "token"
 os.environ["RAY_AUTH_TOKEN_PATH"] = str(_ray_token)
 
+
+# One persistent compile cache for the whole session, in the checkout (.pytest_cache/), set in
+# the environment before JAX is imported so that every process the tests start inherits it:
+# CLI runs, Ray roles (services.compile_cache "user" resolves to $DECADQN_COMPILE_CACHE) and
+# sweep tasks. Threshold 0: most of a test's compiles are small programs that the next test,
+# or the next role process, builds again. A second `make test` in the same clone starts warm.
+_COMPILE_CACHE = Path(__file__).resolve().parents[1] / ".pytest_cache" / "decadqn-jax-cache"
+_COMPILE_CACHE.mkdir(parents=True, exist_ok=True, mode=0o700)
+os.environ.update({
+    "DECADQN_COMPILE_CACHE": str(_COMPILE_CACHE), "DECADQN_COMPILE_CACHE_MIN_SECS": "0",
+    "JAX_COMPILATION_CACHE_DIR": str(_COMPILE_CACHE),
+    "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0", "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "0",
+})
 
 # The runs of the tests announce their exporters in a directory of this session, not in the
 # machine's /tmp/decadqn/prometheus_sd that a developer's own Prometheus may watch.
@@ -30,9 +44,11 @@ INSTALL_HINT = "install it with `sudo make prometheus` (Debian: `sudo apt-get in
 
 @pytest.fixture
 def prometheus_server(request):
-    """The prometheus binary, or None (recorded for the end-of-session NOT RUN report)."""
+    """The prometheus binary, or None (recorded for the end-of-session NOT RUN report); under
+    CI a missing one fails the test (tests/ci_deps.py)."""
     binary = shutil.which("prometheus")
     if binary is None:
+        missing_dependency("a Prometheus server (no `prometheus` on PATH)", INSTALL_HINT, skip=False)
         _NOT_RUN.append((request.node.nodeid, "no `prometheus` on PATH"))
     return binary
 
@@ -43,7 +59,8 @@ def pytest_terminal_summary(terminalreporter):
     tr.section("suite cost", sep="-")
     tr.line("ray clusters started {ray_heads} (other ray nodes {ray_nodes}); processes importing jax: "
             "{jax_subprocesses} subprocesses + this one; compile cache hits {cache_hits}, misses {cache_misses}; "
-            "backend compiles {backend_compiles} ({backend_compile_s} s)".format(**cost))
+            "XLA compile requests {backend_compiles} ({backend_compile_s} s)".format(**cost))
+    tr.line("compile time by program: {slowest_programs}".format(**cost))
     if not _NOT_RUN:
         return
     tr.section(f"NOT RUN: {len(_NOT_RUN)} test(s) need a Prometheus server", sep="!", red=True, bold=True)

@@ -14,6 +14,8 @@ import sys
 
 import pytest
 
+pytestmark = pytest.mark.subprocess  # every test runs `decadqn` (or a Python that imports jaxmarl)
+
 DECADQN = str(Path(sys.executable).with_name("decadqn"))
 CHATTER = "Submoduled environments"  # jaxmarl/environments/__init__.py print()s it when imported
 

@@ -16,7 +16,8 @@ import sysconfig
 
 import pytest
 
-pytestmark = [pytest.mark.slow, pytest.mark.timeout(900)]
+# pip builds and installs the wheel (a module fixture); the installed commands run in their own processes.
+pytestmark = [pytest.mark.slow, pytest.mark.subprocess, pytest.mark.timeout(900)]
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -537,6 +537,11 @@ class DistributedRun:
         self.run.write_summary(summary)
         log.info("shutdown: summary written after %.0f s", elapsed)
         if self.metrics is not None:
+            signals = getattr(self, "_signals", None)
+            if signals is not None and self.metrics.config.linger_s > 0:
+                log.info("metrics linger %.0f s for a last scrape (Ctrl-C or SIGTERM ends it)",
+                         self.metrics.config.linger_s)
+                signals.lingering = self.metrics.linger_ended
             self.metrics.close()
         return summary
 
@@ -549,14 +554,19 @@ class _StopSignals:
     records the signal, and the loop stops at the top of its next iteration: an exception
     raised at an arbitrary point could tear a line of curves.jsonl or lose a log line.
     While the stop runs, a second Ctrl-C forces the exit (as a terminal user expects);
-    further SIGTERMs are ignored (SIGKILL still ends the process)."""
+    further SIGTERMs are ignored (SIGKILL still ends the process). Once the run is stopped
+    and its summary written, a signal ends the metrics linger (services.metrics.linger_s)."""
 
     def __init__(self):
         self.received: int | None = None
         self.deferred = False
+        self.lingering: threading.Event | None = None
         self._previous: dict = {}
 
     def _handler(self, signum, frame):
+        if self.lingering is not None:
+            self.lingering.set()
+            return
         if self.received is None:
             self.received = signum
             if not self.deferred:

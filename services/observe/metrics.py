@@ -473,19 +473,19 @@ class ServedRegistry:
         self.target = register_target(mc.sd_dir, mc.host, self.exporter.port, labels, name)
         atexit.register(self.target.remove)
         self._closed = False
+        # Set to end the linger early: the driver's Ctrl-C or SIGTERM after the run has stopped.
+        self.linger_ended = threading.Event()
 
     @property
     def port(self) -> int:
         return self.exporter.port
 
     def close(self, linger: bool = True) -> None:
-        import time
-
         if self._closed:
             return
         self._closed = True
         if linger and self.config.linger_s > 0:
-            time.sleep(self.config.linger_s)
+            self.linger_ended.wait(self.config.linger_s)
         self.target.remove()
         atexit.unregister(self.target.remove)
         self.exporter.stop()

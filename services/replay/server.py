@@ -346,7 +346,8 @@ def table_info(d: dict) -> replay_pb2.TableInfo:
             min_size=lim["min_size"], samples_per_insert=lim["samples_per_insert"] or 0.0,
             error_buffer=lim["error_buffer"] or 0.0, cursor=lim["cursor"],
             min_diff=lim["min_diff"], max_diff=lim["max_diff"],
-            insert_blocked_seconds=stats.insert_blocked_s, sample_blocked_seconds=stats.sample_blocked_s),
+            insert_blocked_seconds=stats.insert_blocked_s, sample_blocked_seconds=stats.sample_blocked_s,
+            insert_waiting=lim["insert_waiting"], sample_waiting=lim["sample_waiting"]),
     )
     if d["spec"] is not None:
         d["spec"].to_proto(info.spec)

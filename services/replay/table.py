@@ -113,6 +113,9 @@ class Table:
         self._snap: tuple[int, int] | None = None
         self._cow: dict[int, dict[str, np.ndarray]] = {}
         self._snapshotting = False
+        # Calls inside _wait now, per op: what says from outside that a call is blocked
+        # (tests wait on it instead of sleeping and hoping the call has got there).
+        self.waiting = {"insert": 0, "sample": 0}
         self.writers = WriterLog()
         if spec is not None:
             self._allocate(spec)
@@ -147,20 +150,25 @@ class Table:
         return self.limiter.inserts - self.size
 
     # -- waiting -------------------------------------------------------------------
-    def _wait(self, ready: Callable[[], bool], deadline: float | None, is_active: Callable[[], bool] | None) -> float:
+    def _wait(self, op: str, ready: Callable[[], bool], deadline: float | None,
+              is_active: Callable[[], bool] | None) -> float:
         if ready():
             return 0.0
         start = time.monotonic()
-        while not ready():
-            if self._closed or (is_active is not None and not is_active()):
-                raise Cancelled(f"table {self.name}: call ended while waiting for the rate limiter")
-            step = _POLL_S
-            if deadline is not None:
-                remaining = deadline - time.monotonic()
-                if remaining <= 0:
-                    raise WaitTimeout(self._blocked_reason())
-                step = min(step, remaining)
-            self._cond.wait(step)
+        self.waiting[op] += 1
+        try:
+            while not ready():
+                if self._closed or (is_active is not None and not is_active()):
+                    raise Cancelled(f"table {self.name}: call ended while waiting for the rate limiter")
+                step = _POLL_S
+                if deadline is not None:
+                    remaining = deadline - time.monotonic()
+                    if remaining <= 0:
+                        raise WaitTimeout(self._blocked_reason())
+                    step = min(step, remaining)
+                self._cond.wait(step)
+        finally:
+            self.waiting[op] -= 1
         return time.monotonic() - start
 
     def _blocked_reason(self) -> str:
@@ -184,7 +192,7 @@ class Table:
             earlier = self.writers.seen(idempotency)
             if earlier is not None:
                 return earlier, self.size, 0.0, True
-            waited = self._wait(lambda: not self._frozen and self.limiter.can_insert(count, self.size),
+            waited = self._wait("insert", lambda: not self._frozen and self.limiter.can_insert(count, self.size),
                                 deadline, is_active)
             earlier = self.writers.seen(idempotency)
             if earlier is not None:
@@ -215,7 +223,7 @@ class Table:
         gather(buffers, slots, keys, size) runs under the lock and copies the rows out (the
         server encodes them straight into a response); by default a dict of [B, ...] arrays."""
         with self._cond:
-            waited = self._wait(lambda: self.limiter.can_sample(batch_size, self.size), deadline, is_active)
+            waited = self._wait("sample", lambda: self.limiter.can_sample(batch_size, self.size), deadline, is_active)
             if self.size >= batch_size:
                 positions = self._rng.choice(self.size, batch_size, replace=False)
             else:
@@ -252,7 +260,9 @@ class Table:
             "name": self.name, "max_size": self.max_size, "size": self.size,
             "inserts": lim.inserts, "samples": lim.samples, "first_key": self.first_key,
             "spec": self.spec, "rate_limiter": {**lim.config(), "cursor": lim.cursor,
-                                                 "min_diff": lim.min_diff, "max_diff": lim.max_diff},
+                                                 "min_diff": lim.min_diff, "max_diff": lim.max_diff,
+                                                 "insert_waiting": self.waiting["insert"],
+                                                 "sample_waiting": self.waiting["sample"]},
             "stats": Stats(**vars(self.stats)),
         }
 

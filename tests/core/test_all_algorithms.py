@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from decadqn_core import config as C
-from decadqn_core.fused import FusedTrainer
+from decadqn_core.fused import FusedTrainer, eval_key
 from decadqn_core.presets import CONFIG_DIR
 
 TINY = ["network.hidden=8", "network.conv_channels=2", "train.num_envs=4", "train.num_steps=8",
@@ -40,4 +40,16 @@ def test_algorithm_trains(preset, algo):
     assert any(not np.allclose(a, b) for a, b in zip(before, after))
     assert int(trainer.final_state.train.grad_steps) == sum(
         cfg.train.num_epochs for i in range(trainer.total_iterations) if trainer.learns_after(i))
-    assert out["tests"] and all(0.0 <= t["test_win_rate"] <= 1.0 for t in out["tests"])
+    # The greedy tests ran on their schedule (every test_interval env steps and at the end), each
+    # with the parameters of its moment: the last one is the final parameters' test under the
+    # protocol's key, and a win rate is a count of the test episodes won.
+    t = cfg.train
+    steps = [*range(0, trainer.total_iterations * trainer.steps_per_iteration, t.test_interval),
+             trainer.total_iterations * trainer.steps_per_iteration]
+    assert [(r["env_steps"], r["grad_steps"]) for r in out["tests"]] == [
+        (n, sum(t.num_epochs for i in range(n // trainer.steps_per_iteration) if trainer.learns_after(i)))
+        for n in steps]
+    again = trainer.evaluate(trainer.final_state.train.params["agent"], eval_key(cfg, steps[-1]))
+    assert out["tests"][-1]["test_return"] == float(again["test_return"])
+    assert all((r["test_win_rate"] * t.test_episodes).is_integer() and 0 <= r["test_win_rate"] <= 1
+               for r in out["tests"]), [r["test_win_rate"] for r in out["tests"]]

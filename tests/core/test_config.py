@@ -1,9 +1,9 @@
 """Config loading: every preset parses; every malformed value names its key."""
 import subprocess
 import sys
-import time
 
 import pytest
+import yaml
 
 from decadqn_core import config as C
 from decadqn_core.presets import CONFIG_DIR
@@ -11,10 +11,55 @@ from decadqn_core.presets import CONFIG_DIR
 PRESETS = sorted(p for p in CONFIG_DIR.rglob("*.yaml") if "sweeps" not in p.parts)
 
 
+def _leaves(tree: dict, prefix: str = ""):
+    for key, value in tree.items():
+        if isinstance(value, dict) and value:
+            yield from _leaves(value, f"{prefix}{key}.")
+        else:
+            yield f"{prefix}{key}", value
+
+
+def _plain(value):
+    """A config value as YAML spells it: tuples as lists; numbers YAML 1.1 reads as strings
+    ("5.0e6") as the numbers the loader takes them for."""
+    if isinstance(value, (list, tuple)):
+        return [_plain(v) for v in value]
+    if isinstance(value, str):
+        try:
+            return float(value)
+        except ValueError:
+            return value
+    return value
+
+
+def _merge(base: dict, over: dict) -> dict:
+    out = dict(base)
+    for key, value in over.items():
+        out[key] = _merge(out[key], value) if isinstance(value, dict) and isinstance(out.get(key), dict) else value
+    return out
+
+
+def _preset(path) -> dict:
+    """What a preset file says, read here without the loader: its `base:` first, the file over it."""
+    data = yaml.safe_load(path.read_text()) or {}
+    base = data.pop("base", None)
+    return _merge(_preset(path.parent / base), data) if base else data
+
+
 @pytest.mark.parametrize("path", PRESETS, ids=lambda p: str(p.relative_to(CONFIG_DIR)))
 def test_every_preset_loads(path):
     cfg = C.load(path)
-    assert cfg.train.num_envs >= 1
+    # Every value the preset sets (its `base:` chain and its algorithm's per_algo block
+    # included) is the one the config holds; the rest are the defaults.
+    data = _preset(path)
+    per_algo = data.pop("per_algo", None) or {}
+    data = _merge(data, per_algo.get(cfg.algo.name, {}))
+    loaded = dict(_leaves(C.to_dict(cfg)))
+    given = dict(_leaves(data))
+    assert given, f"{path} sets nothing"
+    wrong = {key: (value, loaded.get(key, "<missing>")) for key, value in given.items()
+             if _plain(loaded.get(key, "<missing>")) != _plain(value)}
+    assert not wrong, f"{path}: preset value != loaded value: {wrong}"
 
 
 def test_paper_presets_carry_table_1():
@@ -74,6 +119,7 @@ def test_per_algo_block_is_checked_and_command_line_wins(tmp_path):
     assert cfg.train.lr == 0.01
 
 
+@pytest.mark.subprocess  # `python -m services.cli train` (it exits before importing JAX)
 @pytest.mark.parametrize("args,message", [
     (["--set", "env.layout=kitchen"], "valid choices: ['cramped_room'"),
     (["--set", "algo.name=coma"], "valid choices: ['dec_adqn'"),
@@ -81,11 +127,13 @@ def test_per_algo_block_is_checked_and_command_line_wins(tmp_path):
     (["--mode", "remote"], "--mode: unknown mode 'remote'"),
 ])
 def test_train_fails_fast_before_compiling(args, message):
-    start = time.time()
-    out = subprocess.run([sys.executable, "-m", "services.cli", "train", "--config",
+    # -X importtime: every module the process imported, one stderr line each.
+    out = subprocess.run([sys.executable, "-X", "importtime", "-m", "services.cli", "train", "--config",
                           "smoke/overcooked_v2_cramped_room", *args],
                          capture_output=True, text=True, timeout=300)
     assert out.returncode == 2
     assert message in out.stderr
     assert "run directory" not in out.stdout  # nothing was started
-    assert time.time() - start < 120
+    # Fast because the error comes before JAX is imported (nothing can compile without it).
+    imported = {line.rsplit("|", 1)[1].strip() for line in out.stderr.splitlines() if line.startswith("import time:")}
+    assert "decadqn_core.config" in imported and "jax" not in imported, sorted(m for m in imported if "jax" in m)

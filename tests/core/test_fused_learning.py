@@ -12,6 +12,7 @@ from decadqn_core.presets import CONFIG_DIR
 
 
 @pytest.mark.slow
+@pytest.mark.learning
 def test_dec_adqn_learns_the_demos_smax_3m(tmp_path):
     cfg = C.load(CONFIG_DIR / "smoke" / "demo_smax_3m.yaml",
                  [f"run.run_dir={tmp_path}", "train.total_timesteps=40960", "train.test_interval=8192"])

@@ -96,6 +96,7 @@ def test_smax_agent_sees_its_one_hot_id(map_name):
     assert counts["agent"]["obs_embedder"] == d * 512 + 512
 
 
+@pytest.mark.subprocess
 def test_params_cli_json():
     out = subprocess.run([sys.executable, "-m", "services.cli", "params", "--env", "cramped_room", "--json"],
                          capture_output=True, text=True, timeout=300)
@@ -104,6 +105,7 @@ def test_params_cli_json():
     assert data["critic"]["mixer"] == 3073
 
 
+@pytest.mark.subprocess
 def test_params_cli_rejects_unknown_preset_with_choices():
     out = subprocess.run([sys.executable, "-m", "services.cli", "params", "--env", "kitchen"],
                          capture_output=True, text=True, timeout=300)

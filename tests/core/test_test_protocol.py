@@ -3,12 +3,15 @@ the random policy's value under the same episodes, checked on the climbing game 
 of them is known exactly."""
 import json
 
+import jax
 import numpy as np
 
 from decadqn_core import config as C
+from decadqn_core.acting import select_actions
 from decadqn_core.curves import RunDir
 from decadqn_core.fused import FusedTrainer
 from decadqn_core.presets import CONFIG_DIR
+from decadqn_core.rollout import init_carry
 from services.observe.run_plot import finish
 
 PAYOFF = np.array([[11, -30, 0], [-30, 7, 6], [0, 0, 5]], float)
@@ -20,13 +23,19 @@ def test_greedy_eps_and_random_tests_on_the_climbing_game(tmp_path):
                  [f"run.run_dir={tmp_path}", "train.total_timesteps=1024", "train.test_interval=1024",
                   f"train.test_episodes={n}", f"train.test_eps={eps}", "train.log_interval=512"])
     run = RunDir.create(cfg, "fused")
-    out = FusedTrainer(cfg).train(run, progress=False)
+    trainer = FusedTrainer(cfg)
+    out = trainer.train(run, progress=False)
     final, s = out["tests"][-1], out["summary"]
 
-    # One step, a deterministic greedy joint action: every test env plays the same episode.
+    # One step, a deterministic greedy joint action: every test env plays the same episode,
+    # the one of the argmax of each agent's Q_i under the final parameters (read here, from
+    # the start every episode has), and its return is that joint action's payoff.
     assert final["test_return_std"] == 0.0
-    u0, u1 = np.argwhere(PAYOFF == final["test_return"])[0]
-    assert PAYOFF[u0, u1] == final["test_return"]
+    carry = init_carry(trainer.env, trainer.agent, jax.random.PRNGKey(0), 1)
+    _, greedy = select_actions(trainer.agent, trainer.final_state.train.params["agent"], carry.h, carry.ts.obs,
+                               carry.ts.first, carry.ts.avail, 0.0, jax.random.PRNGKey(1))
+    u0, u1 = (int(u) for u in np.asarray(greedy)[0])
+    assert final["test_return"] == PAYOFF[u0, u1], (final["test_return"], (u0, u1))
     # The random policy's value is the table's mean (-31/9), within 4 standard errors.
     se = PAYOFF.std() / np.sqrt(n)
     assert abs(s["random_test_return"] - PAYOFF.mean()) < 4 * se, (s["random_test_return"], PAYOFF.mean())

@@ -5,6 +5,7 @@ import shutil
 import subprocess
 import sys
 
+from ci_deps import missing_dependency
 from obs_helpers import (
     DASHBOARD_DIR,
     ROOT,
@@ -125,11 +126,17 @@ def test_scrape_config_finds_runs_and_ray():
     assert f"{M.DEFAULT_SD_DIR}/*.json" in files, "the runs' default discovery directory"
     ray_files = [f for sd in jobs["ray"]["file_sd_configs"] for f in sd["files"]]
     assert "/tmp/ray/prom_metrics_service_discovery.json" in ray_files
+
+
+@pytest.mark.prometheus
+def test_promtool_accepts_the_shipped_scrape_config():
     promtool = shutil.which("promtool")
-    if promtool:
-        r = subprocess.run([promtool, "check", "config", str(SHIPPED_CONFIG)], capture_output=True, text=True,
-                           timeout=30)
-        assert r.returncode == 0, r.stdout + r.stderr
+    if promtool is None:
+        missing_dependency("promtool (Prometheus's config checker)",
+                           "it comes with Debian's prometheus package: `sudo make prometheus`")
+    r = subprocess.run([promtool, "check", "config", str(SHIPPED_CONFIG)], capture_output=True, text=True,
+                       timeout=30)
+    assert r.returncode == 0, r.stdout + r.stderr
 
 
 def test_the_docs_list_every_exported_metric():

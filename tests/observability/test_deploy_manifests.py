@@ -6,6 +6,7 @@ import re
 import shlex
 import sys
 
+from ci_deps import import_or_missing
 from obs_helpers import ROOT
 import pytest
 import ray
@@ -208,7 +209,7 @@ def _check(value, type_name: str, path: str, errors: list) -> None:
 
 
 def test_pods_and_policies_match_the_kubernetes_api_schema():
-    pytest.importorskip("kubernetes", reason="installed by `make install` (the test extra)")
+    import_or_missing("kubernetes", "installed by `make install` (the test extra, pinned in constraints.txt)")
     docs = manifests()
     errors: list[str] = []
     for name, template in _pod_templates(docs):

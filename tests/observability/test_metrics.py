@@ -164,6 +164,7 @@ def test_exporter_and_discovery_file(tmp_path):
         urllib.request.urlopen(f"http://127.0.0.1:{served.port}/metrics", timeout=2)
 
 
+@pytest.mark.subprocess  # a Python process that registers a target and dies
 def test_stale_discovery_files_of_dead_processes_are_pruned(tmp_path):
     sd = tmp_path / "sd"
     code = ("import sys; from services.observe import metrics as M; "

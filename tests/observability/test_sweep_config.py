@@ -1,6 +1,8 @@
 """Sweep files: validation before anything runs, run coordinates, and what a rerun skips."""
 from __future__ import annotations
 
+import json
+
 from obs_helpers import ROOT
 import pytest
 import yaml
@@ -142,7 +144,15 @@ def test_packed_seeds_train_as_one_task_and_read_as_separate_runs(tmp_path):
     results = S.execute(job)
     assert [r["state"] for r in results] == ["finished", "finished"], [r["error"] for r in results]
     assert [r["summary"]["num_seeds_vmapped"] for r in results] == [2, 2]
-    assert results[0]["summary"]["final_test_return"] is not None
+    # Each seed's summary is its own run's: its seed, and the final test of its own curves.
+    for i, (result, run) in enumerate(zip(results, pair)):
+        summary = result["summary"]
+        assert (summary["seed_index"], summary["env_steps"]) == (i, 1024)
+        assert yaml.safe_load(result["files"]["config.yaml"])["train"]["seed"] == run.seed == i
+        tests = [row for row in map(json.loads, result["files"]["curves.jsonl"].splitlines()) if row["kind"] == "test"]
+        assert [row["env_steps"] for row in tests] == [0, 512, 1024]
+        assert summary["final_test_return"] == tests[-1]["test_return"] == json.loads(
+            result["files"]["summary.json"])["final_test_return"]
     # Each seed's directory is that seed's run: a rerun of the sweep skips both.
     assert [S.existing_state(r) for r in pair] == ["finished", "finished"]
     assert S.existing_state(runs[2]) == "new"

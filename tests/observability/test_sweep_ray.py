@@ -13,7 +13,7 @@ import pytest
 import yaml
 
 # A safety net, not a speed check (the head's start counts in the first test's time).
-pytestmark = [pytest.mark.slow, pytest.mark.timeout(3600)]
+pytestmark = [pytest.mark.slow, pytest.mark.ray, pytest.mark.subprocess, pytest.mark.timeout(3600)]
 
 # Limits for what will happen: generous, each wait returns as soon as it has happened, and a
 # loaded machine may take many times longer than an idle one.
@@ -43,10 +43,11 @@ def summary_of(sweep_dir):
     return json.loads((sweep_dir / "sweep_summary.json").read_text())
 
 
+@pytest.mark.prometheus  # its Ray-metrics part
 def test_ci_sweep_through_ray_job_submit_then_report_and_rerun(tmp_path, ray_head, prometheus_server):
     out = tmp_path / "ci-sweep"
     prom = None
-    binary = prometheus_server  # None: its Ray-metrics part is reported as NOT RUN
+    binary = prometheus_server  # None (never under CI: the fixture fails): its Ray-metrics part is NOT RUN
     if binary is not None:
         port = free_port()
         prom = Prometheus(binary, scrape_config_for_test(ray_head.sd_dir, port, ray_head.sd_file),

@@ -10,7 +10,7 @@ from replaytest_utils import SMALL, ServerProcess, batch_of, check_batch, run_cl
 
 from services.replay.client import ReplayClient
 
-pytestmark = pytest.mark.timeout(600)
+pytestmark = [pytest.mark.subprocess, pytest.mark.timeout(600)]  # replay server processes (ServerProcess)
 
 
 def _args(tmp_path, *extra):

@@ -1,7 +1,7 @@
 """The client against a real server: backpressure, reconnects, specs, and interoperation
 with a plain client built from the generated stubs."""
-from datetime import datetime
 import logging
+import queue
 import re
 import signal
 import threading
@@ -16,7 +16,7 @@ from services.replay.client import ReplayClient, make_insert_request
 from services.replay.spec import TableSpec
 from services.replay.tensors import fill_map, from_map
 
-pytestmark = pytest.mark.timeout(600)
+pytestmark = [pytest.mark.subprocess, pytest.mark.timeout(600)]  # replay server processes (ServerProcess)
 
 
 def test_writer_blocks_at_its_in_flight_bound_and_resumes(tmp_path):
@@ -58,13 +58,6 @@ def test_writer_blocks_at_its_in_flight_bound_and_resumes(tmp_path):
         assert client.info().inserts == 20
 
 
-def _log_time(line: str) -> float:
-    """The timestamp of one of the server's log lines (logging's default asctime), in seconds."""
-    stamp = re.match(r"(\d{4}-\d\d-\d\d \d\d:\d\d:\d\d,\d{3}) ", line)
-    assert stamp, line
-    return datetime.strptime(stamp.group(1), "%Y-%m-%d %H:%M:%S,%f").timestamp()
-
-
 def test_writer_and_calls_survive_a_server_restart(tmp_path, caplog):
     port = free_port()
     args = ("--spec", spec_file(tmp_path, SMALL), "--checkpoint-dir", str(tmp_path / "ck"))
@@ -77,15 +70,27 @@ def test_writer_and_calls_survive_a_server_restart(tmp_path, caplog):
     for uid in range(10):
         writer.append(make_sequence(uid, SMALL))
     writer.flush()
+    # An idle Insert stream beside the writer's, to read the status it ends with: its one
+    # request resends the writer's first (a duplicate, nothing stored).
+    channel = grpc.insecure_channel(server.target)
+    requests = queue.Queue()
+    idle = channel.stream_stream("/decadqn.v1.ReplayService/Insert",
+                                 response_deserializer=replay_pb2.InsertResponse.FromString)(iter(requests.get, None))
+    requests.put(make_insert_request(batch_of([0, 1], SMALL), "replay", None, 60, (writer._numbering.writer_id, 1)))
+    assert next(idle).duplicate
     assert server.stop(signal.SIGTERM) == 0                  # checkpoints the 10 acknowledged sequences
-    # The shutdown, as the server timed it: from the signal to the final checkpoint. Waiting
-    # out gRPC's 5 s grace period for the idle stream would take longer than this.
     signalled = [line for line in server.lines if "shutting down" in line]
     checkpointed = [line for line in server.lines
                     if re.search(r": table \S+: checkpoint .* in [\d.]+s$", line.rstrip())]
     assert signalled and checkpointed, server.output
-    took = _log_time(checkpointed[-1]) - _log_time(signalled[0])
-    assert took < 4, f"shutdown waited out the grace period for an idle stream ({took:.2f}s):\n{server.output}"
+    # The server ended the idle stream itself, so the shutdown did not wait out gRPC's grace
+    # period for it: that ends it with "Cancelling all calls" instead.
+    with pytest.raises(grpc.RpcError) as ended:
+        next(idle)
+    assert (ended.value.code(), ended.value.details()) == (grpc.StatusCode.UNAVAILABLE, "server shutting down"), \
+        f"{ended.value!r}\n{server.output}"
+    requests.put(None)
+    channel.close()
 
     result = {}
 

@@ -13,6 +13,7 @@ WRITERS, PER_WRITER, BATCH = 8, 40, 32
 CALL_S, DONE_S = 120, 300
 
 
+@pytest.mark.subprocess  # a replay server process (ServerProcess)
 @pytest.mark.timeout(1200)
 def test_concurrent_writers_and_samplers_lose_and_corrupt_nothing():
     with ServerProcess("--spec", "overcooked-paper", "--max-size", "400", "--min-size", str(BATCH),

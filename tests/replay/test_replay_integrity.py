@@ -14,7 +14,7 @@ import tracemalloc
 import grpc
 import numpy as np
 import pytest
-from replaytest_utils import SMALL, batch_of, check_batch, make_sequence, status_of
+from replaytest_utils import SMALL, batch_of, check_batch, make_sequence, status_of, wait_for
 
 from services.proto_gen.decadqn.v1 import replay_pb2
 from services.replay import server as server_mod
@@ -394,15 +394,36 @@ def test_restore_streams_into_the_ring_without_a_second_copy(serve, tmp_path):
     assert sorted(set(batch[:, 0].tolist())) == list(range(rows // 32))
 
 
+def _listen_on(port: int, timeout: float = 120.0) -> socket.socket:
+    """A socket listening on 127.0.0.1:port once a stopped server has let go of it. The stop
+    returns before the kernel is done with the port: SO_REUSEADDR passes its connections in
+    TIME_WAIT, and a listener that is still closing is waited for. (Without SO_REUSEPORT, which
+    gRPC binds with, the port stays taken for a new server.)"""
+    last = {}
+
+    def bound():
+        sock = socket.socket()
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            sock.bind(("127.0.0.1", port))
+            sock.listen()
+            return sock
+        except OSError as err:
+            sock.close()
+            last["error"] = err
+            return None
+
+    return wait_for(bound, timeout, what=f"port {port} to be free after the server stopped",
+                    show=lambda: f"last bind error: {last.get('error')!r}")
+
+
 def test_a_taken_port_rebinds_without_restoring_again(serve, tmp_path):
     srv, target = serve(checkpoint_dir=str(tmp_path))
     ReplayClient(target).insert(batch_of([1, 2], SMALL))
     ReplayClient(target).checkpoint()
     port = srv.port
     srv.stop(grace=1, checkpoint=False)
-    holder = socket.socket()
-    holder.bind(("127.0.0.1", port))
-    holder.listen()
+    holder = _listen_on(port)
     try:
         again = ReplayServer(ServerConfig(port=port, tables=[TableConfig(max_size=64, spec=SMALL)],
                                           checkpoint_dir=str(tmp_path)))

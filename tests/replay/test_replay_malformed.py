@@ -128,6 +128,7 @@ def _cases():
     return cases
 
 
+@pytest.mark.subprocess  # a replay server process (ServerProcess)
 @pytest.mark.timeout(900)
 def test_malformed_inserts_are_rejected_and_change_nothing(tmp_path):
     cases = _cases()
@@ -187,6 +188,7 @@ def test_malformed_inserts_are_rejected_and_change_nothing(tmp_path):
         channel.close()
 
 
+@pytest.mark.subprocess
 @pytest.mark.timeout(600)
 def test_bad_sample_requests_are_refused(tmp_path):
     with ServerProcess("--spec", spec_file(tmp_path, SMALL), "--max-batch-size", "100",

@@ -3,14 +3,13 @@ run or restarting actors do not send yet) ends at once when closed from another 
 stopping learner must not sit out join timeouts, or block forever, on an empty table."""
 import math
 import threading
-import time
 
 import pytest
-from replaytest_utils import SMALL, ServerProcess, spec_file
+from replaytest_utils import SMALL, ServerProcess, spec_file, wait_for
 
 from services.replay.client import ReplayClient
 
-pytestmark = pytest.mark.timeout(300)
+pytestmark = [pytest.mark.subprocess, pytest.mark.timeout(300)]  # a replay server process (ServerProcess)
 
 
 def test_close_ends_a_sample_wait_without_deadline(tmp_path):
@@ -29,15 +28,18 @@ def test_close_ends_a_sample_wait_without_deadline(tmp_path):
 
         consumer = threading.Thread(target=consume, daemon=True)
         consumer.start()
-        # Nothing is inserted, so the consumer is waiting now and would wait forever: the table
-        # is below min_size and the wait has no deadline. Its waiting that long proves nothing;
-        # what counts is that it ends when closed.
-        consumer.join(1.0)
-        assert consumer.is_alive(), f"sampled from an empty table: {outcome}\n{server.tail()}"
-        closed_at = time.monotonic()
+        # Nothing is inserted: once the server reports the sampler waiting, it would wait
+        # forever (below min_size, no deadline). What counts is that it ends when closed.
+        def waiting():
+            assert consumer.is_alive(), f"sampled from an empty table: {outcome}\n{server.tail()}"
+            return client.info().rate_limiter.sample_waiting == 1
+        wait_for(waiting, 120, what="the server to report the sampler waiting in its rate limiter", show=server.tail)
         it.close()
+        # The wait had no limit, so only close() can end it: 60 s is there to turn a hang into
+        # a failure, not to time the close.
         consumer.join(60)
         assert not consumer.is_alive(), f"next() still blocked 60 s after close()\n{server.tail()}"
         assert outcome == {"stopped": True}, outcome
-        # Well inside the old wait (the client's deadline plus margin, or forever with math.inf).
-        assert time.monotonic() - closed_at < 30
+        # And close() ended the call itself: the server no longer holds a waiting sampler.
+        wait_for(lambda: client.info().rate_limiter.sample_waiting == 0, 120,
+                 what="the server to end the closed sampler's wait (sample_waiting 0)", show=server.tail)

@@ -6,6 +6,7 @@ import shutil
 import stat
 import subprocess
 
+from ci_deps import missing_dependency
 import grpc
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 import pytest
@@ -26,7 +27,8 @@ def _self_signed(tmp_path, name):
         from cryptography import x509  # noqa: F401
     except ImportError:
         if shutil.which("openssl") is None:
-            pytest.skip("neither the cryptography package nor openssl is available")
+            missing_dependency("the cryptography package (and openssl)",
+                               "cryptography is a pinned test dependency: `make install` (constraints.txt)")
         subprocess.run(["openssl", "req", "-x509", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1",
                         "-nodes", "-days", "1", "-subj", "/CN=localhost", "-keyout", str(key_path),
                         "-out", str(cert_path), "-addext", "subjectAltName=DNS:localhost,IP:127.0.0.1"],
@@ -58,6 +60,7 @@ def _health(channel, service=""):
     return stub.Check(health_pb2.HealthCheckRequest(service=service), timeout=60).status
 
 
+@pytest.mark.subprocess  # replay server processes (ServerProcess, run_cli)
 def test_bearer_token_is_required_on_every_method(tmp_path):
     token_file = tmp_path / "token"
     token_file.write_text("s3cret-token\n")
@@ -95,6 +98,7 @@ def test_token_comes_from_env_or_file(tmp_path, monkeypatch):
     assert load_token() is None
 
 
+@pytest.mark.subprocess
 def test_public_bind_needs_a_token(tmp_path):
     result = run_cli("--host", "0.0.0.0", "--port", "0", "--no-auth")
     assert result.returncode == 2 and "without a token" in result.stderr
@@ -106,6 +110,7 @@ def test_public_bind_needs_a_token(tmp_path):
             assert status_of(client.info) == UNAUTH
 
 
+@pytest.mark.subprocess
 def test_tls_with_a_self_signed_certificate_and_health(tmp_path):
     cert, key = _self_signed(tmp_path, "server")
     other_cert, _ = _self_signed(tmp_path, "other")
@@ -129,6 +134,7 @@ def test_tls_with_a_self_signed_certificate_and_health(tmp_path):
         channel.close()
 
 
+@pytest.mark.subprocess
 def test_health_serving_on_plaintext_loopback():
     with ServerProcess("--log-level", "WARNING") as server:
         channel = grpc.insecure_channel(server.target)
@@ -140,6 +146,7 @@ def test_health_serving_on_plaintext_loopback():
         channel.close()
 
 
+@pytest.mark.subprocess
 def test_a_standalone_server_without_a_token_generates_one_in_a_private_file(tmp_path):
     """Before: no token on loopback meant no auth, so any local user could insert and sample."""
     env = {"XDG_CACHE_HOME": str(tmp_path / "cache")}

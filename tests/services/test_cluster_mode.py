@@ -24,7 +24,7 @@ from services.launch import run_config as RC
 # A safety net, not a speed check (the head fixture's start counts in the first test's time).
 # Where network namespaces can be made (root), test_multihost.py runs the same and more on
 # three hosts; this single-host version is for the machines where it cannot.
-pytestmark = [pytest.mark.slow, pytest.mark.timeout(2400),
+pytestmark = [pytest.mark.slow, pytest.mark.ray, pytest.mark.timeout(2400),
               pytest.mark.skipif(os.geteuid() == 0 and shutil.which("ip") is not None,
                                  reason="covered by test_multihost.py (three netns hosts) on this machine")]
 
@@ -93,6 +93,7 @@ def head(tmp_path_factory):
     shutil.rmtree(temp_dir, ignore_errors=True)
 
 
+@pytest.mark.subprocess  # the job runs `decadqn train --mode cluster`
 def test_ray_job_submit_runs_a_smoke_run(head, tmp_path):
     runs = tmp_path / "runs"
     # Ray names the node by the machine's address even with --node-ip-address=127.0.0.1:
@@ -132,5 +133,9 @@ def test_job_submit_without_the_token_is_refused(head, tmp_path):
     env["RAY_AUTH_TOKEN"] = "not-the-token"
     r = subprocess.run([RAY, "job", "list", "--address", head["address"]], env=env, capture_output=True, text=True,
                        timeout=CLI_S)  # the refusal comes at once; generous for a loaded machine
-    assert r.returncode != 0
-    assert "401" in r.stdout + r.stderr or "nauthori" in r.stdout + r.stderr or "token" in (r.stdout + r.stderr).lower()
+    # Refused by the head: its dashboard answers 403 "Forbidden: Invalid authentication token",
+    # which Ray's job SDK raises as this AuthenticationError (a client-side failure, e.g. no
+    # token found, reads differently).
+    said = r.stdout + r.stderr
+    assert r.returncode == 1, said[-2000:]
+    assert "AuthenticationError: Authentication failed: Forbidden: Invalid authentication token" in said, said[-2000:]

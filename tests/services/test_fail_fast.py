@@ -19,9 +19,8 @@ pytestmark = pytest.mark.timeout(600)
 # where a server is there to answer (a connection made returns at once; a loaded machine may
 # take many times longer to make it, and a short limit would fail it as "unreachable").
 NOTHING_THERE_S, SERVER_THERE_S = 3, 120
-# "In seconds, not after minutes of retries": the retries would take reconnect_timeout_s
-# (180 s); this bound leaves a loaded machine many times what an idle one takes (~3 s).
-FAILS_WITHIN_S = 120
+# "In seconds, not after minutes of retries" is checked by what failed (a config check before
+# anything is contacted, one connection attempt, no ray.init), not by the clock.
 
 # jaxmarl's first import swaps sys.stderr back to the stream it saw at import time, which
 # would hide the CLI's messages from capsys: import it once, before any test captures.
@@ -52,17 +51,21 @@ def fails(tmp_path, *sets: str, mode: str = "local", capsys=None,
     ("env.layout=kitchen", "env.layout: unknown layout 'kitchen'"),
     ("services.replay_address=localhost", "services.replay_address: expected host:port"),
 ])
-def test_bad_config_names_the_key(tmp_path, capsys, bad, message):
-    err, elapsed = fails(tmp_path, bad, capsys=capsys)
+def test_bad_config_names_the_key(tmp_path, capsys, monkeypatch, bad, message):
+    from services.launch import train_cli
+
+    contacted = []
+    monkeypatch.setattr(train_cli, "run_distributed", lambda *a, **k: contacted.append(a) or 2)
+    err, _ = fails(tmp_path, bad, capsys=capsys)
     assert message in err, err
-    assert elapsed < FAILS_WITHIN_S
+    assert not contacted, "the config was refused only after the run began to contact its services"
 
 
 def test_unreachable_replay_address(tmp_path, capsys):
     port = free_port()  # nothing listens there
-    err, elapsed = fails(tmp_path, f"services.replay_address=127.0.0.1:{port}", capsys=capsys)
-    assert f"replay service at 127.0.0.1:{port} is unreachable" in err, err
-    assert elapsed < FAILS_WITHIN_S
+    err, _ = fails(tmp_path, f"services.replay_address=127.0.0.1:{port}", capsys=capsys)
+    # One connection attempt, with services.connect_timeout_s, not reconnect_timeout_s of retries.
+    assert f"replay service at 127.0.0.1:{port} is unreachable (no connection within {NOTHING_THERE_S:g}s)" in err, err
 
 
 @pytest.fixture
@@ -109,7 +112,10 @@ def test_cluster_mode_with_nothing_at_the_ray_address(tmp_path, capsys, monkeypa
     # An explicit address: "auto" would find any cluster another user runs on this machine.
     port = free_port()
     monkeypatch.setenv("RAY_ADDRESS", f"127.0.0.1:{port}")
-    err, elapsed = fails(tmp_path, mode="cluster", capsys=capsys)
+    err, _ = fails(tmp_path, mode="cluster", capsys=capsys)
     # Ray resolves 127.0.0.1 to this node's address.
     assert "cluster mode: the Ray cluster at " in err and f":{port} is unreachable" in err, err
-    assert elapsed < FAILS_WITHIN_S
+    # Refused by the one socket connect of the probe, before ray.init (which retries for minutes).
+    assert "Connection refused" in err, err
+    import ray
+    assert not ray.is_initialized()

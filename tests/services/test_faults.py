@@ -31,7 +31,8 @@ from services.launch.driver import DistributedRun, write_run_file
 from services.roles import checkpoint as ckpt
 from services.roles.learner import LearnerCore
 
-pytestmark = [pytest.mark.slow, pytest.mark.timeout(2400),
+pytestmark = [pytest.mark.slow, pytest.mark.ray, pytest.mark.timeout(2400),
+              pytest.mark.subprocess,  # the run's roles: Ray worker processes that import JAX and train
               # ray.init forks+execs Ray's processes from this JAX-importing process: harmless.
               pytest.mark.filterwarnings("ignore:os.fork:RuntimeWarning")]
 
@@ -150,8 +151,20 @@ def test_actor_learner_and_replay_crashes(tmp_path, ray_local):
     assert s["completed"] and s["failure"] is None
     assert s["env_steps"] == t.total_timesteps
     assert s["role_starts"]["actor0"] == 2 and s["role_starts"]["learner"] == 2 and s["role_starts"]["replay"] == 2
+    # Every update the replayed data admits: the target, or short of it only because the faults
+    # lost more sequences (claimed, never stored) than the rate limiter's slack makes up for, in
+    # which case the learner says that replay admits no more samples, and each lost rollout
+    # costs at most the one update group it would have admitted. How many a kill loses depends
+    # on where it meets the rollouts; how fast the learner is does not count.
     target = RC.target_grad_steps(cfg)
-    assert 0.8 * target <= s["grad_steps"] <= target
+    lost = RC.total_inserts(cfg) - s["replay"]["inserts"]
+    assert lost >= 0 and lost % t.num_envs == 0, s["replay"]
+    assert s["grad_steps"] % t.num_epochs == 0 and s["grad_steps"] <= target
+    if s["grad_steps"] < target:
+        learner_log = (run_dir.path / "logs" / "learner.log").read_text(errors="replace")
+        assert lost > 0 and "admits no more samples" in learner_log, (s["grad_steps"], target, lost, log_tail(
+            run_dir.path))
+        assert (target - s["grad_steps"]) // t.num_epochs <= lost // t.num_envs, (s["grad_steps"], target, lost)
 
     # Every stored sequence is whole: its K new steps are all real (padding exists only in
     # the burn-in overlap of an env's first rollout), its recurrent state finite.

@@ -1,16 +1,33 @@
 """`decadqn train --mode local` for real: Ray on this machine, gRPC on 127.0.0.1, jaxmarl
-SMAX 3m on its smoke preset. The run is interrupted like Ctrl-C in a terminal (SIGINT to
-its whole process group), which must checkpoint and stop every role; `--resume` then
-finishes it with continuous counters, and the greedy test return rises well above a
-random policy's, as it does for the fused trainer on the same preset (docs/distributed.md
-has both curves)."""
+SMAX 3m on its smoke preset, with every observer a user would attach: the W&B (offline) and
+TensorBoard loggers, and a real Prometheus server scraping the run through the shipped
+scrape config and dashboards.
+
+One run serves every check here (a local run costs minutes on 2 cores): the module fixture
+drives it through its life once and keeps what it saw; each test asserts one promise.
+
+1. The run is held at HOLD env steps (still in flight however fast the machine), so the
+   scrape always meets a training run: every role's exporter is found through file-based
+   discovery and every shipped dashboard query has data.
+2. It is interrupted like Ctrl-C in a terminal (SIGINT to its whole process group), which
+   must checkpoint and stop every role and write the summary; the lingering exporters keep
+   the final numbers for Prometheus, and a second Ctrl-C ends the linger.
+3. `--resume` finishes it with continuous counters and the fused trainer's exact number of
+   updates; the final parameters, tested on many episodes from one key, beat a random policy
+   on the same episodes.
+4. Both sessions' curve rows are in W&B and TensorBoard, with the run's provenance."""
 from __future__ import annotations
 
+import dataclasses
 import json
+import math
 import os
+from pathlib import Path
 import re
+import shutil
 import signal
 import subprocess
+import sys
 import threading
 
 import jax
@@ -20,35 +37,153 @@ from svc_helpers import DECADQN, REPO, read_rows, run_dirs, train_env
 
 from decadqn_core import config as C
 from decadqn_core.envs import make_env
-from decadqn_core.rollout import episode_summary, init_carry, make_rollout
+from decadqn_core.fused import eval_key
+from decadqn_core.rollout import make_evaluate
 from decadqn_core.update import build
 from services.launch import run_config as RC
 
-pytestmark = [pytest.mark.slow, pytest.mark.timeout(2400)]
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "core"))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "observability"))
+from logger_readback import assert_logged, wandb_offline_runs  # noqa: E402
+from obs_helpers import (  # noqa: E402
+    Prometheus,
+    dashboards,
+    free_port,
+    panel_queries,
+    scrape_config_for_test,
+    substitute,
+    variable_queries,
+)
+
+pytestmark = [pytest.mark.slow, pytest.mark.ray, pytest.mark.subprocess, pytest.mark.timeout(2400)]
 
 PRESET = "configs/smoke/smax_3m.yaml"
-OVERRIDES = ["train.total_timesteps=40960", "train.test_interval=8192", "services.learner_checkpoint_interval_s=20"]
+NUM_ACTORS = 2
+# Every process of the run: the scrape waits for all of them, since a role it did not name
+# could announce its exporter after the others and be missing from what it expects.
+ROLES = {"driver", "learner", "evaluator", "replay"} | {f"actor{i}" for i in range(NUM_ACTORS)}
 HOLD = 20480  # the first session stops taking env steps here; the resumed one finishes
+# The rate window of the panels' queries: the whole run so far. A held run's counters stand
+# still, so over a short window a latency quantile is NaN (no requests) and a rate is 0.
+WINDOW = "1h"
+LINGER_S = 600  # the exporters outlive the stop until the test's second Ctrl-C ends it
+# The learning check: the final parameters' greedy test on this many episodes, and the
+# random policy on the same episodes (one key). The run's own tests (16 episodes, one
+# non-reproducible run) are too few to judge learning by.
+JUDGE_EPISODES = 256
 
 
-def random_policy_return(cfg: C.Config, episodes_envs: int = 64) -> float:
-    """Mean episodic return of uniformly random actions (ε = 1) on the same environment."""
-    env = make_env(cfg.env)
-    agent = build(cfg, env.spec).model.agent
-    params = agent.init(jax.random.PRNGKey(0), env.spec.obs_shape)
-    roll = jax.jit(make_rollout(env, agent, cfg, 3 * env.spec.max_steps))
-    carry = init_carry(env, agent, jax.random.PRNGKey(1), episodes_envs)
-    _, _, stats = roll(params, carry, 0, 1.0, jax.random.PRNGKey(2))
-    s = jax.device_get(episode_summary(stats))
-    return float(s["return_sum"] / s["episodes"])
+def overrides(runs: Path, linger: bool) -> list[str]:
+    return ["train.total_timesteps=40960", "train.test_interval=8192",
+            "services.learner_checkpoint_interval_s=20", f"services.num_actors={NUM_ACTORS}",
+            "logging.wandb=true", "logging.tensorboard=true",
+            f"services.metrics.linger_s={LINGER_S if linger else 0}", f"run.run_dir={runs}"]
 
 
-def test_local_run_learns_survives_ctrl_c_and_resumes(tmp_path):
-    env = train_env(tmp_path)
-    runs = tmp_path / "runs"
-    sets = [a for o in OVERRIDES + [f"run.run_dir={runs}"] for a in ("--set", o)]
-    # Held at HOLD env steps, the run is still in flight when Ctrl-C comes, however fast
-    # or slow this machine is.
+@dataclasses.dataclass
+class Seen:
+    """What the fixture saw of the run, for the tests to judge."""
+
+    run: Path
+    first_rc: int
+    first_out: str
+    first: dict                      # summary.json after Ctrl-C
+    resumed: subprocess.CompletedProcess
+    final: dict                      # summary.json after --resume
+    rev_before: str
+    prom: dict | None = None         # what Prometheus answered (None: no server)
+    prom_error: str | None = None    # the first wait or check of the scrape that failed
+
+
+def _empty_queries(prom) -> dict:
+    empty = {}
+    for name, board in dashboards().items():
+        for title, expr in panel_queries(board):
+            result = prom.query(substitute(expr, WINDOW))
+            if not result:
+                empty[(name, title, expr)] = "empty"
+            elif not any(math.isfinite(float(r["value"][1])) for r in result):
+                empty[(name, title, expr)] = "only NaN/Inf"
+        for var, definition in variable_queries(board):
+            inner = definition[len("label_values("):-1]
+            series, label = inner.rsplit(",", 1)
+            if not prom.api(f"label/{label.strip()}/values", **{"match[]": substitute(series)}):
+                empty[(name, "variable " + var, definition)] = "empty"
+    return empty
+
+
+def _scrape_while_held(prom, sd: Path, seen: dict, alive, tail) -> None:
+    from services.observe import metrics as M
+
+    def roles():
+        names = {p.name.split(".")[1] for p in sd.glob("*.json")}
+        return names if ROLES <= names else None
+    wait_for(roles, 600, "a discovery file of every role", alive=alive, tail=tail)
+    groups = M.read_targets(sd)
+    seen["groups"] = groups
+    targets: dict = {}
+
+    def all_up():
+        # The discovery files are read again each time: what Prometheus must find is what
+        # the run announces now.
+        wanted = {t for g in M.read_targets(sd) for t in g["targets"]}
+        targets.clear()
+        targets.update({t["labels"]["instance"]: (t["health"], t.get("lastError", ""))
+                        for t in prom.targets() if t["labels"]["job"] == "decadqn"})
+        return set(targets) == wanted and all(h == "up" for h, _ in targets.values())
+    wait_for(all_up, 300, "every role's target up in Prometheus", alive=alive,
+             tail=lambda: f"announced: {sorted(t for g in M.read_targets(sd) for t in g['targets'])}\n"
+                          f"Prometheus: {targets}\n{tail()}")
+    empty: dict = {}
+
+    def no_empty():
+        empty.clear()
+        empty.update(_empty_queries(prom))
+        return not empty
+    try:
+        wait_for(no_empty, 600, "data for every dashboard query", alive=alive, tail=tail)
+    finally:
+        seen["empty"] = dict(empty)
+    sel = f'{{run="{groups[0]["labels"]["run"]}"}}'
+    seen["selector"] = sel
+    seen["update_owners"] = {r["metric"]["instance"] for r in prom.query(f"decadqn_learner_updates_total{sel}")}
+
+
+def _final_scrape(prom, seen: dict, summary: dict, run: Path, tail) -> None:
+    sel = seen["selector"]
+    t = C.load(run / "config.yaml").train
+    got: dict = {}
+
+    def final(name, expr, expected, tol=0.0):
+        answer = prom.query(expr)
+        got[name] = float(answer[0]["value"][1]) if answer else None
+        return got[name] is not None and abs(got[name] - expected) <= tol
+    wait_for(lambda: final("updates", f"sum(decadqn_learner_updates_total{sel})", summary["grad_steps"]), 120,
+             "the learner's final update count", tail=lambda: f"{got}\n{tail()}")
+    # Env steps: the actors' counters; a rollout claimed as the stop arrived may be counted
+    # by the run's summary and not by its actor.
+    wait_for(lambda: final("env_steps", f"sum(decadqn_env_steps_total{sel})", summary["env_steps"],
+                           t.num_envs * t.num_steps), 120, "the actors' final env steps",
+             tail=lambda: f"{got}\n{tail()}")
+    wait_for(lambda: final("test_return", f"max(decadqn_test_return{sel})", summary["final_test_return"], 1e-6),
+             120, "the final greedy test return", tail=lambda: f"{got}\n{tail()}")
+    seen["final"] = dict(got)
+
+
+@pytest.fixture(scope="module")
+def local_run(tmp_path_factory) -> Seen:
+    tmp = tmp_path_factory.mktemp("local-run")
+    prometheus_bin = shutil.which("prometheus")
+    env = train_env(tmp)
+    sd = tmp / "sd"
+    wandb_home = str(tmp / "wandb-home")
+    env.update(DECADQN_PROM_SD_DIR=str(sd), WANDB_MODE="offline", WANDB_DIR=wandb_home,
+               WANDB_CONFIG_DIR=wandb_home, WANDB_CACHE_DIR=wandb_home)
+    env.pop("WANDB_API_KEY", None)
+    runs = tmp / "runs"
+    sets = [a for o in overrides(runs, prometheus_bin is not None) for a in ("--set", o)]
+    rev_before = subprocess.run(["git", "-C", str(REPO), "rev-parse", "HEAD"], capture_output=True,
+                                text=True).stdout.strip()
     proc = subprocess.Popen([DECADQN, "train", "--mode", "local", "--config", PRESET, *sets,
                              "--hold-at-env-steps", str(HOLD)], cwd=REPO, env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
@@ -58,6 +193,7 @@ def test_local_run_learns_survives_ctrl_c_and_resumes(tmp_path):
     run = None
     alive = lambda: proc.poll() is None
     tail = lambda: log_tail(run, output)
+    prom, prom_seen, prom_error = None, None, None
     try:
         run = wait_for(lambda: run_dirs(runs)[0] if runs.exists() and run_dirs(runs) else None, 300,
                        "the run directory", alive=alive, tail=tail)
@@ -65,30 +201,64 @@ def test_local_run_learns_survives_ctrl_c_and_resumes(tmp_path):
                  "a test row past 16384 env steps", alive=alive, tail=tail)
         wait_for(lambda: any("held at " in line for line in output), 600,
                  f"the run held at {HOLD} env steps", alive=alive, tail=tail)
+        if prometheus_bin is not None:
+            port = free_port()
+            prom = Prometheus(prometheus_bin, scrape_config_for_test(sd, port, tmp / "ray_sd.json"), tmp / "prom",
+                              port)
+            prom_seen = {}
+            try:
+                _scrape_while_held(prom, sd, prom_seen, alive, tail)
+            except AssertionError as err:
+                prom_error = f"while held: {err}"
         os.killpg(proc.pid, signal.SIGINT)  # what Ctrl-C in a terminal does
-        wait_for(lambda: proc.poll() is not None, 900, "the run to checkpoint and exit after Ctrl-C", tail=tail)
+        wait_for(lambda: (run / "summary.json").exists(), 900, "the summary after Ctrl-C", alive=alive, tail=tail)
+        first = json.loads((run / "summary.json").read_text())
+        if prom is not None:
+            if prom_error is None:
+                try:
+                    _final_scrape(prom, prom_seen, first, run, tail)
+                except AssertionError as err:
+                    prom_error = f"after Ctrl-C: {err}"
+            # The driver lingers for the last scrape; a signal ends that once it says so (a
+            # signal before would force the exit of a stop in progress).
+            wait_for(lambda: not alive() or "metrics linger" in (run / "logs" / "driver.log").read_text(), 120,
+                     "the driver's linger", tail=tail)
+            if alive():
+                os.killpg(proc.pid, signal.SIGINT)
+        wait_for(lambda: proc.poll() is not None, 300, "the run to exit after Ctrl-C", tail=tail)
         reader.join(timeout=60)
-        out = "".join(output)
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
-    assert proc.returncode == 130, tail()
-    assert "resume with: decadqn train --resume" in out, out
+        if prom is not None:
+            prom.stop()
+    resumed = subprocess.run([DECADQN, "train", "--resume", str(run), "--no-progress"], cwd=REPO, env=env,
+                             capture_output=True, text=True, timeout=900)
+    assert resumed.returncode == 0, resumed.stdout + resumed.stderr
+    final = json.loads((run / "summary.json").read_text())
+    return Seen(run=run, first_rc=proc.returncode, first_out="".join(output), first=first, resumed=resumed,
+                final=final, rev_before=rev_before, prom=prom_seen, prom_error=prom_error)
+
+
+def test_ctrl_c_checkpoints_and_stops_every_role(local_run):
+    run, out, first = local_run.run, local_run.first_out, local_run.first
+    assert local_run.first_rc == 130, out[-4000:]
+    assert "resume with: decadqn train --resume" in out, out[-4000:]
     assert "upd=" in out and "sps=" in out and "ret=" in out, "no progress bar (env steps, updates, return, steps/s)"
-    first = json.loads((run / "summary.json").read_text())
     assert first["interrupted"] and not first["completed"]
     cfg = C.load(run / "config.yaml")
     assert 0 < first["grad_steps"] < RC.target_grad_steps(cfg)
+    assert first["env_steps"] <= HOLD + cfg.train.num_envs * cfg.train.num_steps * NUM_ACTORS
     # Ctrl-C checkpointed the learner at its last update and the replay with its contents.
     assert first["learner_checkpoint"].endswith(f"ckpt-{first['grad_steps']:010d}.msgpack")
     assert list((run / "checkpoints" / "replay" / "replay").glob("ckpt-*.npz"))
-    for role in ("driver", "learner", "replay", "evaluator", "actor0", "actor1"):
+    for role in ROLES:
         assert (run / "logs" / f"{role}.log").exists(), role
 
-    done = subprocess.run([DECADQN, "train", "--resume", str(run), "--no-progress"], cwd=REPO, env=env,
-                          capture_output=True, text=True, timeout=900)
-    assert done.returncode == 0, done.stdout + done.stderr
-    final = json.loads((run / "summary.json").read_text())
+
+def test_resume_finishes_with_the_exact_updates_and_continuous_curves(local_run):
+    run, first, final = local_run.run, local_run.first, local_run.final
+    cfg = C.load(run / "config.yaml")
     assert final["completed"] and not final["interrupted"]
     assert final["env_steps"] == cfg.train.total_timesteps
     # Batches the learner had drawn but not applied when it stopped are given back to replay's
@@ -99,21 +269,86 @@ def test_local_run_learns_survives_ctrl_c_and_resumes(tmp_path):
     learner_log = (run / "logs" / "learner.log").read_text()
     restored = re.findall(r"restored (\S+) at (\d+) gradient steps", learner_log)
     assert restored and int(restored[-1][1]) == first["grad_steps"]
-    print("replay alignment on resume:", re.findall(r"rate limiter aligned to .*", learner_log))
+    # The limiter is aligned to the restored count: with no alignment (or a wrong one) the
+    # count above would be off; where it moved, it moved to the restored updates.
+    for updates, _change in re.findall(r"rate limiter aligned to (\d+) updates \(([+-]\d+) sequences\)",
+                                       learner_log):
+        assert int(updates) == first["grad_steps"]
     train = read_rows(run, "train")
     grads = [r["grad_steps"] for r in train]
     assert grads == sorted(grads), "gradient steps go backwards in the curve"
     assert all(k in train[-1] for k in ("loss", "train_return", "policy_lag_mean", "learner_wait_frac"))
-
     tests = read_rows(run, "test")
     assert [t["env_steps"] for t in tests] == sorted(t["env_steps"] for t in tests)
     assert tests[0]["env_steps"] == 0 and tests[-1]["env_steps"] == cfg.train.total_timesteps
-    # Single-seed test returns are noisy (8 episodes): the last two tests together must be
-    # well above a random policy and the untrained start (both about 1.5-1.8 here; the fused
-    # trainer reaches 9.5 on this preset, docs/benchmarks.md).
-    baseline = random_policy_return(cfg)
-    late = sum(t["test_return"] for t in tests[-2:]) / 2
-    assert late >= baseline + 1.5 and late >= tests[0]["test_return"] + 1.5, (baseline, tests)
+
+
+def test_the_final_policy_beats_a_random_one_on_the_same_episodes(local_run):
+    """The greedy test of the final parameters against the uniformly random policy, both on
+    JUDGE_EPISODES episodes from one key: reproducible from the checkpoint, and enough
+    episodes that the gap is not noise."""
+    from services.roles.learner import LearnerCore
+
+    run = local_run.run
+    cfg = C.load(run / "config.yaml")
+    core = LearnerCore(cfg)
+    assert core.restore(Path(local_run.final["learner_checkpoint"]).parent) is not None
+    assert core.grad_steps == local_run.final["grad_steps"]
+    env = make_env(cfg.env)
+    agent = build(cfg, env.spec).model.agent
+    key = eval_key(cfg, cfg.train.total_timesteps)
+    params = core.agent_params()
+    greedy = jax.device_get(jax.jit(make_evaluate(env, agent, JUDGE_EPISODES))(params, key))
+    rand = jax.device_get(jax.jit(make_evaluate(env, agent, JUDGE_EPISODES, eps=1.0))(params, key))
+    learned, random_return = float(greedy["test_return"]), float(rand["test_return"])
+    print(f"final policy {learned:.2f} (win rate {float(greedy['test_win_rate']):.3f}) "
+          f"against random {random_return:.2f} on {JUDGE_EPISODES} episodes")
+    assert learned >= random_return + 1.5 and learned >= 1.5 * random_return, (learned, random_return)
+
+
+def test_loggers_have_every_row_of_both_sessions(local_run):
+    run = local_run.run
+    rows = [json.loads(line) for line in (run / "curves.jsonl").read_text().splitlines() if line.strip()]
+    assert {r["kind"] for r in rows} == {"train", "test"}
+    assert any("policy_lag_mean" in r for r in rows), "no train row of the distributed driver"
+    # One W&B run per session, from the driver alone (no role logs to it), with every row.
+    wb = wandb_offline_runs(run)
+    assert [r["name"] for r in wb] == [run.name, f"{run.name}-session2"]
+    assert all(r["exited"] for r in wb)
+    assert_logged(run, rows, [r["history"] for r in wb])
+    prov = json.loads((run / "provenance.json").read_text())
+    after = subprocess.run(["git", "-C", str(REPO), "rev-parse", "HEAD"], capture_output=True, text=True).stdout
+    assert prov["git"]["commit"] in (local_run.rev_before, after.strip())
+    assert prov["mode"] == "local" and prov["session"] == 2
+    assert [p["session"] for p in prov["previous"]] == [1] and "--mode local" in prov["previous"][0]["command"]
+    assert wb[0]["config"]["provenance"]["git"]["commit"] == prov["git"]["commit"]
+
+
+@pytest.mark.prometheus
+def test_prometheus_scrapes_every_role_and_every_dashboard_query_has_data(local_run, prometheus_server):
+    if prometheus_server is None:
+        pytest.skip("NOT RUN: no prometheus server (listed in the session's NOT RUN report)")
+    from services.observe import metrics as M
+
+    seen = local_run.prom
+    assert local_run.prom_error is None, local_run.prom_error + (
+        "\nqueries without data:\n" + "\n".join(f"{k}: {v}" for k, v in seen.get("empty", {}).items()))
+    groups = seen["groups"]
+    labels = groups[0]["labels"]
+    # Every role announces its own exporter, all with the run's four labels.
+    assert all(g["labels"] == labels for g in groups) and set(labels) == set(M.LABELS)
+    assert labels["algorithm"] == "dec_adqn" and labels["environment"] == "smax"
+    assert len({t for g in groups for t in g["targets"]}) == len(groups) >= len(ROLES)  # one port per process
+    boards = dashboards()
+    assert set(boards) == {"decadqn-training.json", "decadqn-replay.json"}
+    assert sum(len(panel_queries(b)) for b in boards.values()) >= 30
+    assert seen["empty"] == {}
+    # Each counter has one owner: the learner's updates are not also counted by the driver.
+    assert len(seen["update_owners"]) == 1
+    # After Ctrl-C the lingering exporters gave the summary's final numbers.
+    first = local_run.first
+    assert seen["final"]["updates"] == first["grad_steps"]
+    assert seen["final"]["test_return"] == pytest.approx(first["final_test_return"], abs=1e-6)
 
 
 def test_sigterm_stops_a_held_run_as_ctrl_c_does(tmp_path):

@@ -34,7 +34,7 @@ from services.launch import run_config as RC
 sys.path.insert(0, str(REPO / "deploy" / "netns"))
 from netns_cluster import NetnsCluster, remove_stale_clusters  # noqa: E402
 
-pytestmark = [pytest.mark.slow, pytest.mark.timeout(2400)]
+pytestmark = [pytest.mark.slow, pytest.mark.netns, pytest.mark.ray, pytest.mark.timeout(2400)]
 
 BIN = Path(sys.executable).parent
 RAY, PYTHON = str(BIN / "ray"), sys.executable
@@ -119,10 +119,14 @@ def test_job_submit_without_the_ray_token_is_refused(cluster):
     r = c.run(1, [RAY, "job", "list", "--address", c.dashboard], timeout=CLI_S,
               env={**env, "RAY_AUTH_TOKEN": "not-the-token"})
     said = r.stdout + r.stderr
-    assert r.returncode != 0
-    assert "401" in said or "nauthori" in said or "token" in said.lower(), said[-2000:]
+    # Refused by the head: its dashboard answers 403 "Forbidden: Invalid authentication token",
+    # which Ray's job SDK raises as this AuthenticationError (a client-side failure, e.g. no
+    # token found, reads differently).
+    assert r.returncode == 1, said[-2000:]
+    assert "AuthenticationError: Authentication failed: Forbidden: Invalid authentication token" in said, said[-2000:]
 
 
+@pytest.mark.subprocess  # `decadqn train --mode cluster` on a host
 def test_cluster_mode_beyond_loopback_refuses_plaintext(cluster, tmp_path):
     """Before TLS settings existed, the run's token and trajectories crossed the bridge in clear."""
     c = cluster["cluster"]
@@ -133,6 +137,7 @@ def test_cluster_mode_beyond_loopback_refuses_plaintext(cluster, tmp_path):
     assert "without TLS" in r.stderr and "services.plaintext" in r.stderr, r.stderr[-2000:]
 
 
+@pytest.mark.subprocess  # a cluster-mode training run
 def test_a_run_across_three_hosts_survives_losing_one(cluster, tmp_path):
     c, certs = cluster["cluster"], cluster["certs"]
     runs = tmp_path / "runs"

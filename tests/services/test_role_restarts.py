@@ -58,6 +58,7 @@ def _poll_until_failed(poller: Poller, limit_s: float = 120) -> str:
                          f"last error {poller.last_error!r}")
 
 
+@pytest.mark.ray  # ray_local: ray.init in this process
 def test_a_role_ray_will_not_restart_fails_the_run_with_its_error(ray_local):
     """Before: Poller logged the RayActorError and polled the dead actor for ever."""
     reg = ray.remote(Registry).options(namespace="restarts-a", name="reg-a").remote()
@@ -66,6 +67,7 @@ def test_a_role_ray_will_not_restart_fails_the_run_with_its_error(ray_local):
     assert "learner is dead" in message and "cannot start (the error the driver must show)" in message
 
 
+@pytest.mark.ray
 def test_a_crash_loop_fails_after_the_windowed_restart_limit(ray_local):
     """Before: max_restarts=-1 restarted it for ever and the driver never noticed."""
     reg = ray.remote(Registry).options(namespace="restarts-b", name="reg-b").remote()
@@ -90,6 +92,7 @@ def test_restarts_outside_the_window_do_not_count():
     assert RestartWatch(limit=-1, window_s=10).update({"a": 100}, 0) == []
 
 
+@pytest.mark.ray
 def test_a_restarted_registry_keeps_addresses_starts_and_the_budget(ray_local, tmp_path):
     path = str(tmp_path / "registry.json")
     reg = ray.remote(Registry).options(namespace="restarts-c", name="reg-c", max_restarts=-1).remote(path)

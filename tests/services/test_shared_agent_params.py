@@ -46,7 +46,14 @@ def test_learner_and_actors_hold_one_agent_parameter_set(tmp_path):
     spec = learner.core.env_spec
     assert kernel.shape == (spec.obs_shape[0] + spec.num_agents, 8)  # observation + one-hot id
     assert got["params"]["q_head"]["kernel"].shape == (8, spec.num_actions)
-    # The actor runs these parameters: its rollout takes them as they came.
+    # The actor runs these parameters: its rollout takes them as they came. The agents' recurrent
+    # state it ends with is what the learner's agent network computes with the learner's own
+    # parameters over the observations the rollout recorded, and its sequences carry the version.
     act, carry, tail, key = actor._build()
-    _, _, seqs, _, _ = act(jax.device_put(got), carry, tail, 0, key, answer.version)
-    assert np.asarray(jax.device_get(seqs["action"])).shape == (2, 12, 3)
+    carry, _, seqs, _, _ = act(jax.device_put(got), carry, tail, 0, key, answer.version)
+    seqs = jax.device_get(seqs)
+    assert seqs["action"].shape == (2, 12, 3)
+    assert (seqs["param_version"] == answer.version).all()
+    h_end, _ = learner.core.learner.model.agent.apply(held, seqs["h0_agents"], np.swapaxes(seqs["obs"], 0, 1),
+                                                      np.swapaxes(seqs["first"], 0, 1))
+    np.testing.assert_allclose(np.asarray(carry.h), np.asarray(h_end), rtol=1e-5, atol=1e-6)

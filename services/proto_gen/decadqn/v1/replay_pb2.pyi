@@ -92,7 +92,7 @@ class SampleResponse(_message.Message):
     def __init__(self, fields: _Optional[_Mapping[str, _tensor_pb2.Tensor]] = ..., keys: _Optional[_Iterable[int]] = ..., table_size: _Optional[int] = ...) -> None: ...
 
 class RateLimiterInfo(_message.Message):
-    __slots__ = ("min_size", "samples_per_insert", "error_buffer", "cursor", "min_diff", "max_diff", "insert_blocked_seconds", "sample_blocked_seconds")
+    __slots__ = ("min_size", "samples_per_insert", "error_buffer", "cursor", "min_diff", "max_diff", "insert_blocked_seconds", "sample_blocked_seconds", "insert_waiting", "sample_waiting")
     MIN_SIZE_FIELD_NUMBER: _ClassVar[int]
     SAMPLES_PER_INSERT_FIELD_NUMBER: _ClassVar[int]
     ERROR_BUFFER_FIELD_NUMBER: _ClassVar[int]
@@ -101,6 +101,8 @@ class RateLimiterInfo(_message.Message):
     MAX_DIFF_FIELD_NUMBER: _ClassVar[int]
     INSERT_BLOCKED_SECONDS_FIELD_NUMBER: _ClassVar[int]
     SAMPLE_BLOCKED_SECONDS_FIELD_NUMBER: _ClassVar[int]
+    INSERT_WAITING_FIELD_NUMBER: _ClassVar[int]
+    SAMPLE_WAITING_FIELD_NUMBER: _ClassVar[int]
     min_size: int
     samples_per_insert: float
     error_buffer: float
@@ -109,7 +111,9 @@ class RateLimiterInfo(_message.Message):
     max_diff: float
     insert_blocked_seconds: float
     sample_blocked_seconds: float
-    def __init__(self, min_size: _Optional[int] = ..., samples_per_insert: _Optional[float] = ..., error_buffer: _Optional[float] = ..., cursor: _Optional[float] = ..., min_diff: _Optional[float] = ..., max_diff: _Optional[float] = ..., insert_blocked_seconds: _Optional[float] = ..., sample_blocked_seconds: _Optional[float] = ...) -> None: ...
+    insert_waiting: int
+    sample_waiting: int
+    def __init__(self, min_size: _Optional[int] = ..., samples_per_insert: _Optional[float] = ..., error_buffer: _Optional[float] = ..., cursor: _Optional[float] = ..., min_diff: _Optional[float] = ..., max_diff: _Optional[float] = ..., insert_blocked_seconds: _Optional[float] = ..., sample_blocked_seconds: _Optional[float] = ..., insert_waiting: _Optional[int] = ..., sample_waiting: _Optional[int] = ...) -> None: ...
 
 class TableInfo(_message.Message):
     __slots__ = ("name", "max_size", "size", "inserts", "samples", "inserted_bytes", "sampled_bytes", "spec", "rate_limiter", "checkpoints", "last_checkpoint_path", "first_key")
