@@ -4,6 +4,9 @@ any process on the cluster's network can see and do. Prints one JSON line.
     registry GCS NAMESPACE        the run's registry: addresses, starts, claimed sequences
     release GCS NAMESPACE         release the run's hold
     connect ADDRESS replay|params TOKEN|- CA|-   one call; its status code name, or OK
+    serve                         one of the above per line of stdin (a JSON list), an answer
+                                  per line of stdout: one interpreter, one Ray connection, for
+                                  the whole test instead of a process per question
 """
 from __future__ import annotations
 
@@ -18,7 +21,8 @@ def main(argv: list[str]) -> dict:
 
         from services.rpc.addresses import REGISTRY_NAME
 
-        ray.init(address=argv[1], log_to_driver=False, configure_logging=False)
+        if not ray.is_initialized():
+            ray.init(address=argv[1], log_to_driver=False, configure_logging=False)
         reg = ray.get_actor(REGISTRY_NAME, namespace=argv[2])
         if cmd == "release":
             ray.get(reg.hold.remote(None), timeout=60)
@@ -48,5 +52,17 @@ def main(argv: list[str]) -> dict:
         return {"status": err.code().name}
 
 
+def serve() -> None:
+    for line in sys.stdin:
+        try:
+            answer = main(json.loads(line))
+        except Exception as err:  # noqa: BLE001 - the test shows it; the probe answers the next question
+            answer = {"error": f"{type(err).__name__}: {err}"}
+        print(json.dumps(answer), flush=True)
+
+
 if __name__ == "__main__":
-    print(json.dumps(main(sys.argv[1:])), flush=True)
+    if sys.argv[1:] == ["serve"]:
+        serve()
+    else:
+        print(json.dumps(main(sys.argv[1:])), flush=True)

@@ -55,7 +55,7 @@ from obs_helpers import (  # noqa: E402
     variable_queries,
 )
 
-pytestmark = [pytest.mark.slow, pytest.mark.ray, pytest.mark.subprocess, pytest.mark.timeout(2400)]
+pytestmark = [pytest.mark.slow, pytest.mark.ray, pytest.mark.subprocess, pytest.mark.timeout(3600)]
 
 PRESET = "configs/smoke/smax_3m.yaml"
 NUM_ACTORS = 2
@@ -233,7 +233,7 @@ def local_run(tmp_path_factory) -> Seen:
         if prom is not None:
             prom.stop()
     resumed = subprocess.run([DECADQN, "train", "--resume", str(run), "--no-progress"], cwd=REPO, env=env,
-                             capture_output=True, text=True, timeout=900)
+                             capture_output=True, text=True, timeout=1800)  # only a hang reaches it
     assert resumed.returncode == 0, resumed.stdout + resumed.stderr
     final = json.loads((run / "summary.json").read_text())
     return Seen(run=run, first_rc=proc.returncode, first_out="".join(output), first=first, resumed=resumed,

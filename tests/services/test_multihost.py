@@ -80,10 +80,56 @@ def _on(c: NetnsCluster, host: int, args: list[str], timeout: float = CLI_S, **k
     return c.run(host, args, timeout=timeout, env={**c.env, "PYTHONPATH": str(REPO)}, cwd=REPO, **kw)
 
 
-def _probe(c: NetnsCluster, host: int, *args: str) -> dict:
-    r = _on(c, host, [PYTHON, PROBE, *args])
-    assert r.returncode == 0, f"probe {args} on host {host} failed:\n{r.stdout[-2000:]}\n{r.stderr[-3000:]}"
-    return json.loads(r.stdout.strip().splitlines()[-1])
+class Probe:
+    """One long-lived probe interpreter on a host of the cluster (multihost_probe.py serve):
+    a question a line, an answer a line, so that polling costs no new process."""
+
+    def __init__(self, c: NetnsCluster, host: int, log: Path):
+        self.host, self.log = host, log
+        self.proc = subprocess.Popen(c.exec(host, [PYTHON, PROBE, "serve"]), stdin=subprocess.PIPE,
+                                     stdout=subprocess.PIPE, stderr=log.open("w"), text=True,
+                                     env={**c.env, "PYTHONPATH": str(REPO)}, cwd=REPO)
+
+    def __call__(self, *args: str) -> dict:
+        self.proc.stdin.write(json.dumps(list(args)) + "\n")
+        self.proc.stdin.flush()
+        line = self.proc.stdout.readline()
+        assert line, f"probe on host {self.host} exited ({self.proc.poll()}):\n{self.log.read_text()[-3000:]}"
+        answer = json.loads(line)
+        assert "error" not in answer, f"probe {args} on host {self.host}: {answer['error']}"
+        return answer
+
+    def close(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.stdin.close()
+            try:
+                self.proc.wait(30)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(10)
+
+
+def _check_held_run(c, certs, run: Path, namespace: str, head_probe: Probe, other_probe: Probe, job_logs) -> None:
+    reg = head_probe("registry", c.gcs, namespace)
+    token = (run / "token").read_text().strip()
+    # Quiescent: every claimed rollout inserted and acknowledged, so none is in flight.
+    _wait(lambda: head_probe("connect", reg["replay"], "replay", token, certs["ca"]).get("inserts")
+          == head_probe("registry", c.gcs, namespace)["claimed"] == HOLD // 16, 300,
+          "replay to hold every claimed sequence", job_logs)
+
+    # Placement: learner and replay on the head (services resource), the actors on the other two hosts.
+    head, first, second = c.addresses
+    assert reg["replay"].startswith(head + ":") and reg["params"].startswith(head + ":"), reg
+    nodes = {a: _node_of(run / "logs" / f"{a}.log", a, 1) for a in ("actor0", "actor1")}
+    assert set(nodes.values()) == {first, second}, nodes
+
+    # Security, from another host of the cluster: what a second run's driver could try.
+    for address, service in ((reg["replay"], "replay"), (reg["params"], "params")):
+        assert other_probe("connect", address, service, token, certs["ca"])["status"] == "OK"
+        assert other_probe("connect", address, service, "another-runs-token", certs["ca"])["status"] \
+            == "UNAUTHENTICATED"
+        assert other_probe("connect", address, service, "-", certs["ca"])["status"] == "UNAUTHENTICATED"
+        assert other_probe("connect", address, service, token, "-")["status"] == "UNAVAILABLE"  # no CA, no TLS
 
 
 def _logs(runs: Path) -> str:
@@ -172,36 +218,36 @@ def test_a_run_across_three_hosts_survives_losing_one(cluster, tmp_path):
         found = run_dirs(runs) if runs.exists() else []
         return found[0] if found else None
 
-    def held() -> bool:
-        if job_status() in ("FAILED", "STOPPED", "SUCCEEDED"):
-            pytest.fail(f"the job ended before it was held:\n{job_logs()}")
+    polls = {"n": 0}
+
+    def job_ended() -> bool:
+        # The driver's log says how the run goes; `ray job status` (a CLI process on a loaded
+        # machine) is asked only every 15th poll, to notice a job that died without a word.
+        polls["n"] += 1
+        return polls["n"] % 15 == 0 and job_status() in ("FAILED", "STOPPED", "SUCCEEDED")
+
+    def driver_log() -> str:
         rd = run_dir()
-        return rd is not None and "held at" in (rd / "logs" / "driver.log").read_text(errors="replace")
+        log = rd / "logs" / "driver.log" if rd is not None else None
+        return log.read_text(errors="replace") if log is not None and log.exists() else ""
+
+    def held() -> bool:
+        if job_ended():
+            pytest.fail(f"the job ended before it was held:\n{job_logs()}")
+        return "held at" in driver_log()
 
     _wait(held, HELD_S, f"the run to be held at {HOLD} env steps", job_logs)
     run = run_dir()
     namespace = f"decadqn-{run.name}"
-    reg = _probe(c, 0, "registry", c.gcs, namespace)
-    per_rollout_seq = 16
-    # Quiescent: every claimed rollout inserted and acknowledged, so none is in flight.
-    _wait(lambda: _probe(c, 0, "connect", reg["replay"], "replay", (run / "token").read_text().strip(),
-                         certs["ca"]).get("inserts") == _probe(c, 0, "registry", c.gcs, namespace)["claimed"]
-          == HOLD // 16, 300, "replay to hold every claimed sequence", job_logs)
-
-    # Placement: learner and replay on the head (services resource), the actors on the other two hosts.
-    head, first, second = c.addresses
-    assert reg["replay"].startswith(head + ":") and reg["params"].startswith(head + ":"), reg
+    head_probe, other_probe = Probe(c, 0, tmp_path / "probe0.log"), Probe(c, 1, tmp_path / "probe1.log")
+    try:
+        _check_held_run(c, certs, run, namespace, head_probe, other_probe, job_logs)
+    finally:
+        other_probe.close()  # host 1 may be the one lost below
     nodes = {a: _node_of(run / "logs" / f"{a}.log", a, 1) for a in ("actor0", "actor1")}
-    assert set(nodes.values()) == {first, second}, nodes
+    head, first, second = c.addresses
+    per_rollout_seq = 16
 
-    # Security, from another host of the cluster: what a second run's driver could try.
-    token = (run / "token").read_text().strip()
-    for address, service in ((reg["replay"], "replay"), (reg["params"], "params")):
-        assert _probe(c, 1, "connect", address, service, token, certs["ca"])["status"] == "OK"
-        assert _probe(c, 1, "connect", address, service, "another-runs-token", certs["ca"])["status"] \
-            == "UNAUTHENTICATED"
-        assert _probe(c, 1, "connect", address, service, "-", certs["ca"])["status"] == "UNAUTHENTICATED"
-        assert _probe(c, 1, "connect", address, service, token, "-")["status"] == "UNAVAILABLE"  # no CA, no TLS
 
     # Lose a whole worker host: the one running actor1.
     lost = c.addresses.index(nodes["actor1"])
@@ -210,8 +256,10 @@ def test_a_run_across_three_hosts_survives_losing_one(cluster, tmp_path):
     _wait(lambda: _node_of(run / "logs" / "actor1.log", "actor1", 2), RESCHEDULE_S,
           "actor1 to be restarted on the remaining host", job_logs)
     assert _node_of(run / "logs" / "actor1.log", "actor1", 2) == other
-    _probe(c, 0, "release", c.gcs, namespace)
-    _wait(lambda: job_status() in ("SUCCEEDED", "FAILED", "STOPPED"), FINISH_S, "the job to finish", job_logs)
+    head_probe("release", c.gcs, namespace)
+    head_probe.close()
+    _wait(lambda: "summary written" in driver_log() or job_ended(), FINISH_S, "the run's summary", job_logs)
+    _wait(lambda: job_status() in ("SUCCEEDED", "FAILED", "STOPPED"), CLI_S, "the job to finish", job_logs)
     assert job_status() == "SUCCEEDED", job_logs()
 
     summary = json.loads((run / "summary.json").read_text())
