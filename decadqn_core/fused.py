@@ -102,9 +102,15 @@ class FusedTrainer:
         if self.num_seeds > 1:
             # Seed i starts where a run of train.seed + i alone would.
             keys = jnp.stack([jax.random.PRNGKey(t.seed + i) for i in range(self.num_seeds)])
-            return jax.jit(jax.vmap(self._init))(keys)
+            return self._init_program(True)(keys)
         # One program: eagerly, the buffer, carry and tail would be an op (and a compile) each.
-        return jax.jit(self._init)(jax.random.PRNGKey(t.seed) if key is None else key)
+        return self._init_program(False)(jax.random.PRNGKey(t.seed) if key is None else key)
+
+    def _init_program(self, vmapped: bool):
+        programs = self.__dict__.setdefault("_init_programs", {})
+        if vmapped not in programs:
+            programs[vmapped] = jax.jit(jax.vmap(self._init) if vmapped else self._init)
+        return programs[vmapped]
 
     def _init(self, key) -> FusedState:
         t = self.cfg.train

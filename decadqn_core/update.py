@@ -9,6 +9,7 @@ rollouts of the fused trainer, whichever mode counts them.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Any
 
 import flax.struct
@@ -43,7 +44,11 @@ class Learner:
     def init(self, key) -> TrainState:
         # One program: run eagerly, every initialiser and optimizer slot is an op of its own,
         # each compiled for its shape (hundreds of compiles for one run).
-        return jax.jit(self._init)(key)
+        return self._init_program(key)
+
+    @functools.cached_property
+    def _init_program(self):
+        return jax.jit(self._init)
 
     def _init(self, key) -> TrainState:
         k_agent, k_critic = jax.random.split(key)

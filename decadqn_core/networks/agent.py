@@ -7,6 +7,7 @@ agent stacked on a leading agent axis; see `AgentNetwork`.
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import flax.linen as nn
 import jax
@@ -59,7 +60,11 @@ class AgentNetwork:
 
     def init(self, key, obs_shape):
         # One program instead of an eagerly compiled op per initialiser.
-        return jax.jit(lambda k: self._init(k, tuple(obs_shape)))(key)
+        return self._init_program(key, tuple(obs_shape))
+
+    @functools.cached_property
+    def _init_program(self):
+        return jax.jit(self._init, static_argnums=1)
 
     def _init(self, key, obs_shape):
         dummy_obs = self.with_id(jnp.zeros((1, 1, self.num_agents, *obs_shape), jnp.float32))[:, :, 0]

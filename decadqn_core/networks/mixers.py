@@ -64,9 +64,30 @@ def _mlp(x, widths, name):
     return TorchLinear(widths[-1], name=f"{name}_{len(widths) - 1}")(x)
 
 
+class _SIKernel(nn.Module):
+    """One kernel of lambda: |key(s)| * sigmoid(agents(s)) * sigmoid(action(s, u))."""
+
+    num_agents: int
+    layers: int
+    embed: int
+
+    @nn.compact
+    def __call__(self, s, su):
+        hidden = [self.embed] * (self.layers - 1)
+        key = jnp.abs(_mlp(s, hidden + [1], "key")) + 1e-10
+        agents = nn.sigmoid(_mlp(s, hidden + [self.num_agents], "agents"))
+        action = nn.sigmoid(_mlp(su, hidden + [self.num_agents], "action"))
+        return key * agents * action
+
+
 class QPlexSIWeight(nn.Module):
     """lambda_i(s, u) > 0: a sum over `num_kernel` kernels of |key(s)| * sigmoid(agents(s)) *
-    sigmoid(action(s, u)), each extractor an MLP of `layers` layers (QPLEX's DMAQ_SI_Weight)."""
+    sigmoid(action(s, u)), each extractor an MLP of `layers` layers (QPLEX's DMAQ_SI_Weight).
+
+    The kernels are one module vmapped over a leading kernel axis of every parameter (each
+    kernel its own initialisation key): the same function and initial distribution as K
+    separate extractors, in a program about K times smaller, which XLA compiles in a
+    fraction of the time (the paper's 10 kernels x 3 extractors x 3 layers were 90 layers)."""
 
     num_agents: int
     num_kernel: int
@@ -75,16 +96,10 @@ class QPlexSIWeight(nn.Module):
 
     @nn.compact
     def __call__(self, s, u_onehot):
-        n = self.num_agents
         su = jnp.concatenate([s, u_onehot], -1)
-        hidden = [self.embed] * (self.layers - 1)
-        lam = 0.0
-        for k in range(self.num_kernel):
-            key = jnp.abs(_mlp(s, hidden + [1], f"key{k}")) + 1e-10
-            agents = nn.sigmoid(_mlp(s, hidden + [n], f"agents{k}"))
-            action = nn.sigmoid(_mlp(su, hidden + [n], f"action{k}"))
-            lam = lam + key * agents * action
-        return lam
+        kernels = nn.vmap(_SIKernel, variable_axes={"params": 0}, split_rngs={"params": True},
+                          in_axes=None, out_axes=0, axis_size=self.num_kernel)
+        return jnp.sum(kernels(self.num_agents, self.layers, self.embed, name="kernels")(s, su), 0)
 
 
 class QPlexMixer(nn.Module):

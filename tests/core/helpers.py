@@ -25,8 +25,11 @@ def learner_for(cfg):
 
 
 def random_batch(spec, B, T, key, critic_hidden, hidden, first_every=None):
-    """A batch of the sequence contract with random contents (vector observations)."""
-    ks = jax.random.split(key, 4)
+    """A batch of the sequence contract with random contents (vector observations). Drawn with
+    numpy from the key's bits: eager jax.random draws compile a program (about 1 s) for each
+    new shape."""
+    rng = np.random.default_rng(np.asarray(jax.random.key_data(key) if jnp.issubdtype(key.dtype, jax.dtypes.prng_key)
+                                           else key))
     N, A = spec.num_agents, spec.num_actions
     first = np.zeros((B, T), bool)
     if first_every:
@@ -34,11 +37,11 @@ def random_batch(spec, B, T, key, critic_hidden, hidden, first_every=None):
     term = np.roll(first, -1, axis=1)
     term[:, -1] = False
     return {
-        "obs": jax.random.normal(ks[0], (B, T, N, *spec.obs_shape)),
-        "state": jax.random.normal(ks[1], (B, T, *spec.state_shape)),
-        "action": jax.random.randint(ks[2], (B, T, N), 0, A),
+        "obs": jnp.asarray(rng.standard_normal((B, T, N, *spec.obs_shape)), jnp.float32),
+        "state": jnp.asarray(rng.standard_normal((B, T, *spec.state_shape)), jnp.float32),
+        "action": jnp.asarray(rng.integers(0, A, (B, T, N)), jnp.int32),
         "avail": jnp.ones((B, T, N, A), bool),
-        "reward": jax.random.normal(ks[3], (B, T)),
+        "reward": jnp.asarray(rng.standard_normal((B, T)), jnp.float32),
         "terminated": jnp.asarray(term), "truncated": jnp.zeros((B, T), bool),
         "first": jnp.asarray(first), "valid": jnp.ones((B, T), bool),
         "h0_agents": jnp.zeros((B, N, hidden)), "h0_critic": jnp.zeros((B, critic_hidden)),

@@ -1,5 +1,6 @@
 """Every algorithm trains through the fused trainer on the real environments it is meant for:
-finite losses, parameters that move, greedy tests that run."""
+finite losses, parameters that move, the exact number of updates, greedy tests on their
+schedule."""
 import jax
 import numpy as np
 import pytest
@@ -20,7 +21,7 @@ TINY = ["network.hidden=8", "network.conv_channels=2", "train.num_envs=4", "trai
     ("smoke/overcooked_v2_cramped_room", "vdn"),
     ("smoke/overcooked_v2_cramped_room", "qmix"),
     ("smoke/overcooked_v2_cramped_room", "qplex"),
-    ("smoke/smax_3m", "dec_adqn"),
+    # Dec-ADQN on SMAX 3m: the fused learning test's run makes the same checks (assert_trained).
     ("smoke/smax_3m", "qplex"),
 ])
 def test_algorithm_trains(preset, algo):
@@ -32,6 +33,14 @@ def test_algorithm_trains(preset, algo):
     trainer = FusedTrainer(cfg)
     before = jax.tree_util.tree_leaves(trainer.init().train.params)
     out = trainer.train(progress=False)
+    assert_trained(trainer, out, before)
+
+
+def assert_trained(trainer: FusedTrainer, out: dict, before: list) -> None:
+    """What a fused run that trained must show (also checked on the learning test's run,
+    tests/core/test_fused_learning.py): finite losses, moved parameters, the exact number of
+    updates, and greedy tests on their schedule with the parameters of their moment."""
+    cfg = trainer.cfg
     learned = [r for r in out["rows"] if "loss" in r]
     assert learned, "no update ran"
     assert all(np.isfinite(r["loss"]) and np.isfinite(r["grad_norm"]) for r in learned)

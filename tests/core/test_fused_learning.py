@@ -2,8 +2,10 @@
 greedy test return well above the random policy's on the same test episodes, the headline
 `make demo` prints. (OvercookedV2 cramped_room's learning, which takes 150k env steps, is
 measured by benchmarks/smoke_learning.py and the results sweep, docs/results/.)"""
+import jax
 import numpy as np
 import pytest
+from test_all_algorithms import assert_trained
 
 from decadqn_core import config as C
 from decadqn_core.curves import RunDir
@@ -17,7 +19,10 @@ def test_dec_adqn_learns_the_demos_smax_3m(tmp_path):
     cfg = C.load(CONFIG_DIR / "smoke" / "demo_smax_3m.yaml",
                  [f"run.run_dir={tmp_path}", "train.total_timesteps=40960", "train.test_interval=8192"])
     run = RunDir.create(cfg, "fused")
-    out = FusedTrainer(cfg).train(run, progress=False)
+    trainer = FusedTrainer(cfg)
+    before = jax.tree_util.tree_leaves(trainer.init().train.params)
+    out = trainer.train(run, progress=False)
+    assert_trained(trainer, out, before)
     s, tests = out["summary"], out["tests"]
     learned, rand = s["final_test_return"], s["random_test_return"]
     print("greedy test returns:", [(t["env_steps"], round(t["test_return"], 2)) for t in tests],

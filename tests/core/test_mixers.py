@@ -12,8 +12,8 @@ def test_qmix_is_monotonic_in_every_utility():
     mixer = QMixMixer(3, 8, 16, init_scale=1.0)
     q = jax.random.normal(jax.random.PRNGKey(0), (64, 3))
     s = jax.random.normal(jax.random.PRNGKey(1), (64, 5))
-    params = mixer.init(jax.random.PRNGKey(2), q, s)
-    grads = jax.vmap(jax.grad(lambda qq, ss: mixer.apply(params, qq[None], ss[None])[0]))(q, s)
+    params = jax.jit(mixer.init)(jax.random.PRNGKey(2), q, s)
+    grads = jax.jit(jax.vmap(jax.grad(lambda qq, ss: mixer.apply(params, qq[None], ss[None])[0])))(q, s)
     assert np.all(np.asarray(grads) >= 0.0)
     assert np.any(np.asarray(grads) > 1e-4)
 
@@ -23,7 +23,7 @@ def test_qplex_joint_greedy_is_the_individual_greedy():
     mixer = QPlexMixer(n, a, num_kernel=2, adv_hypernet_layers=3, adv_hypernet_embed=8, hypernet_embed=8)
     key = jax.random.PRNGKey(0)
     s = jax.random.normal(key, (1, 4))
-    params = mixer.init(key, jnp.zeros((1, n)), jnp.zeros((1, n)), s, jnp.zeros((1, n), jnp.int32))
+    params = jax.jit(mixer.init)(key, jnp.zeros((1, n)), jnp.zeros((1, n)), s, jnp.zeros((1, n), jnp.int32))
     joint = np.array(list(itertools.product(range(a), repeat=n)))
     for trial in range(20):
         q = jax.random.normal(jax.random.PRNGKey(trial + 1), (n, a)) * 3
@@ -43,7 +43,7 @@ def _qplex(n=3, a=4, state_dim=6):
     action = jax.random.randint(k[2], (32, n), 0, a)
     q = jnp.take_along_axis(q_all, action[..., None], -1)[..., 0]
     v = jnp.max(q_all, -1)
-    params = mixer.init(k[3], q, v, s, action)
+    params = jax.jit(mixer.init)(k[3], q, v, s, action)
     return mixer, params, q, v, s, action
 
 
@@ -62,21 +62,21 @@ def test_qplex_value_is_its_duplex_dueling_decomposition():
 def test_qplex_advantage_path_carries_no_gradient_into_the_utilities():
     mixer, params, q, v, s, action = _qplex()
     total = lambda qq, vv: jnp.sum(mixer.apply(params, qq, vv, s, action))
-    dq, dv = jax.grad(total, argnums=(0, 1))(q, v)
+    dq, dv = jax.jit(jax.grad(total, argnums=(0, 1)))(q, v)
     w, _ = mixer.apply(params, s, 1, method=QPlexMixer.transform)
     # Through sum_i Q_i' only: dQ_tot/dQ_i = w_i, whatever lambda is; V_i only enters the
     # stopped advantage.
-    np.testing.assert_allclose(dq, w, rtol=1e-5)
+    np.testing.assert_allclose(dq, w, rtol=1e-4)  # float32 rounding; a leak through the advantage is O(1)
     np.testing.assert_array_equal(np.asarray(dv), 0.0)
     # The attention weights themselves do learn from the advantage.
-    g = jax.grad(lambda p: jnp.sum(mixer.apply(p, q, v, s, action)))(params)
+    g = jax.jit(jax.grad(lambda p: jnp.sum(mixer.apply(p, q, v, s, action))))(params)
     si = jax.tree_util.tree_leaves(g["params"]["si_weight"])
     assert any(float(jnp.max(jnp.abs(x))) > 0 for x in si)
 
 
 def test_qmix_hypernetworks_start_as_jaxmarl_orthogonal_at_the_init_scale():
     mixer = QMixMixer(3, 8, 16, init_scale=0.001)
-    params = mixer.init(jax.random.PRNGKey(0), jnp.zeros((1, 3)), jnp.zeros((1, 5)))["params"]
+    params = jax.jit(mixer.init)(jax.random.PRNGKey(0), jnp.zeros((1, 3)), jnp.zeros((1, 5)))["params"]
     for name in ("hyper_w1_0", "hyper_w1_1", "hyper_w2_0", "hyper_w2_1", "hyper_b1", "hyper_b2_0", "hyper_b2_1"):
         k = np.asarray(params[name]["kernel"])
         gram = k.T @ k if k.shape[0] >= k.shape[1] else k @ k.T
@@ -90,13 +90,18 @@ def test_qplex_layers_start_as_torch_linear_defaults():
     # kernel, zero bias) made SMAX 3m's initial QPLEX loss ~260x larger (docs/algorithms.md).
     mixer = QPlexMixer(3, 5, num_kernel=2, adv_hypernet_layers=3, adv_hypernet_embed=64, hypernet_embed=64)
     n = 3
-    params = mixer.init(jax.random.PRNGKey(0), jnp.zeros((1, n)), jnp.zeros((1, n)), jnp.zeros((1, 40)),
+    params = jax.jit(mixer.init)(jax.random.PRNGKey(0), jnp.zeros((1, n)), jnp.zeros((1, n)), jnp.zeros((1, 40)),
                         jnp.zeros((1, n), jnp.int32))["params"]
     flat = jax.tree_util.tree_flatten_with_path(params)[0]
     kernels = {jax.tree_util.keystr(p[:-1]): np.asarray(x) for p, x in flat if p[-1].key == "kernel"}
-    assert len(kernels) == 2 * 2 + 2 * 3 * 3  # weight head and V, 3 extractors x 3 layers per kernel
+    # Weight head and V (2 layers each), and 3 extractors x 3 layers stacked over the 2 kernels.
+    stacked = {p for p in kernels if "kernels" in p}
+    assert len(kernels) == 2 * 2 + 3 * 3 and len(stacked) == 3 * 3
+    assert all(kernels[p].shape[0] == 2 for p in stacked)
+    for p in stacked:  # each kernel its own draw, not one copied
+        assert not np.array_equal(kernels[p][0], kernels[p][1]), p
     for path, kernel in kernels.items():
-        fan_in = kernel.shape[0]
+        fan_in = kernel.shape[-2]
         bound = 1.0 / np.sqrt(fan_in)
         bias = np.asarray(dict((jax.tree_util.keystr(p[:-1]), x) for p, x in flat if p[-1].key == "bias")[path])
         for x in (kernel, bias):

@@ -283,6 +283,7 @@ def test_resume_finishes_with_the_exact_updates_and_continuous_curves(local_run)
     assert tests[0]["env_steps"] == 0 and tests[-1]["env_steps"] == cfg.train.total_timesteps
 
 
+@pytest.mark.learning
 def test_the_final_policy_beats_a_random_one_on_the_same_episodes(local_run):
     """The greedy test of the final parameters against the uniformly random policy, both on
     JUDGE_EPISODES episodes from one key: reproducible from the checkpoint, and enough
