@@ -3,6 +3,9 @@ PY ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
+# pytest-xdist workers: most of the suite's time is XLA compiling, one core per program, so
+# two workers keep both cores of a small machine busy (docs/testing.md, "Where the time goes").
+TEST_WORKERS ?= 2
 
 .PHONY: demo test check lint install lock clean bench-deps
 
@@ -19,15 +22,15 @@ demo: $(STAMP)
 
 test: $(STAMP) check-prometheus
 	$(BIN)/ruff check .
-	$(BIN)/python -m pytest -q --durations=25 tests
+	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadgroup --durations=25 tests
 
 # The edit-test loop (a few minutes): lint, then every test that needs no Ray, no other
 # process of the project, no Prometheus, no network namespaces and no learning run, i.e.
 # pure Python and in-process JAX. A selection by markers (pyproject.toml), not a list.
-CHECK_MARKERS := not (ray or subprocess or prometheus or netns or learning)
+CHECK_MARKERS := not (ray or subprocess or prometheus or netns or learning or slow)
 check: $(STAMP)
 	$(BIN)/ruff check .
-	$(BIN)/python -m pytest -q -m "$(CHECK_MARKERS)" tests
+	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadgroup -m "$(CHECK_MARKERS)" tests
 
 # What benchmarks/vs_jaxmarl.py needs to run JaxMARL's own QLearning scripts beside ours.
 bench-deps: $(STAMP)

@@ -1,44 +1,72 @@
-"""Session-wide settings that must exist before any test module is imported."""
+"""Session-wide settings that must exist before any test module is imported.
+
+Under pytest-xdist (`make test` runs two workers) this file is loaded first by the controller,
+which makes the session's directories and token and puts them in the environment; the
+workers it then starts inherit them, so every process of the session shares one Ray token,
+one compile cache, one discovery directory and one cost record."""
+import json
 import os
 from pathlib import Path
 import shutil
+import sys
 import tempfile
 
 from ci_deps import missing_dependency
 import pytest
 
-# Ray's token authentication (on by default in 2.60) with a token of this test session, set
-# before Ray is imported anywhere: Ray reads the mode once, and a cluster started by
-# ray.init would otherwise write ~/.ray/auth_token.
-_ray_token = Path(tempfile.mkdtemp(prefix="decadqn-ray-token-")) / "auth_token"
-_ray_token.write_text("decadqn-tests-" + os.urandom(16).hex())
-os.environ["RAY_AUTH_MODE"] = "token"
-os.environ["RAY_AUTH_TOKEN_PATH"] = str(_ray_token)
+_WORKER = os.environ.get("PYTEST_XDIST_WORKER")  # set in a worker: the controller made the session's files
 
+if _WORKER is None:
+    # Ray's token authentication (on by default in 2.60) with a token of this test session, set
+    # before Ray is imported anywhere: Ray reads the mode once, and a cluster started by
+    # ray.init would otherwise write ~/.ray/auth_token.
+    _ray_token = Path(tempfile.mkdtemp(prefix="decadqn-ray-token-")) / "auth_token"
+    _ray_token.write_text("decadqn-tests-" + os.urandom(16).hex())
+    os.environ["RAY_AUTH_MODE"] = "token"
+    os.environ["RAY_AUTH_TOKEN_PATH"] = str(_ray_token)
 
-# One persistent compile cache for the whole session, in the checkout (.pytest_cache/), set in
-# the environment before JAX is imported so that every process the tests start inherits it:
-# CLI runs, Ray roles (services.compile_cache "user" resolves to $DECADQN_COMPILE_CACHE) and
-# sweep tasks. Threshold 0: most of a test's compiles are small programs that the next test,
-# or the next role process, builds again. A second `make test` in the same clone starts warm.
-_COMPILE_CACHE = Path(__file__).resolve().parents[1] / ".pytest_cache" / "decadqn-jax-cache"
-_COMPILE_CACHE.mkdir(parents=True, exist_ok=True, mode=0o700)
-os.environ.update({
-    "DECADQN_COMPILE_CACHE": str(_COMPILE_CACHE), "DECADQN_COMPILE_CACHE_MIN_SECS": "0",
-    "JAX_COMPILATION_CACHE_DIR": str(_COMPILE_CACHE),
-    "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0", "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "0",
-})
+    # One persistent compile cache for the whole session, in the checkout (.pytest_cache/), set
+    # in the environment before JAX is imported so that every process the tests start inherits
+    # it: CLI runs, Ray roles (services.compile_cache "user" resolves to $DECADQN_COMPILE_CACHE)
+    # and sweep tasks. Threshold 0: most of a test's compiles are small programs that the next
+    # test, or the next role process, builds again. A second `make test` in the same clone
+    # starts warm.
+    _COMPILE_CACHE = Path(__file__).resolve().parents[1] / ".pytest_cache" / "decadqn-jax-cache"
+    _COMPILE_CACHE.mkdir(parents=True, exist_ok=True, mode=0o700)
+    os.environ.update({
+        "DECADQN_COMPILE_CACHE": str(_COMPILE_CACHE), "DECADQN_COMPILE_CACHE_MIN_SECS": "0",
+        "JAX_COMPILATION_CACHE_DIR": str(_COMPILE_CACHE),
+        "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0", "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "0",
+    })
 
-# The runs of the tests announce their exporters in a directory of this session, not in the
-# machine's /tmp/decadqn/prometheus_sd that a developer's own Prometheus may watch.
-os.environ["DECADQN_PROM_SD_DIR"] = tempfile.mkdtemp(prefix="decadqn-prom-sd-")
+    # The runs of the tests announce their exporters in a directory of this session, not in
+    # the machine's /tmp/decadqn/prometheus_sd that a developer's own Prometheus may watch.
+    os.environ["DECADQN_PROM_SD_DIR"] = tempfile.mkdtemp(prefix="decadqn-prom-sd-")
+
+    # What the suite cost: every process the suite starts (CLI runs, Ray roles, Ray heads)
+    # loads tests/suite_cost/sitecustomize.py through PYTHONPATH and counts into this
+    # session's directory; the totals are printed at the end, so a change that starts more
+    # clusters or processes shows.
+    _SUITE_COST = Path(__file__).parent / "suite_cost"
+    os.environ["DECADQN_SUITE_COST_DIR"] = tempfile.mkdtemp(prefix="decadqn-suite-cost-")
+    os.environ["PYTHONPATH"] = os.pathsep.join(p for p in (str(_SUITE_COST), os.environ.get("PYTHONPATH")) if p)
+    sys.path.insert(0, str(_SUITE_COST))
+
+# This process is one of the session's pytest processes (the controller or a worker), not a
+# subprocess of a test: the cost summary tells them apart by this.
+os.environ["DECADQN_SUITE_PYTEST_PIDS"] = os.pathsep.join(
+    p for p in (os.environ.get("DECADQN_SUITE_PYTEST_PIDS"), str(os.getpid())) if p)
+import suite_cost_hooks  # noqa: E402
+
+suite_cost_hooks.install()
+_SESSION = Path(os.environ["DECADQN_SUITE_COST_DIR"])
 
 
 # -- tests that need a Prometheus server ------------------------------------------------
 # `make test` installs Debian's prometheus when it can. Without it, those tests (or their
 # Prometheus part) do not run, and the session says so at the end, in red, with what to run:
-# a green suite must not hide that its metrics were never scraped.
-_NOT_RUN: list[tuple[str, str]] = []
+# a green suite must not hide that its metrics were never scraped. (Recorded in a file of
+# the session: the test may run in a worker, the report is the controller's.)
 INSTALL_HINT = "install it with `sudo make prometheus` (Debian: `sudo apt-get install prometheus`), then rerun"
 
 
@@ -49,36 +77,53 @@ def prometheus_server(request):
     binary = shutil.which("prometheus")
     if binary is None:
         missing_dependency("a Prometheus server (no `prometheus` on PATH)", INSTALL_HINT, skip=False)
-        _NOT_RUN.append((request.node.nodeid, "no `prometheus` on PATH"))
+        with open(_SESSION / "not_run.jsonl", "a") as f:
+            f.write(json.dumps([request.node.nodeid, "no `prometheus` on PATH"]) + "\n")
     return binary
 
 
+# -- where the tests run -----------------------------------------------------------------
+# Under `--dist loadgroup` (make test), tests that share a module-scoped fixture (one local
+# run, one Ray head, one namespace cluster) run in one worker, or each worker would build the
+# fixture again; every other test goes to whichever worker is free. The
+# slowest go first, so that no worker is left running one of them after the other is done.
+SLOWEST_FIRST = [
+    "services/test_local_e2e.py", "services/test_faults.py", "services/test_multihost.py",
+    "observability/test_sweep_ray.py", "core/test_fused_learning.py", "services/test_learner_equivalence.py",
+    "core/test_all_algorithms.py", "test_wheel.py", "services/test_cluster_mode.py",
+]
+
+
+def _rank(item) -> int:
+    path = item.nodeid.split("::")[0]
+    return next((i for i, p in enumerate(SLOWEST_FIRST) if path.endswith(p)), len(SLOWEST_FIRST))
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        defs = getattr(item, "_fixtureinfo", None)
+        shared = defs is not None and any(
+            fd[-1].scope in ("module", "package", "class") for fd in defs.name2fixturedefs.values() if fd)
+        if shared:
+            item.add_marker(pytest.mark.xdist_group(item.nodeid.split("::")[0]))
+    items.sort(key=_rank)  # stable: within a rank, the collection order
+
+
 def pytest_terminal_summary(terminalreporter):
+    if _WORKER is not None:
+        return
     tr = terminalreporter
-    cost = suite_cost_hooks.summarise(os.environ["DECADQN_SUITE_COST_DIR"], os.getpid())
+    cost = suite_cost_hooks.summarise(_SESSION)
     tr.section("suite cost", sep="-")
     tr.line("ray clusters started {ray_heads} (other ray nodes {ray_nodes}); processes importing jax: "
-            "{jax_subprocesses} subprocesses + this one; compile cache hits {cache_hits}, misses {cache_misses}; "
-            "XLA compile requests {backend_compiles} ({backend_compile_s} s)".format(**cost))
+            "{jax_subprocesses} subprocesses + {jax_pytest} pytest processes; compile cache hits {cache_hits}, "
+            "misses {cache_misses}; XLA compile requests {backend_compiles} ({backend_compile_s} s)".format(**cost))
     tr.line("compile time by program: {slowest_programs}".format(**cost))
-    if not _NOT_RUN:
+    not_run_file = _SESSION / "not_run.jsonl"
+    not_run = [json.loads(line) for line in not_run_file.read_text().splitlines()] if not_run_file.exists() else []
+    if not not_run:
         return
-    tr.section(f"NOT RUN: {len(_NOT_RUN)} test(s) need a Prometheus server", sep="!", red=True, bold=True)
-    for nodeid, why in _NOT_RUN:
+    tr.section(f"NOT RUN: {len(not_run)} test(s) need a Prometheus server", sep="!", red=True, bold=True)
+    for nodeid, why in not_run:
         tr.line(f"{nodeid}: {why}", red=True)
     tr.line(INSTALL_HINT, red=True)
-
-
-# -- what the suite cost ---------------------------------------------------------------
-# Every process the suite starts (CLI runs, Ray roles, Ray heads) loads tests/suite_cost/
-# sitecustomize.py through PYTHONPATH and counts into this session's directory; the totals
-# are printed at the end, so a change that starts more clusters or processes shows.
-_SUITE_COST = Path(__file__).parent / "suite_cost"
-os.environ["DECADQN_SUITE_COST_DIR"] = tempfile.mkdtemp(prefix="decadqn-suite-cost-")
-os.environ["PYTHONPATH"] = os.pathsep.join(p for p in (str(_SUITE_COST), os.environ.get("PYTHONPATH")) if p)
-import sys  # noqa: E402
-
-sys.path.insert(0, str(_SUITE_COST))
-import suite_cost_hooks  # noqa: E402
-
-suite_cost_hooks.install()

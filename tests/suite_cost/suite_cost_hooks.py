@@ -27,7 +27,8 @@ def _record(kind: str, **fields) -> None:
     try:
         if _FILE is None:
             _FILE = open(Path(root) / f"{os.getpid()}-{time.monotonic_ns()}.jsonl", "a", buffering=1)
-        _FILE.write(json.dumps({"kind": kind, **fields}) + "\n")
+        pytest_pids = os.environ.get("DECADQN_SUITE_PYTEST_PIDS", "").split(os.pathsep)
+        _FILE.write(json.dumps({"kind": kind, "pytest": str(os.getpid()) in pytest_pids, **fields}) + "\n")
     except OSError:
         pass  # the directory went away with the session: nothing left to count for
 
@@ -107,13 +108,13 @@ def install() -> None:
         sys.meta_path.insert(0, _AfterImport())
 
 
-def summarise(root: str | os.PathLike, own_pid: int) -> dict:
-    """Totals over every process's file; the pytest process itself is not a subprocess."""
-    totals = {"jax_processes": 0, "jax_subprocesses": 0, "ray_heads": 0, "ray_nodes": 0,
+def summarise(root: str | os.PathLike) -> dict:
+    """Totals over every process's file; the session's pytest processes (the controller and
+    xdist workers) are not counted as subprocesses."""
+    totals = {"jax_processes": 0, "jax_subprocesses": 0, "jax_pytest": 0, "ray_heads": 0, "ray_nodes": 0,
               "cache_hits": 0, "cache_misses": 0, "backend_compiles": 0, "backend_compile_s": 0.0}
     by_program: dict[str, list] = {}
-    for path in Path(root).glob("*.jsonl"):
-        own = path.name.startswith(f"{own_pid}-")
+    for path in Path(root).glob("*-*.jsonl"):
         for line in path.read_text(errors="replace").splitlines():
             try:
                 rec = json.loads(line)
@@ -122,7 +123,7 @@ def summarise(root: str | os.PathLike, own_pid: int) -> dict:
             kind = rec.get("kind")
             if kind == "jax_import":
                 totals["jax_processes"] += 1
-                totals["jax_subprocesses"] += 0 if own else 1
+                totals["jax_pytest" if rec.get("pytest") else "jax_subprocesses"] += 1
             elif kind == "ray_head":
                 totals["ray_heads"] += 1
             elif kind == "ray_node":
