@@ -83,14 +83,15 @@ def prometheus_server(request):
 
 
 # -- where the tests run -----------------------------------------------------------------
-# Under `--dist loadgroup` (make test), tests that share a module-scoped fixture (one local
-# run, one Ray head, one namespace cluster) run in one worker, or each worker would build the
-# fixture again; every other test goes to whichever worker is free. The
-# slowest go first, so that no worker is left running one of them after the other is done.
+# `make test` distributes whole files (`--dist loadfile`): tests that share a module-scoped
+# fixture (one local run, one Ray head, one namespace cluster) run in one worker, which builds
+# the fixture once. (xdist's finer `loadgroup` does not group with pytest 9.2 and xdist 3.8:
+# measured, a marked group's tests ran on both workers.) The slowest files go first, so that
+# no worker is left running one of them after the other is done.
 SLOWEST_FIRST = [
     "services/test_local_e2e.py", "services/test_faults.py", "services/test_multihost.py",
-    "observability/test_sweep_ray.py", "core/test_fused_learning.py", "services/test_learner_equivalence.py",
-    "core/test_all_algorithms.py", "test_wheel.py", "services/test_cluster_mode.py",
+    "observability/test_sweep_ray.py", "core/test_all_algorithms.py", "core/test_fused_learning.py",
+    "services/test_learner_equivalence.py", "test_wheel.py", "services/test_cluster_mode.py",
 ]
 
 
@@ -100,12 +101,6 @@ def _rank(item) -> int:
 
 
 def pytest_collection_modifyitems(config, items):
-    for item in items:
-        defs = getattr(item, "_fixtureinfo", None)
-        shared = defs is not None and any(
-            fd[-1].scope in ("module", "package", "class") for fd in defs.name2fixturedefs.values() if fd)
-        if shared:
-            item.add_marker(pytest.mark.xdist_group(item.nodeid.split("::")[0]))
     items.sort(key=_rank)  # stable: within a rank, the collection order
 
 
