@@ -22,7 +22,7 @@ demo: $(STAMP)
 
 test: $(STAMP) check-prometheus
 	$(BIN)/ruff check .
-	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadfile --durations=25 tests
+	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadfile --no-loadscope-reorder --durations=25 tests
 
 # The edit-test loop (a few minutes): lint, then every test that needs no Ray, no other
 # process of the project, no Prometheus, no network namespaces and no learning run, i.e.
@@ -30,7 +30,7 @@ test: $(STAMP) check-prometheus
 CHECK_MARKERS := not (ray or subprocess or prometheus or netns or learning or slow)
 check: $(STAMP)
 	$(BIN)/ruff check .
-	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadfile -m "$(CHECK_MARKERS)" tests
+	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadfile --no-loadscope-reorder -m "$(CHECK_MARKERS)" tests
 
 # What benchmarks/vs_jaxmarl.py needs to run JaxMARL's own QLearning scripts beside ours.
 bench-deps: $(STAMP)
