@@ -90,12 +90,16 @@ class Probe:
                                      stdout=subprocess.PIPE, stderr=log.open("w"), text=True,
                                      env={**c.env, "PYTHONPATH": str(REPO)}, cwd=REPO)
 
-    def __call__(self, *args: str) -> dict:
+    def ask(self, *args: str) -> dict:
+        """The answer as it came, an {"error": ...} one included."""
         self.proc.stdin.write(json.dumps(list(args)) + "\n")
         self.proc.stdin.flush()
         line = self.proc.stdout.readline()
         assert line, f"probe on host {self.host} exited ({self.proc.poll()}):\n{self.log.read_text()[-3000:]}"
-        answer = json.loads(line)
+        return json.loads(line)
+
+    def __call__(self, *args: str) -> dict:
+        answer = self.ask(*args)
         assert "error" not in answer, f"probe {args} on host {self.host}: {answer['error']}"
         return answer
 
@@ -256,7 +260,10 @@ def test_a_run_across_three_hosts_survives_losing_one(cluster, tmp_path):
     _wait(lambda: _node_of(run / "logs" / "actor1.log", "actor1", 2), RESCHEDULE_S,
           "actor1 to be restarted on the remaining host", job_logs)
     assert _node_of(run / "logs" / "actor1.log", "actor1", 2) == other
-    head_probe("release", c.gcs, namespace)
+    # The registry may have lived on the lost host: while Ray restarts it, a call fails and is
+    # asked again (as the run's own roles do).
+    _wait(lambda: head_probe.ask("release", c.gcs, namespace).get("released"), RESCHEDULE_S,
+          "the registry to release the hold", job_logs)
     head_probe.close()
     _wait(lambda: "summary written" in driver_log() or job_ended(), FINISH_S, "the run's summary", job_logs)
     _wait(lambda: job_status() in ("SUCCEEDED", "FAILED", "STOPPED"), CLI_S, "the job to finish", job_logs)
