@@ -52,13 +52,17 @@ def main(argv: list[str]) -> dict:
         return {"status": err.code().name}
 
 
+ANSWER = "probe-answer: "
+
+
 def serve() -> None:
     for line in sys.stdin:
         try:
             answer = main(json.loads(line))
         except Exception as err:  # noqa: BLE001 - the test shows it; the probe answers the next question
             answer = {"error": f"{type(err).__name__}: {err}"}
-        print(json.dumps(answer), flush=True)
+        # Ray's own messages may go to stdout too (a node lost): answers carry a mark.
+        print(ANSWER + json.dumps(answer), flush=True)
 
 
 if __name__ == "__main__":

@@ -24,6 +24,7 @@ import subprocess
 import sys
 import time
 
+from multihost_probe import ANSWER
 import pytest
 from svc_helpers import REPO, SMOKE, read_rows, run_dirs, train_env
 from tls_certs import make_ca_and_server
@@ -94,9 +95,11 @@ class Probe:
         """The answer as it came, an {"error": ...} one included."""
         self.proc.stdin.write(json.dumps(list(args)) + "\n")
         self.proc.stdin.flush()
-        line = self.proc.stdout.readline()
-        assert line, f"probe on host {self.host} exited ({self.proc.poll()}):\n{self.log.read_text()[-3000:]}"
-        return json.loads(line)
+        while True:
+            line = self.proc.stdout.readline()
+            assert line, f"probe on host {self.host} exited ({self.proc.poll()}):\n{self.log.read_text()[-3000:]}"
+            if line.startswith(ANSWER):  # anything else is Ray talking on the probe's stdout
+                return json.loads(line[len(ANSWER):])
 
     def __call__(self, *args: str) -> dict:
         answer = self.ask(*args)
