@@ -338,7 +338,7 @@ def test_prometheus_scrapes_every_role_and_every_dashboard_query_has_data(local_
     labels = groups[0]["labels"]
     # Every role announces its own exporter, all with the run's four labels.
     assert all(g["labels"] == labels for g in groups) and set(labels) == set(M.LABELS)
-    assert labels["algorithm"] == "dec_adqn" and labels["environment"] == "smax"
+    assert labels["algorithm"] == "dec_adqn" and labels["environment"] == "smax-3m"  # curves.env_label
     assert len({t for g in groups for t in g["targets"]}) == len(groups) >= len(ROLES)  # one port per process
     boards = dashboards()
     assert set(boards) == {"decadqn-training.json", "decadqn-replay.json"}
