@@ -11,6 +11,7 @@ keys, curves and tests it would have alone.
 """
 from __future__ import annotations
 
+import functools
 import time
 
 import flax.struct
@@ -102,15 +103,17 @@ class FusedTrainer:
         if self.num_seeds > 1:
             # Seed i starts where a run of train.seed + i alone would.
             keys = jnp.stack([jax.random.PRNGKey(t.seed + i) for i in range(self.num_seeds)])
-            return self._init_program(True)(keys)
+            return self._init_seeds(keys)
         # One program: eagerly, the buffer, carry and tail would be an op (and a compile) each.
-        return self._init_program(False)(jax.random.PRNGKey(t.seed) if key is None else key)
+        return self._init_one(jax.random.PRNGKey(t.seed) if key is None else key)
 
-    def _init_program(self, vmapped: bool):
-        programs = self.__dict__.setdefault("_init_programs", {})
-        if vmapped not in programs:
-            programs[vmapped] = jax.jit(jax.vmap(self._init) if vmapped else self._init)
-        return programs[vmapped]
+    @functools.cached_property
+    def _init_one(self):
+        return jax.jit(self._init)
+
+    @functools.cached_property
+    def _init_seeds(self):
+        return jax.jit(jax.vmap(self._init))
 
     def _init(self, key) -> FusedState:
         t = self.cfg.train
