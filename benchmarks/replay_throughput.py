@@ -84,7 +84,7 @@ def _sequences(n: int) -> list[dict[str, np.ndarray]]:
             elif f.name == "action":
                 seq[f.name] = rng.integers(0, 6, f.shape, dtype=np.int32)
             elif f.name == "param_version":
-                seq[f.name] = np.int64(i)
+                seq[f.name] = np.asarray(i, f.np_dtype)
             elif f.dtype == "float32":
                 seq[f.name] = rng.standard_normal(f.shape, dtype=np.float32)
             else:

@@ -24,7 +24,16 @@ from decadqn_core.config import Config
 from decadqn_core.curves import train_row
 from decadqn_core.envs import make_env
 from decadqn_core.optim import num_updates
-from decadqn_core.rollout import Carry, episode_summary, init_carry, make_evaluate, make_rollout, make_test, random_keys
+from decadqn_core.rollout import (
+    Carry,
+    episode_summary,
+    final_test_summary,
+    init_carry,
+    make_evaluate,
+    make_rollout,
+    make_test,
+    random_keys,
+)
 from decadqn_core.update import TrainState, build, critic_hidden_size
 
 
@@ -304,14 +313,10 @@ class FusedTrainer:
                 "env_steps": env_i, "grad_steps": grad_i, "wall_s": elapsed,
                 # Each seed's own rate; the program's is num_seeds times as many.
                 "env_steps_per_s": env_i / elapsed,
-                "final_test_return": last["test_return"] if last else None,
-                "final_test_win_rate": last["test_win_rate"] if last else None,
+                **final_test_summary(last, baselines[i], t.test_eps),
             }
             if S_ > 1:
                 summary.update(num_seeds_vmapped=S_, seed_index=i)
-            if last and "test_eps_return" in last:
-                summary.update(final_test_eps_return=last["test_eps_return"], test_eps=t.test_eps)
-            summary.update(baselines[i])
             if runs[i] is not None:
                 runs[i].write_summary(summary)
             out.append({"summary": summary, "rows": rows[i], "tests": tests[i]})

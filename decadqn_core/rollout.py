@@ -157,3 +157,14 @@ def make_test(env: EnvAdapter, agent: AgentNetwork, num_envs: int, test_eps: flo
 def random_keys(test: dict) -> dict:
     """A test result of the random policy under the names the summaries give it."""
     return {"random_" + k: float(v) for k, v in test.items()}
+
+
+def final_test_summary(last: dict | None, baseline: dict, test_eps: float) -> dict:
+    """The summary's test fields, in every mode: the last test row's returns (None without
+    one), the ε-greedy return where the protocol ran one, and the random baseline beside."""
+    last = last or {}
+    out = {"final_test_return": last.get("test_return"), "final_test_win_rate": last.get("test_win_rate"),
+           "final_test_shaped_return": last.get("test_shaped_return")}
+    if "test_eps_return" in last:
+        out.update(final_test_eps_return=last["test_eps_return"], test_eps=test_eps)
+    return {**out, **baseline}

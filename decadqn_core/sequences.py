@@ -51,7 +51,9 @@ def sequence_spec(spec: EnvSpec, hidden: int, critic_hidden: int, num_steps: int
     out = {k: ((T, *shape), dt) for k, (shape, dt) in rec.items() if k != "h"}
     out["h0_agents"] = rec["h"]
     out["h0_critic"] = ((critic_hidden,), jnp.float32)
-    out["param_version"] = ((), jnp.int64 if jax.config.jax_enable_x64 else jnp.int32)
+    # int32 whatever jax_enable_x64 says: cut() writes int32, and a table made from
+    # services/replay/spec.py (`decadqn replay --spec overcooked-paper`) holds int32.
+    out["param_version"] = ((), jnp.int32)
     return {k: out[k] for k in SEQUENCE_FIELDS}
 
 

@@ -23,10 +23,26 @@ import shutil
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 
 RAY_PORT, DASHBOARD_PORT = 6379, 8265
 STATE = Path(os.environ.get("DECADQN_NETNS_STATE", "/run/decadqn-netns.json"))
+
+
+def write_private(path: Path, text: str) -> None:
+    """Write a new file only its owner can read: created exclusively (no file, and no
+    symlink planted at the name, is written through) with mode 0600 from the start."""
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, 0o600)
+    with os.fdopen(fd, "w") as f:
+        f.write(text)
+
+
+def write_state(path: Path, data: dict) -> None:
+    """The state file (0600), replaced atomically through a fresh temporary beside it."""
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.{random.getrandbits(32):08x}")
+    write_private(tmp, json.dumps(data))
+    os.replace(tmp, path)
 
 
 def _ip(*args: str, check: bool = True) -> subprocess.CompletedProcess:
@@ -57,7 +73,9 @@ class NetnsCluster:
             raise ValueError("hosts: 2 to 8")
         self.prefix, self.count = prefix, hosts
         self.subnet = ipaddress.ip_network(subnet) if subnet else None
-        self.workdir = Path(workdir or f"/tmp/{prefix}-netns")
+        # A private directory of its own (0700, a name nobody could have planted before),
+        # unless the caller gives one. Short: Ray puts unix sockets under it.
+        self.workdir = Path(workdir) if workdir else Path(tempfile.mkdtemp(prefix=f"{prefix}-netns-", dir="/tmp"))
         self.bridge = f"{prefix}-br"
         self.procs: dict[int, subprocess.Popen] = {}
         self.env: dict = dict(os.environ)  # what start_ray ran Ray with (its auth token included)
@@ -85,7 +103,8 @@ class NetnsCluster:
     # -- network -------------------------------------------------------------------
     def create(self) -> "NetnsCluster":
         self.subnet = self.subnet or _free_subnet()
-        self.workdir.mkdir(parents=True, exist_ok=True)
+        self.workdir.mkdir(mode=0o700, parents=True, exist_ok=True)
+        self.workdir.chmod(0o700)
         _ip("link", "add", self.bridge, "type", "bridge")
         _ip("link", "set", self.bridge, "up")
         for i in range(self.count):
@@ -117,14 +136,26 @@ class NetnsCluster:
                   resources: list[dict] | None = None, object_store_bytes: int = 100 << 20) -> None:
         cpus = cpus or [2] * self.count
         resources = resources or [{}] * self.count
-        if not env.get("RAY_AUTH_TOKEN") and not env.get("RAY_AUTH_TOKEN_PATH"):
-            # Token authentication on every node and client: one token, made here.
-            token = self.workdir / "ray_auth_token"
-            token.write_text(os.urandom(24).hex())
-            token.chmod(0o600)
-            env = {**env, "RAY_AUTH_TOKEN_PATH": str(token)}
-        env = {**env, "RAY_AUTH_MODE": "token"}
+        env = self.auth_env(env)
         self.env = env
+        self._start_nodes(env, ray, cpus, resources, object_store_bytes)
+
+    def auth_env(self, env: dict) -> dict:
+        """The environment of every node and client: token authentication on, with one
+        token, in a file."""
+        env = dict(env)
+        if not env.get("RAY_AUTH_TOKEN_PATH"):
+            # Token authentication on every node and client: one token (the caller's
+            # RAY_AUTH_TOKEN, or made here), in a file only root reads, so that neither the
+            # state file nor any process's command line carries it.
+            token = self.workdir / "ray_auth_token"
+            write_private(token, env.get("RAY_AUTH_TOKEN") or os.urandom(24).hex())
+            env = {k: v for k, v in env.items() if k != "RAY_AUTH_TOKEN"}
+            env["RAY_AUTH_TOKEN_PATH"] = str(token)
+        return {**env, "RAY_AUTH_MODE": "token"}
+
+    def _start_nodes(self, env: dict, ray: str, cpus: list[float], resources: list[dict],
+                     object_store_bytes: int) -> None:
         for i in range(self.count):
             args = [ray, "start", "--block", f"--node-ip-address={self.address(i)}", f"--num-cpus={cpus[i]:g}",
                     f"--object-store-memory={object_store_bytes}", f"--temp-dir={self.workdir / f'ray{i}'}",
@@ -209,6 +240,12 @@ class NetnsCluster:
         names = _ip("netns", "list", check=False).stdout + _ip("link", check=False).stdout
         return sorted({w.split("@")[0].rstrip(":") for w in names.split() if w.startswith(self.prefix + "-")})
 
+    def state(self) -> dict:
+        """What `down` needs, and the clients' auth settings: paths only, never the token
+        itself (RAY_AUTH_TOKEN is turned into a 0600 file by auth_env)."""
+        return {**self.describe(), "env": {k: v for k, v in self.env.items()
+                                           if k in ("RAY_AUTH_MODE", "RAY_AUTH_TOKEN_PATH")}}
+
     def describe(self) -> dict:
         return {"prefix": self.prefix, "hosts": self.count, "subnet": str(self.subnet),
                 "ray_auth_token_path": self.env.get("RAY_AUTH_TOKEN_PATH"),
@@ -256,8 +293,7 @@ def main(argv: list[str] | None = None) -> int:
         except Exception:
             cluster.destroy()
             raise
-        STATE.write_text(json.dumps({**cluster.describe(), "env": {k: v for k, v in cluster.env.items()
-                                                                  if k.startswith("RAY_AUTH")}}))
+        write_state(STATE, cluster.state())
         print(json.dumps(cluster.describe(), indent=2))
         return 0
     saved = json.loads(STATE.read_text())

@@ -24,7 +24,9 @@ import ray
 
 from decadqn_core import config as C
 from decadqn_core.curves import RunDir, train_row
-from services.launch import run_config as RC
+from decadqn_core.rollout import final_test_summary
+from services import run_config as RC
+from services.launch.insert_accounts import InsertAccounts
 from services.roles import ray_roles
 
 log = logging.getLogger("decadqn.driver")
@@ -157,6 +159,8 @@ class DistributedRun:
         self.tests: list[dict] = []
         self._held_logged = False
         self._pending = {"rollouts": [], "updates": {}}
+        self.inserts = InsertAccounts()
+        self._last_eps = float(self.cfg.train.eps_start)
         self.metrics = None
         self._lag_sum, self._lag_n = 0.0, 0
         self._unlagged: list[dict] = []
@@ -275,6 +279,8 @@ class DistributedRun:
             if st.get("error"):
                 raise RoleFailed(f"{name} failed:\n{st['error']}")
             data = answer["data"]
+            if name.startswith("actor"):
+                self.inserts.note(st)
             if name.startswith("actor") and data:
                 self._pending["rollouts"] += data
                 self._unlagged += data
@@ -334,17 +340,23 @@ class DistributedRun:
 
         # Actors report in their own order: sort by step so that `eps` is the latest one's.
         rollouts = sorted(self._pending["rollouts"], key=lambda r: r["env_step"])
-        if not rollouts:
+        if not rollouts and not self._pending["updates"]:
             return None
-        m = {k: np.array([r[k] for r in rollouts]) for k in ("episodes", "return_sum", "shaped_return_sum",
-                                                             "won_sum", "eps")}
+        if rollouts:
+            self._last_eps = rollouts[-1]["eps"]
+        # Updates that came after the last rollout was logged (the learner's last ones, at
+        # the stop) still make a row: the curve ends at the learner's final count.
+        stand_in = {"episodes": 0.0, "return_sum": 0.0, "shaped_return_sum": 0.0, "won_sum": 0.0,
+                    "eps": self._last_eps}
+        m = {k: np.array([r[k] for r in rollouts] if rollouts else [stand_in[k]])
+             for k in ("episodes", "return_sum", "shaped_return_sum", "won_sum", "eps")}
         ups = {k: np.concatenate(v) for k, v in self._pending["updates"].items()}
         if ups:
             m.update(ups)
             m["learned"] = np.ones(len(ups["loss"]))
         ls = self.pollers["learner"].status
         row = train_row(m, env_steps, int(ls.get("grad_steps", 0)), sps)
-        row["param_version_mean"] = float(np.mean([r["param_version"] for r in rollouts]))
+        row["param_version_mean"] = float(np.mean([r["param_version"] for r in rollouts])) if rollouts else None
         lags = [r["policy_lag"] for r in rollouts if "policy_lag" in r]
         row["policy_lag_mean"] = float(np.mean(lags)) if lags else None
         row["sample_age_mean"] = ls.get("staleness_mean")
@@ -463,7 +475,8 @@ class DistributedRun:
             try:
                 answer = ray.get(ref, timeout=90)
                 self._pending["rollouts"] += answer["data"] or []
-            except (ray.exceptions.RayActorError, ray.exceptions.GetTimeoutError) as err:
+                self.inserts.note(answer["status"])
+            except ray.exceptions.RayError as err:
                 log.warning("actor stop: %s", err)
         steps = self.env_steps()
         baseline: dict = {}
@@ -476,7 +489,7 @@ class DistributedRun:
                 if not interrupted or not self.tests or self.tests[-1]["env_steps"] < steps:
                     self._log_test(ray.get(self.evaluator.call.remote("final_test", steps), timeout=300))
                 baseline = ray.get(self.evaluator.call.remote("random_baseline", steps), timeout=300)
-            except (ray.exceptions.RayActorError, ray.exceptions.GetTimeoutError, RuntimeError) as err:
+            except (ray.exceptions.RayError, RuntimeError) as err:  # RayTaskError too: a role that raised
                 log.warning("final test: %s", err)
         learner_status = self.pollers["learner"].status if "learner" in self.pollers else {}
         if self.learner is not None:
@@ -487,7 +500,7 @@ class DistributedRun:
                 for k, v in (answer["data"] or {}).items():
                     if k != "_progress":
                         self._pending["updates"].setdefault(k, []).append(v)
-            except (ray.exceptions.RayActorError, ray.exceptions.GetTimeoutError) as err:
+            except ray.exceptions.RayError as err:
                 log.warning("learner stop: %s", err)
         row = self._train_row(steps, 0.0)
         if row is not None:
@@ -495,14 +508,14 @@ class DistributedRun:
         if self.evaluator is not None:
             try:
                 ray.get(self.evaluator.stop.remote(30.0), timeout=60)
-            except (ray.exceptions.RayActorError, ray.exceptions.GetTimeoutError) as err:
+            except ray.exceptions.RayError as err:
                 log.warning("evaluator stop: %s", err)
         replay_status = {}
         if self.replay is not None:
             log.info("shutdown: stopping and checkpointing replay")
             try:
                 replay_status = ray.get(self.replay.stop.remote(), timeout=120)["status"]
-            except (ray.exceptions.RayActorError, ray.exceptions.GetTimeoutError) as err:
+            except ray.exceptions.RayError as err:
                 log.warning("replay stop: %s", err)
         starts = {}
         if self.registry is not None:
@@ -510,7 +523,7 @@ class DistributedRun:
                 starts = ray.get(self.registry.starts.remote(), timeout=10)
                 # The env steps the actors took: a crash may have lost some of their sequences.
                 steps = max(steps, ray.get(self.registry.claimed.remote(), timeout=10) * t.num_steps)
-            except (ray.exceptions.RayActorError, ray.exceptions.GetTimeoutError):
+            except ray.exceptions.RayError:
                 pass
         elapsed = time.perf_counter() - started
         final = self.tests[-1] if self.tests else {}
@@ -518,11 +531,7 @@ class DistributedRun:
         summary = {
             "mode": self.mode, "env_steps": steps, "grad_steps": grad, "wall_s": elapsed,
             "env_steps_per_s": steps / elapsed if elapsed else None,
-            "final_test_return": final.get("test_return"), "final_test_win_rate": final.get("test_win_rate"),
-            "final_test_shaped_return": final.get("test_shaped_return"),
-            **baseline,
-            **({"final_test_eps_return": final["test_eps_return"], "test_eps": t.test_eps}
-               if "test_eps_return" in final else {}),
+            **final_test_summary(final, baseline, t.test_eps),
             "num_actors": self.sc.num_actors, "learner_wait_frac": _frac(learner_status.get("wait_s", 0.0),
                                                                          learner_status.get("busy_s", 0.0)),
             "policy_lag_mean": self._lag_sum / self._lag_n if self._lag_n else None,
@@ -533,6 +542,7 @@ class DistributedRun:
             "role_nodes": {name: p.nodes for name, p in self.pollers.items()},
             "learner_checkpoint": learner_status.get("last_checkpoint"),
             "replay": {k: replay_status.get(k) for k in ("size", "inserts", "samples")} if replay_status else None,
+            "inserts": self.inserts.summary(replay_status.get("writers", {})) if replay_status else None,
         }
         self.run.write_summary(summary)
         log.info("shutdown: summary written after %.0f s", elapsed)

@@ -22,6 +22,14 @@ def check_exposure(sc, hosts) -> None:
             f"the run's services would listen on {', '.join(exposed)} (not loopback) without TLS: set "
             f"services.tls_cert, services.tls_key and services.tls_ca, or services.plaintext=true on a trusted "
             f"network")
+    # Every address a role connects to, too: a replay elsewhere gets the token and every
+    # trajectory over the network.
+    remote = sc.replay_address and grpc_common.split_host_port(sc.replay_address)[0]
+    if remote and not grpc_common.is_loopback(remote) and not sc.tls_ca and not sc.plaintext:
+        raise PreflightError(
+            f"services.replay_address: {sc.replay_address} is not a loopback address and the run has no TLS: "
+            "set services.tls_ca (the replay's CA; and tls_cert/tls_key for the run's own services), or "
+            "services.plaintext=true on a trusted network")
 
 
 def check_replay(address: str, token: str | None, spec: TableSpec | None, timeout: float,

@@ -20,7 +20,7 @@ import warnings
 
 from decadqn_core import config as C
 from decadqn_core.curves import RunDir
-from services.launch import run_config as RC
+from services import run_config as RC
 from services.launch.driver import DistributedRun, Placement, write_run_file
 from services.launch.preflight import PreflightError
 from services.launch.run_local import namespace_for
@@ -76,7 +76,7 @@ def probe_cluster(address: str | None = None, timeout: float = 30.0) -> str:
     metadata = tuple(loader.get_token_for_http_header().items()) if loader.has_token() else ()
     from ray.core.generated import gcs_service_pb2, gcs_service_pb2_grpc
 
-    with grpc.insecure_channel(gcs) as channel:
+    with ray_channel(gcs) as channel:
         stub = gcs_service_pb2_grpc.NodeInfoGcsServiceStub(channel)
         try:
             stub.GetClusterId(gcs_service_pb2.GetClusterIdRequest(), timeout=timeout, metadata=metadata)
@@ -88,6 +88,24 @@ def probe_cluster(address: str | None = None, timeout: float = 30.0) -> str:
                                      f"(token authentication is on by default in Ray 2.60)") from None
             raise PreflightError(f"cluster mode: the Ray cluster at {gcs} did not answer: {err.code().name}") from None
     return gcs
+
+
+def ray_channel(address: str):
+    """A channel to a Ray server as Ray's own processes open it: TLS when RAY_USE_TLS is on
+    (with RAY_TLS_SERVER_CERT / RAY_TLS_SERVER_KEY / RAY_TLS_CA_CERT), so the probe works
+    on a cluster with TLS on instead of failing its handshake."""
+    import grpc
+
+    if os.environ.get("RAY_USE_TLS", "0").lower() not in ("1", "true"):
+        return grpc.insecure_channel(address)
+    from ray._common.tls_utils import load_certs_from_env
+
+    try:
+        chain, key, ca = load_certs_from_env()
+    except (RuntimeError, OSError) as err:
+        raise PreflightError(f"cluster mode: RAY_USE_TLS is on but its certificates cannot be loaded: {err}") from None
+    return grpc.secure_channel(address, grpc.ssl_channel_credentials(root_certificates=ca, private_key=key,
+                                                                      certificate_chain=chain))
 
 
 def service_hosts(sc: RC.ServicesConfig) -> list[str]:

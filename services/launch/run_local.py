@@ -11,7 +11,7 @@ import warnings
 
 from decadqn_core import config as C
 from decadqn_core.curves import RunDir
-from services.launch import run_config as RC
+from services import run_config as RC
 from services.launch.driver import DistributedRun, write_run_file
 
 

@@ -76,7 +76,7 @@ def main(argv: list[str]) -> int:
             raise C.ConfigError(f"train.num_seeds: {cfg.train.num_seeds} vmapped seeds run in one fused program; "
                                 f"--mode {mode} trains one seed per run (use a sweep's seeds for several)")
         if mode != "fused":
-            from services.launch import run_config
+            from services import run_config
 
             run_config.parse(cfg)
         # Environment and algorithm errors surface here, before anything is compiled.
@@ -108,7 +108,7 @@ def run_distributed(cfg: C.Config, mode: str, run_dir: Path | None, hold_at_env_
             from services.launch.run_cluster import connect, service_hosts
 
             connect()
-            from services.launch import run_config as RC
+            from services import run_config as RC
             from services.launch.preflight import check_exposure
 
             sc = RC.parse(cfg)

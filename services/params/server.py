@@ -30,9 +30,9 @@ def _identity(data: bytes) -> bytes:
 
 class ParameterServer:
     def __init__(self, host: str = "127.0.0.1", port: int = 0, *, token: str | None = None,
-                 tls_cert: str | None = None, tls_key: str | None = None,
+                 tls_cert: str | None = None, tls_key: str | None = None, plaintext: bool = False,
                  max_message_bytes: int = grpc_common.DEFAULT_MAX_MESSAGE_BYTES, workers: int = 16):
-        grpc_common.check_bind(host, token)
+        grpc_common.check_bind(host, token, bool(tls_cert), plaintext)
         if bool(tls_cert) != bool(tls_key):
             raise ValueError("TLS needs both a certificate and a key")
         self.host, self.requested_port, self.token = host, port, token
@@ -104,7 +104,7 @@ class ParameterServer:
         interceptors = [grpc_common.BearerTokenInterceptor(self.token)] if self.token else []
         self._grpc = grpc.server(ThreadPoolExecutor(max_workers=self.workers, thread_name_prefix="params-rpc"),
                                  interceptors=interceptors,
-                                 options=grpc_common.channel_options(self.max_message_bytes),
+                                 options=grpc_common.server_options(self.max_message_bytes),
                                  maximum_concurrent_rpcs=self.workers)
         handler = grpc.method_handlers_generic_handler(SERVICE_NAME, {
             "GetParameters": grpc.unary_unary_rpc_method_handler(

@@ -27,7 +27,8 @@ from services.replay.validation import Rejection, check_arrays, check_values
 log = logging.getLogger(__name__)
 
 FORMAT = "decadqn-replay-checkpoint"
-VERSION = 1
+VERSION = 2  # v2: per-writer accounts (v1 files, with a last number per writer, still load)
+_READABLE = (1, 2)
 _NAME = re.compile(r"^ckpt-(\d{10})\.npz$")
 
 
@@ -177,7 +178,7 @@ def _stream_field(f, field, saved: int, skip: int, buf: np.ndarray, slots: np.nd
 
 def _read_meta(zf: zipfile.ZipFile, path) -> dict:
     meta = json.loads(zf.read("meta.json"))
-    if meta.get("format") != FORMAT or meta.get("version") != VERSION:
+    if meta.get("format") != FORMAT or meta.get("version") not in _READABLE:
         raise CheckpointError(f"{path}: not a {FORMAT} v{VERSION} file "
                               f"({meta.get('format')} v{meta.get('version')})")
     return meta

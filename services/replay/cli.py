@@ -29,6 +29,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="serve without a token (loopback only): any local user can then insert and sample")
     p.add_argument("--tls-cert", help="PEM certificate (chain) of the server; enables TLS with --tls-key")
     p.add_argument("--tls-key", help="PEM private key of the server")
+    p.add_argument("--plaintext", action="store_true",
+                   help="serve a non-loopback --host without TLS (a trusted network); refused otherwise")
     p.add_argument("--table", default=DEFAULT_TABLE, help=f"table name (default {DEFAULT_TABLE})")
     p.add_argument("--spec", help="JSON file: list of {name, dtype, shape, low?, high?}; 'overcooked-paper' "
                                   "for the OvercookedV2 paper preset; default: from the first insert")
@@ -78,6 +80,7 @@ def main(argv: list[str] | None = None) -> int:
             tables=[TableConfig(name=args.table, max_size=args.max_size, min_size=args.min_size,
                                 samples_per_insert=args.samples_per_insert, error_buffer=args.error_buffer,
                                 spec=_load_spec(args.spec), seed=args.seed)],
+            plaintext=args.plaintext,
             checkpoint_dir=args.checkpoint_dir, checkpoint_interval_s=args.checkpoint_interval,
             checkpoint_keep=args.checkpoint_keep, metrics_port=args.metrics_port, metrics_host=args.metrics_host,
             max_message_bytes=args.max_message_bytes, max_insert_sequences=args.max_insert_sequences,

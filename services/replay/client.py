@@ -11,13 +11,15 @@ long-lived, so instead of a call deadline each request carries the time it may w
 the server's rate limiter (DEADLINE_EXCEEDED past it), keepalive pings detect a dead
 peer, and the waits on this side (flush, next batch) have timeouts of their own.
 
-Retried inserts are at-least-once: a request whose acknowledgement was lost with the
-connection is sent again and may be stored twice.
+Inserts are numbered (a writer id and 1, 2, 3, ...), so a request resent after a lost
+acknowledgement, or after a replay restart, is stored once; see ReplayWriter for what a
+writer keeps to resend and docs/replay.md for the guarantee.
 """
 from __future__ import annotations
 
 from collections import deque
 from collections.abc import Iterator, Mapping, Sequence
+from dataclasses import dataclass
 import itertools
 import logging
 import math
@@ -39,8 +41,9 @@ log = logging.getLogger(__name__)
 Batch = dict[str, np.ndarray]
 _END = object()
 # Extra time a waiting client allows beyond the server's own rate-limiter timeout, so the
-# server's DEADLINE_EXCEEDED (with its explanation) arrives first.
-_MARGIN_S = 5.0
+# server's DEADLINE_EXCEEDED (with its explanation) arrives first; generous, because on a
+# loaded machine that answer can take seconds to be scheduled (5 s was seen to be short).
+_MARGIN_S = 30.0
 
 
 def stack(sequences: Sequence[Mapping[str, np.ndarray]]) -> Batch:
@@ -97,9 +100,11 @@ class ReplayClient(grpc_common.ChannelClient):
         return grpc_common.with_retries(call, attempts=self.retries)
 
     # -- unary ---------------------------------------------------------------------
-    def info(self, table: str | None = None, timeout: float | None = None) -> replay_pb2.TableInfo:
-        """Size, counters, spec and rate-limiter state of one table."""
-        request = replay_pb2.InfoRequest(table=table or self.table)
+    def info(self, table: str | None = None, timeout: float | None = None,
+             writer_id: str = "") -> replay_pb2.TableInfo:
+        """Size, counters, spec and rate-limiter state of one table (and of one writer's
+        requests, given its id)."""
+        request = replay_pb2.InfoRequest(table=table or self.table, writer_id=writer_id)
         response = self._retry(lambda: self._stub.Info(request, timeout=timeout or self.timeout))
         return response.tables[0]
 
@@ -131,11 +136,12 @@ class ReplayClient(grpc_common.ChannelClient):
 
     # -- streams -------------------------------------------------------------------
     def writer(self, *, batch_sequences: int = 16, max_in_flight_bytes: int = 64 << 20,
-               spec: TableSpec | None = None, table: str | None = None,
-               timeout: float | None = None) -> "ReplayWriter":
-        """A streaming writer; see ReplayWriter."""
+               max_unconfirmed_bytes: int = 256 << 20, spec: TableSpec | None = None, table: str | None = None,
+               timeout: float | None = None, resume: "WriterState | None" = None) -> "ReplayWriter":
+        """A streaming writer; see ReplayWriter. resume: what an earlier writer's detach()
+        returned, to carry on as that writer."""
         return ReplayWriter(self, table or self.table, batch_sequences, max_in_flight_bytes, spec,
-                            timeout or self.timeout)
+                            timeout or self.timeout, max_unconfirmed_bytes, resume)
 
     def sample(self, batch_size: int, *, num_batches: int | None = None, prefetch: int = 2,
                table: str | None = None, timeout: float | None = None, with_keys: bool = False) -> "SampleIterator":
@@ -175,40 +181,91 @@ class _Numbering:
             return self.writer_id, next(self._next)
 
 
+@dataclass(eq=False)
+class _Request:
+    number: int
+    data: bytes  # the encoded request, resent as it is
+    count: int
+    size: int
+    acked: bool = False
+
+
+@dataclass
+class WriterState:
+    """What a writer hands over to its successor on another connection (ReplayWriter.detach):
+    its id and numbering, what was never acknowledged, and what was acknowledged but is in
+    no checkpoint yet, so a new stream to a replay found again resends both, exactly once."""
+    numbering: _Numbering
+    pending: list[_Request]
+    unconfirmed: list[_Request]
+    server_id: str
+    acked_sequences: int
+    duplicates: int
+    resent_requests: int
+
+
 class ReplayWriter:
     """Streams inserts over one long-lived call, each request acknowledged by the server.
 
     append() buffers single sequences into requests of batch_sequences; append_batch()
     sends a stacked batch as one request. Requests sent but not yet acknowledged are
     bounded by max_in_flight_bytes: append blocks (backpressure) until acks free room, or
-    raises TimeoutError after `timeout`. If the connection drops (UNAVAILABLE) the writer
-    reconnects with backoff and resends what was not acknowledged. Any other error (e.g.
-    INVALID_ARGUMENT for a malformed sequence) ends the stream and is raised, as a
-    grpc.RpcError, by the next append/flush/close.
+    raises TimeoutError after `timeout`.
+
+    Durable acknowledgements: an ack says the request is in the server's memory; the server
+    also says up to which number this writer's requests are in a checkpoint on disk. The
+    writer keeps the acknowledged requests above that (at most max_unconfirmed_bytes;
+    append blocks beyond, asking the server now and then how far its checkpoints got), and
+    when it reconnects to a different server start (a replay restored from its checkpoint)
+    it resends them before anything new. The server's dedupe makes every resend
+    exactly-once. max_unconfirmed_bytes=0 keeps nothing: acknowledged is then only "in
+    memory", as before.
+
+    If the connection drops (UNAVAILABLE) the writer reconnects with backoff and resends
+    what was not acknowledged. Any other error (e.g. INVALID_ARGUMENT for a malformed
+    sequence) ends the stream and is raised, as a grpc.RpcError, by the next
+    append/flush/close. detach() ends this writer and returns what it holds, for a writer
+    on a new client (a replay that moved: ReplayClient.writer(resume=...)).
     """
 
     def __init__(self, client: ReplayClient, table: str, batch_sequences: int, max_in_flight_bytes: int,
-                 spec: TableSpec | None, timeout: float):
+                 spec: TableSpec | None, timeout: float, max_unconfirmed_bytes: int = 256 << 20,
+                 resume: WriterState | None = None):
         if batch_sequences < 1:
             raise ValueError("batch_sequences must be >= 1")
+        if max_unconfirmed_bytes < 0:
+            raise ValueError("max_unconfirmed_bytes must be >= 0")
         self._client, self.table, self.batch_sequences = client, table, batch_sequences
         self.max_in_flight_bytes, self.timeout = max_in_flight_bytes, timeout
+        self.max_unconfirmed_bytes = max_unconfirmed_bytes
         self._spec = spec  # sent once with the first request, so a spec-less table adopts it
-        self._numbering = _Numbering()  # resends after a reconnect are stored once
-        self.duplicates = 0  # acknowledgements of resends the server had already stored
         self._buffer: list[Mapping[str, np.ndarray]] = []
         self._cond = threading.Condition()
-        self._pending: deque[tuple[bytes, int, int]] = deque()  # encoded request, sequences, bytes
-        self._in_flight = 0
+        self._send_lock = threading.Lock()  # a number is taken in the order requests are queued
         self._error: BaseException | None = None
         self._closed = False
-        self.acked_sequences = 0
+        self._detached = False
+        self._server_id = ""  # the server start the unconfirmed requests are stored in
         # (first_key, count) of the newest acknowledged requests; bounded, a writer lives for the run
         self.acked_keys: deque[tuple[int, int]] = deque(maxlen=1024)
+        state = resume or WriterState(_Numbering(), [], [], "", 0, 0, 0)
+        self._numbering = state.numbering  # resends after a reconnect are stored once
+        self._pending: deque[_Request] = deque(state.pending)  # sent, not acknowledged, in number order
+        self._unconfirmed: deque[_Request] = deque(state.unconfirmed)  # acknowledged, not yet durable
+        self._in_flight = sum(r.size for r in self._pending)
+        self._unconfirmed_bytes = sum(r.size for r in self._unconfirmed)
+        self._server_id = state.server_id
+        self.acked_sequences = state.acked_sequences
+        self.duplicates = state.duplicates  # sequences of acks of resends the server had already stored
+        self.resent_requests = state.resent_requests  # acknowledged requests sent again to a restarted server
         self._queue: queue.Queue = queue.Queue()
         self._call = None
         self._thread = threading.Thread(target=self._run, name="replay-writer", daemon=True)
         self._thread.start()
+
+    @property
+    def writer_id(self) -> str:
+        return self._numbering.writer_id
 
     # -- caller side ---------------------------------------------------------------
     def append(self, sequence: Mapping[str, np.ndarray]) -> None:
@@ -225,20 +282,51 @@ class ReplayWriter:
             self._send(batch)
 
     def _send(self, batch: Batch) -> None:
-        request = make_insert_request(batch, self.table, self._spec, self.timeout, self._numbering.next())
-        self._spec = None
-        size = len(request)
-        deadline = time.monotonic() + self.timeout + _MARGIN_S
+        with self._send_lock:
+            key = self._numbering.next()
+            request = make_insert_request(batch, self.table, self._spec, self.timeout, key)
+            self._spec = None
+            item = _Request(key[1], request, _count(batch), len(request))
+            deadline = time.monotonic() + self.timeout + _MARGIN_S
+            asked = time.monotonic()
+            while True:
+                with self._cond:
+                    self._raise_if_failed()
+                    full = self._in_flight and self._in_flight + item.size > self.max_in_flight_bytes
+                    kept = (self._unconfirmed_bytes and self.max_unconfirmed_bytes
+                            and self._unconfirmed_bytes + item.size > self.max_unconfirmed_bytes)
+                    if not full and not kept:
+                        self._pending.append(item)
+                        self._in_flight += item.size
+                        self._queue.put(item.data)
+                        return
+                    remaining = deadline - time.monotonic()
+                    if remaining <= 0:
+                        what = (f"{self._in_flight} bytes unacknowledged" if full else
+                                f"{self._unconfirmed_bytes} bytes acknowledged but in no checkpoint yet "
+                                "(max_unconfirmed_bytes; the replay's checkpoint interval sets how long they stay)")
+                        raise TimeoutError(f"replay writer: {what} for {self.timeout}s")
+                    if not (kept and time.monotonic() - asked > 0.5):
+                        self._cond.wait(min(remaining, 0.5))
+                        continue
+                asked = time.monotonic()
+                self._ask_durable()
+
+    def _ask_durable(self) -> None:
+        """Held back by unconfirmed requests: ask how far the server's checkpoints got (the
+        acks that would say so come only with new requests)."""
+        try:
+            info = self._client.info(self.table, timeout=min(self.timeout, 10.0), writer_id=self.writer_id)
+        except grpc.RpcError:
+            return  # the stream's own reconnect deals with a lost server
         with self._cond:
-            while self._error is None and self._in_flight and self._in_flight + size > self.max_in_flight_bytes:
-                remaining = deadline - time.monotonic()
-                if remaining <= 0:
-                    raise TimeoutError(f"replay writer: {self._in_flight} bytes unacknowledged for {self.timeout}s")
-                self._cond.wait(remaining)
-            self._raise_if_failed()
-            self._pending.append((request, _count(batch), size))
-            self._in_flight += size
-            self._queue.put(request)
+            if info.server_id == self._server_id:
+                self._trim(info.writer.durable_number)
+            self._cond.notify_all()
+
+    def _trim(self, durable: int) -> None:
+        while self._unconfirmed and self._unconfirmed[0].number <= durable:
+            self._unconfirmed_bytes -= self._unconfirmed.popleft().size
 
     def flush(self, timeout: float | None = None) -> None:
         """Send buffered sequences and wait until everything sent is acknowledged."""
@@ -264,6 +352,25 @@ class ReplayWriter:
             if self._call is not None and self._thread.is_alive():
                 self._call.cancel()
 
+    def detach(self) -> WriterState:
+        """End this writer's stream without waiting for acks and return what it holds (its
+        numbering, the unacknowledged and the not yet durable requests), for
+        ReplayClient.writer(resume=...). Sequences buffered by append() go with it, sent."""
+        if self._buffer and self._error is None:
+            try:
+                self._send_buffer()
+            except (grpc.RpcError, RuntimeError, TimeoutError):
+                pass
+        with self._cond:
+            self._detached = True
+        self._end()
+        if self._call is not None:
+            self._call.cancel()
+        self._thread.join(timeout=self.timeout)
+        with self._cond:
+            return WriterState(self._numbering, list(self._pending), list(self._unconfirmed), self._server_id,
+                               self.acked_sequences, self.duplicates, self.resent_requests)
+
     def __enter__(self) -> "ReplayWriter":
         return self
 
@@ -285,6 +392,12 @@ class ReplayWriter:
         with self._cond:
             return self._in_flight
 
+    @property
+    def unconfirmed_bytes(self) -> int:
+        """Acknowledged, kept for a resend until the server's checkpoint holds them."""
+        with self._cond:
+            return self._unconfirmed_bytes
+
     def _raise_if_failed(self) -> None:
         if self._error is not None:
             raise self._error
@@ -297,42 +410,86 @@ class ReplayWriter:
                 return
             yield item
 
+    def _meet_server(self) -> None:
+        """Before each call: which server start answers? A new one (a replay restored from
+        its checkpoint) lacks what it acknowledged after that checkpoint: those requests
+        go again, first."""
+        info = self._client.info(self.table, writer_id=self.writer_id)
+        with self._cond:
+            if info.server_id != self._server_id and self._unconfirmed:
+                durable = info.writer.durable_number
+                again = [r for r in self._unconfirmed if r.number > durable]
+                if again:
+                    log.info("replay writer: a new replay server; resending %d acknowledged requests "
+                             "(numbers %d..%d) its checkpoint does not hold", len(again), again[0].number,
+                             again[-1].number)
+                self.resent_requests += len(again)
+                self._unconfirmed.clear()
+                self._unconfirmed_bytes = 0
+                self._pending = deque(sorted([*again, *self._pending], key=lambda r: r.number))
+                self._in_flight = sum(r.size for r in self._pending)
+            elif info.server_id == self._server_id:
+                self._trim(info.writer.durable_number)
+            self._server_id = info.server_id
+
+    def _on_ack(self, ack) -> bool:
+        """Book one ack (under the lock); False when it came from another server start
+        than the one met before the call (a restart between the two): reconnect."""
+        item = self._pending.popleft()
+        self._in_flight -= item.size
+        if not item.acked:
+            item.acked = True
+            self.acked_sequences += item.count
+            self.acked_keys.append((ack.first_key, ack.count))
+        self.duplicates += ack.count if ack.duplicate else 0
+        if self.max_unconfirmed_bytes and item.number > ack.durable_number:
+            self._unconfirmed.append(item)
+            self._unconfirmed_bytes += item.size
+        self._trim(ack.durable_number)
+        self._cond.notify_all()
+        return not ack.server_id or ack.server_id == self._server_id
+
     def _run(self) -> None:
         delays = None
         while True:
-            with self._cond:
-                if self._closed and not self._pending:
-                    return
-                # A fresh queue per call: the old call's request iterator may still hold
-                # the previous one; unacknowledged requests go first, in order.
-                q = queue.Queue()
-                for request, _, _ in self._pending:
-                    q.put(request)
-                old, self._queue = self._queue, q
-                if self._closed:
-                    q.put(_END)
-            old.put(_END)
-            # Requests queued on the old queue after the copy were also appended to
-            # _pending under the lock, so they are already in q.
             try:
+                with self._cond:
+                    if self._closed and (not self._pending or self._detached):
+                        return
+                self._meet_server()
+                with self._cond:
+                    if self._detached:
+                        return
+                    # A fresh queue per call: the old call's request iterator may still hold
+                    # the previous one; unacknowledged requests go first, in order.
+                    q = queue.Queue()
+                    for item in self._pending:
+                        q.put(item.data)
+                    old, self._queue = self._queue, q
+                    if self._closed:
+                        q.put(_END)
+                old.put(_END)
+                # Requests queued on the old queue after the copy were also appended to
+                # _pending under the lock, so they are already in q.
                 self._call = self._client._insert(self._requests(q))
+                moved = False
                 for ack in self._call:
                     with self._cond:
-                        _, count, size = self._pending.popleft()
-                        self._in_flight -= size
-                        self.acked_sequences += count
-                        self.duplicates += ack.count if ack.duplicate else 0
-                        self.acked_keys.append((ack.first_key, ack.count))
-                        self._cond.notify_all()
+                        moved = not self._on_ack(ack)
                     delays = None
+                    if moved:
+                        self._call.cancel()
+                        break
+                if moved:
+                    continue
                 with self._cond:  # the call ended after our _END
-                    if self._pending:
+                    if self._pending and not self._detached:
                         self._error = RuntimeError(f"replay writer: stream ended with {len(self._pending)} "
                                                    "requests unacknowledged")
                     self._cond.notify_all()
                 return
             except grpc.RpcError as err:
-                if err.code() == grpc.StatusCode.CANCELLED and self._closed:
+                if err.code() == grpc.StatusCode.CANCELLED and (self._closed or self._detached):
                     return
                 if grpc_common.is_retryable(err):
                     delays = delays or iter(grpc_common.backoff_delays(self._client.retries))
@@ -345,7 +502,6 @@ class ReplayWriter:
                     self._error = err
                     self._cond.notify_all()
                 return
-
 
 
 class SampleIterator:

@@ -21,6 +21,9 @@ class ReplayMetrics:
         self.duplicates = Counter(p + "duplicate_sequences",
                                   "Sequences of resent inserts recognised by their idempotency key, not stored again.",
                                   ["table"], registry=r)
+        self.writer_gaps = Gauge(p + "writer_gaps",
+                                 "Numbered requests below their writer's newest stored one that were never stored: "
+                                 "lost unless the writer resends them.", ["table"], registry=r)
         self.sampled = Counter(p + "sampled_sequences", "Sequences sampled.", ["table"], registry=r)
         self.inserted_bytes = Counter(p + "inserted_bytes", "Payload bytes inserted.", ["table"], registry=r)
         self.sampled_bytes = Counter(p + "sampled_bytes", "Payload bytes sampled.", ["table"], registry=r)

@@ -10,6 +10,7 @@ import queue
 import re
 import threading
 import time
+import uuid
 
 import grpc
 
@@ -47,6 +48,7 @@ class ServerConfig:
     token: str | None = None
     tls_cert: str | None = None
     tls_key: str | None = None
+    plaintext: bool = False  # serve a non-loopback host without TLS (a trusted network)
     checkpoint_dir: str | None = None
     checkpoint_interval_s: float = 0.0  # 0: only on request and at shutdown
     checkpoint_keep: int = 2
@@ -225,16 +227,21 @@ class ReplayServicer:
             self._wait_failed(context, table, err)
             return None
         m, name = self._s.metrics, table.name
+        durable = table.durable_number(request.writer_id, self._s.persistent) if request.writer_id else 0
         if duplicate:
             m.duplicates.labels(name).inc(count)
-            return replay_pb2.InsertResponse(first_key=first_key, count=count, table_size=size, duplicate=True)
+            return replay_pb2.InsertResponse(first_key=first_key, count=count, table_size=size, duplicate=True,
+                                             durable_number=durable, server_id=self._s.server_id)
         m.inserted.labels(name).inc(count)
         m.inserted_bytes.labels(name).inc(count * spec.sequence_nbytes)
         m.size.labels(name).set(size)
         m.cursor.labels(name).set(table.limiter.cursor)
         m.blocked.labels(name, "insert").inc(waited)
         m.insert_latency.labels(name).observe(time.perf_counter() - started)
-        return replay_pb2.InsertResponse(first_key=first_key, count=count, table_size=size)
+        if request.writer_id:
+            m.writer_gaps.labels(name).set(table.writers.gaps)
+        return replay_pb2.InsertResponse(first_key=first_key, count=count, table_size=size, durable_number=durable,
+                                         server_id=self._s.server_id)
 
     @staticmethod
     def _spec_for(table: Table, request: InsertMessage) -> tuple[TableSpec, bool]:
@@ -299,7 +306,7 @@ class ReplayServicer:
     def Info(self, request: replay_pb2.InfoRequest, context) -> replay_pb2.InfoResponse:
         self._check_parsed(request, context)
         tables = [self._table(request.table, context)] if request.table else list(self._s.tables.values())
-        return replay_pb2.InfoResponse(tables=[table_info(t.info()) for t in tables])
+        return replay_pb2.InfoResponse(tables=[self._s.info(t, request.writer_id) for t in tables])
 
     def Checkpoint(self, request: replay_pb2.CheckpointRequest, context) -> replay_pb2.CheckpointResponse:
         self._check_parsed(request, context)
@@ -339,6 +346,7 @@ def default_memory_budget() -> int:
 def table_info(d: dict) -> replay_pb2.TableInfo:
     lim, stats = d["rate_limiter"], d["stats"]
     info = replay_pb2.TableInfo(
+        writers=d["writers"], writer_gaps=d["writer_gaps"],
         name=d["name"], max_size=d["max_size"], size=d["size"], inserts=d["inserts"], samples=d["samples"],
         first_key=d["first_key"], inserted_bytes=stats.inserted_bytes, sampled_bytes=stats.sampled_bytes,
         checkpoints=stats.checkpoints, last_checkpoint_path=stats.last_checkpoint_path,
@@ -360,7 +368,7 @@ class ReplayServer:
 
     def __init__(self, config: ServerConfig):
         self.config = config
-        grpc_common.check_bind(config.host, config.token)
+        grpc_common.check_bind(config.host, config.token, bool(config.tls_cert), config.plaintext)
         if bool(config.tls_cert) != bool(config.tls_key):
             raise ValueError("TLS needs both a certificate and a key")
         self.metrics = ReplayMetrics()
@@ -391,8 +399,10 @@ class ReplayServer:
             self.metrics.size.labels(name).set(table.size)
             self.metrics.max_size.labels(name).set(table.max_size)
             self.metrics.cursor.labels(name).set(table.limiter.cursor)
+            self.metrics.writer_gaps.labels(name).set(table.writers.gaps)
         self._grpc: grpc.Server | None = None
         self._health = None
+        self.server_id = uuid.uuid4().hex
         self.stopping = threading.Event()
         self._ticker: threading.Thread | None = None
         self.port: int | None = None
@@ -440,7 +450,7 @@ class ReplayServer:
                 cfg.token, on_reject=lambda _method: self.metrics.rejected.labels("unauthenticated").inc()))
         self._grpc = grpc.server(
             ThreadPoolExecutor(max_workers=cfg.workers, thread_name_prefix="replay-rpc"),
-            interceptors=interceptors, options=grpc_common.channel_options(cfg.max_message_bytes),
+            interceptors=interceptors, options=grpc_common.server_options(cfg.max_message_bytes),
             maximum_concurrent_rpcs=cfg.workers,
         )
         self._grpc.add_generic_rpc_handlers((ReplayServicer(self).handlers(),))
@@ -454,16 +464,43 @@ class ReplayServer:
             raise OSError(f"cannot bind {address}")
         self._grpc.start()
 
+    @property
+    def persistent(self) -> bool:
+        """Whether acknowledged inserts become durable on their own: checkpoints at an
+        interval. Without, a writer is told its inserts need no resend once stored (it
+        could not keep them until a checkpoint that only a request or the stop makes)."""
+        return self.checkpointer is not None and self.config.checkpoint_interval_s > 0
+
+    def info(self, table: Table, writer_id: str = "") -> replay_pb2.TableInfo:
+        info = table_info(table.info())
+        info.server_id = self.server_id
+        account = table.writers.account(writer_id) if writer_id else None
+        if writer_id:
+            info.writer.writer_id = writer_id
+            info.writer.durable_number = table.durable_number(writer_id, self.persistent)
+        if account is not None:
+            w = info.writer
+            w.requests, w.sequences, w.highest = account.requests, account.sequences, account.highest
+            w.floor, w.gaps = account.floor, account.gaps
+        return info
+
+    def writer_accounts(self) -> dict[str, dict[str, dict[str, int]]]:
+        """Per table, per writer: requests and sequences stored, highest number, gaps."""
+        return {name: {w: {"requests": a.requests, "sequences": a.sequences, "highest": a.highest, "gaps": a.gaps}
+                       for w, a in t.writers.accounts().items()}
+                for name, t in self.tables.items()}
+
     def checkpoint_table(self, table: Table) -> replay_pb2.TableInfo:
         started = time.monotonic()
         path, meta = self.checkpointer.save(table)
+        table.mark_durable(meta["writers"])
         self._saved_at[table.name] = (meta["inserts"], meta["samples"])
         table.stats.checkpoints += 1
         table.stats.last_checkpoint_path = str(path)
         self.metrics.checkpoints.labels(table.name).inc()
         self.metrics.checkpoint_duration.labels(table.name).observe(time.monotonic() - started)
         self.metrics.last_checkpoint.labels(table.name).set(meta["created_unix"])
-        info = table_info(table.info())
+        info = self.info(table)
         # Counters as stored in the file, not as they are now (samples went on meanwhile).
         info.size, info.inserts, info.samples = meta["size"], meta["inserts"], meta["samples"]
         info.first_key = meta["inserts"] - meta["size"]

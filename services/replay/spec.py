@@ -157,7 +157,7 @@ def sequence_spec(
         FieldSpec("valid", "bool", (T,)),
         FieldSpec("h0_agents", "float32", (N, hidden)),
         FieldSpec("h0_critic", "float32", (critic_hidden,)),
-        FieldSpec("param_version", "int64", (), low=0),
+        FieldSpec("param_version", "int32", (), low=0),
     ))
 
 

@@ -10,7 +10,7 @@ from __future__ import annotations
 from collections import OrderedDict
 from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 import threading
 import time
 
@@ -48,47 +48,126 @@ class Stats:
     last_checkpoint_path: str = ""
 
 
-class WriterLog:
-    """Per writer, the number of its last stored request and the first keys of its newest
-    ones: what makes resent inserts exactly-once. Bounded: the least recently seen writers
-    are forgotten first (a writer lives for an actor's life; a run has a few hundred)."""
+@dataclass
+class WriterAccount:
+    """What one writer's numbered requests did. Each number is stored at most once, so the
+    numbers below `highest` that were never stored are exactly highest - requests: the
+    gaps, sent (or acknowledged by a server that then crashed) and not stored."""
+    floor: int = 0  # every number <= floor was stored (or given up on; see WriterLog)
+    above: dict[int, int] = field(default_factory=dict)  # stored numbers > floor -> first key
+    recent: OrderedDict[int, int] = field(default_factory=OrderedDict)  # newest stored -> first key
+    given_up: OrderedDict[int, None] = field(default_factory=OrderedDict)  # <= floor, never stored
+    highest: int = 0
+    requests: int = 0
+    sequences: int = 0
 
-    def __init__(self, max_writers: int = 4096, window: int = 64):
-        self.max_writers, self.window = max_writers, window
-        self._log: OrderedDict[str, tuple[int, OrderedDict[int, int]]] = OrderedDict()
+    @property
+    def gaps(self) -> int:
+        return self.highest - self.requests
+
+    def to_json(self) -> dict:
+        return {"floor": self.floor, "above": [[n, k] for n, k in self.above.items()],
+                "recent": [[n, k] for n, k in self.recent.items()], "given_up": list(self.given_up),
+                "highest": self.highest, "requests": self.requests, "sequences": self.sequences}
+
+    @classmethod
+    def from_json(cls, data) -> "WriterAccount":
+        if isinstance(data, list):  # v1 checkpoints: [last stored number, [[number, first key], ...]]
+            last, recent = data
+            return cls(floor=int(last), recent=OrderedDict((int(n), int(k)) for n, k in recent),
+                       highest=int(last), requests=int(last))
+        return cls(floor=int(data["floor"]), above={int(n): int(k) for n, k in data["above"]},
+                   recent=OrderedDict((int(n), int(k)) for n, k in data["recent"]),
+                   given_up=OrderedDict((int(n), None) for n in data["given_up"]),
+                   highest=int(data["highest"]), requests=int(data["requests"]), sequences=int(data["sequences"]))
+
+
+class WriterLog:
+    """Per writer, which of its numbered requests were stored: what makes resent inserts
+    exactly-once, in any order. A number is a duplicate only if it was stored: every number
+    up to a writer's `floor` was, and the stored ones above it are kept one by one, so
+    requests that overtake each other (several streams, a resend after a reconnect) are
+    all stored once. A gap that stays open while `window` later numbers are stored is given
+    up on (the floor moves past it, the number is remembered as never stored, up to
+    `given_up` of them: a resend that late is still stored, at-least-once beyond that).
+    Bounded in writers: the least recently seen are forgotten first (a writer lives for an
+    actor's life; a run has a few hundred)."""
+
+    def __init__(self, max_writers: int = 4096, window: int = 1024, recent: int = 64, given_up: int = 4096):
+        self.max_writers, self.window, self.recent, self.max_given_up = max_writers, window, recent, given_up
+        self._log: OrderedDict[str, WriterAccount] = OrderedDict()
 
     def seen(self, key: tuple[str, int] | None) -> int | None:
         """The earlier first key (0 if too old to remember) when `key` was stored, else None."""
         if not key or not key[0]:
             return None
-        entry = self._log.get(key[0])
-        if entry is None or key[1] > entry[0]:
+        account = self._log.get(key[0])
+        number = key[1]
+        if account is None or number in account.given_up:
             return None
-        return entry[1].get(key[1], 0)
+        if number in account.above:
+            return account.above[number]
+        if number <= account.floor:
+            return account.recent.get(number, 0)
+        return None
 
-    def record(self, key: tuple[str, int] | None, first_key: int) -> None:
+    def record(self, key: tuple[str, int] | None, first_key: int, count: int = 0) -> None:
         if not key or not key[0]:
             return
         writer, number = key
-        _, recent = self._log.pop(writer, (0, OrderedDict()))
-        recent[number] = first_key
-        while len(recent) > self.window:
-            recent.popitem(last=False)
-        self._log[writer] = (number, recent)
+        account = self._log.pop(writer, None) or WriterAccount()
+        self._log[writer] = account
+        account.requests += 1
+        account.sequences += count
+        account.highest = max(account.highest, number)
+        account.recent[number] = first_key
+        while len(account.recent) > self.recent:
+            account.recent.popitem(last=False)
+        if number in account.given_up:  # given up on as lost, and stored after all
+            del account.given_up[number]
+        elif number > account.floor:
+            account.above[number] = first_key
+        self._advance(account)
         while len(self._log) > self.max_writers:
             self._log.popitem(last=False)
+
+    def _advance(self, account: WriterAccount) -> None:
+        while True:
+            while account.floor + 1 in account.above:
+                account.floor += 1
+                del account.above[account.floor]
+            if len(account.above) <= self.window:
+                return
+            account.floor += 1  # the lowest gap: not in `above`, by the loop before
+            account.given_up[account.floor] = None
+            while len(account.given_up) > self.max_given_up:
+                account.given_up.popitem(last=False)
+
+    def floor(self, writer: str) -> int:
+        account = self._log.get(writer)
+        return 0 if account is None else account.floor
+
+    def account(self, writer: str) -> WriterAccount | None:
+        return self._log.get(writer)
+
+    def accounts(self) -> dict[str, WriterAccount]:
+        return dict(self._log)
+
+    @property
+    def gaps(self) -> int:
+        return sum(a.gaps for a in self._log.values())
 
     def __len__(self) -> int:
         return len(self._log)
 
     def to_json(self) -> dict:
-        return {w: [last, [[n, k] for n, k in recent.items()]] for w, (last, recent) in self._log.items()}
+        return {w: a.to_json() for w, a in self._log.items()}
 
     @classmethod
     def from_json(cls, data: Mapping) -> "WriterLog":
         out = cls()
-        for writer, (last, recent) in data.items():
-            out._log[writer] = (int(last), OrderedDict((int(n), int(k)) for n, k in recent))
+        for writer, entry in data.items():
+            out._log[writer] = WriterAccount.from_json(entry)
         return out
 
 
@@ -117,6 +196,9 @@ class Table:
         # (tests wait on it instead of sleeping and hoping the call has got there).
         self.waiting = {"insert": 0, "sample": 0}
         self.writers = WriterLog()
+        # Per writer, the floor of its numbers in the newest checkpoint on disk: what a
+        # writer may stop keeping for a resend (services/replay/client.py).
+        self.durable: dict[str, int] = {}
         if spec is not None:
             self._allocate(spec)
 
@@ -213,7 +295,7 @@ class Table:
             self.size = min(self.max_size, self.size + count)
             self.stats.inserted_bytes += count * self.spec.sequence_nbytes
             self.stats.insert_blocked_s += waited
-            self.writers.record(idempotency, first_key)
+            self.writers.record(idempotency, first_key, count)
             self._cond.notify_all()
             return first_key, self.size, waited, False
 
@@ -264,6 +346,7 @@ class Table:
                                                  "insert_waiting": self.waiting["insert"],
                                                  "sample_waiting": self.waiting["sample"]},
             "stats": Stats(**vars(self.stats)),
+            "writers": len(self.writers), "writer_gaps": self.writers.gaps,
         }
 
     # -- checkpoints ---------------------------------------------------------------
@@ -367,7 +450,23 @@ class Table:
             if "rng" in state:
                 self._rng.bit_generator.state = state["rng"]
             self.writers = WriterLog.from_json(state.get("writers", {}))
+            self.durable = {w: a.floor for w, a in self.writers.accounts().items()}
             self._cond.notify_all()
+
+    def mark_durable(self, writers: Mapping) -> None:
+        """A checkpoint holding `writers` (its WriterLog.to_json) is on disk."""
+        floors = {w: WriterAccount.from_json(entry).floor for w, entry in writers.items()}
+        with self._cond:
+            for w, floor in floors.items():
+                self.durable[w] = max(floor, self.durable.get(w, 0))
+            for w in [w for w in self.durable if self.writers.account(w) is None]:
+                del self.durable[w]  # forgotten by the bounded log
+
+    def durable_number(self, writer: str, persistent: bool) -> int:
+        """The writer's numbers up to this one need no resend: in a checkpoint on disk, or,
+        for a server that keeps none (a restart loses the table anyway), stored."""
+        with self._cond:
+            return self.durable.get(writer, 0) if persistent else self.writers.floor(writer)
 
     def close(self) -> None:
         """Wake every waiting caller so the server can shut down."""

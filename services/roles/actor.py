@@ -27,7 +27,7 @@ from decadqn_core.acting import epsilon
 from decadqn_core.envs import make_env
 from decadqn_core.rollout import episode_summary, init_carry, make_rollout
 from decadqn_core.update import build, critic_hidden_size
-from services.launch import run_config as RC
+from services import run_config as RC
 from services.params.client import VariableClient
 from services.replay.client import ReplayClient
 from services.roles.role_base import Worker, role_logger
@@ -59,11 +59,13 @@ class ActorLoop(Worker):
         self.rollouts = 0
         self.env_steps = 0  # this incarnation's
         self.inserted = 0
-        self.lost = 0  # sequences of requests that a replay crash swallowed unacknowledged
+        self.lost = 0  # sequences sent that no replay acknowledged before this actor gave up on them
         self.global_inserts = 0
         self.param_version = -1
         self.state = "starting"
         self._client = self._writer = None
+        self._last_writer: dict = {}
+        self._handover = None  # a failed writer's numbering and unsent/undurable requests, for the next
         self.metrics = metrics  # services.metrics.ServedMetrics of this actor, or None
 
     # -- setup ---------------------------------------------------------------------
@@ -101,9 +103,13 @@ class ActorLoop(Worker):
         # At most two rollouts unacknowledged: a rate-limited replay holds the actor back
         # instead of letting it run ahead with ever staler parameters. The spec goes with the
         # first request, so a table started without one adopts it and a different one is refused.
+        # A writer that carries on where the failed one stopped: same id and numbers, so what
+        # it resends (never acknowledged, or acknowledged by a replay that crashed before its
+        # checkpoint) is stored exactly once.
         writer = client.writer(max_in_flight_bytes=2 * request_bytes + 4096, timeout=_INSERT_WAIT_S,
-                               spec=self.table_spec)
-        self._writer, self._sent_on_writer = writer, 0
+                               spec=self.table_spec, max_unconfirmed_bytes=self.sc.replay_resend_bytes,
+                               resume=self._handover)
+        self._writer, self._handover = writer, None
 
     def _first_connect(self) -> None:
         deadline = time.monotonic() + self.sc.reconnect_timeout_s
@@ -203,7 +209,6 @@ class ActorLoop(Worker):
                 self._writer.append_batch(batch)
                 n = len(batch["valid"])
                 self.inserted += n
-                self._sent_on_writer += n
                 self._note_acks(n)
                 return
             except grpc.RpcError as err:
@@ -213,7 +218,7 @@ class ActorLoop(Worker):
                 failure = err.code().name
             except (RuntimeError, TimeoutError) as err:  # the stream ended with requests unacknowledged
                 failure = str(err)
-            self._drop_replay()
+            self._detach_replay()
             if self.stopping.is_set():
                 return
             if time.monotonic() > deadline:
@@ -222,15 +227,31 @@ class ActorLoop(Worker):
             self.log.warning("replay stream failed (%s); reconnecting", failure)
             time.sleep(0.5)
 
-    def _drop_replay(self) -> None:
-        writer = self._writer
-        if writer is not None:
-            self._close_writer()
-            # Requests the server never acknowledged are dropped, never resent halfway.
-            self.lost += max(0, self._sent_on_writer - writer.acked_sequences)
+    def _detach_replay(self) -> None:
+        """A stream that failed for good: keep what its writer holds for the next one."""
+        if self._writer is not None:
+            self._handover = self._writer.detach()
         if self._client is not None:
             self._client.close()
         self._client = self._writer = None
+
+    def _drop_replay(self) -> None:
+        """The actor stops: what no replay acknowledged by now is lost, and counted."""
+        writer = self._writer
+        if writer is not None:
+            self._close_writer()
+            self._note_writer(writer.writer_id, writer.acked_sequences)
+        elif self._handover is not None:
+            self._note_writer(self._handover.numbering.writer_id, self._handover.acked_sequences)
+            self._handover = None
+        if self._client is not None:
+            self._client.close()
+        self._client = self._writer = None
+
+    def _note_writer(self, writer_id: str, acked: int) -> None:
+        self.lost = max(0, self.inserted - acked)
+        if self.lost:
+            self.log.warning("%d sequences sent were never acknowledged (writer %s)", self.lost, writer_id)
 
     def _note_acks(self, sent: int) -> None:
         # Our own rollout counts before its ack arrives (the fused trainer counts a rollout's
@@ -250,6 +271,8 @@ class ActorLoop(Worker):
             # Blocked by the rate limiter or a dead replay: drop what is unacknowledged.
             self.log.info("closing the replay stream: %s", err)
             writer.__exit__(RuntimeError, None, None)
+        self._last_writer = {"writer_id": writer.writer_id, "acked": writer.acked_sequences,
+                             "resent": writer.resent_requests, "unconfirmed_bytes": 0}
 
     # -- driver side ---------------------------------------------------------------
     def drain(self) -> list[dict]:
@@ -258,11 +281,26 @@ class ActorLoop(Worker):
             self._stats.clear()
         return rows
 
+    def _writer_status(self) -> dict:
+        """This incarnation's writer: its id, the sequences replay acknowledged, the requests
+        it resent to a restarted replay (the driver's summary sets these against replay's
+        stored count, per writer)."""
+        writer, handover = self._writer, self._handover
+        if writer is not None:
+            return {"writer_id": writer.writer_id, "acked": writer.acked_sequences,
+                    "resent": writer.resent_requests, "unconfirmed_bytes": writer.unconfirmed_bytes}
+        if handover is not None:
+            return {"writer_id": handover.numbering.writer_id, "acked": handover.acked_sequences,
+                    "resent": handover.resent_requests,
+                    "unconfirmed_bytes": sum(r.size for r in handover.unconfirmed)}
+        return dict(self._last_writer)
+
     def status(self) -> dict:
         return {
             "index": self.index, "state": self.state, "error": self.error, "finished": self.finished,
             "incarnation": self.incarnation, "rollouts": self.rollouts, "env_steps": self.env_steps,
             "inserted": self.inserted, "lost": self.lost, "global_inserts": self.global_inserts,
+            **self._writer_status(),
             "param_version": self.param_version,
             "param_fetches": self.params.fetches, "param_errors": self.params.errors, "pid": os.getpid(),
         }

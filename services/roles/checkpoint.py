@@ -24,9 +24,20 @@ log = logging.getLogger(__name__)
 
 FORMAT = "decadqn-learner-checkpoint"
 # v2: the state is a msgpack body stored beside its sha256, so a flipped bit is found at
-# load instead of training on from corrupt parameters. v1 files (no checksum) still load.
-VERSION = 2
-_READABLE = (1, 2)
+# load instead of training on from corrupt parameters. v3: the sha256 covers the header
+# (format, version) too, so a flipped version byte cannot make the file read as another
+# version. v1 (no checksum) and v2 files still load.
+VERSION = 3
+_READABLE = (1, 2, 3)
+_V1_KEYS = {"train", "key", "counters", "config"}
+
+
+def _checksum(version: int, body: bytes) -> str:
+    h = hashlib.sha256()
+    if version >= 3:
+        h.update(f"{FORMAT}\0{version}\0".encode())
+    h.update(body)
+    return h.hexdigest()
 _NAME = re.compile(r"^ckpt-(\d{10})\.msgpack$")
 
 
@@ -75,7 +86,7 @@ def save(directory: str | os.PathLike, train_state: Any, key: Any, counters: dic
         "counters": {k: int(v) for k, v in counters.items()},
         "config": config_yaml,
     })
-    payload = {"format": FORMAT, "version": VERSION, "sha256": hashlib.sha256(body).hexdigest(), "body": body}
+    payload = {"format": FORMAT, "version": VERSION, "sha256": _checksum(VERSION, body), "body": body}
     final = write_atomic(d / f"ckpt-{step:010d}.msgpack", serialization.msgpack_serialize(payload), durable=True)
     for old in list_checkpoints(d)[:-keep]:
         old.unlink(missing_ok=True)
@@ -96,12 +107,18 @@ def load(path: str | os.PathLike, train_template: Any) -> tuple[Any, np.ndarray,
         raise CheckpointError(f"{path}: not a {FORMAT} v{'/v'.join(map(str, _READABLE))} file")
     if payload["version"] >= 2:
         body = payload.get("body")
-        if not isinstance(body, bytes) or hashlib.sha256(body).hexdigest() != payload.get("sha256"):
+        if not isinstance(body, bytes) or _checksum(payload["version"], body) != payload.get("sha256"):
             raise CheckpointError(f"{path}: checksum mismatch (sha256 of the state differs from the stored one)")
         try:
             payload = serialization.msgpack_restore(body)
         except (ValueError, TypeError, KeyError) as err:
             raise CheckpointError(f"{path}: state body is not msgpack: {err}") from err
+    elif set(payload) - {"format", "version"} != _V1_KEYS:
+        # Not what a v1 writer wrote (a later file whose version was damaged, say): corrupt,
+        # to be set aside, not a checkpoint "of other networks" that stops the learner.
+        raise CheckpointError(f"{path}: says v1 but holds {sorted(set(payload) - {'format', 'version'})}")
+    if not isinstance(payload, dict) or not _V1_KEYS <= set(payload):
+        raise CheckpointError(f"{path}: the state lacks {sorted(_V1_KEYS - set(payload or {}))}")
     try:
         train = serialization.from_state_dict(train_template, payload["train"])
     except (ValueError, KeyError, TypeError) as err:

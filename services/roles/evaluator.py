@@ -18,7 +18,7 @@ from decadqn_core.envs import make_env
 from decadqn_core.fused import eval_key
 from decadqn_core.rollout import make_evaluate, make_test, random_keys
 from decadqn_core.update import build
-from services.launch import run_config as RC
+from services import run_config as RC
 from services.params.client import VariableClient
 from services.roles.role_base import Worker, role_logger
 

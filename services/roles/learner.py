@@ -31,7 +31,7 @@ from decadqn_core import config as C
 from decadqn_core.envs import make_env
 from decadqn_core.fused import scans
 from decadqn_core.update import build
-from services.launch import run_config as RC
+from services import run_config as RC
 from services.params.server import ParameterServer
 from services.replay.client import ReplayClient
 from services.roles import checkpoint as ckpt

@@ -14,7 +14,7 @@ import time
 import ray
 
 from decadqn_core import config as C
-from services.launch import run_config as RC
+from services import run_config as RC
 from services.roles.role_base import jax_env
 from services.rpc.addresses import REGISTRY_NAME, Registry, previous_port, registry, resolver
 
@@ -116,7 +116,7 @@ class ReplayRole:
 
     def stop(self, timeout: float = 60.0) -> dict:
         self.host.stop()
-        return {"status": self.host.info(), "data": None}
+        return {"status": self.host.info(writers=True), "data": None}
 
 
 def _ask(call, timeout: float):

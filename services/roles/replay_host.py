@@ -11,7 +11,7 @@ from __future__ import annotations
 import os
 
 from decadqn_core import config as C
-from services.launch import run_config as RC
+from services import run_config as RC
 from services.replay.server import ReplayServer, ServerConfig, TableConfig
 from services.replay.spec import TableSpec
 from services.roles.role_base import role_logger
@@ -49,11 +49,13 @@ class ReplayHost:
             # linger_s, so the final fill and counters are scraped.
             self.metrics = M.serve_registry(cfg, metrics_name, self.server.metrics.registry, "replay")
 
-    def info(self) -> dict:
+    def info(self, writers: bool = False) -> dict:
+        """The table's counters; writers: also every writer's account (for the run's summary)."""
         d = next(iter(self.server.tables.values())).info()
         return {"size": d["size"], "inserts": d["inserts"], "samples": d["samples"],
                 "cursor": d["rate_limiter"]["cursor"], "restored": self.restored, "address": self.address,
-                "pid": os.getpid()}
+                "pid": os.getpid(), "writer_gaps": d["writer_gaps"],
+                **({"writers": next(iter(self.server.writer_accounts().values()))} if writers else {})}
 
     def align_samples(self, consumed: int) -> int:
         change = next(iter(self.server.tables.values())).align_samples(consumed)

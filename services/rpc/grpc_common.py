@@ -42,6 +42,14 @@ def channel_options(max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES) -> list[
     ]
 
 
+def server_options(max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES) -> list[tuple[str, int]]:
+    """channel_options plus an exclusive port: gRPC turns SO_REUSEPORT on by default, and
+    then a second server asked for a live one's port gets it and the kernel splits new
+    connections between the two (a restarted replay would silently share its port with a
+    stale one instead of taking a free port)."""
+    return [*channel_options(max_message_bytes), ("grpc.so_reuseport", 0)]
+
+
 def load_token(token_file: str | os.PathLike | None = None, env: str = TOKEN_ENV) -> str | None:
     """The bearer token from token_file if given, else from the environment; None if neither.
     A token file that is given but missing or empty is an error, never "no auth"."""
@@ -64,15 +72,29 @@ def is_loopback(host: str) -> bool:
         return False  # a host name might resolve anywhere: treat it as public
 
 
-def check_bind(host: str, token: str | None) -> None:
-    """Refuse to expose an unauthenticated service beyond this machine."""
-    if not is_loopback(host) and not token:
+def split_host_port(address: str) -> tuple[str, str]:
+    """("host", "port") of "host:port" or "[v6]:port"; brackets stripped."""
+    host, _, port = address.rpartition(":")
+    return host.strip("[]"), port
+
+
+def check_bind(host: str, token: str | None, tls: bool = False, plaintext: bool = False) -> None:
+    """Refuse to expose a service beyond this machine without a token, or without TLS
+    unless `plaintext` says the network is trusted (the token travels in every call)."""
+    if is_loopback(host):
+        return
+    if not token:
         raise PermissionError(
             f"refusing to bind {host!r} (not a loopback address) without a token: "
             f"set {TOKEN_ENV} or pass --token-file"
         )
-    if not is_loopback(host):
-        log.warning("binding %s: use TLS unless the network is trusted, the token travels in every call", host)
+    if not tls and not plaintext:
+        raise PermissionError(
+            f"refusing to serve {host!r} (not a loopback address) in plaintext: the token and every "
+            "message would cross the network in clear. Give a TLS certificate and key (--tls-cert/--tls-key, "
+            "services.tls_cert/tls_key), or say the network is trusted (--plaintext, services.plaintext=true)")
+    if not tls:
+        log.warning("serving %s in plaintext (a trusted network, as configured): the token travels in clear", host)
 
 
 def host_port(host: str, port: int) -> str:

@@ -97,7 +97,8 @@ def run_cli(*args: str, env: dict | None = None, timeout: float = 120.0) -> subp
 
 
 def make_sequence(uid: int, spec: TableSpec = PAPER, seed: int | None = None) -> dict[str, np.ndarray]:
-    """A valid random sequence whose param_version is (uid << 32) | crc32(other fields)."""
+    """A valid random sequence whose param_version is its uid (>= 0, < 2**31) and whose
+    h0_agents[0, 0] is the low 24 bits of a crc32 of every other byte (exact as a float32)."""
     rng = np.random.default_rng(uid if seed is None else seed)
     seq = {}
     for f in spec.fields:
@@ -111,7 +112,8 @@ def make_sequence(uid: int, spec: TableSpec = PAPER, seed: int | None = None) ->
             seq[f.name] = rng.standard_normal(f.shape).astype(f.dtype)
         else:
             seq[f.name] = rng.integers(0, 256, f.shape).astype(f.dtype)
-    seq["param_version"] = np.int64((uid << 32) | _crc(seq))
+    seq["param_version"] = np.asarray(uid, spec["param_version"].np_dtype)
+    seq["h0_agents"].flat[0] = _crc(seq)
     return seq
 
 
@@ -119,8 +121,11 @@ def _crc(seq) -> int:
     crc = 0
     for name in sorted(seq):
         if name != "param_version":
-            crc = zlib.crc32(np.ascontiguousarray(seq[name]).tobytes(), crc)
-    return crc
+            data = np.array(seq[name])
+            if name == "h0_agents":
+                data.flat[0] = 0
+            crc = zlib.crc32(np.ascontiguousarray(data).tobytes(), crc)
+    return crc & 0xFFFFFF
 
 
 def check_batch(batch: dict[str, np.ndarray]) -> list[int]:
@@ -128,9 +133,9 @@ def check_batch(batch: dict[str, np.ndarray]) -> list[int]:
     uids = []
     for i in range(len(batch["param_version"])):
         seq = {name: a[i] for name, a in batch.items() if not name.startswith("_")}
-        tag = int(seq["param_version"])
-        assert tag & 0xFFFFFFFF == _crc(seq), f"sequence {tag >> 32} corrupted"
-        uids.append(tag >> 32)
+        uid = int(seq["param_version"])
+        assert int(seq["h0_agents"].flat[0]) == _crc(seq), f"sequence {uid} corrupted"
+        uids.append(uid)
     return uids
 
 

@@ -360,7 +360,7 @@ def test_a_run_with_more_actors_than_the_old_limit_serves_every_stream_at_once()
 
 
 def test_a_run_sizes_its_servers_for_its_actors():
-    from services.launch import run_config as RC
+    from services import run_config as RC
 
     sc = RC.ServicesConfig(num_actors=100)
     assert RC.replay_workers(sc) >= 2 * 100 + 1  # a stream per actor, twice while reconnecting, the learner's

@@ -87,7 +87,7 @@ def _cases():
             flat = batch["action"].reshape(-1)
             flat[rng.integers(0, flat.size)] = value
             add(_request(batch), INVALID, "action")
-    for value in (-1, -(2**62)):
+    for value in (-1, -(2**31)):
         batch = {n: x.copy() for n, x in base.items()}
         batch["param_version"][1] = value
         add(_request(batch), INVALID, "param_version")

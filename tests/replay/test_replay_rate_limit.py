@@ -151,4 +151,4 @@ def test_learner_can_wait_without_limit_for_min_size(tmp_path):
             f"the unlimited sampler ended: {result}\n{server.tail()}"
         client.insert(batch_of(range(3), SMALL), timeout=DONE_S)
         batch = _finished(t, result, "the unlimited sampler", server)
-        assert sorted(batch["param_version"] >> 32) == [0, 1, 2]
+        assert sorted(batch["param_version"]) == [0, 1, 2]

@@ -99,10 +99,19 @@ def test_token_comes_from_env_or_file(tmp_path, monkeypatch):
 
 
 @pytest.mark.subprocess
-def test_public_bind_needs_a_token(tmp_path):
+def test_public_bind_needs_a_token_and_tls_or_an_explicit_plaintext(tmp_path):
     result = run_cli("--host", "0.0.0.0", "--port", "0", "--no-auth")
     assert result.returncode == 2 and "without a token" in result.stderr
-    with ServerProcess("--host", "0.0.0.0", "--log-level", "WARNING", env={"DECADQN_TOKEN": "t0ken"}) as server:
+    # It served plaintext beyond loopback with only a warning.
+    result = run_cli("--host", "0.0.0.0", "--port", "0", env={"DECADQN_TOKEN": "t0ken"})
+    assert result.returncode == 2 and "in plaintext" in result.stderr and "--plaintext" in result.stderr
+    cert, key = _self_signed(tmp_path, "server")
+    with ServerProcess("--host", "0.0.0.0", "--tls-cert", cert, "--tls-key", key,
+                       env={"DECADQN_TOKEN": "t0ken"}) as server:
+        # With TLS on, no warning that suggests TLS (it made it hard to tell whether TLS was on).
+        assert "replay: tls" in server.output and "plaintext" not in server.output, server.output
+    with ServerProcess("--host", "0.0.0.0", "--plaintext", env={"DECADQN_TOKEN": "t0ken"}) as server:
+        assert "in plaintext (a trusted network" in server.output, server.output
         port = server.port
         with ReplayClient(f"127.0.0.1:{port}", token="t0ken", timeout=60) as client:
             assert client.info().size == 0
@@ -119,7 +128,7 @@ def test_tls_with_a_self_signed_certificate_and_health(tmp_path):
         assert "replay: tls, token auth" in server.output
         with ReplayClient(server.target, root_cert=cert, token="tls-token", timeout=60) as client:
             client.insert(batch_of([1, 2, 3], SMALL))
-            assert sorted(client.sample_batch(3)["param_version"] >> 32) == [1, 2, 3]
+            assert sorted(client.sample_batch(3)["param_version"]) == [1, 2, 3]
         with ReplayClient(f"localhost:{server.port}", root_cert=cert, token="tls-token", timeout=60) as client:
             assert client.info().size == 3
         for kwargs in ({}, {"root_cert": other_cert}):                # plaintext, or a CA it doesn't trust

@@ -19,7 +19,7 @@ import pytest
 from svc_helpers import REPO, SMOKE, free_port, read_rows, run_dirs, train_env
 
 from decadqn_core import config as C
-from services.launch import run_config as RC
+from services import run_config as RC
 
 # A safety net, not a speed check (the head fixture's start counts in the first test's time).
 # Where network namespaces can be made (root), test_multihost.py runs the same and more on

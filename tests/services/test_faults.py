@@ -26,7 +26,7 @@ from run_waits import wait_for as svc_wait_for
 from svc_helpers import smoke_cfg
 
 from decadqn_core.curves import RunDir
-from services.launch import run_config as RC
+from services import run_config as RC
 from services.launch.driver import DistributedRun, write_run_file
 from services.roles import checkpoint as ckpt
 from services.roles.learner import LearnerCore

@@ -3,6 +3,8 @@ config), are written atomically, and a restored learner continues exactly where 
 one would have."""
 from __future__ import annotations
 
+import hashlib
+
 from flax import serialization
 import jax
 import numpy as np
@@ -83,7 +85,7 @@ def test_restore_continues_exactly(trained, tmp_path):
 def test_checkpoint_holds_the_config_and_no_temporary_files(trained, tmp_path):
     path = trained.save(tmp_path)
     payload = serialization.msgpack_restore(path.read_bytes())
-    assert payload["format"] == ckpt.FORMAT and payload["version"] == 2
+    assert payload["format"] == ckpt.FORMAT and payload["version"] == 3
     body = serialization.msgpack_restore(payload["body"])
     assert yaml.safe_load(body["config"])["train"]["lr"] == trained.cfg.train.lr
     assert [p.name for p in tmp_path.iterdir()] == [path.name]
@@ -123,6 +125,36 @@ def test_a_flipped_bit_fails_the_checksum_and_the_file_is_set_aside(trained, tmp
     fresh = LearnerCore(trained.cfg)
     assert fresh.restore(tmp_path / "a") == older
     assert (newer.parent / (newer.name + ".corrupt")).exists()
+
+
+@pytest.mark.parametrize("version", [1, 2])
+def test_a_damaged_version_number_is_corruption_and_the_older_checkpoint_restores(trained, tmp_path, version):
+    """The checksum covered only the body: version 2 -> 1 read as a v1 file whose missing
+    keys raised CheckpointMismatch, never set aside, and the learner refused to start
+    although an older valid checkpoint was there. Now the header is inside the checksum."""
+    older = trained.save(tmp_path)
+    payload = serialization.msgpack_restore(older.read_bytes())
+    payload["version"] = version
+    newer = older.with_name("ckpt-9999999999.msgpack")
+    newer.write_bytes(serialization.msgpack_serialize(payload))
+    with pytest.raises(ckpt.CheckpointError) as err:
+        ckpt.load(newer, jax.device_get(trained.state))
+    assert not isinstance(err.value, ckpt.CheckpointMismatch)
+    fresh = LearnerCore(trained.cfg)
+    assert fresh.restore(tmp_path) == older and fresh.grad_steps == trained.grad_steps
+    assert (newer.parent / (newer.name + ".corrupt")).exists()
+
+
+def test_v2_and_v1_files_written_before_still_load(trained, tmp_path):
+    path = trained.save(tmp_path)
+    payload = serialization.msgpack_restore(path.read_bytes())
+    v2 = {**payload, "version": 2, "sha256": hashlib.sha256(payload["body"]).hexdigest()}
+    v1 = {"format": ckpt.FORMAT, "version": 1, **serialization.msgpack_restore(payload["body"])}
+    template = jax.device_get(trained.state)
+    for old in (v2, v1):
+        path.write_bytes(serialization.msgpack_serialize(old))
+        state, _key, counters, _cfg = ckpt.load(path, template)
+        assert states_equal(state, trained.state) and counters["grad_steps"] == trained.grad_steps
 
 
 def test_a_checkpoint_that_cannot_be_read_fails_the_restore_and_stays(trained, tmp_path):

@@ -40,7 +40,7 @@ from decadqn_core.envs import make_env
 from decadqn_core.fused import eval_key
 from decadqn_core.rollout import make_evaluate
 from decadqn_core.update import build
-from services.launch import run_config as RC
+from services import run_config as RC
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "core"))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "observability"))

@@ -30,7 +30,7 @@ from svc_helpers import REPO, SMOKE, read_rows, run_dirs, train_env
 from tls_certs import make_ca_and_server
 
 from decadqn_core import config as C
-from services.launch import run_config as RC
+from services import run_config as RC
 
 sys.path.insert(0, str(REPO / "deploy" / "netns"))
 from netns_cluster import NetnsCluster, remove_stale_clusters  # noqa: E402

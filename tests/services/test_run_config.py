@@ -8,7 +8,7 @@ from svc_helpers import smoke_cfg
 
 from decadqn_core import config as C
 from decadqn_core.fused import FusedTrainer
-from services.launch import run_config as RC
+from services import run_config as RC
 from services.replay.rate_limiter import RateLimiter
 
 pytestmark = pytest.mark.timeout(120)
@@ -83,3 +83,20 @@ def test_rate_limiter_lets_both_sides_finish(actors, overrides):
             assert drift <= RC.error_buffer(cfg, sc) + t.batch_size + spi * t.num_envs * actors
         turn += 1
     assert inserted == total and updates == target
+
+
+def test_the_paper_overcooked_runs_table_is_the_one_decadqn_replay_serves_for_it():
+    """`decadqn replay --spec overcooked-paper` made param_version int64 while a run writes
+    int32, so a run pointed at such a replay failed its preflight."""
+    from svc_helpers import REPO
+
+    from decadqn_core import presets
+    from decadqn_core.envs import make_env
+    from decadqn_core.update import build, critic_hidden_size
+    from services.replay.spec import overcooked_paper_spec
+    from services.roles.specs import table_spec
+
+    cfg = C.load(presets.resolve(str(REPO / "configs/paper/overcooked_v2_cramped_room.yaml")))
+    env = make_env(cfg.env)
+    run_spec = table_spec(cfg, env.spec, critic_hidden_size(build(cfg, env.spec)))
+    assert run_spec == overcooked_paper_spec(), (run_spec.to_dicts(), overcooked_paper_spec().to_dicts())

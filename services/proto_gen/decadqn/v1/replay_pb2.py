@@ -25,7 +25,7 @@ _sym_db = _symbol_database.Default()
 from services.proto_gen.decadqn.v1 import tensor_pb2 as decadqn_dot_v1_dot_tensor__pb2
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x17\x64\x65\x63\x61\x64qn/v1/replay.proto\x12\ndecadqn.v1\x1a\x17\x64\x65\x63\x61\x64qn/v1/tensor.proto\"m\n\tFieldSpec\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\r\n\x05\x64type\x18\x02 \x01(\t\x12\r\n\x05shape\x18\x03 \x03(\x03\x12\x10\n\x03low\x18\x04 \x01(\x01H\x00\x88\x01\x01\x12\x11\n\x04high\x18\x05 \x01(\x01H\x01\x88\x01\x01\x42\x06\n\x04_lowB\x07\n\x05_high\"2\n\tTableSpec\x12%\n\x06\x66ields\x18\x01 \x03(\x0b\x32\x15.decadqn.v1.FieldSpec\"\xfd\x01\n\rInsertRequest\x12\r\n\x05table\x18\x01 \x01(\t\x12\x35\n\x06\x66ields\x18\x02 \x03(\x0b\x32%.decadqn.v1.InsertRequest.FieldsEntry\x12#\n\x04spec\x18\x03 \x01(\x0b\x32\x15.decadqn.v1.TableSpec\x12\x12\n\ntimeout_ms\x18\x04 \x01(\r\x12\x11\n\twriter_id\x18\x05 \x01(\t\x12\x17\n\x0fsequence_number\x18\x06 \x01(\x04\x1a\x41\n\x0b\x46ieldsEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12!\n\x05value\x18\x02 \x01(\x0b\x32\x12.decadqn.v1.Tensor:\x02\x38\x01\"Y\n\x0eInsertResponse\x12\x11\n\tfirst_key\x18\x01 \x01(\x04\x12\r\n\x05\x63ount\x18\x02 \x01(\r\x12\x12\n\ntable_size\x18\x03 \x01(\x04\x12\x11\n\tduplicate\x18\x04 \x01(\x08\"[\n\rSampleRequest\x12\r\n\x05table\x18\x01 \x01(\t\x12\x12\n\nbatch_size\x18\x02 \x01(\r\x12\x13\n\x0bnum_batches\x18\x03 \x01(\x04\x12\x12\n\ntimeout_ms\x18\x04 \x01(\r\"\xad\x01\n\x0eSampleResponse\x12\x36\n\x06\x66ields\x18\x01 \x03(\x0b\x32&.decadqn.v1.SampleResponse.FieldsEntry\x12\x0c\n\x04keys\x18\x02 \x03(\x04\x12\x12\n\ntable_size\x18\x03 \x01(\x04\x1a\x41\n\x0b\x46ieldsEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12!\n\x05value\x18\x02 \x01(\x0b\x32\x12.decadqn.v1.Tensor:\x02\x38\x01\"\xf9\x01\n\x0fRateLimiterInfo\x12\x10\n\x08min_size\x18\x01 \x01(\x04\x12\x1a\n\x12samples_per_insert\x18\x02 \x01(\x01\x12\x14\n\x0c\x65rror_buffer\x18\x03 \x01(\x01\x12\x0e\n\x06\x63ursor\x18\x04 \x01(\x01\x12\x10\n\x08min_diff\x18\x05 \x01(\x01\x12\x10\n\x08max_diff\x18\x06 \x01(\x01\x12\x1e\n\x16insert_blocked_seconds\x18\x07 \x01(\x01\x12\x1e\n\x16sample_blocked_seconds\x18\x08 \x01(\x01\x12\x16\n\x0einsert_waiting\x18\t \x01(\r\x12\x16\n\x0esample_waiting\x18\n \x01(\r\"\xa8\x02\n\tTableInfo\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\x10\n\x08max_size\x18\x02 \x01(\x04\x12\x0c\n\x04size\x18\x03 \x01(\x04\x12\x0f\n\x07inserts\x18\x04 \x01(\x04\x12\x0f\n\x07samples\x18\x05 \x01(\x04\x12\x16\n\x0einserted_bytes\x18\x06 \x01(\x04\x12\x15\n\rsampled_bytes\x18\x07 \x01(\x04\x12#\n\x04spec\x18\x08 \x01(\x0b\x32\x15.decadqn.v1.TableSpec\x12\x31\n\x0crate_limiter\x18\t \x01(\x0b\x32\x1b.decadqn.v1.RateLimiterInfo\x12\x13\n\x0b\x63heckpoints\x18\n \x01(\x04\x12\x1c\n\x14last_checkpoint_path\x18\x0b \x01(\t\x12\x11\n\tfirst_key\x18\x0c \x01(\x04\"\x1c\n\x0bInfoRequest\x12\r\n\x05table\x18\x01 \x01(\t\"5\n\x0cInfoResponse\x12%\n\x06tables\x18\x01 \x03(\x0b\x32\x15.decadqn.v1.TableInfo\"\"\n\x11\x43heckpointRequest\x12\r\n\x05table\x18\x01 \x01(\t\";\n\x12\x43heckpointResponse\x12%\n\x06tables\x18\x01 \x03(\x0b\x32\x15.decadqn.v1.TableInfo2\x9f\x02\n\rReplayService\x12\x43\n\x06Insert\x12\x19.decadqn.v1.InsertRequest\x1a\x1a.decadqn.v1.InsertResponse(\x01\x30\x01\x12\x41\n\x06Sample\x12\x19.decadqn.v1.SampleRequest\x1a\x1a.decadqn.v1.SampleResponse0\x01\x12\x39\n\x04Info\x12\x17.decadqn.v1.InfoRequest\x1a\x18.decadqn.v1.InfoResponse\x12K\n\nCheckpoint\x12\x1d.decadqn.v1.CheckpointRequest\x1a\x1e.decadqn.v1.CheckpointResponseb\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x17\x64\x65\x63\x61\x64qn/v1/replay.proto\x12\ndecadqn.v1\x1a\x17\x64\x65\x63\x61\x64qn/v1/tensor.proto\"m\n\tFieldSpec\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\r\n\x05\x64type\x18\x02 \x01(\t\x12\r\n\x05shape\x18\x03 \x03(\x03\x12\x10\n\x03low\x18\x04 \x01(\x01H\x00\x88\x01\x01\x12\x11\n\x04high\x18\x05 \x01(\x01H\x01\x88\x01\x01\x42\x06\n\x04_lowB\x07\n\x05_high\"2\n\tTableSpec\x12%\n\x06\x66ields\x18\x01 \x03(\x0b\x32\x15.decadqn.v1.FieldSpec\"\xfd\x01\n\rInsertRequest\x12\r\n\x05table\x18\x01 \x01(\t\x12\x35\n\x06\x66ields\x18\x02 \x03(\x0b\x32%.decadqn.v1.InsertRequest.FieldsEntry\x12#\n\x04spec\x18\x03 \x01(\x0b\x32\x15.decadqn.v1.TableSpec\x12\x12\n\ntimeout_ms\x18\x04 \x01(\r\x12\x11\n\twriter_id\x18\x05 \x01(\t\x12\x17\n\x0fsequence_number\x18\x06 \x01(\x04\x1a\x41\n\x0b\x46ieldsEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12!\n\x05value\x18\x02 \x01(\x0b\x32\x12.decadqn.v1.Tensor:\x02\x38\x01\"\x84\x01\n\x0eInsertResponse\x12\x11\n\tfirst_key\x18\x01 \x01(\x04\x12\r\n\x05\x63ount\x18\x02 \x01(\r\x12\x12\n\ntable_size\x18\x03 \x01(\x04\x12\x11\n\tduplicate\x18\x04 \x01(\x08\x12\x16\n\x0e\x64urable_number\x18\x05 \x01(\x04\x12\x11\n\tserver_id\x18\x06 \x01(\t\"[\n\rSampleRequest\x12\r\n\x05table\x18\x01 \x01(\t\x12\x12\n\nbatch_size\x18\x02 \x01(\r\x12\x13\n\x0bnum_batches\x18\x03 \x01(\x04\x12\x12\n\ntimeout_ms\x18\x04 \x01(\r\"\xad\x01\n\x0eSampleResponse\x12\x36\n\x06\x66ields\x18\x01 \x03(\x0b\x32&.decadqn.v1.SampleResponse.FieldsEntry\x12\x0c\n\x04keys\x18\x02 \x03(\x04\x12\x12\n\ntable_size\x18\x03 \x01(\x04\x1a\x41\n\x0b\x46ieldsEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12!\n\x05value\x18\x02 \x01(\x0b\x32\x12.decadqn.v1.Tensor:\x02\x38\x01\"\xf9\x01\n\x0fRateLimiterInfo\x12\x10\n\x08min_size\x18\x01 \x01(\x04\x12\x1a\n\x12samples_per_insert\x18\x02 \x01(\x01\x12\x14\n\x0c\x65rror_buffer\x18\x03 \x01(\x01\x12\x0e\n\x06\x63ursor\x18\x04 \x01(\x01\x12\x10\n\x08min_diff\x18\x05 \x01(\x01\x12\x10\n\x08max_diff\x18\x06 \x01(\x01\x12\x1e\n\x16insert_blocked_seconds\x18\x07 \x01(\x01\x12\x1e\n\x16sample_blocked_seconds\x18\x08 \x01(\x01\x12\x16\n\x0einsert_waiting\x18\t \x01(\r\x12\x16\n\x0esample_waiting\x18\n \x01(\r\"\x89\x03\n\tTableInfo\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\x10\n\x08max_size\x18\x02 \x01(\x04\x12\x0c\n\x04size\x18\x03 \x01(\x04\x12\x0f\n\x07inserts\x18\x04 \x01(\x04\x12\x0f\n\x07samples\x18\x05 \x01(\x04\x12\x16\n\x0einserted_bytes\x18\x06 \x01(\x04\x12\x15\n\rsampled_bytes\x18\x07 \x01(\x04\x12#\n\x04spec\x18\x08 \x01(\x0b\x32\x15.decadqn.v1.TableSpec\x12\x31\n\x0crate_limiter\x18\t \x01(\x0b\x32\x1b.decadqn.v1.RateLimiterInfo\x12\x13\n\x0b\x63heckpoints\x18\n \x01(\x04\x12\x1c\n\x14last_checkpoint_path\x18\x0b \x01(\t\x12\x11\n\tfirst_key\x18\x0c \x01(\x04\x12\x11\n\tserver_id\x18\r \x01(\t\x12&\n\x06writer\x18\x0e \x01(\x0b\x32\x16.decadqn.v1.WriterInfo\x12\x0f\n\x07writers\x18\x0f \x01(\x04\x12\x13\n\x0bwriter_gaps\x18\x10 \x01(\x04\"\x8a\x01\n\nWriterInfo\x12\x11\n\twriter_id\x18\x01 \x01(\t\x12\x10\n\x08requests\x18\x02 \x01(\x04\x12\x11\n\tsequences\x18\x03 \x01(\x04\x12\x0f\n\x07highest\x18\x04 \x01(\x04\x12\r\n\x05\x66loor\x18\x05 \x01(\x04\x12\x16\n\x0e\x64urable_number\x18\x06 \x01(\x04\x12\x0c\n\x04gaps\x18\x07 \x01(\x04\"/\n\x0bInfoRequest\x12\r\n\x05table\x18\x01 \x01(\t\x12\x11\n\twriter_id\x18\x02 \x01(\t\"5\n\x0cInfoResponse\x12%\n\x06tables\x18\x01 \x03(\x0b\x32\x15.decadqn.v1.TableInfo\"\"\n\x11\x43heckpointRequest\x12\r\n\x05table\x18\x01 \x01(\t\";\n\x12\x43heckpointResponse\x12%\n\x06tables\x18\x01 \x03(\x0b\x32\x15.decadqn.v1.TableInfo2\x9f\x02\n\rReplayService\x12\x43\n\x06Insert\x12\x19.decadqn.v1.InsertRequest\x1a\x1a.decadqn.v1.InsertResponse(\x01\x30\x01\x12\x41\n\x06Sample\x12\x19.decadqn.v1.SampleRequest\x1a\x1a.decadqn.v1.SampleResponse0\x01\x12\x39\n\x04Info\x12\x17.decadqn.v1.InfoRequest\x1a\x18.decadqn.v1.InfoResponse\x12K\n\nCheckpoint\x12\x1d.decadqn.v1.CheckpointRequest\x1a\x1e.decadqn.v1.CheckpointResponseb\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
@@ -44,26 +44,28 @@ if not _descriptor._USE_C_DESCRIPTORS:
   _globals['_INSERTREQUEST']._serialized_end=481
   _globals['_INSERTREQUEST_FIELDSENTRY']._serialized_start=416
   _globals['_INSERTREQUEST_FIELDSENTRY']._serialized_end=481
-  _globals['_INSERTRESPONSE']._serialized_start=483
-  _globals['_INSERTRESPONSE']._serialized_end=572
-  _globals['_SAMPLEREQUEST']._serialized_start=574
-  _globals['_SAMPLEREQUEST']._serialized_end=665
-  _globals['_SAMPLERESPONSE']._serialized_start=668
-  _globals['_SAMPLERESPONSE']._serialized_end=841
+  _globals['_INSERTRESPONSE']._serialized_start=484
+  _globals['_INSERTRESPONSE']._serialized_end=616
+  _globals['_SAMPLEREQUEST']._serialized_start=618
+  _globals['_SAMPLEREQUEST']._serialized_end=709
+  _globals['_SAMPLERESPONSE']._serialized_start=712
+  _globals['_SAMPLERESPONSE']._serialized_end=885
   _globals['_SAMPLERESPONSE_FIELDSENTRY']._serialized_start=416
   _globals['_SAMPLERESPONSE_FIELDSENTRY']._serialized_end=481
-  _globals['_RATELIMITERINFO']._serialized_start=844
-  _globals['_RATELIMITERINFO']._serialized_end=1093
-  _globals['_TABLEINFO']._serialized_start=1096
-  _globals['_TABLEINFO']._serialized_end=1392
-  _globals['_INFOREQUEST']._serialized_start=1394
-  _globals['_INFOREQUEST']._serialized_end=1422
-  _globals['_INFORESPONSE']._serialized_start=1424
-  _globals['_INFORESPONSE']._serialized_end=1477
-  _globals['_CHECKPOINTREQUEST']._serialized_start=1479
-  _globals['_CHECKPOINTREQUEST']._serialized_end=1513
-  _globals['_CHECKPOINTRESPONSE']._serialized_start=1515
-  _globals['_CHECKPOINTRESPONSE']._serialized_end=1574
-  _globals['_REPLAYSERVICE']._serialized_start=1577
-  _globals['_REPLAYSERVICE']._serialized_end=1864
+  _globals['_RATELIMITERINFO']._serialized_start=888
+  _globals['_RATELIMITERINFO']._serialized_end=1137
+  _globals['_TABLEINFO']._serialized_start=1140
+  _globals['_TABLEINFO']._serialized_end=1533
+  _globals['_WRITERINFO']._serialized_start=1536
+  _globals['_WRITERINFO']._serialized_end=1674
+  _globals['_INFOREQUEST']._serialized_start=1676
+  _globals['_INFOREQUEST']._serialized_end=1723
+  _globals['_INFORESPONSE']._serialized_start=1725
+  _globals['_INFORESPONSE']._serialized_end=1778
+  _globals['_CHECKPOINTREQUEST']._serialized_start=1780
+  _globals['_CHECKPOINTREQUEST']._serialized_end=1814
+  _globals['_CHECKPOINTRESPONSE']._serialized_start=1816
+  _globals['_CHECKPOINTRESPONSE']._serialized_end=1875
+  _globals['_REPLAYSERVICE']._serialized_start=1878
+  _globals['_REPLAYSERVICE']._serialized_end=2165
 # @@protoc_insertion_point(module_scope)

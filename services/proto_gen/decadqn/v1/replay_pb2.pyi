@@ -51,16 +51,20 @@ class InsertRequest(_message.Message):
     def __init__(self, table: _Optional[str] = ..., fields: _Optional[_Mapping[str, _tensor_pb2.Tensor]] = ..., spec: _Optional[_Union[TableSpec, _Mapping]] = ..., timeout_ms: _Optional[int] = ..., writer_id: _Optional[str] = ..., sequence_number: _Optional[int] = ...) -> None: ...
 
 class InsertResponse(_message.Message):
-    __slots__ = ("first_key", "count", "table_size", "duplicate")
+    __slots__ = ("first_key", "count", "table_size", "duplicate", "durable_number", "server_id")
     FIRST_KEY_FIELD_NUMBER: _ClassVar[int]
     COUNT_FIELD_NUMBER: _ClassVar[int]
     TABLE_SIZE_FIELD_NUMBER: _ClassVar[int]
     DUPLICATE_FIELD_NUMBER: _ClassVar[int]
+    DURABLE_NUMBER_FIELD_NUMBER: _ClassVar[int]
+    SERVER_ID_FIELD_NUMBER: _ClassVar[int]
     first_key: int
     count: int
     table_size: int
     duplicate: bool
-    def __init__(self, first_key: _Optional[int] = ..., count: _Optional[int] = ..., table_size: _Optional[int] = ..., duplicate: _Optional[bool] = ...) -> None: ...
+    durable_number: int
+    server_id: str
+    def __init__(self, first_key: _Optional[int] = ..., count: _Optional[int] = ..., table_size: _Optional[int] = ..., duplicate: _Optional[bool] = ..., durable_number: _Optional[int] = ..., server_id: _Optional[str] = ...) -> None: ...
 
 class SampleRequest(_message.Message):
     __slots__ = ("table", "batch_size", "num_batches", "timeout_ms")
@@ -116,7 +120,7 @@ class RateLimiterInfo(_message.Message):
     def __init__(self, min_size: _Optional[int] = ..., samples_per_insert: _Optional[float] = ..., error_buffer: _Optional[float] = ..., cursor: _Optional[float] = ..., min_diff: _Optional[float] = ..., max_diff: _Optional[float] = ..., insert_blocked_seconds: _Optional[float] = ..., sample_blocked_seconds: _Optional[float] = ..., insert_waiting: _Optional[int] = ..., sample_waiting: _Optional[int] = ...) -> None: ...
 
 class TableInfo(_message.Message):
-    __slots__ = ("name", "max_size", "size", "inserts", "samples", "inserted_bytes", "sampled_bytes", "spec", "rate_limiter", "checkpoints", "last_checkpoint_path", "first_key")
+    __slots__ = ("name", "max_size", "size", "inserts", "samples", "inserted_bytes", "sampled_bytes", "spec", "rate_limiter", "checkpoints", "last_checkpoint_path", "first_key", "server_id", "writer", "writers", "writer_gaps")
     NAME_FIELD_NUMBER: _ClassVar[int]
     MAX_SIZE_FIELD_NUMBER: _ClassVar[int]
     SIZE_FIELD_NUMBER: _ClassVar[int]
@@ -129,6 +133,10 @@ class TableInfo(_message.Message):
     CHECKPOINTS_FIELD_NUMBER: _ClassVar[int]
     LAST_CHECKPOINT_PATH_FIELD_NUMBER: _ClassVar[int]
     FIRST_KEY_FIELD_NUMBER: _ClassVar[int]
+    SERVER_ID_FIELD_NUMBER: _ClassVar[int]
+    WRITER_FIELD_NUMBER: _ClassVar[int]
+    WRITERS_FIELD_NUMBER: _ClassVar[int]
+    WRITER_GAPS_FIELD_NUMBER: _ClassVar[int]
     name: str
     max_size: int
     size: int
@@ -141,13 +149,37 @@ class TableInfo(_message.Message):
     checkpoints: int
     last_checkpoint_path: str
     first_key: int
-    def __init__(self, name: _Optional[str] = ..., max_size: _Optional[int] = ..., size: _Optional[int] = ..., inserts: _Optional[int] = ..., samples: _Optional[int] = ..., inserted_bytes: _Optional[int] = ..., sampled_bytes: _Optional[int] = ..., spec: _Optional[_Union[TableSpec, _Mapping]] = ..., rate_limiter: _Optional[_Union[RateLimiterInfo, _Mapping]] = ..., checkpoints: _Optional[int] = ..., last_checkpoint_path: _Optional[str] = ..., first_key: _Optional[int] = ...) -> None: ...
+    server_id: str
+    writer: WriterInfo
+    writers: int
+    writer_gaps: int
+    def __init__(self, name: _Optional[str] = ..., max_size: _Optional[int] = ..., size: _Optional[int] = ..., inserts: _Optional[int] = ..., samples: _Optional[int] = ..., inserted_bytes: _Optional[int] = ..., sampled_bytes: _Optional[int] = ..., spec: _Optional[_Union[TableSpec, _Mapping]] = ..., rate_limiter: _Optional[_Union[RateLimiterInfo, _Mapping]] = ..., checkpoints: _Optional[int] = ..., last_checkpoint_path: _Optional[str] = ..., first_key: _Optional[int] = ..., server_id: _Optional[str] = ..., writer: _Optional[_Union[WriterInfo, _Mapping]] = ..., writers: _Optional[int] = ..., writer_gaps: _Optional[int] = ...) -> None: ...
+
+class WriterInfo(_message.Message):
+    __slots__ = ("writer_id", "requests", "sequences", "highest", "floor", "durable_number", "gaps")
+    WRITER_ID_FIELD_NUMBER: _ClassVar[int]
+    REQUESTS_FIELD_NUMBER: _ClassVar[int]
+    SEQUENCES_FIELD_NUMBER: _ClassVar[int]
+    HIGHEST_FIELD_NUMBER: _ClassVar[int]
+    FLOOR_FIELD_NUMBER: _ClassVar[int]
+    DURABLE_NUMBER_FIELD_NUMBER: _ClassVar[int]
+    GAPS_FIELD_NUMBER: _ClassVar[int]
+    writer_id: str
+    requests: int
+    sequences: int
+    highest: int
+    floor: int
+    durable_number: int
+    gaps: int
+    def __init__(self, writer_id: _Optional[str] = ..., requests: _Optional[int] = ..., sequences: _Optional[int] = ..., highest: _Optional[int] = ..., floor: _Optional[int] = ..., durable_number: _Optional[int] = ..., gaps: _Optional[int] = ...) -> None: ...
 
 class InfoRequest(_message.Message):
-    __slots__ = ("table",)
+    __slots__ = ("table", "writer_id")
     TABLE_FIELD_NUMBER: _ClassVar[int]
+    WRITER_ID_FIELD_NUMBER: _ClassVar[int]
     table: str
-    def __init__(self, table: _Optional[str] = ...) -> None: ...
+    writer_id: str
+    def __init__(self, table: _Optional[str] = ..., writer_id: _Optional[str] = ...) -> None: ...
 
 class InfoResponse(_message.Message):
     __slots__ = ("tables",)

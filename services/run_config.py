@@ -65,6 +65,11 @@ class ServicesConfig:
     publish_interval: int = 0
     learner_checkpoint_interval_s: float = 60.0
     replay_checkpoint_interval_s: float = 60.0
+    # What each actor keeps of its acknowledged inserts until replay's next checkpoint holds
+    # them (bytes), to resend them to a replay restarted from that checkpoint; an actor
+    # that reaches it waits for the checkpoint. 0: keep nothing (a replay crash then loses
+    # what it stored since its last checkpoint). See docs/replay.md.
+    replay_resend_bytes: int = 256 << 20
     keep_checkpoints: int = 2
     # Address services bind; None: 127.0.0.1 in local mode, the node's address in cluster mode.
     host: Optional[str] = None
@@ -123,7 +128,7 @@ def validate(sc: ServicesConfig, cfg: Config) -> ServicesConfig:
     t = cfg.train
     if sc.num_actors < 1:
         raise ConfigError(f"services.num_actors: must be >= 1, got {sc.num_actors}")
-    for key in ("param_sync", "publish_interval", "num_cpus"):
+    for key in ("param_sync", "publish_interval", "num_cpus", "replay_resend_bytes"):
         if getattr(sc, key) < 0:
             raise ConfigError(f"services.{key}: must be >= 0, got {getattr(sc, key)}")
     if sc.prefetch < 1:
@@ -192,8 +197,9 @@ def params_workers(sc: ServicesConfig) -> int:
 
 # -- TLS -----------------------------------------------------------------------------------
 def server_tls(sc: ServicesConfig) -> dict:
-    """Keyword arguments of ReplayServer/ParameterServer configs for the run's TLS."""
-    return {"tls_cert": sc.tls_cert, "tls_key": sc.tls_key} if sc.tls_cert else {}
+    """Keyword arguments of ReplayServer/ParameterServer configs for the run's TLS (or its
+    explicit plaintext on a trusted network)."""
+    return {"tls_cert": sc.tls_cert, "tls_key": sc.tls_key} if sc.tls_cert else {"plaintext": sc.plaintext}
 
 
 def client_tls(sc: ServicesConfig) -> dict:
