@@ -114,3 +114,62 @@ def test_a_restarted_registry_keeps_addresses_starts_and_the_budget(ray_local, t
     assert ray.get(reg.get.remote("replay")) == "10.0.0.1:5000"
     assert ray.get(reg.starts.remote()) == {"actor0": 1}
     assert ray.get(reg.claim.remote(4, 100)) == 14  # not "claims before replay registered its contents"
+
+
+class ShutdownRole:
+    """Answers the driver's shutdown calls; the call named `fail` raises (in the actor, so
+    the driver gets a RayTaskError), as a role does whose peer Ray is restarting."""
+
+    def __init__(self, fail: str | None = None, status: dict | None = None):
+        self.fail, self.status, self.calls = fail, status or {}, []
+
+    def _call(self, name: str) -> None:
+        self.calls.append(name)
+        if name == self.fail:
+            raise ConnectionError(f"{name}: the learner is being restarted")
+
+    def poll(self):
+        self._call("poll")
+        return {"status": self.status, "data": []}
+
+    def stop(self, timeout: float = 60.0):
+        self._call("stop")
+        return {"status": self.status, "data": None}
+
+    def call(self, name: str, *args):
+        self._call(name)
+        return {}
+
+    def history(self) -> list[str]:
+        return self.calls
+
+
+@pytest.mark.ray
+def test_a_role_that_raises_at_shutdown_still_lets_every_role_checkpoint_and_the_summary_be_written(
+        ray_local, tmp_path):
+    """A RayTaskError (the evaluator's final_test or the learner's stop raising) was none of
+    the classes shutdown caught: learner and replay were not stopped or checkpointed, and no
+    summary.json was written."""
+    from decadqn_core import config as C
+    from decadqn_core import presets
+    from decadqn_core.curves import RunDir
+    from services.launch.driver import DistributedRun
+    from svc_helpers import REPO
+
+    cfg = C.load(presets.resolve(str(REPO / "configs/smoke/matrix_climb.yaml")), [f"run.run_dir={tmp_path}"])
+    run = DistributedRun(cfg, RunDir.create(cfg, "local"), mode="local", namespace="shutdown-test")
+    remote = ray.remote(ShutdownRole)
+    run.actors = [remote.remote(status={"writer_id": "w1", "acked": 6, "global_inserts": 6})]
+    run.evaluator = remote.remote(fail="final_test")
+    run.learner = remote.remote(fail="stop")
+    run.replay = remote.remote(status={"size": 6, "inserts": 6, "samples": 0,
+                                       "writers": {"w1": {"requests": 3, "sequences": 6, "highest": 3, "gaps": 0}}})
+    run.pollers = {"learner": Poller("learner", run.learner)}
+    summary = run.shutdown(interrupted=True, failure=None, started=time.perf_counter())
+    assert "stop" in ray.get(run.replay.history.remote())  # replay stopped (and so checkpointed)
+    assert ray.get(run.learner.history.remote()) == ["stop"]
+    assert "final_test" in ray.get(run.evaluator.history.remote())
+    assert (run.run.path / "summary.json").exists()
+    assert summary["replay"] == {"size": 6, "inserts": 6, "samples": 0}
+    assert {k: summary["inserts"][k] for k in ("acknowledged", "stored", "lost", "writers")} == {
+        "acknowledged": 6, "stored": 6, "lost": 0, "writers": 1}
