@@ -82,6 +82,18 @@ def prometheus_server(request):
     return binary
 
 
+# -- what a test reports ----------------------------------------------------------------
+@pytest.fixture
+def report(request):
+    """report(line): a line printed in the session's "reports" section at the end, also when
+    the test passes (what a fault test did: which host died, what was in flight, the
+    summary's counts), from whichever worker ran it."""
+    def add(line: str) -> None:
+        with open(_SESSION / "reports.jsonl", "a") as f:
+            f.write(json.dumps([request.node.nodeid, line]) + "\n")
+    return add
+
+
 # -- where the tests run -----------------------------------------------------------------
 # `make test` distributes whole files (`--dist loadfile`): tests that share a module-scoped
 # fixture (one local run, one Ray head, one namespace cluster) run in one worker, which builds
@@ -114,6 +126,11 @@ def pytest_terminal_summary(terminalreporter):
             "{jax_subprocesses} subprocesses + {jax_pytest} pytest processes; compile cache hits {cache_hits}, "
             "misses {cache_misses}; XLA compile requests {backend_compiles} ({backend_compile_s} s)".format(**cost))
     tr.line("compile time by program: {slowest_programs}".format(**cost))
+    reports_file = _SESSION / "reports.jsonl"
+    if reports_file.exists():
+        tr.section("reports", sep="-")
+        for nodeid, line in (json.loads(x) for x in reports_file.read_text().splitlines()):
+            tr.line(f"{nodeid.rsplit('::', 1)[-1]}: {line}")
     not_run_file = _SESSION / "not_run.jsonl"
     not_run = [json.loads(line) for line in not_run_file.read_text().splitlines()] if not_run_file.exists() else []
     if not not_run:

@@ -133,12 +133,35 @@ class NetnsCluster:
 
     # -- Ray -----------------------------------------------------------------------
     def start_ray(self, env: dict, ray: str = "ray", cpus: list[float] | None = None,
-                  resources: list[dict] | None = None, object_store_bytes: int = 100 << 20) -> None:
+                  resources: list[dict] | None = None, object_store_bytes: int = 100 << 20,
+                  hosts: int | None = None) -> None:
+        """Ray on the first `hosts` hosts (all by default; the others can join() later, as
+        a replacement node does)."""
         cpus = cpus or [2] * self.count
         resources = resources or [{}] * self.count
         env = self.auth_env(env)
-        self.env = env
-        self._start_nodes(env, ray, cpus, resources, object_store_bytes)
+        self.env, self._ray, self._object_store_bytes = env, ray, object_store_bytes
+        for i in range(self.count if hosts is None else hosts):
+            self.join(i, cpus[i], resources[i])
+
+    def join(self, i: int, cpus: float = 2, resources: dict | None = None) -> None:
+        """Start Ray on host i (the head for i = 0, else a node joining the head's cluster)."""
+        ray, object_store_bytes = self._ray, self._object_store_bytes
+        args = [ray, "start", "--block", f"--node-ip-address={self.address(i)}", f"--num-cpus={cpus:g}",
+                f"--object-store-memory={object_store_bytes}", f"--temp-dir={self.workdir / f'ray{i}'}",
+                "--disable-usage-stats"]
+        if resources:
+            args.append(f"--resources={json.dumps(resources)}")
+        if i == 0:
+            args += ["--head", f"--port={RAY_PORT}", "--include-dashboard=true",
+                     f"--dashboard-host={self.address(0)}", f"--dashboard-port={DASHBOARD_PORT}"]
+        else:
+            args.append(f"--address={self.gcs}")
+        self.logs[i] = self.workdir / f"ray{i}.log"
+        self.procs[i] = subprocess.Popen(self.exec(i, args), env=self.env, stdout=self.logs[i].open("w"),
+                                         stderr=subprocess.STDOUT, start_new_session=True, cwd=self.workdir)
+        if i == 0:
+            self.wait_nodes(ray, 1, 300)
 
     def auth_env(self, env: dict) -> dict:
         """The environment of every node and client: token authentication on, with one
@@ -153,25 +176,6 @@ class NetnsCluster:
             env = {k: v for k, v in env.items() if k != "RAY_AUTH_TOKEN"}
             env["RAY_AUTH_TOKEN_PATH"] = str(token)
         return {**env, "RAY_AUTH_MODE": "token"}
-
-    def _start_nodes(self, env: dict, ray: str, cpus: list[float], resources: list[dict],
-                     object_store_bytes: int) -> None:
-        for i in range(self.count):
-            args = [ray, "start", "--block", f"--node-ip-address={self.address(i)}", f"--num-cpus={cpus[i]:g}",
-                    f"--object-store-memory={object_store_bytes}", f"--temp-dir={self.workdir / f'ray{i}'}",
-                    "--disable-usage-stats"]
-            if resources[i]:
-                args.append(f"--resources={json.dumps(resources[i])}")
-            if i == 0:
-                args += ["--head", f"--port={RAY_PORT}", "--include-dashboard=true",
-                         f"--dashboard-host={self.address(0)}", f"--dashboard-port={DASHBOARD_PORT}"]
-            else:
-                args.append(f"--address={self.gcs}")
-            self.logs[i] = self.workdir / f"ray{i}.log"
-            self.procs[i] = subprocess.Popen(self.exec(i, args), env=env, stdout=self.logs[i].open("w"),
-                                             stderr=subprocess.STDOUT, start_new_session=True, cwd=self.workdir)
-            if i == 0:
-                self.wait_nodes(ray, 1, 300)
 
     def alive_nodes(self, python: str = sys.executable) -> list[str]:
         """Addresses of the nodes the GCS counts alive, asked from the head host."""

@@ -101,10 +101,11 @@ class ReplayClient(grpc_common.ChannelClient):
 
     # -- unary ---------------------------------------------------------------------
     def info(self, table: str | None = None, timeout: float | None = None,
-             writer_id: str = "") -> replay_pb2.TableInfo:
+             writer_id: str = "", writer_prefix: str = "") -> replay_pb2.TableInfo:
         """Size, counters, spec and rate-limiter state of one table (and of one writer's
-        requests, given its id)."""
-        request = replay_pb2.InfoRequest(table=table or self.table, writer_id=writer_id)
+        requests, given its id; of the sequences stored from writers whose id starts with
+        writer_prefix)."""
+        request = replay_pb2.InfoRequest(table=table or self.table, writer_id=writer_id, writer_prefix=writer_prefix)
         response = self._retry(lambda: self._stub.Info(request, timeout=timeout or self.timeout))
         return response.tables[0]
 
@@ -137,11 +138,13 @@ class ReplayClient(grpc_common.ChannelClient):
     # -- streams -------------------------------------------------------------------
     def writer(self, *, batch_sequences: int = 16, max_in_flight_bytes: int = 64 << 20,
                max_unconfirmed_bytes: int = 256 << 20, spec: TableSpec | None = None, table: str | None = None,
-               timeout: float | None = None, resume: "WriterState | None" = None) -> "ReplayWriter":
+               timeout: float | None = None, resume: "WriterState | None" = None,
+               id_prefix: str = "") -> "ReplayWriter":
         """A streaming writer; see ReplayWriter. resume: what an earlier writer's detach()
-        returned, to carry on as that writer."""
+        returned, to carry on as that writer. id_prefix: the start of its writer id (random
+        after it), so that Info(writer_prefix=...) counts a group of writers."""
         return ReplayWriter(self, table or self.table, batch_sequences, max_in_flight_bytes, spec,
-                            timeout or self.timeout, max_unconfirmed_bytes, resume)
+                            timeout or self.timeout, max_unconfirmed_bytes, resume, id_prefix)
 
     def sample(self, batch_size: int, *, num_batches: int | None = None, prefetch: int = 2,
                table: str | None = None, timeout: float | None = None, with_keys: bool = False) -> "SampleIterator":
@@ -171,8 +174,8 @@ def make_insert_request(batch: Batch, table: str, spec: TableSpec | None, timeou
 class _Numbering:
     """A writer id and its request numbers 1, 2, 3, ...: the idempotency keys of one writer."""
 
-    def __init__(self):
-        self.writer_id = uuid.uuid4().hex
+    def __init__(self, prefix: str = ""):
+        self.writer_id = prefix + uuid.uuid4().hex
         self._next = itertools.count(1)
         self._lock = threading.Lock()
 
@@ -230,7 +233,7 @@ class ReplayWriter:
 
     def __init__(self, client: ReplayClient, table: str, batch_sequences: int, max_in_flight_bytes: int,
                  spec: TableSpec | None, timeout: float, max_unconfirmed_bytes: int = 256 << 20,
-                 resume: WriterState | None = None):
+                 resume: WriterState | None = None, id_prefix: str = ""):
         if batch_sequences < 1:
             raise ValueError("batch_sequences must be >= 1")
         if max_unconfirmed_bytes < 0:
@@ -248,7 +251,7 @@ class ReplayWriter:
         self._server_id = ""  # the server start the unconfirmed requests are stored in
         # (first_key, count) of the newest acknowledged requests; bounded, a writer lives for the run
         self.acked_keys: deque[tuple[int, int]] = deque(maxlen=1024)
-        state = resume or WriterState(_Numbering(), [], [], "", 0, 0, 0)
+        state = resume or WriterState(_Numbering(id_prefix), [], [], "", 0, 0, 0)
         self._numbering = state.numbering  # resends after a reconnect are stored once
         self._pending: deque[_Request] = deque(state.pending)  # sent, not acknowledged, in number order
         self._unconfirmed: deque[_Request] = deque(state.unconfirmed)  # acknowledged, not yet durable

@@ -306,7 +306,8 @@ class ReplayServicer:
     def Info(self, request: replay_pb2.InfoRequest, context) -> replay_pb2.InfoResponse:
         self._check_parsed(request, context)
         tables = [self._table(request.table, context)] if request.table else list(self._s.tables.values())
-        return replay_pb2.InfoResponse(tables=[self._s.info(t, request.writer_id) for t in tables])
+        return replay_pb2.InfoResponse(tables=[self._s.info(t, request.writer_id, request.writer_prefix)
+                                               for t in tables])
 
     def Checkpoint(self, request: replay_pb2.CheckpointRequest, context) -> replay_pb2.CheckpointResponse:
         self._check_parsed(request, context)
@@ -395,6 +396,10 @@ class ReplayServer:
                     self._admit(table.max_size * table.spec.sequence_nbytes, f"table {tc.name}", ValueError)
         self._saved_at: dict[str, tuple[int, int]] = {
             name: (t.limiter.inserts, t.limiter.samples) for name, t in self.tables.items()}
+        # Per table: inserts in the newest checkpoint on disk and its time (a restored one counts).
+        self._durable_at: dict[str, tuple[int, float]] = {
+            name: (t.limiter.inserts, os.path.getmtime(t.stats.last_checkpoint_path))
+            for name, t in self.tables.items() if t.stats.last_checkpoint_path}
         for name, table in self.tables.items():
             self.metrics.size.labels(name).set(table.size)
             self.metrics.max_size.labels(name).set(table.max_size)
@@ -471,9 +476,13 @@ class ReplayServer:
         could not keep them until a checkpoint that only a request or the stop makes)."""
         return self.checkpointer is not None and self.config.checkpoint_interval_s > 0
 
-    def info(self, table: Table, writer_id: str = "") -> replay_pb2.TableInfo:
+    def info(self, table: Table, writer_id: str = "", writer_prefix: str = "") -> replay_pb2.TableInfo:
         info = table_info(table.info())
         info.server_id = self.server_id
+        info.durable_inserts, info.last_checkpoint_unix = self._durable_at.get(table.name, (0, 0.0))
+        if writer_prefix:
+            info.prefix_sequences = sum(a.sequences for w, a in table.writers.accounts().items()
+                                        if w.startswith(writer_prefix))
         account = table.writers.account(writer_id) if writer_id else None
         if writer_id:
             info.writer.writer_id = writer_id
@@ -494,6 +503,7 @@ class ReplayServer:
         started = time.monotonic()
         path, meta = self.checkpointer.save(table)
         table.mark_durable(meta["writers"])
+        self._durable_at[table.name] = (meta["inserts"], meta["created_unix"])
         self._saved_at[table.name] = (meta["inserts"], meta["samples"])
         table.stats.checkpoints += 1
         table.stats.last_checkpoint_path = str(path)

@@ -42,7 +42,8 @@ _INSERT_WAIT_S = 3600.0
 
 class ActorLoop(Worker):
     def __init__(self, cfg: C.Config, index: int, *, replay_resolve, params_resolve, token: str | None,
-                 incarnation: int = 1, run_dir: str | None = None, claim=None, metrics=None):
+                 incarnation: int = 1, run_dir: str | None = None, claim=None, give_back=None,
+                 writer_prefix: str = "", metrics=None):
         self.log = role_logger(run_dir, f"actor{index}")
         super().__init__(f"actor{index}", self.log)
         self.cfg, self.sc, self.index = cfg, RC.parse(cfg), index
@@ -51,6 +52,10 @@ class ActorLoop(Worker):
         # while the run is held; reserves n sequences (None instead of a function: no budget,
         # run until stopped).
         self._claim = claim
+        # give_back(stored) -> sequences returned to the budget: what this role claimed in
+        # the run and replay does not hold from its writers (ids starting writer_prefix) died
+        # with an earlier incarnation (its process or host lost), and is run again.
+        self._give_back, self.writer_prefix = give_back, writer_prefix
         self._replay_resolve, self._token = replay_resolve, token
         self.params = VariableClient(params_resolve, token=token, timeout=self.sc.connect_timeout_s,
                                      **RC.client_tls(self.sc))
@@ -108,7 +113,7 @@ class ActorLoop(Worker):
         # checkpoint) is stored exactly once.
         writer = client.writer(max_in_flight_bytes=2 * request_bytes + 4096, timeout=_INSERT_WAIT_S,
                                spec=self.table_spec, max_unconfirmed_bytes=self.sc.replay_resend_bytes,
-                               resume=self._handover)
+                               resume=self._handover, id_prefix=self.writer_prefix)
         self._writer, self._handover = writer, None
 
     def _first_connect(self) -> None:
@@ -148,6 +153,12 @@ class ActorLoop(Worker):
             return
         params, self.param_version = jax.device_put(answer.params), answer.version
         self._first_connect()
+        if self._give_back is not None and self.writer_prefix and self.incarnation > 1:
+            stored = int(self._client.info(writer_prefix=self.writer_prefix).prefix_sequences)
+            returned = self._give_back(stored)
+            if returned:
+                self.log.info("gave back %d sequences claimed by an earlier incarnation and never stored "
+                              "(replay holds %d of this role's); they are run again", returned, stored)
         sync = RC.param_sync_steps(self.cfg, self.sc)
         since_sync = 0
         steps_per_rollout = t.num_envs * t.num_steps

@@ -58,7 +58,11 @@ class LoopRole:
             total = RC.total_inserts(cfg)
             self.loop = ActorLoop(cfg, index, replay_resolve=replay, params_resolve=params, token=token,
                                   incarnation=incarnation, run_dir=run_dir,
-                                  claim=lambda n: _ask(lambda: reg.claim.remote(n, total), sc.reconnect_timeout_s),
+                                  claim=lambda n: _ask(lambda: reg.claim.remote(n, total, name),
+                                                       sc.reconnect_timeout_s),
+                                  give_back=lambda stored: _ask(lambda: reg.give_back.remote(name, stored),
+                                                                sc.reconnect_timeout_s),
+                                  writer_prefix=_ask(lambda: reg.writer_prefix.remote(name), sc.reconnect_timeout_s),
                                   metrics=self.metrics)
         elif kind == "evaluator":
             from services.roles.evaluator import EvaluatorLoop

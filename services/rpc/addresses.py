@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import os
 import time
+import uuid
 
 from decadqn_files.atomic import write_atomic
 
@@ -27,7 +28,7 @@ class Registry:
     restarted registry would forget the addresses, the start counts and the rollout budget
     spent, and every actor's next claim would fail."""
 
-    _FIELDS = ("_addresses", "_starts", "_claimed", "_hold", "_held_claims")
+    _FIELDS = ("_addresses", "_starts", "_claimed", "_hold", "_held_claims", "_claimed_by", "_session")
 
     def __init__(self, state_path: str | None = None):
         self._addresses: dict[str, str] = {}
@@ -35,12 +36,15 @@ class Registry:
         self._claimed: int | None = None
         self._hold: int | None = None
         self._held_claims = 0
+        self._claimed_by: dict[str, int] = {}  # this session's claims, per actor role
+        self._session = uuid.uuid4().hex[:12]  # names this session's writers (writer_prefix)
         self._path = state_path
         if state_path and os.path.exists(state_path):
             with open(state_path) as f:
                 saved = json.load(f)
             for name in self._FIELDS:
-                setattr(self, name, saved[name.lstrip("_")])
+                if name.lstrip("_") in saved:
+                    setattr(self, name, saved[name.lstrip("_")])
 
     def _save(self) -> None:
         if self._path:
@@ -56,9 +60,10 @@ class Registry:
             self._claimed = inserted
             self._save()
 
-    def claim(self, n: int, limit: int) -> int | None:
+    def claim(self, n: int, limit: int, role: str | None = None) -> int | None:
         """Reserve n sequences; returns how many were claimed before (the global step the
-        rollout starts at, in sequences), or None when the run's budget is spent."""
+        rollout starts at, in sequences), or None when the run's budget is spent. role: the
+        actor claiming, so that give_back can return what its lost incarnation never stored."""
         if self._claimed is None:
             raise RuntimeError("claims before replay registered its contents")
         if self._claimed + n > limit:
@@ -67,8 +72,27 @@ class Registry:
             self._held_claims += 1
             return HELD
         before, self._claimed = self._claimed, self._claimed + n
+        if role is not None:
+            self._claimed_by[role] = self._claimed_by.get(role, 0) + n
         self._save()
         return before
+
+    def writer_prefix(self, role: str) -> str:
+        """The id prefix of every replay writer `role` opens in this session."""
+        return f"{self._session}.{role}."
+
+    def give_back(self, role: str, stored: int) -> int:
+        """`role` restarted (its process or host lost) and replay holds `stored` sequences
+        from its writers of this session: the rest of what it claimed died with it, unsent
+        or unacknowledged, and goes back to the budget, so the run still inserts exactly its
+        total. Returns the sequences given back."""
+        lost = self._claimed_by.get(role, 0) - stored
+        if lost <= 0:
+            return 0
+        self._claimed -= lost
+        self._claimed_by[role] = stored
+        self._save()
+        return lost
 
     def claimed(self) -> int:
         return self._claimed or 0

@@ -42,7 +42,9 @@ def main(argv: list[str]) -> dict:
 
             with ReplayClient(address, token=token, timeout=20, retries=1, **tls) as client:
                 info = client.info()
-                return {"status": "OK", "inserts": int(info.inserts)}
+                return {"status": "OK", "inserts": int(info.inserts), "samples": int(info.samples),
+                        "durable_inserts": int(info.durable_inserts), "last_checkpoint_unix": info.last_checkpoint_unix,
+                        "server_id": info.server_id, "writer_gaps": int(info.writer_gaps)}
         from services.params.client import ParameterClient
 
         with ParameterClient(address, token=token, timeout=20, **tls) as client:

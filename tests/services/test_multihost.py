@@ -2,14 +2,17 @@
 running its own Ray node (`ray start --head` on one, `ray start --address` on two), Ray's
 token authentication on, every link of the run under TLS.
 
-One run, submitted with `ray job submit`, with learner and replay on the head (the only
-node offering the `decadqn_services` resource) and the actors spread over the other two
-hosts. While the run is held in flight, the test checks what the cluster's network can
+One run, submitted with `ray job submit`: learner and replay on a host of their own (h1,
+offering the `decadqn_services` resource), the actors on the head (h0) and h2 (offering
+`decadqn_actors`). While the run is held, the test checks what the cluster's network can
 reach (the run's token and CA are needed: a client with another run's token is refused,
-one without the CA cannot connect), then loses a whole worker host (every process in its
-namespace killed), releases the hold and lets the run finish: the lost actor is
-rescheduled on the remaining host and nothing acknowledged is lost (replay holds every
-sequence of the run, the learner made every update without restarting).
+one without the CA cannot connect). Then, with the run going (actors inserting, the learner
+sampling), it loses the services host with inserts acknowledged since replay's last
+checkpoint (every process in its namespace killed; a replacement host h3 joins), and then
+an actor host. The run finishes: learner and replay come back on h3 from their checkpoints
+in the run directory (a path every host shares), the writers resend what the lost replay
+had not checkpointed, the lost actor's unstored claims are run again, and the summary
+shows every acknowledged sequence stored (lost 0), the run's exact inserts and updates.
 
 Needs root (ip netns); the namespaces, veths and bridge are removed however the test ends.
 """
@@ -43,7 +46,11 @@ PROBE = str(Path(__file__).with_name("multihost_probe.py"))
 # Limits for what will happen: each wait returns as soon as it has; a loaded 2-core machine
 # running three Ray nodes may take many times longer than an idle one.
 CLUSTER_UP_S, CLI_S, HELD_S, RESCHEDULE_S, FINISH_S = 300, 180, 900, 600, 900
-TOTAL, HOLD = 7680, 3840  # env steps: 30 rollouts of 16 envs x 16 steps, held after 15
+TOTAL, HOLD = 10240, 3840  # env steps: 40 rollouts of 16 envs x 16 steps, held after 15
+SEQ_PER_ROLLOUT = 16
+# h0: head, actors; h1: learner and replay; h2: actors; h3: joins when h1 is lost.
+CPUS = [1, 1, 1, 1]
+RESOURCES = [{"decadqn_actors": 1}, {"decadqn_services": 1}, {"decadqn_actors": 1}, {"decadqn_services": 1}]
 
 
 def _can_make_namespaces() -> str | None:
@@ -62,14 +69,13 @@ def cluster(tmp_path_factory):
     work = tmp_path_factory.mktemp("multihost")
     remove_stale_clusters()  # of test sessions killed before their teardown ran
     prefix = f"dq{os.getpid()}"
-    c = NetnsCluster(prefix, 3, workdir=f"/tmp/{prefix}")  # short: Ray puts unix sockets under it
+    c = NetnsCluster(prefix, 4, workdir=f"/tmp/{prefix}")  # short: Ray puts unix sockets under it
     env = train_env(work)
     env["PATH"] = f"{BIN}{os.pathsep}{env.get('PATH', '')}"  # `decadqn` for the job's entrypoint
     try:
         c.create()
         certs = make_ca_and_server(work / "tls", c.addresses)
-        # Head: 1 CPU and the services resource; workers: 2 CPUs each, for the actors.
-        c.start_ray(env, RAY, cpus=[1, 2, 2], resources=[{"decadqn_services": 1}, {}, {}])
+        c.start_ray(env, RAY, cpus=CPUS, resources=RESOURCES, hosts=3)
         c.wait_nodes(RAY, 3, CLUSTER_UP_S)
         yield {"cluster": c, "certs": certs, "env": c.env}
     finally:
@@ -124,11 +130,11 @@ def _check_held_run(c, certs, run: Path, namespace: str, head_probe: Probe, othe
           == head_probe("registry", c.gcs, namespace)["claimed"] == HOLD // 16, 300,
           "replay to hold every claimed sequence", job_logs)
 
-    # Placement: learner and replay on the head (services resource), the actors on the other two hosts.
-    head, first, second = c.addresses
-    assert reg["replay"].startswith(head + ":") and reg["params"].startswith(head + ":"), reg
+    # Placement: learner and replay on h1 (services resource), the actors on h0 and h2.
+    head, services, actors = c.addresses[:3]
+    assert reg["replay"].startswith(services + ":") and reg["params"].startswith(services + ":"), reg
     nodes = {a: _node_of(run / "logs" / f"{a}.log", a, 1) for a in ("actor0", "actor1")}
-    assert set(nodes.values()) == {first, second}, nodes
+    assert set(nodes.values()) == {head, actors}, nodes
 
     # Security, from another host of the cluster: what a second run's driver could try.
     for address, service in ((reg["replay"], "replay"), (reg["params"], "params")):
@@ -191,14 +197,17 @@ def test_cluster_mode_beyond_loopback_refuses_plaintext(cluster, tmp_path):
 
 
 @pytest.mark.subprocess  # a cluster-mode training run
-def test_a_run_across_three_hosts_survives_losing_one(cluster, tmp_path):
+def test_a_run_survives_losing_its_services_host_and_an_actor_host_with_inserts_in_flight(cluster, tmp_path, report):
     c, certs = cluster["cluster"], cluster["certs"]
     runs = tmp_path / "runs"
     sets = [f"train.total_timesteps={TOTAL}", "train.test_interval=0", f"run.run_dir={runs}",
             f"services.tls_cert={certs['cert']}", f"services.tls_key={certs['key']}",
             f"services.tls_ca={certs['ca']}", "services.placement.strategy=SPREAD",
             "services.placement.learner_with_replay=true", "services.placement.services_resource=decadqn_services",
-            "services.learner_checkpoint_interval_s=5", "services.replay_checkpoint_interval_s=5",
+            "services.placement.actors_resource=decadqn_actors",
+            # Learner checkpoints often (what it redoes after the loss is short); replay's
+            # seldom, so that inserts acknowledged since the last one are certain at the loss.
+            "services.learner_checkpoint_interval_s=5", "services.replay_checkpoint_interval_s=60",
             "services.reconnect_timeout_s=600"]
     submit = [RAY, "job", "submit", "--address", c.dashboard, "--working-dir", ".", "--no-wait", "--",
               "decadqn", "train", "--mode", "cluster", "--config", SMOKE, "--no-progress",
@@ -246,27 +255,61 @@ def test_a_run_across_three_hosts_survives_losing_one(cluster, tmp_path):
     _wait(held, HELD_S, f"the run to be held at {HOLD} env steps", job_logs)
     run = run_dir()
     namespace = f"decadqn-{run.name}"
-    head_probe, other_probe = Probe(c, 0, tmp_path / "probe0.log"), Probe(c, 1, tmp_path / "probe1.log")
+    head_probe, other_probe = Probe(c, 0, tmp_path / "probe0.log"), Probe(c, 2, tmp_path / "probe2.log")
     try:
         _check_held_run(c, certs, run, namespace, head_probe, other_probe, job_logs)
     finally:
-        other_probe.close()  # host 1 may be the one lost below
+        other_probe.close()  # host 2 is lost below
     nodes = {a: _node_of(run / "logs" / f"{a}.log", a, 1) for a in ("actor0", "actor1")}
-    head, first, second = c.addresses
-    per_rollout_seq = 16
+    head, services, actors, spare = c.addresses
+    token = (run / "token").read_text().strip()
 
+    def replay() -> dict | None:
+        """Replay's counters now, through the registry (None while it is away)."""
+        reg = head_probe.ask("registry", c.gcs, namespace)
+        if "error" in reg or not reg.get("replay"):
+            return None
+        info = head_probe.ask("connect", reg["replay"], "replay", token, certs["ca"])
+        return info if info.get("status") == "OK" else None
 
-    # Lose a whole worker host: the one running actor1.
-    lost = c.addresses.index(nodes["actor1"])
-    other = first if nodes["actor1"] == second else second
-    c.kill_host(lost)
-    _wait(lambda: _node_of(run / "logs" / "actor1.log", "actor1", 2), RESCHEDULE_S,
-          "actor1 to be restarted on the remaining host", job_logs)
-    assert _node_of(run / "logs" / "actor1.log", "actor1", 2) == other
-    # The registry may have lived on the lost host: while Ray restarts it, a call fails and is
-    # asked again (as the run's own roles do).
-    _wait(lambda: head_probe.ask("release", c.gcs, namespace).get("released"), RESCHEDULE_S,
-          "the registry to release the hold", job_logs)
+    held_at = replay()
+    _wait(lambda: head_probe.ask("release", c.gcs, namespace).get("released"), CLI_S, "the hold's release", job_logs)
+
+    # (a) The services host, while the actors insert and the learner samples, with sequences
+    # acknowledged since replay's last checkpoint: a replay that restarts from it lacks them.
+    def going_with_undurable() -> dict | None:
+        info = replay()
+        if job_ended():
+            pytest.fail(f"the job ended before the services host was lost:\n{job_logs()}")
+        return info if (info and info["samples"] > held_at["samples"] and info["inserts"] > held_at["inserts"]
+                        and info["inserts"] - info["durable_inserts"] >= SEQ_PER_ROLLOUT) else None
+
+    at_loss = _wait(going_with_undurable, RESCHEDULE_S, "inserts acknowledged since replay's last checkpoint",
+                    job_logs)
+    c.kill_host(1)
+    undurable = at_loss["inserts"] - at_loss["durable_inserts"]
+    report(f"killed {c.ns(1)} ({services}: learner, replay) with {undurable} sequences acknowledged and in no "
+           f"checkpoint (replay: {at_loss['inserts']} inserts, {at_loss['samples']} samples)")
+    c.join(3, CPUS[3], RESOURCES[3])  # the replacement host
+    for role in ("learner", "replay"):
+        _wait(lambda role=role: _node_of(run / "logs" / f"{role}.log", role, 2), RESCHEDULE_S,
+              f"{role} to be restarted on the replacement host", job_logs)
+        assert _node_of(run / "logs" / f"{role}.log", role, 2) == spare
+
+    # (b) An actor host, once the restored replay takes new inserts (the actors are writing).
+    def recovered() -> dict | None:
+        info = replay()
+        return info if (info and info["server_id"] != at_loss["server_id"]
+                        and info["inserts"] >= at_loss["inserts"] + SEQ_PER_ROLLOUT) else None
+
+    before_actor_loss = _wait(recovered, RESCHEDULE_S, "the restored replay to take new inserts", job_logs)
+    lost_actor = next(a for a, n in nodes.items() if n == actors)
+    c.kill_host(2)
+    report(f"killed {c.ns(2)} ({actors}: {lost_actor}) while inserting (replay: {before_actor_loss['inserts']} "
+           f"inserts)")
+    _wait(lambda: _node_of(run / "logs" / f"{lost_actor}.log", lost_actor, 2), RESCHEDULE_S,
+          f"{lost_actor} to be restarted on the head", job_logs)
+    assert _node_of(run / "logs" / f"{lost_actor}.log", lost_actor, 2) == head
     head_probe.close()
     _wait(lambda: "summary written" in driver_log() or job_ended(), FINISH_S, "the run's summary", job_logs)
     _wait(lambda: job_status() in ("SUCCEEDED", "FAILED", "STOPPED"), CLI_S, "the job to finish", job_logs)
@@ -274,11 +317,22 @@ def test_a_run_across_three_hosts_survives_losing_one(cluster, tmp_path):
 
     summary = json.loads((run / "summary.json").read_text())
     cfg = C.load(run / "config.yaml")
+    ins = summary["inserts"]
+    given_back = re.search(r"gave back (\d+) sequences", (run / "logs" / f"{lost_actor}.log").read_text())
+    report(f"summary: acknowledged {ins['acknowledged']}, stored {ins['stored']}, lost {ins['lost']}, "
+           f"resent {ins['resent_requests']} requests, gaps {ins['gaps']}, writers {ins['writers']}; "
+           f"{lost_actor} gave back {given_back[1] if given_back else 0} claimed sequences; replay inserts "
+           f"{summary['replay']['inserts']} of {RC.total_inserts(cfg)}, grad_steps {summary['grad_steps']} of "
+           f"{RC.target_grad_steps(cfg)}, role_starts {summary['role_starts']}")
     assert summary["completed"] and summary["failure"] is None, summary
+    assert ins["lost"] == 0 and ins["acknowledged"] == ins["stored"] and ins["gaps"] == 0, ins
+    assert ins["resent_requests"] >= 1, ins  # the writers did resend what the lost replay had not checkpointed
     assert summary["env_steps"] == TOTAL
-    assert summary["replay"]["inserts"] == RC.total_inserts(cfg) == TOTAL // per_rollout_seq, summary["replay"]
+    assert summary["replay"]["inserts"] == RC.total_inserts(cfg) == TOTAL // SEQ_PER_ROLLOUT, summary["replay"]
     assert summary["grad_steps"] == RC.target_grad_steps(cfg)
     starts = summary["role_starts"]
-    assert starts["learner"] == 1 and starts["replay"] == 1 and starts["actor1"] == 2 and starts["actor0"] == 1
-    assert summary["role_nodes"]["actor1"] == [nodes["actor1"], other]
+    kept_actor = "actor0" if lost_actor == "actor1" else "actor1"
+    assert (starts["learner"], starts["replay"], starts[lost_actor], starts[kept_actor]) == (2, 2, 2, 1), starts
+    assert summary["role_nodes"]["learner"] == [services, spare]
+    assert summary["role_nodes"][lost_actor] == [actors, head]
     assert read_rows(run, "train")

@@ -150,11 +150,12 @@ def test_a_role_that_raises_at_shutdown_still_lets_every_role_checkpoint_and_the
     """A RayTaskError (the evaluator's final_test or the learner's stop raising) was none of
     the classes shutdown caught: learner and replay were not stopped or checkpointed, and no
     summary.json was written."""
+    from svc_helpers import REPO
+
     from decadqn_core import config as C
     from decadqn_core import presets
     from decadqn_core.curves import RunDir
     from services.launch.driver import DistributedRun
-    from svc_helpers import REPO
 
     cfg = C.load(presets.resolve(str(REPO / "configs/smoke/matrix_climb.yaml")), [f"run.run_dir={tmp_path}"])
     run = DistributedRun(cfg, RunDir.create(cfg, "local"), mode="local", namespace="shutdown-test")
@@ -173,3 +174,19 @@ def test_a_role_that_raises_at_shutdown_still_lets_every_role_checkpoint_and_the
     assert summary["replay"] == {"size": 6, "inserts": 6, "samples": 0}
     assert {k: summary["inserts"][k] for k in ("acknowledged", "stored", "lost", "writers")} == {
         "acknowledged": 6, "stored": 6, "lost": 0, "writers": 1}
+
+
+def test_a_restarted_actor_gives_back_what_it_claimed_and_replay_never_stored(tmp_path):
+    """A claim is spent before its rollout runs: an actor lost with a rollout unsent (or
+    unacknowledged) left the run short of its total for good."""
+    state = str(tmp_path / "registry.json")
+    reg = Registry(state)
+    reg.init_claims(0)
+    assert [reg.claim(16, 64, r) for r in ("actor0", "actor1", "actor0", "actor1")] == [0, 16, 32, 48]
+    assert reg.claim(16, 64, "actor0") is None  # the budget is spent
+    # actor0 is lost: replay holds 16 of the 32 it claimed; the other 16 are run again.
+    assert reg.give_back("actor0", 16) == 16 and reg.claimed() == 48
+    assert reg.claim(16, 64, "actor0") == 48 and reg.claim(16, 64, "actor1") is None
+    again = Registry(state)  # a registry that Ray restarted reads the per-role claims back
+    assert again.give_back("actor0", 32) == 0 and again.claimed() == 64
+    assert again.writer_prefix("actor0") == reg.writer_prefix("actor0") != reg.writer_prefix("actor1")

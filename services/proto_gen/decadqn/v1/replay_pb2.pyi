@@ -120,7 +120,7 @@ class RateLimiterInfo(_message.Message):
     def __init__(self, min_size: _Optional[int] = ..., samples_per_insert: _Optional[float] = ..., error_buffer: _Optional[float] = ..., cursor: _Optional[float] = ..., min_diff: _Optional[float] = ..., max_diff: _Optional[float] = ..., insert_blocked_seconds: _Optional[float] = ..., sample_blocked_seconds: _Optional[float] = ..., insert_waiting: _Optional[int] = ..., sample_waiting: _Optional[int] = ...) -> None: ...
 
 class TableInfo(_message.Message):
-    __slots__ = ("name", "max_size", "size", "inserts", "samples", "inserted_bytes", "sampled_bytes", "spec", "rate_limiter", "checkpoints", "last_checkpoint_path", "first_key", "server_id", "writer", "writers", "writer_gaps")
+    __slots__ = ("name", "max_size", "size", "inserts", "samples", "inserted_bytes", "sampled_bytes", "spec", "rate_limiter", "checkpoints", "last_checkpoint_path", "first_key", "server_id", "writer", "writers", "writer_gaps", "prefix_sequences", "durable_inserts", "last_checkpoint_unix")
     NAME_FIELD_NUMBER: _ClassVar[int]
     MAX_SIZE_FIELD_NUMBER: _ClassVar[int]
     SIZE_FIELD_NUMBER: _ClassVar[int]
@@ -137,6 +137,9 @@ class TableInfo(_message.Message):
     WRITER_FIELD_NUMBER: _ClassVar[int]
     WRITERS_FIELD_NUMBER: _ClassVar[int]
     WRITER_GAPS_FIELD_NUMBER: _ClassVar[int]
+    PREFIX_SEQUENCES_FIELD_NUMBER: _ClassVar[int]
+    DURABLE_INSERTS_FIELD_NUMBER: _ClassVar[int]
+    LAST_CHECKPOINT_UNIX_FIELD_NUMBER: _ClassVar[int]
     name: str
     max_size: int
     size: int
@@ -153,7 +156,10 @@ class TableInfo(_message.Message):
     writer: WriterInfo
     writers: int
     writer_gaps: int
-    def __init__(self, name: _Optional[str] = ..., max_size: _Optional[int] = ..., size: _Optional[int] = ..., inserts: _Optional[int] = ..., samples: _Optional[int] = ..., inserted_bytes: _Optional[int] = ..., sampled_bytes: _Optional[int] = ..., spec: _Optional[_Union[TableSpec, _Mapping]] = ..., rate_limiter: _Optional[_Union[RateLimiterInfo, _Mapping]] = ..., checkpoints: _Optional[int] = ..., last_checkpoint_path: _Optional[str] = ..., first_key: _Optional[int] = ..., server_id: _Optional[str] = ..., writer: _Optional[_Union[WriterInfo, _Mapping]] = ..., writers: _Optional[int] = ..., writer_gaps: _Optional[int] = ...) -> None: ...
+    prefix_sequences: int
+    durable_inserts: int
+    last_checkpoint_unix: float
+    def __init__(self, name: _Optional[str] = ..., max_size: _Optional[int] = ..., size: _Optional[int] = ..., inserts: _Optional[int] = ..., samples: _Optional[int] = ..., inserted_bytes: _Optional[int] = ..., sampled_bytes: _Optional[int] = ..., spec: _Optional[_Union[TableSpec, _Mapping]] = ..., rate_limiter: _Optional[_Union[RateLimiterInfo, _Mapping]] = ..., checkpoints: _Optional[int] = ..., last_checkpoint_path: _Optional[str] = ..., first_key: _Optional[int] = ..., server_id: _Optional[str] = ..., writer: _Optional[_Union[WriterInfo, _Mapping]] = ..., writers: _Optional[int] = ..., writer_gaps: _Optional[int] = ..., prefix_sequences: _Optional[int] = ..., durable_inserts: _Optional[int] = ..., last_checkpoint_unix: _Optional[float] = ...) -> None: ...
 
 class WriterInfo(_message.Message):
     __slots__ = ("writer_id", "requests", "sequences", "highest", "floor", "durable_number", "gaps")
@@ -174,12 +180,14 @@ class WriterInfo(_message.Message):
     def __init__(self, writer_id: _Optional[str] = ..., requests: _Optional[int] = ..., sequences: _Optional[int] = ..., highest: _Optional[int] = ..., floor: _Optional[int] = ..., durable_number: _Optional[int] = ..., gaps: _Optional[int] = ...) -> None: ...
 
 class InfoRequest(_message.Message):
-    __slots__ = ("table", "writer_id")
+    __slots__ = ("table", "writer_id", "writer_prefix")
     TABLE_FIELD_NUMBER: _ClassVar[int]
     WRITER_ID_FIELD_NUMBER: _ClassVar[int]
+    WRITER_PREFIX_FIELD_NUMBER: _ClassVar[int]
     table: str
     writer_id: str
-    def __init__(self, table: _Optional[str] = ..., writer_id: _Optional[str] = ...) -> None: ...
+    writer_prefix: str
+    def __init__(self, table: _Optional[str] = ..., writer_id: _Optional[str] = ..., writer_prefix: _Optional[str] = ...) -> None: ...
 
 class InfoResponse(_message.Message):
     __slots__ = ("tables",)
