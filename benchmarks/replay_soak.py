@@ -10,6 +10,14 @@ waiting for its acknowledgement: the insert latency is that round trip. Samplers
 batches of the learner's size. Reported: inserts/s, samples/s, p50/p99 insert and sample
 latency (client side), the server's RSS after warm-up and at the end, errors, and whether
 the table holds exactly the acknowledged inserts (no duplicate, none lost).
+
+--acks memory,durable (the default) runs the soak once per way of acknowledging, one after
+the other in one invocation, against the same server settings (checkpoints every
+--checkpoint-interval s): `memory`, writers that keep nothing once acknowledged (before
+durable acknowledgements); `durable`, writers that keep what no checkpoint holds yet, to
+resend it to a restarted replay (--resend-bytes each, the back-pressure bound). Beside them,
+the cost a write-ahead log would add to every acknowledgement: write + fsync of one
+request's bytes to a file in the checkpoint directory's file system, measured alone.
 """
 from __future__ import annotations
 
@@ -18,8 +26,10 @@ import json
 import multiprocessing as mp
 import os
 from pathlib import Path
+import shutil
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 
@@ -76,7 +86,7 @@ def _cpus(text: str | None) -> set[int] | None:
 
 
 def writer_process(target: str, spec_name: str, threads: int, first: int, deadline: float, rate: float,
-                   out, cpus: set[int] | None = None) -> None:
+                   out, cpus: set[int] | None = None, resend_bytes: int = 0) -> None:
     _pin(cpus)
     from services.replay.client import ReplayClient
     from services.replay.spec import overcooked_paper_spec
@@ -89,7 +99,8 @@ def writer_process(target: str, spec_name: str, threads: int, first: int, deadli
         lat, acked, errors = [], 0, []
         try:
             client = ReplayClient(target, timeout=60, retries=12)
-            with client.writer(batch_sequences=1, max_in_flight_bytes=1 << 30) as w:
+            with client.writer(batch_sequences=1, max_in_flight_bytes=1 << 30,
+                               max_unconfirmed_bytes=resend_bytes, timeout=120) as w:
                 k = 0
                 next_at = time.perf_counter()
                 while time.time() < deadline:
@@ -185,9 +196,52 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--max-size", type=int, default=2000, help="table capacity, sequences (78 KB each)")
     p.add_argument("--server-cpus", help="CPUs of the server process (e.g. 0); default: any")
     p.add_argument("--client-cpus", help="CPUs of the writer and sampler processes (e.g. 1); default: any")
+    p.add_argument("--acks", default="memory,durable", help="ways of acknowledging to run, in order")
+    p.add_argument("--checkpoint-interval", type=float, default=10.0, help="the server's, seconds")
+    p.add_argument("--resend-bytes", type=int, default=64 << 20,
+                   help="what each durable writer may keep for a resend (max_unconfirmed_bytes)")
     p.add_argument("--json", help="also write the result here")
     args = p.parse_args(argv)
+    results = {"fsync_per_request": _fsync_cost(REPO / "runs")}
+    for acks in args.acks.split(","):
+        if acks not in ("memory", "durable"):
+            raise SystemExit(f"--acks: memory or durable, got {acks!r}")
+        results[acks] = soak(args, acks)
+    text = json.dumps(results, indent=2)
+    print(text)
+    if args.json:
+        Path(args.json).write_text(text)
+    return results
+
+
+def _fsync_cost(directory: Path, n: int = 200, size: int = 78_000) -> dict:
+    """p50/p99 of appending one request's bytes to a log and fsyncing it: what a
+    write-ahead log synced before each acknowledgement would add to every insert, at least."""
+    directory.mkdir(exist_ok=True)
+    path = directory / f".fsync-probe-{os.getpid()}"
+    data = os.urandom(size)
+    lat = []
+    try:
+        with open(path, "wb") as f:
+            for _ in range(n):
+                t0 = time.perf_counter()
+                f.write(data)
+                f.flush()
+                os.fsync(f.fileno())
+                lat.append(time.perf_counter() - t0)
+    finally:
+        path.unlink(missing_ok=True)
+    lat = np.asarray(lat)
+    return {"bytes": size, "p50_ms": round(float(np.percentile(lat, 50)) * 1e3, 3),
+            "p99_ms": round(float(np.percentile(lat, 99)) * 1e3, 3),
+            "serial_appends_per_s": round(float(1 / lat.mean()), 1)}
+
+
+def soak(args, acks: str) -> dict:
+
     warmup = args.warmup if args.warmup is not None else 0.1 * args.duration
+    resend = args.resend_bytes if acks == "durable" else 0
+    ckpt = tempfile.mkdtemp(prefix="soak-ckpt-", dir=REPO / "runs")
 
     from services.replay.client import ReplayClient
 
@@ -196,7 +250,8 @@ def main(argv: list[str] | None = None) -> dict:
     server = subprocess.Popen(
         [sys.executable, "-m", "services.replay.cli", "--port", "0", "--no-auth", "--spec", "overcooked-paper",
          "--max-size", str(args.max_size), "--min-size", str(args.batch_size), "--workers", str(workers),
-         "--metrics-port", str(_free_port()), "--log-level", "WARNING"], cwd=REPO, stdout=subprocess.PIPE,
+         "--metrics-port", str(_free_port()), "--log-level", "WARNING", "--checkpoint-dir", ckpt,
+         "--checkpoint-interval", str(args.checkpoint_interval)], cwd=REPO, stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT, text=True, preexec_fn=lambda: _pin(server_cpus))
     target = metrics_url = None
     for line in server.stdout:
@@ -219,7 +274,7 @@ def main(argv: list[str] | None = None) -> dict:
         for i, n in enumerate(per):
             procs.append(mp.get_context("spawn").Process(
                 target=writer_process,
-                args=(target, "overcooked-paper", n, 1000 * i, deadline, args.rate, out, client_cpus)))
+                args=(target, "overcooked-paper", n, 1000 * i, deadline, args.rate, out, client_cpus, resend)))
         procs.append(mp.get_context("spawn").Process(
             target=sampler_process,
             args=(target, args.samplers, args.batch_size, deadline, args.sample_rate, out, client_cpus)))
@@ -241,6 +296,7 @@ def main(argv: list[str] | None = None) -> dict:
     finally:
         server.terminate()
         server.wait(60)
+        shutil.rmtree(ckpt, ignore_errors=True)
 
     w_lat, acked, dups, errors = [], 0, 0, []
     s_lat, batches = [], 0
@@ -260,6 +316,7 @@ def main(argv: list[str] | None = None) -> dict:
     s_lat = np.concatenate(s_lat) if s_lat else np.zeros(0)
     after = [m for t, m in rss if t >= warmup]
     result = {
+        "acks": acks, "resend_bytes_per_writer": resend, "checkpoint_interval_s": args.checkpoint_interval,
         "duration_s": round(elapsed, 1), "writers": args.writers, "writer_procs": args.writer_procs,
         "rate_per_writer": args.rate, "batches_per_s_per_sampler": args.sample_rate,
         "samplers": args.samplers, "batch_size": args.batch_size, "max_size": args.max_size,
@@ -279,10 +336,6 @@ def main(argv: list[str] | None = None) -> dict:
         "acknowledged_inserts": acked, "server_inserts": int(info.inserts), "duplicates_acknowledged": dups,
         "stored_exactly_acknowledged": int(info.inserts) == acked,
     }
-    text = json.dumps(result, indent=2)
-    print(text)
-    if args.json:
-        Path(args.json).write_text(text)
     return result
 
 

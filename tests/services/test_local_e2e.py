@@ -232,7 +232,10 @@ def local_run(tmp_path_factory) -> Seen:
             os.killpg(proc.pid, signal.SIGKILL)
         if prom is not None:
             prom.stop()
-    resumed = subprocess.run([DECADQN, "train", "--resume", str(run), "--no-progress"], cwd=REPO, env=env,
+    # No linger this time: nothing scrapes the resumed session, whose config would otherwise
+    # keep its exporters (and the test) waiting out the first session's 600 s.
+    resumed = subprocess.run([DECADQN, "train", "--resume", str(run), "--no-progress",
+                              "--set", "services.metrics.linger_s=0"], cwd=REPO, env=env,
                              capture_output=True, text=True, timeout=1800)  # only a hang reaches it
     assert resumed.returncode == 0, resumed.stdout + resumed.stderr
     final = json.loads((run / "summary.json").read_text())
