@@ -8,7 +8,7 @@
 #   docker build -f deploy/kuberay/Dockerfile -t $DECADQN_IMAGE . && docker push $DECADQN_IMAGE
 #   docker build -f deploy/kuberay/Dockerfile -t $DECADQN_IMAGE_GPU \
 #     --build-arg BASE=rayproject/ray:2.60.0-py311-gpu --build-arg JAX_EXTRA=cuda12 . && docker push $DECADQN_IMAGE_GPU
-#   kubectl create secret generic decadqn-ray-token --from-literal=token="$(openssl rand -hex 32)"
+#   kubectl create secret generic decadqn-ray-token --from-literal=auth_token="$(openssl rand -hex 32)"
 #   envsubst '$DECADQN_IMAGE $DECADQN_IMAGE_GPU' < deploy/kuberay/rayjob.yaml | kubectl apply -f -
 #   kubectl logs -f job/decadqn-sweep-paper-overcooked-v2     # the submitter: the sweep's output
 #
@@ -65,11 +65,18 @@ spec:
             - name: RAY_AUTH_MODE
               value: token
             - name: RAY_AUTH_TOKEN
-              valueFrom: {secretKeyRef: {name: decadqn-ray-token, key: token}}
+              valueFrom: {secretKeyRef: {name: decadqn-ray-token, key: auth_token}}
           resources:
             requests: {cpu: 200m, memory: 512Mi}
   rayClusterSpec:
     rayVersion: "2.60.0"
+    # Token authentication through KubeRay (v1.5.1+): the operator sets RAY_AUTH_MODE and
+    # RAY_AUTH_TOKEN (from this secret, key auth_token) on every Ray container and uses the
+    # token for its own calls to the head's dashboard (the job's status), which a token
+    # injected only through the pods' env would leave refused.
+    authOptions:
+      mode: token
+      secretName: decadqn-ray-token
     headGroupSpec:
       rayStartParams:
         dashboard-host: 0.0.0.0
@@ -90,10 +97,6 @@ spec:
                 - {containerPort: 10001, name: client}
                 - {containerPort: 8080, name: metrics}
               env: &ray-env
-                - name: RAY_AUTH_MODE
-                  value: token
-                - name: RAY_AUTH_TOKEN
-                  valueFrom: {secretKeyRef: {name: decadqn-ray-token, key: token}}
                 - name: POD_IP
                   valueFrom: {fieldRef: {fieldPath: status.podIP}}
                 - name: DECADQN_METRICS_ADVERTISE_HOST
@@ -188,9 +191,12 @@ spec:
       refreshInterval: 30s
   scrapeInterval: 15s
 ---
-# /metrics (Ray's and the runs') carries no token: only this job's pods (Ray, gRPC) and
-# Prometheus (namespace "monitoring", pods labelled app.kubernetes.io/name: prometheus) may
-# connect to its pods. Adjust the Prometheus selector to your installation.
+# /metrics (Ray's and the runs') carries no token: only this job's pods (Ray, gRPC),
+# Prometheus (namespace "monitoring", pods labelled app.kubernetes.io/name: prometheus) and
+# the KubeRay operator (its Helm chart's label, any namespace; to the head's dashboard port
+# only: it reads the job's status there, and without it the RayJob never ends and
+# shutdownAfterJobFinishes never frees the pods) may connect to its pods. Adjust both
+# selectors to your installation.
 apiVersion: networking.k8s.io/v1
 kind: NetworkPolicy
 metadata:
@@ -217,3 +223,10 @@ spec:
       ports:
         - {protocol: TCP, port: 8080}
         - {protocol: TCP, port: 1024, endPort: 65535}
+    - from:
+        - namespaceSelector: {}
+          podSelector:
+            matchLabels:
+              app.kubernetes.io/name: kuberay-operator
+      ports:
+        - {protocol: TCP, port: 8265}

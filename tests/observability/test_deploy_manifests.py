@@ -82,8 +82,8 @@ def test_rayjob_groups_images_ports_and_auth():
         ports = {p["containerPort"]: p["name"] for p in container["ports"]}
         assert ports.get(8080) == "metrics", name
         env = env_of(container)
-        assert env["RAY_AUTH_MODE"]["value"] == "token"
-        assert env["RAY_AUTH_TOKEN"]["valueFrom"]["secretKeyRef"]["name"] == "decadqn-ray-token"
+        # The token comes through KubeRay's authOptions, which the operator also uses: not env.
+        assert "RAY_AUTH_TOKEN" not in env and "RAY_AUTH_MODE" not in env, name
         assert env["DECADQN_METRICS_ADVERTISE_HOST"]["value"] == "$(POD_IP)"
         assert env["POD_IP"]["valueFrom"]["fieldRef"]["fieldPath"] == "status.podIP"
         limits = container["resources"]["limits"]
@@ -95,8 +95,12 @@ def test_rayjob_groups_images_ports_and_auth():
     head = groups["head"]["template"]["spec"]["containers"][0]
     assert {6379, 8265, 10001, 8080} <= {p["containerPort"] for p in head["ports"]}
     assert groups["head"]["rayStartParams"]["dashboard-host"] == "0.0.0.0"
+    assert cluster["authOptions"] == {"mode": "token", "secretName": "decadqn-ray-token"}
     submitter = job["spec"]["submitterPodTemplate"]["spec"]["containers"][0]
     assert env_of(submitter)["RAY_AUTH_MODE"]["value"] == "token"
+    # KubeRay reads the token from the secret's key auth_token; the submitter the same key.
+    assert env_of(submitter)["RAY_AUTH_TOKEN"]["valueFrom"]["secretKeyRef"] == {
+        "name": "decadqn-ray-token", "key": "auth_token"}
     # The sweep asks each run for what the GPU pods offer.
     sweep_file = ROOT / shlex.split(job["spec"]["entrypoint"])[4].removeprefix(IMAGE_DIR + "/")
     res = S.load(sweep_file, "/tmp/unused").resources
@@ -155,8 +159,13 @@ def test_only_the_jobs_pods_and_prometheus_reach_the_unauthenticated_metrics():
         assert selected.items() <= labels.items(), f"{name} is not covered by the NetworkPolicy"
     peers = [rule["from"] for rule in policy["spec"]["ingress"]]
     assert [{"podSelector": {"matchLabels": selected}}] in peers  # Ray and gRPC among the job's pods
-    prometheus = next(r for r in policy["spec"]["ingress"] if "namespaceSelector" in r["from"][0])
-    assert prometheus["from"][0]["podSelector"]["matchLabels"]["app.kubernetes.io/name"] == "prometheus"
+    by_peer = {r["from"][0].get("podSelector", {}).get("matchLabels", {}).get("app.kubernetes.io/name"): r
+               for r in policy["spec"]["ingress"] if "namespaceSelector" in r["from"][0]}
+    assert set(by_peer) == {"prometheus", "kuberay-operator"}, by_peer
+    # The operator reads the job's status from the head's dashboard: that port, and only that.
+    assert by_peer["kuberay-operator"]["ports"] == [{"protocol": "TCP", "port": 8265}]
+    head = dict(pod_specs(docs["RayJob"]))["head"]["template"]["spec"]["containers"][0]
+    assert {"containerPort": 8265, "name": "dashboard"} in head["ports"]
     assert all(r["from"] for r in policy["spec"]["ingress"]), "a rule without peers admits everyone"
 
 
