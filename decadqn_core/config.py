@@ -154,7 +154,7 @@ class TrainConfig:
 class RunConfig:
     name: str = "run"
     run_dir: str = "runs"
-    progress_bar: bool = True
+    progress_bar: bool = True  # shown only when stdout and stderr are a terminal (decadqn_core/progress.py)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -24,6 +24,7 @@ from decadqn_core.config import Config
 from decadqn_core.curves import train_row
 from decadqn_core.envs import make_env
 from decadqn_core.optim import num_updates
+from decadqn_core.progress import bar as progress_bar
 from decadqn_core.rollout import (
     Carry,
     episode_summary,
@@ -253,11 +254,7 @@ class FusedTrainer:
         chunk_iters = max(1, min(t.log_interval // self.steps_per_iteration, self.total_iterations))
         chunk = self.make_chunk(chunk_iters)
         state = self.init()
-        bar = None
-        if progress:
-            from tqdm import tqdm
-            bar = tqdm(total=self.total_iterations * self.steps_per_iteration, unit="step", unit_scale=True,
-                       dynamic_ncols=True)
+        bar = progress_bar(self.total_iterations * self.steps_per_iteration, progress)
         rows, tests = [[] for _ in range(S_)], [[] for _ in range(S_)]
 
         def emit(i, row, into):

@@ -24,6 +24,7 @@ import ray
 
 from decadqn_core import config as C
 from decadqn_core.curves import RunDir, train_row
+from decadqn_core.progress import bar as progress_bar
 from decadqn_core.rollout import final_test_summary
 from services import run_config as RC
 from services.launch.insert_accounts import InsertAccounts
@@ -391,9 +392,7 @@ class DistributedRun:
         self.metrics = M.serve_run_metrics(cfg, self.run.path.name, role="driver")
         try:
             self.start()
-            if self.progress:
-                from tqdm import tqdm
-                bar = tqdm(total=total, unit="step", unit_scale=True, dynamic_ncols=True)
+            bar = progress_bar(total, self.progress)
             self._signals.deferred = True
             while True:
                 self._signals.check()
