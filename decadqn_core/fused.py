@@ -252,7 +252,6 @@ class FusedTrainer:
         cfg, t = self.cfg, self.cfg.train
         progress = cfg.run.progress_bar if progress is None else progress
         chunk_iters = max(1, min(t.log_interval // self.steps_per_iteration, self.total_iterations))
-        chunk = self.make_chunk(chunk_iters)
         state = self.init()
         bar = progress_bar(self.total_iterations * self.steps_per_iteration, progress)
         rows, tests = [[] for _ in range(S_)], [[] for _ in range(S_)]
@@ -276,8 +275,12 @@ class FusedTrainer:
             if t.test_interval > 0 and self._env_step(state) >= next_test:
                 test()
                 next_test += t.test_interval
-            state, metrics = chunk(state)
-            done_iters += chunk_iters
+            # The last chunk runs only what is left, so the run stops at total_timesteps (whole
+            # log chunks overshot it: 48,000 env steps for 40,000); a program of its own,
+            # compiled only when total_timesteps is not a multiple of log_interval.
+            n = min(chunk_iters, self.total_iterations - done_iters)
+            state, metrics = self.make_chunk(n)(state)
+            done_iters += n
             m = jax.device_get(metrics)
             host = jax.device_get((state.env_step, state.train.grad_steps))
             now = time.perf_counter()
@@ -289,7 +292,7 @@ class FusedTrainer:
                 env_i, grad_i = self._seed(host, i)
                 emit(i, train_row(m_i, int(env_i), int(grad_i), sps), rows)
             if bar is not None:
-                bar.update(chunk_iters * self.steps_per_iteration)
+                bar.update(n * self.steps_per_iteration)
                 row = rows[0][-1]
                 post = {"ret": row.get("train_return"), "upd": row["grad_steps"], "sps": int(row["env_steps_per_s"])}
                 if tests[0]:

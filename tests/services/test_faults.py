@@ -151,25 +151,13 @@ def test_actor_learner_and_replay_crashes(tmp_path, ray_local):
     assert s["completed"] and s["failure"] is None
     assert s["env_steps"] == t.total_timesteps
     assert s["role_starts"]["actor0"] == 2 and s["role_starts"]["learner"] == 2 and s["role_starts"]["replay"] == 2
-    # Every update the replayed data admits: the target, or short of it only because the faults
-    # lost more sequences (claimed, never stored) than the rate limiter's slack makes up for, in
-    # which case the learner says that replay admits no more samples. Each lost rollout costs
-    # at most the one update group it would have admitted, and each restart of the learner or
-    # of replay at most the groups in flight between them (the sampler's prefetch, the device
-    # queue, the group being applied). How many a kill loses depends on where it meets the
-    # rollouts; how fast the learner is does not count. (Measured: 5 rollouts lost, 8 groups
-    # short of 113; issue 22 is about not losing them.)
-    target = RC.target_grad_steps(cfg)
-    lost = RC.total_inserts(cfg) - s["replay"]["inserts"]
-    assert lost >= 0 and lost % t.num_envs == 0, s["replay"]
-    assert s["grad_steps"] % t.num_epochs == 0 and s["grad_steps"] <= target
-    if s["grad_steps"] < target:
-        learner_log = (run_dir.path / "logs" / "learner.log").read_text(errors="replace")
-        assert lost > 0 and "admits no more samples" in learner_log, (s["grad_steps"], target, lost, log_tail(
-            run_dir.path))
-        in_flight = (RC.parse(cfg).prefetch + 2) * (s["role_starts"]["learner"] - 1 + s["role_starts"]["replay"] - 1)
-        assert (target - s["grad_steps"]) // t.num_epochs <= lost // t.num_envs + in_flight, \
-            (s["grad_steps"], target, lost, in_flight)
+    # Exact, whatever was killed: the killed actor's claims that never reached replay were given
+    # back and run again (before: 5 rollouts lost, 8 update groups short of 113), every
+    # acknowledged sequence is stored, the learner made its target.
+    assert s["replay"]["inserts"] == RC.total_inserts(cfg), s["replay"]
+    assert s["grad_steps"] == RC.target_grad_steps(cfg), (s["grad_steps"], log_tail(run_dir.path))
+    ins = s["inserts"]
+    assert ins["lost"] == 0 and ins["acknowledged"] == ins["stored"] == RC.total_inserts(cfg), ins
 
     # Every stored sequence is whole: its K new steps are all real (padding exists only in
     # the burn-in overlap of an env's first rollout), its recurrent state finite.
