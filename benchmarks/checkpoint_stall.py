@@ -2,7 +2,7 @@
 snapshot (the default) against holding inserts for the whole write (`hold_inserts=True`,
 the behaviour before), side by side in one process, alternating.
 
-    .venv/bin/python benchmarks/checkpoint_stall.py                      # 4000 x 78 KB = 314 MB
+    .venv/bin/python benchmarks/checkpoint_stall.py                      # 4000 x 112 KB = 450 MB
     .venv/bin/python benchmarks/checkpoint_stall.py --max-size 10000     # 784 MB (the paper's)
 
 One thread inserts one OvercookedV2 paper sequence at a time into a full table, as fast as

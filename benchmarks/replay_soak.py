@@ -193,7 +193,7 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--sample-rate", type=float, default=0.0,
                    help="batches per second of each sampler (0: back to back)")
     p.add_argument("--batch-size", type=int, default=128, help="the learner's batch (paper presets: 128)")
-    p.add_argument("--max-size", type=int, default=2000, help="table capacity, sequences (78 KB each)")
+    p.add_argument("--max-size", type=int, default=2000, help="table capacity, sequences (112 KB each)")
     p.add_argument("--server-cpus", help="CPUs of the server process (e.g. 0); default: any")
     p.add_argument("--client-cpus", help="CPUs of the writer and sampler processes (e.g. 1); default: any")
     p.add_argument("--acks", default="memory,durable", help="ways of acknowledging to run, in order")
@@ -214,7 +214,7 @@ def main(argv: list[str] | None = None) -> dict:
     return results
 
 
-def _fsync_cost(directory: Path, n: int = 200, size: int = 78_000) -> dict:
+def _fsync_cost(directory: Path, n: int = 200, size: int = 112_468) -> dict:
     """p50/p99 of appending one request's bytes to a log and fsyncing it: what a
     write-ahead log synced before each acknowledgement would add to every insert, at least."""
     directory.mkdir(exist_ok=True)
@@ -238,6 +238,8 @@ def _fsync_cost(directory: Path, n: int = 200, size: int = 78_000) -> dict:
 
 
 def soak(args, acks: str) -> dict:
+    from services.replay.spec import overcooked_paper_spec
+
 
     warmup = args.warmup if args.warmup is not None else 0.1 * args.duration
     resend = args.resend_bytes if acks == "durable" else 0
@@ -321,7 +323,7 @@ def soak(args, acks: str) -> dict:
         "rate_per_writer": args.rate, "batches_per_s_per_sampler": args.sample_rate,
         "samplers": args.samplers, "batch_size": args.batch_size, "max_size": args.max_size,
         "server_cpus": sorted(server_cpus or []), "client_cpus": sorted(client_cpus or []),
-        "sequence_bytes": 78_000,
+        "sequence_bytes": overcooked_paper_spec().sequence_nbytes,
         "inserts_per_s": round(acked / elapsed, 1), "samples_per_s": round(batches * args.batch_size / elapsed, 1),
         "insert_p50_ms": round(float(np.percentile(w_lat, 50)) * 1e3, 2) if w_lat.size else None,
         "insert_p99_ms": round(float(np.percentile(w_lat, 99)) * 1e3, 2) if w_lat.size else None,

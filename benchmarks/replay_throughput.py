@@ -1,4 +1,4 @@
-"""Replay service throughput vs raw gRPC on loopback, OvercookedV2 `paper` sequences (~78 KB).
+"""Replay service throughput vs raw gRPC on loopback, OvercookedV2 `paper` sequences (~112 KB).
 
     .venv/bin/python benchmarks/replay_throughput.py
 

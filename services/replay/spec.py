@@ -162,7 +162,9 @@ def sequence_spec(
 
 
 def overcooked_paper_spec() -> TableSpec:
-    """OvercookedV2 cramped_room with the `paper` preset: about 78 KB per sequence."""
-    return sequence_spec(seq_len=33, num_agents=2, obs_shape=(5, 5, 30), state_shape=(4, 5, 30),
+    """OvercookedV2 cramped_room with the `paper` preset: 49 steps (32 new, burn-in 16 and the
+    step before it), about 112 KB per sequence: the table a run of that preset writes
+    (tests/services/test_run_config.py holds them equal)."""
+    return sequence_spec(seq_len=49, num_agents=2, obs_shape=(5, 5, 30), state_shape=(4, 5, 30),
                          num_actions=6, hidden=512, critic_hidden=1024,
                          obs_dtype="uint8", state_dtype="uint8")

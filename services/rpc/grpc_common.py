@@ -19,7 +19,7 @@ log = logging.getLogger(__name__)
 
 TOKEN_ENV = "DECADQN_TOKEN"
 # gRPC's default receive limit (4 MiB) is smaller than one learner batch of OvercookedV2
-# sequences (128 x 78 KB = 10 MB): both ends raise it explicitly to the same value.
+# sequences (128 x 112 KB = 14 MB): both ends raise it explicitly to the same value.
 DEFAULT_MAX_MESSAGE_BYTES = 64 * 1024 * 1024
 # Health probes (Kubernetes, load balancers) cannot send a token; the health service
 # reveals nothing but SERVING / NOT_SERVING.
