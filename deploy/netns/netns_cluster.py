@@ -279,32 +279,123 @@ def remove_stale_clusters() -> list[str]:
     return removed
 
 
+def stable_subnet(prefix: str) -> ipaddress.IPv4Network:
+    """The /24 of a prefix: the same on every `up` (a certificate made for its addresses stays
+    valid), inside 10.200.0.0/13."""
+    import zlib
+
+    n = zlib.crc32(prefix.encode())
+    return ipaddress.ip_network(f"10.{200 + n % 8}.{(n >> 3) % 256}.0/24")
+
+
+def check_free(net: ipaddress.IPv4Network) -> None:
+    for line in (_ip("-o", "-4", "addr").stdout + _ip("-4", "route").stdout).splitlines():
+        for word in line.split():
+            try:
+                used = ipaddress.ip_network(word, strict=False)
+            except ValueError:
+                continue
+            if used.prefixlen > 0 and net.overlaps(used):
+                raise SystemExit(f"subnet {net} overlaps {used} of this machine ({line.strip()}): "
+                                 "choose another with --subnet")
+
+
+def make_tls(directory: Path, addresses: list[str]) -> dict:
+    """A CA and a server certificate naming `addresses`, by the openssl recipe of
+    docs/distributed.md: ca.pem, server.pem, server.key (0600) in `directory` (0700)."""
+    directory.mkdir(mode=0o700, parents=True, exist_ok=True)
+    ec = ["-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1", "-nodes"]
+    san = directory / "san.cnf"
+    san.write_text("subjectAltName=" + ",".join(f"IP:{a}" for a in addresses) + "\n")
+    steps = [
+        ["openssl", "req", "-x509", *ec, "-days", "365", "-subj", "/CN=decadqn-ca",
+         "-keyout", "ca.key", "-out", "ca.pem"],
+        ["openssl", "req", *ec, "-subj", "/CN=decadqn", "-keyout", "server.key", "-out", "server.csr"],
+        ["openssl", "x509", "-req", "-in", "server.csr", "-CA", "ca.pem", "-CAkey", "ca.key", "-CAcreateserial",
+         "-days", "365", "-out", "server.pem", "-extfile", "san.cnf"],
+    ]
+    old = os.umask(0o077)
+    try:
+        for step in steps:
+            r = subprocess.run(step, cwd=directory, capture_output=True, text=True, timeout=60)
+            if r.returncode != 0:
+                raise SystemExit(f"{' '.join(step)} failed:\n{r.stderr}")
+    finally:
+        os.umask(old)
+    return {"ca": str(directory / "ca.pem"), "cert": str(directory / "server.pem"),
+            "key": str(directory / "server.key")}
+
+
+def exports(state: dict) -> list[str]:
+    """The shell lines a client of the cluster needs: Ray's token and the job address."""
+    env = state["env"]
+    return [f"export RAY_AUTH_MODE={env['RAY_AUTH_MODE']} RAY_AUTH_TOKEN_PATH={env['RAY_AUTH_TOKEN_PATH']}",
+            f"export RAY_ADDRESS={state['dashboard']}"]
+
+
+HELP = f"""
+The nodes run with this interpreter's directory first on their PATH ({Path(sys.executable).parent}), so a
+job's `decadqn` is the one of this environment; run the tool with the environment's python.
+
+Files: the state `down` reads is {STATE} (DECADQN_NETNS_STATE), 0600, with paths only; the working
+directory (Ray's sessions, logs, the token file) is a new private one under /tmp unless --workdir
+says otherwise, and `down` removes it. `env` prints the export lines for Ray's token and the job address.
+"""
+
+
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], epilog=HELP,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = p.add_subparsers(dest="cmd", required=True)
-    up = sub.add_parser("up", help="create the hosts and start Ray on them")
+    up = sub.add_parser("up", help="create the hosts and start Ray on them", epilog=HELP,
+                        formatter_class=argparse.RawDescriptionHelpFormatter)
     up.add_argument("--hosts", type=int, default=3)
-    up.add_argument("--prefix", default="dq")
-    up.add_argument("--cpus", type=float, default=2, help="logical CPUs of each Ray node")
+    up.add_argument("--prefix", default="dq", help="names of the namespaces (PREFIX-h0, ...) and links")
+    up.add_argument("--cpus", type=float, default=2,
+                    help="logical CPUs Ray gives each node (default 2; on a small machine 1 keeps the load down)")
+    up.add_argument("--subnet", help="the hosts' /24 (default: one fixed per --prefix, printed)")
+    up.add_argument("--tls", metavar="DIR", help="write a CA and a server certificate for the hosts' addresses here")
+    up.add_argument("--workdir", help="working directory (default: a new private one under /tmp)")
+    sub.add_parser("env", help="print the export lines for Ray's token and the job address")
     sub.add_parser("down", help="kill everything on the hosts and remove them")
     args = p.parse_args(argv)
     if args.cmd == "up":
-        cluster = NetnsCluster(args.prefix, args.hosts).create()
+        subnet = ipaddress.ip_network(args.subnet) if args.subnet else stable_subnet(args.prefix)
+        check_free(subnet)
+        cluster = NetnsCluster(args.prefix, args.hosts, workdir=args.workdir, subnet=str(subnet)).create()
         ray = str(Path(sys.executable).with_name("ray"))
+        env = dict(os.environ)
+        env["PATH"] = os.pathsep.join([str(Path(sys.executable).parent), env.get("PATH", "")])
         try:
-            cluster.start_ray(dict(os.environ), ray, [args.cpus] * args.hosts)
+            cluster.start_ray(env, ray, [args.cpus] * args.hosts)
             cluster.wait_nodes(ray, args.hosts, 300)
-        except Exception:
+            tls = make_tls(Path(args.tls), cluster.addresses) if args.tls else None
+        except BaseException:
             cluster.destroy()
             raise
-        write_state(STATE, cluster.state())
-        print(json.dumps(cluster.describe(), indent=2))
+        state = {**cluster.state(), "tls": tls}
+        write_state(STATE, state)
+        print(f"hosts: {', '.join(f'{cluster.ns(i)} {a}' for i, a in enumerate(cluster.addresses))} "
+              f"(subnet {subnet}; head {cluster.ns(0)})")
+        print(f"nodes' PATH starts with {Path(sys.executable).parent}")
+        if tls:
+            print(f"tls: ca {tls['ca']}, certificate {tls['cert']}, key {tls['key']} "
+                  f"(for {', '.join(cluster.addresses)})")
+        print(f"state: {STATE}; working directory: {cluster.workdir}")
+        for line in exports(state):
+            print(line)
         return 0
     saved = json.loads(STATE.read_text())
+    if args.cmd == "env":
+        for line in exports(saved):
+            print(line)
+        return 0
     cluster = NetnsCluster(saved["prefix"], saved["hosts"], saved["workdir"], saved["subnet"])
     cluster.destroy()
     STATE.unlink(missing_ok=True)
-    print(f"removed {', '.join(saved['namespaces'])} and {cluster.bridge}")
+    left = cluster.leftovers()
+    print(f"removed {', '.join(saved['namespaces'])} and {cluster.bridge}"
+          + (f"; left behind: {', '.join(left)}" if left else "; nothing left behind"))
     return 0
 
 
