@@ -64,3 +64,16 @@ def test_eps_outside_the_unit_interval_is_refused():
 
     with pytest.raises(C.ConfigError, match="train.test_eps"):
         C.load(CONFIG_DIR / "smoke" / "matrix_climb.yaml", ["train.test_eps=1.5"])
+
+
+def test_every_mode_writes_the_same_final_test_fields():
+    """The fused trainer and the distributed driver assembled them apart (and the fused one
+    left out the shaped return): one function now."""
+    from decadqn_core.rollout import final_test_summary
+
+    last = {"test_return": 3.0, "test_win_rate": 0.5, "test_shaped_return": 4.0, "test_eps_return": 2.0}
+    out = final_test_summary(last, {"random_test_return": 1.0}, 0.05)
+    assert out == {"final_test_return": 3.0, "final_test_win_rate": 0.5, "final_test_shaped_return": 4.0,
+                   "final_test_eps_return": 2.0, "test_eps": 0.05, "random_test_return": 1.0}
+    assert final_test_summary(None, {}, 0.0) == {"final_test_return": None, "final_test_win_rate": None,
+                                                 "final_test_shaped_return": None}

@@ -119,3 +119,46 @@ def test_cluster_mode_with_nothing_at_the_ray_address(tmp_path, capsys, monkeypa
     assert "Connection refused" in err, err
     import ray
     assert not ray.is_initialized()
+
+
+def test_a_replay_beyond_loopback_without_tls_is_refused_before_anything_is_sent(tmp_path, capsys):
+    """Local mode checked only the address it binds: a non-loopback services.replay_address
+    without TLS passed, and the token and every trajectory went out in clear."""
+    err, _ = fails(tmp_path, "services.replay_address=192.0.2.7:50051", capsys=capsys)
+    assert "services.replay_address: 192.0.2.7:50051 is not a loopback address and the run has no TLS" in err, err
+    assert "services.plaintext=true" in err
+
+
+def test_the_cluster_probe_speaks_tls_where_ray_does(tmp_path, monkeypatch):
+    """probe_cluster used an insecure channel: on a Ray cluster with TLS on (RAY_USE_TLS) its
+    handshake failed and cluster mode could not start. A TLS server on 127.0.0.1 stands in
+    for the GCS: the probe's channel reaches its health service only by speaking TLS."""
+    from grpc_health.v1 import health_pb2, health_pb2_grpc
+    from tls_certs import make_ca_and_server
+
+    from services.launch.preflight import PreflightError
+    from services.launch.run_cluster import ray_channel
+
+    certs = make_ca_and_server(tmp_path / "tls", ["127.0.0.1"])
+    server = ReplayServer(ServerConfig(tls_cert=certs["cert"], tls_key=certs["key"]))
+    port = server.start()
+    try:
+        def check(timeout=30):
+            with ray_channel(f"127.0.0.1:{port}") as channel:
+                stub = health_pb2_grpc.HealthStub(channel)
+                return stub.Check(health_pb2.HealthCheckRequest(), timeout=timeout).status
+
+        import grpc
+
+        with pytest.raises(grpc.RpcError):
+            check(timeout=10)  # plaintext against TLS: no answer
+        monkeypatch.setenv("RAY_USE_TLS", "1")
+        monkeypatch.setenv("RAY_TLS_SERVER_CERT", certs["cert"])
+        monkeypatch.setenv("RAY_TLS_SERVER_KEY", certs["key"])
+        monkeypatch.setenv("RAY_TLS_CA_CERT", certs["ca"])
+        assert check() == health_pb2.HealthCheckResponse.SERVING
+        monkeypatch.setenv("RAY_TLS_CA_CERT", str(tmp_path / "missing.pem"))
+        with pytest.raises(PreflightError, match="RAY_USE_TLS is on but its certificates cannot be loaded"):
+            check()
+    finally:
+        server.stop(checkpoint=False)

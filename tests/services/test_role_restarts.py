@@ -7,6 +7,7 @@ import os
 import sys
 import time
 
+import numpy as np
 import pytest
 import ray
 
@@ -190,3 +191,30 @@ def test_a_restarted_actor_gives_back_what_it_claimed_and_replay_never_stored(tm
     again = Registry(state)  # a registry that Ray restarted reads the per-role claims back
     assert again.give_back("actor0", 32) == 0 and again.claimed() == 64
     assert again.writer_prefix("actor0") == reg.writer_prefix("actor0") != reg.writer_prefix("actor1")
+
+
+def test_the_learners_last_updates_make_a_curve_row_without_a_rollout_pending(tmp_path):
+    """The driver's _train_row returned None when no rollout was pending, so the updates the
+    learner reported at its stop (after the last rollout's row) never reached the curves."""
+    from decadqn_core import config as C
+    from decadqn_core import presets
+    from decadqn_core.curves import RunDir
+    from services.launch.driver import DistributedRun
+    from svc_helpers import REPO
+
+    cfg = C.load(presets.resolve(str(REPO / "configs/smoke/matrix_climb.yaml")), [f"run.run_dir={tmp_path}"])
+    run = DistributedRun(cfg, RunDir.create(cfg, "local"), mode="local", namespace="rows-test")
+    run.pollers = {"learner": Poller("learner", None, status={"grad_steps": 12})}
+    rollout = {"env_step": 0, "episodes": 2.0, "return_sum": 10.0, "shaped_return_sum": 0.0, "won_sum": 0.0,
+               "eps": 0.3, "param_version": 4}
+    run._pending["rollouts"].append(rollout)
+    first = run._train_row(128, 1.0)
+    assert first["episodes"] == 2.0 and first["eps"] == 0.3
+    metrics = {"loss": 1.0, "loss_u": 0.5, "q_mean": 2.0, "target_mean": 2.0, "grad_norm": 0.1,
+               "loss_q": [0.25, 0.25], "residual": [0.1, 0.1]}
+    for k, v in metrics.items():
+        run._pending["updates"][k] = [np.asarray([v, v])]
+    last = run._train_row(128, 0.0)
+    assert last is not None, "the last updates were dropped"
+    assert last["grad_steps"] == 12 and last["loss"] == 1.0 and last["episodes"] == 0.0 and last["eps"] == 0.3
+    assert run._train_row(128, 0.0) is None  # nothing pending: no row
