@@ -196,11 +196,12 @@ def test_a_restarted_actor_gives_back_what_it_claimed_and_replay_never_stored(tm
 def test_the_learners_last_updates_make_a_curve_row_without_a_rollout_pending(tmp_path):
     """The driver's _train_row returned None when no rollout was pending, so the updates the
     learner reported at its stop (after the last rollout's row) never reached the curves."""
+    from svc_helpers import REPO
+
     from decadqn_core import config as C
     from decadqn_core import presets
     from decadqn_core.curves import RunDir
     from services.launch.driver import DistributedRun
-    from svc_helpers import REPO
 
     cfg = C.load(presets.resolve(str(REPO / "configs/smoke/matrix_climb.yaml")), [f"run.run_dir={tmp_path}"])
     run = DistributedRun(cfg, RunDir.create(cfg, "local"), mode="local", namespace="rows-test")
