@@ -80,6 +80,11 @@ class NetworkConfig:
     # (0 means 64*(N+1), the authors' SMAX mixer).
     mixer_layers: int = 0
     mixer_hidden: int = 0
+    # U's initialisation: "ours" (orthogonal(1) embedders, flax defaults elsewhere) or
+    # "authors" (adqn_rnn322.py: every Dense of U orthogonal(critic_init_scale), the
+    # observation embedding's bias 1.0, GRU flax defaults: U starts almost constant).
+    critic_init: Literal["ours", "authors"] = "ours"
+    critic_init_scale: float = 0.001  # MIXER_INIT_SCALE of the authors' ql_rnn_smax.yaml
 
 
 @dataclasses.dataclass(frozen=True)
@@ -89,9 +94,26 @@ class AlgoConfig:
     greedy_from: Literal["online", "target"] = "online"
     # Dec-ADQN, Remark 2: regress Q_i to stop-gradient U(tau, s, u) instead of y.
     variance_reduced: bool = False
-    # Dec-ADQN: one optimizer and one gradient clip over the summed U and Q_i losses, as the
-    # authors' code (default: separate ones, docs/algorithms.md).
+    # Dec-ADQN: one optimizer and one gradient clip over the summed U and Q_i losses
+    # (default: separate ones, docs/algorithms.md).
     joint_optimizer: bool = False
+    # --- the authors' code (kadkola08/JaxMARLADQN), each a named option; docs/algorithms.md ---
+    # All of the below (and network.critic_init: authors) at once; a key given explicitly
+    # beside it still wins.
+    authors_code: bool = False
+    # Dec-ADQN: the target U's recurrent history over the taken actions, the greedy action
+    # only at the step (ours: U(tau, s, u) with tau the history that happened), or the whole
+    # sequence run on the greedy joint actions (adqn_rnn322.py).
+    target_u_history: Literal["taken", "greedy"] = "taken"
+    # Dec-ADQN: one RAdam state over U and the agents, applied twice per update (U's gradient
+    # with the agents' zeroed, then the agents' with U's zeroed), each pass clipped on its own
+    # (adqn_rnn322.py): the zeroed half moves on its stale momentum, the step count advances twice.
+    authors_optimizer: bool = False
+    # QPLEX: PyTorch-default initialisation (the QPLEX reference) or orthogonal(1) everywhere
+    # (the authors' qplex_rnn2.py), and the target mixer's max_i Q_i from the target network
+    # (the reference) or the online one (qplex_rnn2.py).
+    qplex_init: Literal["reference", "authors"] = "reference"
+    qplex_target_max: Literal["target", "online"] = "target"
     # Baselines: select the next action with the online agent, evaluate it with the target.
     double_q: bool = True
     # QMIX
@@ -306,6 +328,11 @@ def validate(cfg: Config) -> Config:
             raise ConfigError(f"network.{key}: must be >= 0, got {getattr(n, key)}")
     if t.num_seeds < 1:
         raise ConfigError(f"train.num_seeds: must be >= 1, got {t.num_seeds}")
+    if a.authors_optimizer and a.joint_optimizer:
+        raise ConfigError("algo.authors_optimizer: one optimizer state applied twice, with joint_optimizer's one "
+                          "pass over the summed loss: choose one")
+    if not n.critic_init_scale > 0:
+        raise ConfigError(f"network.critic_init_scale: must be > 0, got {n.critic_init_scale}")
     if not 0.0 < t.gamma <= 1.0:
         raise ConfigError(f"train.gamma: must be in (0, 1], got {t.gamma}")
     if not 0.0 < t.tau <= 1.0:
@@ -333,7 +360,15 @@ def from_dict(data: dict) -> Config:
     algo = (algo_section or {}).get("name", AlgoConfig.name) if isinstance(algo_section, dict) else AlgoConfig.name
     if algo in per_algo:
         data = _deep_merge(data, per_algo[algo])
+    if isinstance(algo_section, dict) and algo_section.get("authors_code") is True:
+        data = _deep_merge(AUTHORS_CODE, data)
     return validate(build_typed(Config, data))
+
+
+# What algo.authors_code sets: the authors' choices where ours differ (docs/algorithms.md).
+AUTHORS_CODE = {"network": {"critic_init": "authors"},
+                "algo": {"target_u_history": "greedy", "authors_optimizer": True, "qplex_init": "authors",
+                         "qplex_target_max": "online"}}
 
 
 def _deep_merge(base: dict, over: dict) -> dict:

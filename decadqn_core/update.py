@@ -40,6 +40,9 @@ class Learner:
     model: Model
     algorithm: algos.Algorithm
     optimizer: optax.GradientTransformation
+    # algo.authors_optimizer: one optimizer state, applied to U's gradient (the agents'
+    # zeroed), then to the agents' (U's zeroed), as adqn_rnn322.py's two apply_gradients.
+    two_pass: bool = False
 
     def init(self, key) -> TrainState:
         # One program: run eagerly, every initialiser and optimizer slot is an op of its own,
@@ -68,8 +71,16 @@ class Learner:
         tm = time_major(batch)
         loss_fn = lambda p: self.algorithm.loss(self.model, p, state.target, tm)
         (loss, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
-        updates, opt_state = self.optimizer.update(grads, state.opt_state, state.params)
-        params = optax.apply_updates(state.params, updates)
+        if self.two_pass:
+            zeros = lambda tree: jax.tree_util.tree_map(jnp.zeros_like, tree)
+            params, opt_state = state.params, state.opt_state
+            for part in ({"agent": zeros(grads["agent"]), "critic": grads["critic"]},
+                         {"agent": grads["agent"], "critic": zeros(grads["critic"])}):
+                updates, opt_state = self.optimizer.update(part, opt_state, params)
+                params = optax.apply_updates(params, updates)
+        else:
+            updates, opt_state = self.optimizer.update(grads, state.opt_state, state.params)
+            params = optax.apply_updates(state.params, updates)
         grad_steps = state.grad_steps + 1
         t = self.model.cfg.train
         sync = (grad_steps % (t.target_update_interval * t.num_epochs)) == 0
@@ -90,9 +101,10 @@ def build(cfg: Config, spec: EnvSpec) -> Learner:
     )
     critic = algorithm.build_critic(spec, cfg) if algorithm.build_critic else None
     model = Model(agent=agent, critic=critic, cfg=cfg, spec=spec)
-    optimizer = make_optimizer(cfg, algorithm.separate_optimizers and not cfg.algo.joint_optimizer,
-                               n.share_agent_params)
-    return Learner(model, algorithm, optimizer)
+    two_pass = algorithm.separate_optimizers and cfg.algo.authors_optimizer
+    separate = algorithm.separate_optimizers and not cfg.algo.joint_optimizer and not two_pass
+    optimizer = make_optimizer(cfg, separate, n.share_agent_params)
+    return Learner(model, algorithm, optimizer, two_pass)
 
 
 def critic_hidden_size(learner: Learner) -> int:

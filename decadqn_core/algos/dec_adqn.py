@@ -26,6 +26,7 @@ def build_critic(spec, cfg):
         width=n.critic_width or gru_input, state_width=state_width, action_width=action_width,
         num_agents=N, num_actions=spec.num_actions, action_into_rnn=n.action_into_rnn,
         action_relu=n.action_embed_relu, mixer_layers=n.mixer_layers, mixer_hidden=n.mixer_hidden or 64 * (N + 1),
+        init=n.critic_init, init_scale=n.critic_init_scale,
     )
 
 
@@ -49,6 +50,14 @@ def critic_values(model, critic_params, tm, alt_action):
         h = jax.lax.stop_gradient(h)
     _, u, u_alt = model.critic.apply(critic_params, h, *args(slice(b, None), alt_action))
     return u, u_alt
+
+
+def greedy_history_values(model, critic_params, tm, pi_hat_all):
+    """U over the whole sequence run on the greedy joint actions pi_hat_all [T, B, N] (burn-in
+    included): the authors' target U (adqn_rnn322.py), whose recurrent history is what the
+    greedy policy would have done, not what happened. [T', B]."""
+    u, _ = critic_values(model, critic_params, dict(tm, action=pi_hat_all), None)
+    return u
 
 
 def loss_from_values(w, u, u_next, q_sel, gamma, variance_reduced=False):
@@ -83,5 +92,11 @@ def loss(model, params, target, tm):
     q_src = q if algo.greedy_from == "online" else C.agent_q(model, target["agent"], tm)
     pi_hat = jax.lax.stop_gradient(C.greedy(q_src, w["avail"]))
     u, _ = critic_values(model, params["critic"], tm, None)
-    _, u_next = critic_values(model, target["critic"], tm, pi_hat)
+    if algo.target_u_history == "greedy":
+        src = params["agent"] if algo.greedy_from == "online" else target["agent"]
+        q_all = q_src if model.burn_in == 0 else model.agent.apply(src, tm["h0_agents"], tm["obs"], tm["first"])[1]
+        pi_all = jax.lax.stop_gradient(C.greedy(q_all, tm["avail"]))
+        u_next = greedy_history_values(model, target["critic"], tm, pi_all)
+    else:
+        _, u_next = critic_values(model, target["critic"], tm, pi_hat)
     return loss_from_values(w, u, u_next, q_sel, model.gamma, algo.variance_reduced)

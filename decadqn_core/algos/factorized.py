@@ -82,7 +82,10 @@ def qmix_loss(model, params, target, tm):
 def qplex_loss(model, params, target, tm):
     w, q, q_t, q_sel, a_next, q_next = _agent_terms(model, params, target, tm)
     q_tot = model.critic.apply(params["critic"], q_sel, C.max_avail(q, w["avail"]), w["state"], w["action"])
-    q_tot_next = model.critic.apply(target["critic"], q_next, C.max_avail(q_t, w["avail"]), w["state"], a_next)
+    # max_i Q_i of the target mixer: the target network's (the reference) or the online
+    # one's (algo.qplex_target_max: online, the authors' qplex_rnn2.py).
+    v_next = C.max_avail(q if model.cfg.algo.qplex_target_max == "online" else q_t, w["avail"])
+    q_tot_next = model.critic.apply(target["critic"], q_next, v_next, w["state"], a_next)
     return team_td_from_values(w, q_tot, q_tot_next, q_sel, model.gamma)
 
 
@@ -94,7 +97,7 @@ def build_qmix(spec, cfg):
 def build_qplex(spec, cfg):
     a = cfg.algo
     return QPlexMixer(spec.num_agents, spec.num_actions, a.qplex_num_kernel, a.qplex_adv_hypernet_layers,
-                      a.qplex_adv_hypernet_embed, a.qplex_hypernet_embed)
+                      a.qplex_adv_hypernet_embed, a.qplex_hypernet_embed, a.qplex_init)
 
 
 def init_qmix(mixer, key, spec):

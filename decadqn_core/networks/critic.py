@@ -36,6 +36,15 @@ class CriticU(nn.Module):
     action_relu: bool = False
     mixer_layers: int = 0
     mixer_hidden: int = 0
+    # "authors": every Dense orthogonal(init_scale), the observation embedding's bias 1.0
+    # (adqn_rnn322.py); "ours": orthogonal(1) embedders, flax defaults for the rest.
+    init: str = "ours"
+    init_scale: float = 0.001
+
+    def _dense_init(self, bias: float = 0.0) -> tuple | None:
+        if self.init != "authors":
+            return None
+        return nn.initializers.orthogonal(self.init_scale), nn.initializers.constant(bias)
 
     @nn.compact
     def __call__(self, h0, obs, state, action, alt_action, first):
@@ -46,9 +55,11 @@ class CriticU(nn.Module):
         alt_action is.
         """
         T, B = first.shape
-        e = embedder(self.obs_kind, self.hidden, self.conv_channels, "obs_embedder")(obs)
+        e = embedder(self.obs_kind, self.hidden, self.conv_channels, "obs_embedder", self._dense_init(1.0))(obs)
         e = e.reshape((T, B, self.num_agents * self.hidden))
-        act_dense = nn.Dense(self.action_width, name="action_embedder")
+        init = self._dense_init()
+        dense_kw = {} if init is None else {"kernel_init": init[0], "bias_init": init[1]}
+        act_dense = nn.Dense(self.action_width, name="action_embedder", **dense_kw)
 
         def embed_action(u):
             onehot = jax.nn.one_hot(u, self.num_actions).reshape((T, B, self.num_agents * self.num_actions))
@@ -59,7 +70,7 @@ class CriticU(nn.Module):
         # and skipping it saves a GRU's worth of gates per step.
         a = embed_action(action)
         a_alt = None if alt_action is None else embed_action(alt_action)
-        s = embedder(self.state_kind, self.state_width, self.conv_channels, "state_embedder")(state)
+        s = embedder(self.state_kind, self.state_width, self.conv_channels, "state_embedder", init)(state)
         if self.action_into_rnn:
             x_alt = None if a_alt is None else jnp.concatenate([e, a_alt], -1)
             h, ys = ResetGRU(self.width, name="rnn")(h0, jnp.concatenate([e, a], -1), first, x_alt)
@@ -70,16 +81,18 @@ class CriticU(nn.Module):
             h, y = ResetGRU(self.width, name="rnn")(h0, e, first)
             z = jnp.concatenate([y, s, a], -1)
             z_alt = None if a_alt is None else jnp.concatenate([y, s, a_alt], -1)
-        mixer = _Mixer(self.mixer_layers, self.mixer_hidden, name="mixer")
+        mixer = _Mixer(self.mixer_layers, self.mixer_hidden, init, name="mixer")
         return h, mixer(z)[..., 0], (None if z_alt is None else mixer(z_alt)[..., 0])
 
 
 class _Mixer(nn.Module):
     layers: int
     hidden: int
+    dense_init: tuple | None = None
 
     @nn.compact
     def __call__(self, z):
+        kw = {} if self.dense_init is None else {"kernel_init": self.dense_init[0], "bias_init": self.dense_init[1]}
         for i in range(self.layers):
-            z = nn.relu(nn.Dense(self.hidden, name=f"dense_{i}")(z))
-        return nn.Dense(1, name="out")(z)
+            z = nn.relu(nn.Dense(self.hidden, name=f"dense_{i}", **kw)(z))
+        return nn.Dense(1, name="out", **kw)(z)

@@ -16,6 +16,7 @@ class ImageEmbedder(nn.Module):
 
     features: int
     channels: int = 32
+    dense_init: tuple | None = None  # (kernel_init, bias_init) of the Dense layer; None: flax's
 
     @nn.compact
     def __call__(self, x):
@@ -24,25 +25,28 @@ class ImageEmbedder(nn.Module):
         x = nn.relu(nn.Conv(self.channels, (3, 3), padding="SAME", name="conv_0")(x))
         x = nn.relu(nn.Conv(self.channels, (3, 3), padding="SAME", name="conv_1")(x))
         x = x.reshape((x.shape[0], -1))
-        x = nn.relu(nn.Dense(self.features, name="dense")(x))
+        init = {} if self.dense_init is None else dict(zip(("kernel_init", "bias_init"), self.dense_init))
+        x = nn.relu(nn.Dense(self.features, name="dense", **init)(x))
         return x.reshape((*lead, self.features))
 
 
 class VectorEmbedder(nn.Module):
     features: int
+    dense_init: tuple | None = None  # (kernel_init, bias_init); None: orthogonal(1), zero bias
 
     @nn.compact
     def __call__(self, x):
         # Orthogonal(1) kernel, zero bias: JaxMARL's RNN Q-network.
-        dense = nn.Dense(self.features, kernel_init=nn.initializers.orthogonal(1.0), name="dense")
+        kernel_init, bias_init = self.dense_init or (nn.initializers.orthogonal(1.0), nn.initializers.zeros)
+        dense = nn.Dense(self.features, kernel_init=kernel_init, bias_init=bias_init, name="dense")
         return nn.relu(dense(x.astype(jnp.float32)))
 
 
-def embedder(kind: str, features: int, channels: int, name: str) -> nn.Module:
+def embedder(kind: str, features: int, channels: int, name: str, dense_init: tuple | None = None) -> nn.Module:
     if kind == "image":
-        return ImageEmbedder(features, channels, name=name)
+        return ImageEmbedder(features, channels, dense_init, name=name)
     if kind == "vector":
-        return VectorEmbedder(features, name=name)
+        return VectorEmbedder(features, dense_init, name=name)
     raise ValueError(f"unknown embedder kind {kind!r}; valid choices: ['image', 'vector']")
 
 

@@ -47,21 +47,28 @@ class TorchLinear(nn.Module):
     compounds through the products of the weighted head and the attention weights."""
 
     features: int
+    # "reference": torch's default; "authors": orthogonal(1) kernel, zero bias (the authors'
+    # qplex_rnn2.py). Same parameter names and shapes either way.
+    init: str = "reference"
 
     @nn.compact
     def __call__(self, x):
         fan_in = x.shape[-1]
         bound = 1.0 / float(fan_in) ** 0.5
-        init = lambda key, shape, dtype=jnp.float32: jax.random.uniform(key, shape, dtype, -bound, bound)
-        kernel = self.param("kernel", init, (fan_in, self.features))
-        bias = self.param("bias", init, (self.features,))
+        uniform = lambda key, shape, dtype=jnp.float32: jax.random.uniform(key, shape, dtype, -bound, bound)
+        if self.init == "authors":
+            kernel_init, bias_init = nn.initializers.orthogonal(1.0), nn.initializers.zeros
+        else:
+            kernel_init = bias_init = uniform
+        kernel = self.param("kernel", kernel_init, (fan_in, self.features))
+        bias = self.param("bias", bias_init, (self.features,))
         return x @ kernel + bias
 
 
-def _mlp(x, widths, name):
+def _mlp(x, widths, name, init="reference"):
     for i, w in enumerate(widths[:-1]):
-        x = nn.relu(TorchLinear(w, name=f"{name}_{i}")(x))
-    return TorchLinear(widths[-1], name=f"{name}_{len(widths) - 1}")(x)
+        x = nn.relu(TorchLinear(w, init, name=f"{name}_{i}")(x))
+    return TorchLinear(widths[-1], init, name=f"{name}_{len(widths) - 1}")(x)
 
 
 class _SIKernel(nn.Module):
@@ -70,13 +77,14 @@ class _SIKernel(nn.Module):
     num_agents: int
     layers: int
     embed: int
+    init: str = "reference"
 
     @nn.compact
     def __call__(self, s, su):
         hidden = [self.embed] * (self.layers - 1)
-        key = jnp.abs(_mlp(s, hidden + [1], "key")) + 1e-10
-        agents = nn.sigmoid(_mlp(s, hidden + [self.num_agents], "agents"))
-        action = nn.sigmoid(_mlp(su, hidden + [self.num_agents], "action"))
+        key = jnp.abs(_mlp(s, hidden + [1], "key", self.init)) + 1e-10
+        agents = nn.sigmoid(_mlp(s, hidden + [self.num_agents], "agents", self.init))
+        action = nn.sigmoid(_mlp(su, hidden + [self.num_agents], "action", self.init))
         return key * agents * action
 
 
@@ -93,13 +101,14 @@ class QPlexSIWeight(nn.Module):
     num_kernel: int
     layers: int
     embed: int
+    init: str = "reference"
 
     @nn.compact
     def __call__(self, s, u_onehot):
         su = jnp.concatenate([s, u_onehot], -1)
         kernels = nn.vmap(_SIKernel, variable_axes={"params": 0}, split_rngs={"params": True},
                           in_axes=None, out_axes=0, axis_size=self.num_kernel)
-        return jnp.sum(kernels(self.num_agents, self.layers, self.embed, name="kernels")(s, su), 0)
+        return jnp.sum(kernels(self.num_agents, self.layers, self.embed, self.init, name="kernels")(s, su), 0)
 
 
 class QPlexMixer(nn.Module):
@@ -118,13 +127,14 @@ class QPlexMixer(nn.Module):
     adv_hypernet_layers: int = 3
     adv_hypernet_embed: int = 64
     hypernet_embed: int = 64
+    init: str = "reference"  # algo.qplex_init
 
     def setup(self):
-        n, e = self.num_agents, self.hypernet_embed
+        n, e, i = self.num_agents, self.hypernet_embed, self.init
         # Every layer starts as torch's nn.Linear default, as the reference's (TorchLinear).
-        self.hyper_w_final = [TorchLinear(e, name="hyper_w_final_0"), TorchLinear(n, name="hyper_w_final_1")]
-        self.hyper_v = [TorchLinear(e, name="V_0"), TorchLinear(n, name="V_1")]
-        self.si_weight = QPlexSIWeight(n, self.num_kernel, self.adv_hypernet_layers, self.adv_hypernet_embed)
+        self.hyper_w_final = [TorchLinear(e, i, name="hyper_w_final_0"), TorchLinear(n, i, name="hyper_w_final_1")]
+        self.hyper_v = [TorchLinear(e, i, name="V_0"), TorchLinear(n, i, name="V_1")]
+        self.si_weight = QPlexSIWeight(n, self.num_kernel, self.adv_hypernet_layers, self.adv_hypernet_embed, i)
 
     def transform(self, state, lead_ndim):
         """(w [..., N] > 0, b [..., N]) of the weighted head."""

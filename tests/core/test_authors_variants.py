@@ -1,0 +1,151 @@
+"""The authors' choices (kadkola08/JaxMARLADQN: adqn_rnn322.py, qplex_rnn2.py) as named
+options, each checked to do what it says, on the climbing game's small networks."""
+from __future__ import annotations
+
+import dataclasses
+
+from helpers import CLIMB, learner_for, random_batch
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+
+from decadqn_core import config as C
+from decadqn_core.algos import common as CM
+from decadqn_core.algos import dec_adqn
+from decadqn_core.update import critic_hidden_size
+
+
+def cfg_of(algo="dec_adqn", network=None, **algo_keys):
+    return C.from_dict({
+        "env": {"name": "matrix_game", "payoff": CLIMB, "rew_shaping_horizon": 0},
+        "network": {"hidden": 8, "mixer_layers": 2, "action_into_rnn": True, **(network or {})},
+        "algo": {"name": algo, **algo_keys},
+        "train": {"total_timesteps": 20000, "num_envs": 4, "num_steps": 4, "buffer_size": 64, "batch_size": 8,
+                  "learning_starts": 0, "lr": 1e-2, "num_epochs": 1, "test_interval": 0, "optimizer": "radam"}})
+
+
+def batch_for(learner, spec, seed=0, T=6, B=8):
+    return random_batch(spec, B, T, jax.random.PRNGKey(seed), critic_hidden_size(learner), learner.model.cfg.network.hidden)
+
+
+def test_one_switch_sets_every_variant_and_an_explicit_key_still_wins():
+    cfg = cfg_of(authors_code=True)
+    assert (cfg.network.critic_init, cfg.algo.target_u_history, cfg.algo.authors_optimizer, cfg.algo.qplex_init,
+            cfg.algo.qplex_target_max) == ("authors", "greedy", True, "authors", "online")
+    assert cfg_of(authors_code=True, target_u_history="taken").algo.target_u_history == "taken"
+    plain = cfg_of()
+    assert (plain.network.critic_init, plain.algo.target_u_history, plain.algo.authors_optimizer,
+            plain.algo.qplex_init, plain.algo.qplex_target_max) == ("ours", "taken", False, "reference", "target")
+    with pytest.raises(C.ConfigError, match="algo.authors_optimizer"):
+        cfg_of(authors_optimizer=True, joint_optimizer=True)
+
+
+def _dense_kernels(tree, skip=("rnn",)):
+    flat = jax.tree_util.tree_flatten_with_path(tree)[0]
+    return {jax.tree_util.keystr(p): np.asarray(v) for p, v in flat
+            if jax.tree_util.keystr(p).endswith("['kernel']") and not any(s in jax.tree_util.keystr(p) for s in skip)}
+
+
+def test_the_authors_u_starts_orthogonal_at_0_001_with_the_observation_bias_at_1():
+    learner, spec = learner_for(cfg_of(network={"critic_init": "authors"}))
+    critic = learner.init(jax.random.PRNGKey(0)).params["critic"]["params"]
+    kernels = _dense_kernels(critic)
+    assert len(kernels) == 6  # obs, state and action embedders, two hidden mixer layers and the output
+    for name, k in kernels.items():
+        s = np.linalg.svd(k, compute_uv=False)
+        np.testing.assert_allclose(s, 0.001, rtol=1e-4, err_msg=name)  # orthogonal, scaled
+    assert np.all(np.asarray(critic["obs_embedder"]["dense"]["bias"]) == 1.0)
+    for name in ("state_embedder", "action_embedder"):
+        bias = critic[name]["dense"]["bias"] if name == "state_embedder" else critic[name]["bias"]
+        assert np.all(np.asarray(bias) == 0.0)
+    # So U starts almost constant over inputs; ours does not.
+    ours, _ = learner_for(cfg_of())
+    spreads = []
+    for lrn in (learner, ours):
+        state = lrn.init(jax.random.PRNGKey(0))
+        tm = CM.time_major(batch_for(lrn, spec))
+        u, _ = dec_adqn.critic_values(lrn.model, state.params["critic"], tm, None)
+        spreads.append(float(jnp.std(u)))
+    assert spreads[0] < 1e-3 < spreads[1], spreads
+
+
+def test_the_greedy_history_target_runs_u_on_the_greedy_joint_actions():
+    cfg = cfg_of(target_u_history="greedy")
+    learner, spec = learner_for(cfg)
+    state = learner.init(jax.random.PRNGKey(1))
+    target = jax.tree_util.tree_map(lambda x: x + 0.05, state.params)  # a target that differs
+    tm = CM.time_major(batch_for(learner, spec, seed=3))
+    _, metrics = learner.algorithm.loss(learner.model, state.params, target, tm)
+    # By hand: the online agents' greedy joint action at every step, U_target run on it.
+    q = CM.agent_q(learner.model, state.params["agent"], tm)
+    pi = CM.greedy(q, tm["avail"])
+    _, u_pi, _ = learner.model.critic.apply(target["critic"], tm["h0_critic"], tm["obs"], tm["state"], pi, None,
+                                            tm["first"])
+    w = CM.window(tm, 0)
+    y = CM.bellman_target(w, u_pi, cfg.train.gamma)
+    np.testing.assert_allclose(metrics["target_mean"], CM.masked_mean(y, CM.td_mask(w)), rtol=1e-5)
+    taken = dataclasses.replace(learner.model, cfg=cfg_of())
+    _, ours = learner.algorithm.loss(taken, state.params, target, tm)
+    assert abs(float(ours["target_mean"]) - float(metrics["target_mean"])) > 1e-4  # the history matters here
+
+
+def test_the_authors_optimizer_is_one_radam_state_applied_twice():
+    learner, spec = learner_for(cfg_of(authors_optimizer=True))
+    assert learner.two_pass
+    state = learner.init(jax.random.PRNGKey(2))
+    batch = batch_for(learner, spec, seed=4)
+    new, _ = learner.update(state, batch, jax.random.PRNGKey(0))
+    # By hand: one clip+RAdam chain over both networks, U's gradient first, then the agents'.
+    tm = CM.time_major(batch)
+    grads = jax.grad(lambda p: learner.algorithm.loss(learner.model, p, state.target, tm)[0])(state.params)
+    t = learner.model.cfg.train
+    opt = optax.chain(optax.clip_by_global_norm(t.max_grad_norm), optax.radam(t.lr, eps=t.adam_eps))
+    params, s = state.params, opt.init(state.params)
+    zeros = lambda tree: jax.tree_util.tree_map(jnp.zeros_like, tree)
+    for part in ({"agent": zeros(grads["agent"]), "critic": grads["critic"]},
+                 {"agent": grads["agent"], "critic": zeros(grads["critic"])}):
+        upd, s = opt.update(part, s, params)
+        params = optax.apply_updates(params, upd)
+    for a, b in zip(jax.tree_util.tree_leaves(new.params), jax.tree_util.tree_leaves(params)):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-7)
+    counts = [int(x) for x in jax.tree_util.tree_leaves(new.opt_state) if np.ndim(x) == 0]
+    assert counts and all(c == 2 for c in counts), counts  # the step count advanced twice
+    ours, _ = learner_for(cfg_of())
+    other, _ = ours.update(ours.init(jax.random.PRNGKey(2)), batch, jax.random.PRNGKey(0))
+    assert not all(np.allclose(a, b) for a, b in zip(jax.tree_util.tree_leaves(other.params),
+                                                      jax.tree_util.tree_leaves(new.params)))
+
+
+def test_the_authors_qplex_starts_orthogonal_at_1_with_zero_biases():
+    learner, _ = learner_for(cfg_of("qplex", qplex_init="authors"))
+    mixer = learner.init(jax.random.PRNGKey(0)).params["critic"]["params"]
+    kernels = _dense_kernels(mixer, skip=())
+    assert kernels
+    for name, k in kernels.items():
+        # Vmapped kernels carry a leading axis of the kernel count: each slice is orthogonal.
+        for m in (k if k.ndim == 3 else k[None]):
+            np.testing.assert_allclose(np.linalg.svd(m, compute_uv=False), 1.0, rtol=1e-4, err_msg=name)
+    biases = [np.asarray(v) for p, v in jax.tree_util.tree_flatten_with_path(mixer)[0]
+              if jax.tree_util.keystr(p).endswith("['bias']")]
+    assert biases and all(np.all(b == 0) for b in biases)
+    reference, _ = learner_for(cfg_of("qplex"))
+    ref = reference.init(jax.random.PRNGKey(0)).params["critic"]["params"]
+    assert any(np.any(np.asarray(v) != 0) for p, v in jax.tree_util.tree_flatten_with_path(ref)[0]
+               if jax.tree_util.keystr(p).endswith("['bias']"))
+
+
+def test_the_authors_qplex_target_takes_max_q_from_the_online_agents():
+    online, spec = learner_for(cfg_of("qplex", qplex_target_max="online"))
+    reference, _ = learner_for(cfg_of("qplex"))
+    state = reference.init(jax.random.PRNGKey(5))
+    tm = CM.time_major(batch_for(reference, spec, seed=6))
+    loss = lambda lrn, target: float(lrn.algorithm.loss(lrn.model, state.params, target, tm)[0])
+    # With the target agents equal to the online ones the two are the same target...
+    same = {"agent": state.params["agent"], "critic": state.target["critic"]}
+    assert loss(online, same) == pytest.approx(loss(reference, same), rel=1e-6)
+    # ... and with other target agents only the reference's max follows them.
+    moved = {"agent": jax.tree_util.tree_map(lambda x: x * 1.5, state.params["agent"]),
+             "critic": state.target["critic"]}
+    assert loss(online, moved) != pytest.approx(loss(reference, moved), rel=1e-6)
