@@ -136,10 +136,20 @@ class LearnerCore:
 
 class BatchStream:
     """Groups of `group` replay batches, put on device by a background thread, `depth`
-    groups ahead. Reconnects (re-resolving the address) when replay goes away."""
+    groups ahead. Reconnects (re-resolving the address) when replay goes away.
+
+    A replay that comes back restored from its checkpoint counts the samples of that
+    checkpoint, which include batches drawn after it was written or lost in flight with the
+    crash: on_new_server(sequences) then sets its count to what this learner has taken
+    (`applied_before` updates when the stream began, plus every batch received since, all of
+    which it applies), so the run still makes exactly its updates."""
 
     def __init__(self, resolve, token: str | None, batch_size: int, group: int, prefetch: int, depth: int,
-                 reconnect_timeout_s: float, connect_timeout_s: float, log, tls: dict | None = None):
+                 reconnect_timeout_s: float, connect_timeout_s: float, log, tls: dict | None = None,
+                 applied_before: int = 0, on_new_server=None):
+        self._applied_before, self._on_new_server = applied_before, on_new_server
+        self.received = 0
+        self._server_id: str | None = None
         self._resolve, self._token, self._tls = resolve, token, tls or {}
         self.batch_size, self.group, self.prefetch = batch_size, group, prefetch
         self._reconnect_timeout, self._connect_timeout = reconnect_timeout_s, connect_timeout_s
@@ -176,12 +186,14 @@ class BatchStream:
         while not self._stop.is_set():
             try:
                 client = ReplayClient(self._resolve(), token=self._token, timeout=self._connect_timeout, **self._tls)
+                self._meet(client)
                 # A batch may wait for the rate limiter as long as it takes (actors restarting, a
                 # held run): math.inf, not None, which would mean the client's short default and
                 # end the run after reconnect_timeout_s of normal waiting.
                 self._iterator = client.sample(self.batch_size, prefetch=self.prefetch, timeout=math.inf)
                 for batch in self._iterator:
                     down_since = None
+                    self.received += 1
                     pending.append(batch)
                     if len(pending) == self.group:
                         group, pending = jax.device_put(pending), []
@@ -213,6 +225,16 @@ class BatchStream:
                 if self._iterator is not None:
                     self._iterator.close()
                     self._iterator = None
+
+    def _meet(self, client: ReplayClient) -> None:
+        server_id = client.info().server_id
+        if self._server_id is not None and server_id != self._server_id and self._on_new_server is not None:
+            taken = (self._applied_before + self.received) * self.batch_size
+            change = self._on_new_server(taken)
+            if change:
+                self.log.info("a restarted replay: its rate limiter set to the %d sequences this learner has "
+                              "taken (%+d)", taken, change)
+        self._server_id = server_id
 
     def close(self) -> None:
         self._stop.set()
@@ -293,7 +315,8 @@ class LearnerLoop(Worker):
         self.state = "waiting for data"
         self._stream = BatchStream(self._replay_resolve, self._token, cfg.train.batch_size, core.group,
                                    sc.prefetch, 1, sc.reconnect_timeout_s, sc.connect_timeout_s, self.log,
-                                   tls=RC.client_tls(sc))
+                                   tls=RC.client_tls(sc), applied_before=core.grad_steps,
+                                   on_new_server=self._on_restore)
         first = True
         last_batch = time.monotonic()
         starved, waited = False, 0.0
