@@ -382,15 +382,27 @@ class LearnerLoop(Worker):
             self.state = "stopped"
 
     def _starved(self, idle_s: float) -> bool:
-        """All of the run's env steps are taken and replay's rate limiter admits no more
-        samples. (Batches drawn and never applied before a stop or crash are given back to
-        the limiter when the restored learner starts: `on_restore`.)"""
+        """All of the run's env steps are taken, replay holds them, and its rate limiter
+        admits no more samples. (Batches drawn and never applied before a stop or crash are
+        given back to the limiter when the restored learner starts: `on_restore`.)
+
+        Claimed is not enough: a lost actor's claims are given back by its next incarnation
+        and run again, seconds later, and a learner that ended on "all claimed" would miss
+        their updates. Only if replay never gets there (a claim counted twice when the
+        registry restarted) does it end short, after reconnect_timeout_s of idling."""
         if idle_s < STARVED_AFTER_S:
             return False
-        if self._all_claimed is not None:
-            return self._all_claimed()
+        if self._all_claimed is not None and not self._all_claimed():
+            return False
         self._refresh_env_steps()
-        return self.env_steps >= RC.total_inserts(self.cfg) * self.cfg.train.num_steps
+        if self.env_steps >= RC.total_inserts(self.cfg) * self.cfg.train.num_steps:
+            return True
+        if self._all_claimed is not None and idle_s > self.sc.reconnect_timeout_s:
+            self.log.warning("every env step is claimed but replay holds %d of the run's %d sequences after %.0f s "
+                             "idle: ending short", self.env_steps // self.cfg.train.num_steps,
+                             RC.total_inserts(self.cfg), idle_s)
+            return True
+        return False
 
     def _refresh_env_steps(self) -> None:
         try:

@@ -27,7 +27,8 @@ def cfg_of(algo="dec_adqn", network=None, **algo_keys):
 
 
 def batch_for(learner, spec, seed=0, T=6, B=8):
-    return random_batch(spec, B, T, jax.random.PRNGKey(seed), critic_hidden_size(learner), learner.model.cfg.network.hidden)
+    hidden = learner.model.cfg.network.hidden
+    return random_batch(spec, B, T, jax.random.PRNGKey(seed), critic_hidden_size(learner), hidden)
 
 
 def test_one_switch_sets_every_variant_and_an_explicit_key_still_wins():

@@ -48,6 +48,7 @@ PROBE = str(Path(__file__).with_name("multihost_probe.py"))
 CLUSTER_UP_S, CLI_S, HELD_S, RESCHEDULE_S, FINISH_S = 300, 180, 900, 600, 900
 TOTAL, HOLD = 10240, 3840  # env steps: 40 rollouts of 16 envs x 16 steps, held after 15
 SEQ_PER_ROLLOUT = 16
+REPLAY_CKPT_S = 20
 # h0: head, actors; h1: learner and replay; h2: actors; h3: joins when h1 is lost.
 CPUS = [1, 1, 1, 1]
 RESOURCES = [{"decadqn_actors": 1}, {"decadqn_services": 1}, {"decadqn_actors": 1}, {"decadqn_services": 1}]
@@ -205,9 +206,9 @@ def test_a_run_survives_losing_its_services_host_and_an_actor_host_with_inserts_
             f"services.tls_ca={certs['ca']}", "services.placement.strategy=SPREAD",
             "services.placement.learner_with_replay=true", "services.placement.services_resource=decadqn_services",
             "services.placement.actors_resource=decadqn_actors",
-            # Learner checkpoints often (what it redoes after the loss is short); replay's
-            # seldom, so that inserts acknowledged since the last one are certain at the loss.
-            "services.learner_checkpoint_interval_s=5", "services.replay_checkpoint_interval_s=60",
+            # Learner checkpoints often (what it redoes after the loss is short); replay's every
+            # 20 s, and the loss comes within 10 s of one, with inserts acknowledged since.
+            "services.learner_checkpoint_interval_s=5", f"services.replay_checkpoint_interval_s={REPLAY_CKPT_S}",
             "services.reconnect_timeout_s=600"]
     submit = [RAY, "job", "submit", "--address", c.dashboard, "--working-dir", ".", "--no-wait", "--",
               "decadqn", "train", "--mode", "cluster", "--config", SMOKE, "--no-progress",
@@ -281,8 +282,12 @@ def test_a_run_survives_losing_its_services_host_and_an_actor_host_with_inserts_
         info = replay()
         if job_ended():
             pytest.fail(f"the job ended before the services host was lost:\n{job_logs()}")
+        # A checkpoint holds part of the run, more was acknowledged since, and the next
+        # checkpoint is at least 10 s away: the loss, a second from now, meets both.
         return info if (info and info["samples"] > held_at["samples"] and info["inserts"] > held_at["inserts"]
-                        and info["inserts"] - info["durable_inserts"] >= SEQ_PER_ROLLOUT) else None
+                        and info["durable_inserts"] > 0
+                        and info["inserts"] - info["durable_inserts"] >= SEQ_PER_ROLLOUT
+                        and time.time() - info["last_checkpoint_unix"] < REPLAY_CKPT_S - 10) else None
 
     at_loss = _wait(going_with_undurable, RESCHEDULE_S, "inserts acknowledged since replay's last checkpoint",
                     job_logs)
@@ -296,13 +301,18 @@ def test_a_run_survives_losing_its_services_host_and_an_actor_host_with_inserts_
               f"{role} to be restarted on the replacement host", job_logs)
         assert _node_of(run / "logs" / f"{role}.log", role, 2) == spare
 
-    # (b) An actor host, once the restored replay takes new inserts (the actors are writing).
+    # (b) An actor host, once the restored replay takes new inserts (the actors are writing)
+    # and a checkpoint of it holds everything acknowledged before (a): losing a writer while
+    # it still holds acknowledged inserts that no replay has is the one case counted as lost
+    # (docs/replay.md), not the one this test is about.
     def recovered() -> dict | None:
         info = replay()
         return info if (info and info["server_id"] != at_loss["server_id"]
+                        and info["durable_inserts"] >= at_loss["inserts"]
                         and info["inserts"] >= at_loss["inserts"] + SEQ_PER_ROLLOUT) else None
 
-    before_actor_loss = _wait(recovered, RESCHEDULE_S, "the restored replay to take new inserts", job_logs)
+    before_actor_loss = _wait(recovered, RESCHEDULE_S, "the restored replay to take new inserts and checkpoint "
+                              "what was acknowledged before the loss", job_logs)
     lost_actor = next(a for a, n in nodes.items() if n == actors)
     c.kill_host(2)
     report(f"killed {c.ns(2)} ({actors}: {lost_actor}) while inserting (replay: {before_actor_loss['inserts']} "
