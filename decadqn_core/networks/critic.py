@@ -38,11 +38,11 @@ class CriticU(nn.Module):
     mixer_hidden: int = 0
     # "authors": every Dense orthogonal(init_scale), the observation embedding's bias 1.0
     # (adqn_rnn322.py); "ours": orthogonal(1) embedders, flax defaults for the rest.
-    init: str = "ours"
+    init_style: str = "ours"
     init_scale: float = 0.001
 
     def _dense_init(self, bias: float = 0.0) -> tuple | None:
-        if self.init != "authors":
+        if self.init_style != "authors":
             return None
         return nn.initializers.orthogonal(self.init_scale), nn.initializers.constant(bias)
 

@@ -39,6 +39,27 @@ class QMixMixer(nn.Module):
         return jnp.sum(hidden * w2, -1) + b2
 
 
+def orthogonal_gram_schmidt(scale: float = 1.0):
+    """An orthogonal initializer (Haar-distributed, as flax's) by Gram-Schmidt on a Gaussian
+    matrix, in plain XLA ops. flax's uses a QR decomposition (a LAPACK call), and XLA's CPU
+    backend was measured to hang executing an init that runs it inside nn.vmap (QPLEX's
+    vmapped kernels, on 2 cores): the program never finished."""
+    def init(key, shape, dtype=jnp.float32):
+        rows, cols = shape
+        a = jax.random.normal(key, (max(rows, cols), min(rows, cols)), dtype)
+        mask = jnp.arange(a.shape[1])
+
+        def column(j, q):
+            v = a[:, j]
+            for _ in range(2):  # twice: Gram-Schmidt loses orthogonality in float32 once
+                v = v - q @ ((q.T @ v) * (mask < j))
+            return q.at[:, j].set(v / jnp.linalg.norm(v))
+
+        q = jax.lax.fori_loop(0, a.shape[1], column, jnp.zeros_like(a))
+        return scale * (q if rows >= cols else q.T)
+    return init
+
+
 class TorchLinear(nn.Module):
     """A Dense layer initialised as torch's `nn.Linear`: kernel and bias both U(-1/sqrt(fan_in),
     1/sqrt(fan_in)) (kaiming_uniform with a=sqrt(5) for the kernel). QPLEX's reference code
@@ -49,15 +70,15 @@ class TorchLinear(nn.Module):
     features: int
     # "reference": torch's default; "authors": orthogonal(1) kernel, zero bias (the authors'
     # qplex_rnn2.py). Same parameter names and shapes either way.
-    init: str = "reference"
+    init_style: str = "reference"
 
     @nn.compact
     def __call__(self, x):
         fan_in = x.shape[-1]
         bound = 1.0 / float(fan_in) ** 0.5
         uniform = lambda key, shape, dtype=jnp.float32: jax.random.uniform(key, shape, dtype, -bound, bound)
-        if self.init == "authors":
-            kernel_init, bias_init = nn.initializers.orthogonal(1.0), nn.initializers.zeros
+        if self.init_style == "authors":
+            kernel_init, bias_init = orthogonal_gram_schmidt(1.0), nn.initializers.zeros
         else:
             kernel_init = bias_init = uniform
         kernel = self.param("kernel", kernel_init, (fan_in, self.features))
@@ -77,14 +98,14 @@ class _SIKernel(nn.Module):
     num_agents: int
     layers: int
     embed: int
-    init: str = "reference"
+    init_style: str = "reference"
 
     @nn.compact
     def __call__(self, s, su):
         hidden = [self.embed] * (self.layers - 1)
-        key = jnp.abs(_mlp(s, hidden + [1], "key", self.init)) + 1e-10
-        agents = nn.sigmoid(_mlp(s, hidden + [self.num_agents], "agents", self.init))
-        action = nn.sigmoid(_mlp(su, hidden + [self.num_agents], "action", self.init))
+        key = jnp.abs(_mlp(s, hidden + [1], "key", self.init_style)) + 1e-10
+        agents = nn.sigmoid(_mlp(s, hidden + [self.num_agents], "agents", self.init_style))
+        action = nn.sigmoid(_mlp(su, hidden + [self.num_agents], "action", self.init_style))
         return key * agents * action
 
 
@@ -101,14 +122,14 @@ class QPlexSIWeight(nn.Module):
     num_kernel: int
     layers: int
     embed: int
-    init: str = "reference"
+    init_style: str = "reference"
 
     @nn.compact
     def __call__(self, s, u_onehot):
         su = jnp.concatenate([s, u_onehot], -1)
         kernels = nn.vmap(_SIKernel, variable_axes={"params": 0}, split_rngs={"params": True},
                           in_axes=None, out_axes=0, axis_size=self.num_kernel)
-        return jnp.sum(kernels(self.num_agents, self.layers, self.embed, self.init, name="kernels")(s, su), 0)
+        return jnp.sum(kernels(self.num_agents, self.layers, self.embed, self.init_style, name="kernels")(s, su), 0)
 
 
 class QPlexMixer(nn.Module):
@@ -127,10 +148,10 @@ class QPlexMixer(nn.Module):
     adv_hypernet_layers: int = 3
     adv_hypernet_embed: int = 64
     hypernet_embed: int = 64
-    init: str = "reference"  # algo.qplex_init
+    init_style: str = "reference"  # algo.qplex_init
 
     def setup(self):
-        n, e, i = self.num_agents, self.hypernet_embed, self.init
+        n, e, i = self.num_agents, self.hypernet_embed, self.init_style
         # Every layer starts as torch's nn.Linear default, as the reference's (TorchLinear).
         self.hyper_w_final = [TorchLinear(e, i, name="hyper_w_final_0"), TorchLinear(n, i, name="hyper_w_final_1")]
         self.hyper_v = [TorchLinear(e, i, name="V_0"), TorchLinear(n, i, name="V_1")]

@@ -23,7 +23,8 @@ def cfg_of(algo="dec_adqn", network=None, **algo_keys):
         "network": {"hidden": 8, "mixer_layers": 2, "action_into_rnn": True, **(network or {})},
         "algo": {"name": algo, **algo_keys},
         "train": {"total_timesteps": 20000, "num_envs": 4, "num_steps": 4, "buffer_size": 64, "batch_size": 8,
-                  "learning_starts": 0, "lr": 1e-2, "num_epochs": 1, "test_interval": 0, "optimizer": "radam"}})
+                  "learning_starts": 0, "lr": 1e-2, "lr_linear_decay": False, "num_epochs": 1, "test_interval": 0,
+                  "optimizer": "radam"}})
 
 
 def batch_for(learner, spec, seed=0, T=6, B=8):
@@ -67,7 +68,7 @@ def test_the_authors_u_starts_orthogonal_at_0_001_with_the_observation_bias_at_1
     for lrn in (learner, ours):
         state = lrn.init(jax.random.PRNGKey(0))
         tm = CM.time_major(batch_for(lrn, spec))
-        u, _ = dec_adqn.critic_values(lrn.model, state.params["critic"], tm, None)
+        u, _ = jax.jit(lambda c, b, m=lrn.model: dec_adqn.critic_values(m, c, b, None))(state.params["critic"], tm)
         spreads.append(float(jnp.std(u)))
     assert spreads[0] < 1e-3 < spreads[1], spreads
 
@@ -78,7 +79,7 @@ def test_the_greedy_history_target_runs_u_on_the_greedy_joint_actions():
     state = learner.init(jax.random.PRNGKey(1))
     target = jax.tree_util.tree_map(lambda x: x + 0.05, state.params)  # a target that differs
     tm = CM.time_major(batch_for(learner, spec, seed=3))
-    _, metrics = learner.algorithm.loss(learner.model, state.params, target, tm)
+    _, metrics = jax.jit(lambda p, tg, b: learner.algorithm.loss(learner.model, p, tg, b))(state.params, target, tm)
     # By hand: the online agents' greedy joint action at every step, U_target run on it.
     q = CM.agent_q(learner.model, state.params["agent"], tm)
     pi = CM.greedy(q, tm["avail"])
@@ -88,7 +89,7 @@ def test_the_greedy_history_target_runs_u_on_the_greedy_joint_actions():
     y = CM.bellman_target(w, u_pi, cfg.train.gamma)
     np.testing.assert_allclose(metrics["target_mean"], CM.masked_mean(y, CM.td_mask(w)), rtol=1e-5)
     taken = dataclasses.replace(learner.model, cfg=cfg_of())
-    _, ours = learner.algorithm.loss(taken, state.params, target, tm)
+    _, ours = jax.jit(lambda p, tg, b: learner.algorithm.loss(taken, p, tg, b))(state.params, target, tm)
     assert abs(float(ours["target_mean"]) - float(metrics["target_mean"])) > 1e-4  # the history matters here
 
 
@@ -97,24 +98,25 @@ def test_the_authors_optimizer_is_one_radam_state_applied_twice():
     assert learner.two_pass
     state = learner.init(jax.random.PRNGKey(2))
     batch = batch_for(learner, spec, seed=4)
-    new, _ = learner.update(state, batch, jax.random.PRNGKey(0))
+    new, _ = jax.jit(learner.update)(state, batch, jax.random.PRNGKey(0))
     # By hand: one clip+RAdam chain over both networks, U's gradient first, then the agents'.
     tm = CM.time_major(batch)
-    grads = jax.grad(lambda p: learner.algorithm.loss(learner.model, p, state.target, tm)[0])(state.params)
+    grads = jax.jit(jax.grad(lambda p: learner.algorithm.loss(learner.model, p, state.target, tm)[0]))(state.params)
     t = learner.model.cfg.train
     opt = optax.chain(optax.clip_by_global_norm(t.max_grad_norm), optax.radam(t.lr, eps=t.adam_eps))
     params, s = state.params, opt.init(state.params)
     zeros = lambda tree: jax.tree_util.tree_map(jnp.zeros_like, tree)
+    step = jax.jit(lambda part, s, params: (lambda u, s2: (optax.apply_updates(params, u), s2))(
+        *opt.update(part, s, params)))
     for part in ({"agent": zeros(grads["agent"]), "critic": grads["critic"]},
                  {"agent": grads["agent"], "critic": zeros(grads["critic"])}):
-        upd, s = opt.update(part, s, params)
-        params = optax.apply_updates(params, upd)
+        params, s = step(part, s, params)
     for a, b in zip(jax.tree_util.tree_leaves(new.params), jax.tree_util.tree_leaves(params)):
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-7)
     counts = [int(x) for x in jax.tree_util.tree_leaves(new.opt_state) if np.ndim(x) == 0]
     assert counts and all(c == 2 for c in counts), counts  # the step count advanced twice
     ours, _ = learner_for(cfg_of())
-    other, _ = ours.update(ours.init(jax.random.PRNGKey(2)), batch, jax.random.PRNGKey(0))
+    other, _ = jax.jit(ours.update)(ours.init(jax.random.PRNGKey(2)), batch, jax.random.PRNGKey(0))
     assert not all(np.allclose(a, b) for a, b in zip(jax.tree_util.tree_leaves(other.params),
                                                       jax.tree_util.tree_leaves(new.params)))
 
@@ -142,7 +144,8 @@ def test_the_authors_qplex_target_takes_max_q_from_the_online_agents():
     reference, _ = learner_for(cfg_of("qplex"))
     state = reference.init(jax.random.PRNGKey(5))
     tm = CM.time_major(batch_for(reference, spec, seed=6))
-    loss = lambda lrn, target: float(lrn.algorithm.loss(lrn.model, state.params, target, tm)[0])
+    loss = lambda lrn, target: float(jax.jit(lambda p, tg, b: lrn.algorithm.loss(lrn.model, p, tg, b)[0])(
+        state.params, target, tm))
     # With the target agents equal to the online ones the two are the same target...
     same = {"agent": state.params["agent"], "critic": state.target["critic"]}
     assert loss(online, same) == pytest.approx(loss(reference, same), rel=1e-6)

@@ -63,9 +63,12 @@ def test_ci_sweep_through_ray_job_submit_then_report_and_rerun(tmp_path, ray_hea
         for e in s["runs"]:
             run = out / e["key"]
             summary = json.loads((run / "summary.json").read_text())
-            assert e["state"] == "finished" and e["env_steps"] == summary["env_steps"] >= 3000
-            assert e["final_test_return"] == summary["final_test_return"]
             cfg = yaml.safe_load((run / "config.yaml").read_text())
+            # Whole rollouts up to total_timesteps, never past it (fused runs overshot to whole log chunks).
+            t = cfg["train"]
+            steps = t["total_timesteps"] // (t["num_envs"] * t["num_steps"]) * t["num_envs"] * t["num_steps"]
+            assert e["state"] == "finished" and e["env_steps"] == summary["env_steps"] == steps <= 3000
+            assert e["final_test_return"] == summary["final_test_return"]
             assert cfg["algo"]["name"] == e["algorithm"] and cfg["train"]["seed"] == e["seed"]
 
         if prom is not None:

@@ -247,7 +247,9 @@ def test_ctrl_c_checkpoints_and_stops_every_role(local_run):
     run, out, first = local_run.run, local_run.first_out, local_run.first
     assert local_run.first_rc == 130, out[-4000:]
     assert "resume with: decadqn train --resume" in out, out[-4000:]
-    assert "upd=" in out and "sps=" in out and "ret=" in out, "no progress bar (env steps, updates, return, steps/s)"
+    # Its output is a pipe, not a terminal: no progress bar (each refresh was a line of its own
+    # in `ray job logs` and files); the driver's log and the curves say the same.
+    assert "upd=" not in out and "sps=" not in out, out[-2000:]
     assert first["interrupted"] and not first["completed"]
     cfg = C.load(run / "config.yaml")
     assert 0 < first["grad_steps"] < RC.target_grad_steps(cfg)
@@ -280,7 +282,11 @@ def test_resume_finishes_with_the_exact_updates_and_continuous_curves(local_run)
     train = read_rows(run, "train")
     grads = [r["grad_steps"] for r in train]
     assert grads == sorted(grads), "gradient steps go backwards in the curve"
-    assert all(k in train[-1] for k in ("loss", "train_return", "policy_lag_mean", "learner_wait_frac"))
+    # The curve ends at the learner's final count: its last updates make a row even when no
+    # rollout came after them (the driver dropped those); the rows with episodes carry returns.
+    assert train[-1]["grad_steps"] == final["grad_steps"] and "loss" in train[-1], train[-1]
+    with_episodes = [r for r in train if "train_return" in r]
+    assert all(k in with_episodes[-1] for k in ("loss", "train_return", "policy_lag_mean", "learner_wait_frac"))
     tests = read_rows(run, "test")
     assert [t["env_steps"] for t in tests] == sorted(t["env_steps"] for t in tests)
     assert tests[0]["env_steps"] == 0 and tests[-1]["env_steps"] == cfg.train.total_timesteps
