@@ -519,9 +519,10 @@ class DistributedRun:
         starts = {}
         if self.registry is not None:
             try:
-                starts = ray.get(self.registry.starts.remote(), timeout=10)
+                # Asked again while Ray restarts a registry whose node was lost.
+                starts = ray_roles.ask_registry(self.registry.starts.remote, 120)
                 # The env steps the actors took: a crash may have lost some of their sequences.
-                steps = max(steps, ray.get(self.registry.claimed.remote(), timeout=10) * t.num_steps)
+                steps = max(steps, ray_roles.ask_registry(self.registry.claimed.remote, 120) * t.num_steps)
             except ray.exceptions.RayError:
                 pass
         elapsed = time.perf_counter() - started

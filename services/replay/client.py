@@ -20,7 +20,6 @@ from __future__ import annotations
 from collections import deque
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
-import itertools
 import logging
 import math
 import queue
@@ -176,12 +175,20 @@ class _Numbering:
 
     def __init__(self, prefix: str = ""):
         self.writer_id = prefix + uuid.uuid4().hex
-        self._next = itertools.count(1)
+        self._last = 0
         self._lock = threading.Lock()
 
     def next(self) -> tuple[str, int]:
         with self._lock:
-            return self.writer_id, next(self._next)
+            self._last += 1
+            return self.writer_id, self._last
+
+    def release(self, number: int) -> None:
+        """Take back the newest number, never sent (its send failed before it was queued): a
+        number skipped would read as a request lost (a gap) to the server."""
+        with self._lock:
+            if number == self._last:
+                self._last -= 1
 
 
 @dataclass(eq=False)
@@ -290,30 +297,38 @@ class ReplayWriter:
             request = make_insert_request(batch, self.table, self._spec, self.timeout, key)
             self._spec = None
             item = _Request(key[1], request, _count(batch), len(request))
-            deadline = time.monotonic() + self.timeout + _MARGIN_S
+            try:
+                self._queue_when_room(item)
+            except BaseException:
+                self._numbering.release(item.number)
+                raise
+
+    def _queue_when_room(self, item: _Request) -> None:
+        """Queue `item` once the in-flight and unconfirmed bounds admit it (the send lock held)."""
+        deadline = time.monotonic() + self.timeout + _MARGIN_S
+        asked = time.monotonic()
+        while True:
+            with self._cond:
+                self._raise_if_failed()
+                full = self._in_flight and self._in_flight + item.size > self.max_in_flight_bytes
+                kept = (self._unconfirmed_bytes and self.max_unconfirmed_bytes
+                        and self._unconfirmed_bytes + item.size > self.max_unconfirmed_bytes)
+                if not full and not kept:
+                    self._pending.append(item)
+                    self._in_flight += item.size
+                    self._queue.put(item.data)
+                    return
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    what = (f"{self._in_flight} bytes unacknowledged" if full else
+                            f"{self._unconfirmed_bytes} bytes acknowledged but in no checkpoint yet "
+                            "(max_unconfirmed_bytes; the replay's checkpoint interval sets how long they stay)")
+                    raise TimeoutError(f"replay writer: {what} for {self.timeout}s")
+                if not (kept and time.monotonic() - asked > 0.5):
+                    self._cond.wait(min(remaining, 0.5))
+                    continue
             asked = time.monotonic()
-            while True:
-                with self._cond:
-                    self._raise_if_failed()
-                    full = self._in_flight and self._in_flight + item.size > self.max_in_flight_bytes
-                    kept = (self._unconfirmed_bytes and self.max_unconfirmed_bytes
-                            and self._unconfirmed_bytes + item.size > self.max_unconfirmed_bytes)
-                    if not full and not kept:
-                        self._pending.append(item)
-                        self._in_flight += item.size
-                        self._queue.put(item.data)
-                        return
-                    remaining = deadline - time.monotonic()
-                    if remaining <= 0:
-                        what = (f"{self._in_flight} bytes unacknowledged" if full else
-                                f"{self._unconfirmed_bytes} bytes acknowledged but in no checkpoint yet "
-                                "(max_unconfirmed_bytes; the replay's checkpoint interval sets how long they stay)")
-                        raise TimeoutError(f"replay writer: {what} for {self.timeout}s")
-                    if not (kept and time.monotonic() - asked > 0.5):
-                        self._cond.wait(min(remaining, 0.5))
-                        continue
-                asked = time.monotonic()
-                self._ask_durable()
+            self._ask_durable()
 
     def _ask_durable(self) -> None:
         """Held back by unconfirmed requests: ask how far the server's checkpoints got (the
@@ -423,9 +438,9 @@ class ReplayWriter:
                 durable = info.writer.durable_number
                 again = [r for r in self._unconfirmed if r.number > durable]
                 if again:
-                    log.info("replay writer: a new replay server; resending %d acknowledged requests "
-                             "(numbers %d..%d) its checkpoint does not hold", len(again), again[0].number,
-                             again[-1].number)
+                    log.info("replay writer %s: a new replay server; resending %d acknowledged requests "
+                             "(numbers %d..%d) its checkpoint does not hold", self.writer_id, len(again),
+                             again[0].number, again[-1].number)
                 self.resent_requests += len(again)
                 self._unconfirmed.clear()
                 self._unconfirmed_bytes = 0

@@ -48,9 +48,10 @@ class LoopRole:
             self.loop = LearnerLoop(cfg, replay_resolve=replay, token=token, host=host,
                                     port=previous_port(namespace, "params", host),
                                     checkpoint_dir=os.path.join(run_dir, "checkpoints", "learner"), run_dir=run_dir,
-                                    on_address=lambda address: _ask(lambda: reg.set.remote("params", address),
+                                    on_address=lambda address: ask_registry(lambda: reg.set.remote("params", address),
                                                                     sc.reconnect_timeout_s),
-                                    all_claimed=lambda: _ask(reg.claimed.remote, sc.reconnect_timeout_s) >= total,
+                                    all_claimed=lambda: ask_registry(reg.claimed.remote,
+                                                                     sc.reconnect_timeout_s) >= total,
                                     metrics=self.metrics, on_restore=lambda n: _align_replay(namespace, n))
         elif kind == "actor":
             from services.roles.actor import ActorLoop
@@ -58,11 +59,12 @@ class LoopRole:
             total = RC.total_inserts(cfg)
             self.loop = ActorLoop(cfg, index, replay_resolve=replay, params_resolve=params, token=token,
                                   incarnation=incarnation, run_dir=run_dir,
-                                  claim=lambda n: _ask(lambda: reg.claim.remote(n, total, name),
+                                  claim=lambda n: ask_registry(lambda: reg.claim.remote(n, total, name),
                                                        sc.reconnect_timeout_s),
-                                  give_back=lambda stored: _ask(lambda: reg.give_back.remote(name, stored),
+                                  give_back=lambda stored: ask_registry(lambda: reg.give_back.remote(name, stored),
                                                                 sc.reconnect_timeout_s),
-                                  writer_prefix=_ask(lambda: reg.writer_prefix.remote(name), sc.reconnect_timeout_s),
+                                  writer_prefix=ask_registry(lambda: reg.writer_prefix.remote(name),
+                                                             sc.reconnect_timeout_s),
                                   metrics=self.metrics)
         elif kind == "evaluator":
             from services.roles.evaluator import EvaluatorLoop
@@ -123,7 +125,7 @@ class ReplayRole:
         return {"status": self.host.info(writers=True), "data": None}
 
 
-def _ask(call, timeout: float):
+def ask_registry(call, timeout: float):
     """ray.get(call()) on the registry, asked again while Ray restarts it (its node lost):
     it comes back with its state (Registry's state file). A claim whose answer was lost
     may count twice; the run then ends one rollout short rather than failing."""

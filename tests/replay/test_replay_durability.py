@@ -209,6 +209,9 @@ def test_a_writer_holding_undurable_inserts_waits_for_a_checkpoint(serve, tmp_pa
     writer.append_batch(batch_of([3], SMALL))  # the writer asks, finds 1 and 2 durable, sends 3
     writer.flush()
     assert client.info().inserts == 3 and writer.unconfirmed_bytes == one
+    # The refused request's number was taken back: no gap reads as a lost request.
+    info = client.info(writer_id=writer.writer_id)
+    assert (info.writer.highest, info.writer.gaps) == (3, 0)
     writer.close()
 
 

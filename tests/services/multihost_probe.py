@@ -4,6 +4,7 @@ any process on the cluster's network can see and do. Prints one JSON line.
     registry GCS NAMESPACE        the run's registry: addresses, starts, claimed sequences
     release GCS NAMESPACE         release the run's hold
     connect ADDRESS replay|params TOKEN|- CA|-   one call; its status code name, or OK
+    writer ADDRESS TOKEN CA WRITER_ID  replay's account of one writer (floor, highest, gaps, durable)
     serve                         one of the above per line of stdin (a JSON list), an answer
                                   per line of stdout: one interpreter, one Ray connection, for
                                   the whole test instead of a process per question
@@ -33,6 +34,17 @@ def main(argv: list[str]) -> dict:
                 "claimed": ray.get(reg.claimed.remote(), timeout=60)}
     import grpc
 
+    if cmd == "writer":
+        from services.replay.client import ReplayClient
+
+        address, token, ca, writer_id = argv[1:5]
+        with ReplayClient(address, token=token, timeout=20, retries=1, root_cert=ca) as client:
+            try:
+                w = client.info(writer_id=writer_id).writer
+            except grpc.RpcError as err:
+                return {"status": err.code().name}
+            return {"status": "OK", "floor": int(w.floor), "highest": int(w.highest), "gaps": int(w.gaps),
+                    "durable": int(w.durable_number)}
     address, service, token, ca = argv[1], argv[2], argv[3], argv[4]
     tls = {} if ca == "-" else {"root_cert": ca}
     token = None if token == "-" else token

@@ -46,7 +46,7 @@ PROBE = str(Path(__file__).with_name("multihost_probe.py"))
 # Limits for what will happen: each wait returns as soon as it has; a loaded 2-core machine
 # running three Ray nodes may take many times longer than an idle one.
 CLUSTER_UP_S, CLI_S, HELD_S, RESCHEDULE_S, FINISH_S = 300, 180, 900, 600, 900
-TOTAL, HOLD = 10240, 3840  # env steps: 40 rollouts of 16 envs x 16 steps, held after 15
+TOTAL, HOLD = 12288, 3840  # env steps: 48 rollouts of 16 envs x 16 steps, held after 15
 SEQ_PER_ROLLOUT = 16
 REPLAY_CKPT_S = 20
 # h0: head, actors; h1: learner and replay; h2: actors; h3: joins when h1 is lost.
@@ -301,18 +301,33 @@ def test_a_run_survives_losing_its_services_host_and_an_actor_host_with_inserts_
               f"{role} to be restarted on the replacement host", job_logs)
         assert _node_of(run / "logs" / f"{role}.log", role, 2) == spare
 
-    # (b) An actor host, once the restored replay takes new inserts (the actors are writing)
-    # and a checkpoint of it holds everything acknowledged before (a): losing a writer while
-    # it still holds acknowledged inserts that no replay has is the one case counted as lost
-    # (docs/replay.md), not the one this test is about.
+    # (b) An actor host, once the restored replay holds every resend (each writer's floor has
+    # reached the last number it resent, from its log line) and takes new inserts: losing a
+    # writer while it still holds acknowledged inserts that no replay has is the one case
+    # counted as lost (docs/replay.md), not the one this test is about.
+    def resent() -> dict[str, int]:
+        found = {}
+        for actor in ("actor0", "actor1"):
+            text = (run / "logs" / f"{actor}.log").read_text(errors="replace")
+            for writer, last in re.findall(r"replay writer (\S+): a new replay server; resending \d+ acknowledged "
+                                           r"requests \(numbers \d+\.\.(\d+)\)", text):
+                found[writer] = int(last)
+        return found
+
     def recovered() -> dict | None:
         info = replay()
-        return info if (info and info["server_id"] != at_loss["server_id"]
-                        and info["durable_inserts"] >= at_loss["inserts"]
-                        and info["inserts"] >= at_loss["inserts"] + SEQ_PER_ROLLOUT) else None
+        if not (info and info["server_id"] != at_loss["server_id"]
+                and info["inserts"] >= at_loss["inserts"] + SEQ_PER_ROLLOUT):
+            return None
+        reg = head_probe.ask("registry", c.gcs, namespace)
+        for writer, last in resent().items():
+            w = head_probe.ask("writer", reg["replay"], token, certs["ca"], writer)
+            if w.get("status") != "OK" or w["floor"] < last:
+                return None
+        return info
 
-    before_actor_loss = _wait(recovered, RESCHEDULE_S, "the restored replay to take new inserts and checkpoint "
-                              "what was acknowledged before the loss", job_logs)
+    before_actor_loss = _wait(recovered, RESCHEDULE_S, "the restored replay to hold every resend and take new "
+                              "inserts", job_logs)
     lost_actor = next(a for a, n in nodes.items() if n == actors)
     c.kill_host(2)
     report(f"killed {c.ns(2)} ({actors}: {lost_actor}) while inserting (replay: {before_actor_loss['inserts']} "
