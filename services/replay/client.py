@@ -334,7 +334,8 @@ class ReplayWriter:
         """Held back by unconfirmed requests: ask how far the server's checkpoints got (the
         acks that would say so come only with new requests)."""
         try:
-            info = self._client.info(self.table, timeout=min(self.timeout, 10.0), writer_id=self.writer_id)
+            request = replay_pb2.InfoRequest(table=self.table, writer_id=self.writer_id)
+            info = self._client._stub.Info(request, timeout=min(self.timeout, 10.0)).tables[0]
         except grpc.RpcError:
             return  # the stream's own reconnect deals with a lost server
         with self._cond:
@@ -432,15 +433,18 @@ class ReplayWriter:
         """Before each call: which server start answers? A new one (a replay restored from
         its checkpoint) lacks what it acknowledged after that checkpoint: those requests
         go again, first."""
-        info = self._client.info(self.table, writer_id=self.writer_id)
+        # One attempt: the stream's own backoff retries, and once that gives up the caller
+        # (an actor) resolves the replay's address again. Retries nested in each attempt
+        # kept a writer on a dead address for minutes.
+        request = replay_pb2.InfoRequest(table=self.table, writer_id=self.writer_id)
+        info = self._client._stub.Info(request, timeout=self._client.timeout).tables[0]
         with self._cond:
-            if info.server_id != self._server_id and self._unconfirmed:
+            if self._server_id and info.server_id != self._server_id:
                 durable = info.writer.durable_number
                 again = [r for r in self._unconfirmed if r.number > durable]
-                if again:
-                    log.info("replay writer %s: a new replay server; resending %d acknowledged requests "
-                             "(numbers %d..%d) its checkpoint does not hold", self.writer_id, len(again),
-                             again[0].number, again[-1].number)
+                log.info("replay writer %s: a new replay server; resending %d acknowledged requests%s its "
+                         "checkpoint does not hold", self.writer_id, len(again),
+                         f" (numbers {again[0].number}..{again[-1].number})" if again else "")
                 self.resent_requests += len(again)
                 self._unconfirmed.clear()
                 self._unconfirmed_bytes = 0

@@ -163,8 +163,9 @@ class ActorLoop(Worker):
         since_sync = 0
         steps_per_rollout = t.num_envs * t.num_steps
         self.state = "acting"
-        self.log.info("acting: incarnation %d, parameters v%d, replay at %s, %d inserts so far",
-                      self.incarnation, self.param_version, self._client.target, self.global_inserts)
+        self.log.info("acting: incarnation %d, parameters v%d, replay at %s, %d inserts so far, writer %s",
+                      self.incarnation, self.param_version, self._client.target, self.global_inserts,
+                      self._writer.writer_id)
         try:
             while not self.stopping.is_set():
                 # The global env step this rollout starts at, as the fused trainer counts it.

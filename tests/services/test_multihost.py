@@ -301,26 +301,33 @@ def test_a_run_survives_losing_its_services_host_and_an_actor_host_with_inserts_
               f"{role} to be restarted on the replacement host", job_logs)
         assert _node_of(run / "logs" / f"{role}.log", role, 2) == spare
 
-    # (b) An actor host, once the restored replay holds every resend (each writer's floor has
-    # reached the last number it resent, from its log line) and takes new inserts: losing a
-    # writer while it still holds acknowledged inserts that no replay has is the one case
-    # counted as lost (docs/replay.md), not the one this test is about.
-    def resent() -> dict[str, int]:
+    # (b) An actor host, once every actor's writer has met the restored replay and it holds
+    # their resends (each writer's floor has reached the last number it resent, from its log
+    # line), and it takes new inserts: losing a writer while it still holds acknowledged
+    # inserts that no replay has is the one case counted as lost (docs/replay.md), not the
+    # one this test is about.
+    def writers_met() -> dict[str, int] | None:
+        """writer id -> last number it resent (0: none) for every actor's writer, or None
+        while one has not met the new replay yet."""
         found = {}
         for actor in ("actor0", "actor1"):
             text = (run / "logs" / f"{actor}.log").read_text(errors="replace")
-            for writer, last in re.findall(r"replay writer (\S+): a new replay server; resending \d+ acknowledged "
-                                           r"requests \(numbers \d+\.\.(\d+)\)", text):
-                found[writer] = int(last)
+            writer = re.findall(r"acting: incarnation 1, .* writer (\S+)", text)
+            met = dict(re.findall(r"replay writer (\S+): a new replay server; resending \d+ acknowledged "
+                                  r"requests(?: \(numbers \d+\.\.(\d+)\))?", text))
+            if not writer or writer[0] not in met:
+                return None
+            found[writer[0]] = int(met[writer[0]] or 0)
         return found
 
     def recovered() -> dict | None:
         info = replay()
-        if not (info and info["server_id"] != at_loss["server_id"]
+        met = writers_met()
+        if not (info and met is not None and info["server_id"] != at_loss["server_id"]
                 and info["inserts"] >= at_loss["inserts"] + SEQ_PER_ROLLOUT):
             return None
         reg = head_probe.ask("registry", c.gcs, namespace)
-        for writer, last in resent().items():
+        for writer, last in met.items():
             w = head_probe.ask("writer", reg["replay"], token, certs["ca"], writer)
             if w.get("status") != "OK" or w["floor"] < last:
                 return None
