@@ -239,7 +239,7 @@ class ReplayServicer:
         m.blocked.labels(name, "insert").inc(waited)
         m.insert_latency.labels(name).observe(time.perf_counter() - started)
         if request.writer_id:
-            m.writer_gaps.labels(name).set(table.writers.gaps)
+            m.writer_gaps.labels(name).set(table.writer_gaps())
         return replay_pb2.InsertResponse(first_key=first_key, count=count, table_size=size, durable_number=durable,
                                          server_id=self._s.server_id)
 
@@ -404,7 +404,7 @@ class ReplayServer:
             self.metrics.size.labels(name).set(table.size)
             self.metrics.max_size.labels(name).set(table.max_size)
             self.metrics.cursor.labels(name).set(table.limiter.cursor)
-            self.metrics.writer_gaps.labels(name).set(table.writers.gaps)
+            self.metrics.writer_gaps.labels(name).set(table.writer_gaps())
         self._grpc: grpc.Server | None = None
         self._health = None
         self.server_id = uuid.uuid4().hex
@@ -481,9 +481,8 @@ class ReplayServer:
         info.server_id = self.server_id
         info.durable_inserts, info.last_checkpoint_unix = self._durable_at.get(table.name, (0, 0.0))
         if writer_prefix:
-            info.prefix_sequences = sum(a.sequences for w, a in table.writers.accounts().items()
-                                        if w.startswith(writer_prefix))
-        account = table.writers.account(writer_id) if writer_id else None
+            info.prefix_sequences = table.prefix_sequences(writer_prefix)
+        account = table.writer_account(writer_id) if writer_id else None
         if writer_id:
             info.writer.writer_id = writer_id
             info.writer.durable_number = table.durable_number(writer_id, self.persistent)
@@ -495,9 +494,7 @@ class ReplayServer:
 
     def writer_accounts(self) -> dict[str, dict[str, dict[str, int]]]:
         """Per table, per writer: requests and sequences stored, highest number, gaps."""
-        return {name: {w: {"requests": a.requests, "sequences": a.sequences, "highest": a.highest, "gaps": a.gaps}
-                       for w, a in t.writers.accounts().items()}
-                for name, t in self.tables.items()}
+        return {name: t.writer_accounts() for name, t in self.tables.items()}
 
     def checkpoint_table(self, table: Table) -> replay_pb2.TableInfo:
         started = time.monotonic()

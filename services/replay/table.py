@@ -462,6 +462,25 @@ class Table:
             for w in [w for w in self.durable if self.writers.account(w) is None]:
                 del self.durable[w]  # forgotten by the bounded log
 
+    # Readers of the writer log from other threads take the table's lock: inserts change it.
+    def writer_gaps(self) -> int:
+        with self._cond:
+            return self.writers.gaps
+
+    def writer_account(self, writer: str) -> "WriterAccount | None":
+        with self._cond:
+            account = self.writers.account(writer)
+            return None if account is None else WriterAccount.from_json(account.to_json())
+
+    def writer_accounts(self) -> dict[str, dict[str, int]]:
+        with self._cond:
+            return {w: {"requests": a.requests, "sequences": a.sequences, "highest": a.highest, "gaps": a.gaps}
+                    for w, a in self.writers.accounts().items()}
+
+    def prefix_sequences(self, prefix: str) -> int:
+        with self._cond:
+            return sum(a.sequences for w, a in self.writers.accounts().items() if w.startswith(prefix))
+
     def durable_number(self, writer: str, persistent: bool) -> int:
         """The writer's numbers up to this one need no resend: in a checkpoint on disk, or,
         for a server that keeps none (a restart loses the table anyway), stored."""
