@@ -407,6 +407,12 @@ class ReplayWriter:
             self._queue.put(_END)
 
     @property
+    def failed(self) -> bool:
+        """The stream ended with an error (its reconnects spent): detach() and resume elsewhere."""
+        with self._cond:
+            return self._error is not None
+
+    @property
     def in_flight_bytes(self) -> int:
         with self._cond:
             return self._in_flight

@@ -181,6 +181,7 @@ class ActorLoop(Worker):
                     self.state = "acting"
                     if before is None:
                         self.log.info("run complete: the run's env steps are all claimed")
+                        self._keep_writer_until_stopped()
                         break
                     env_step = before * t.num_steps
                 if since_sync >= sync:
@@ -238,6 +239,23 @@ class ActorLoop(Worker):
                                    f"({failure})")
             self.log.warning("replay stream failed (%s); reconnecting", failure)
             time.sleep(0.5)
+
+    def _keep_writer_until_stopped(self) -> None:
+        """The budget is spent, but what this actor's writer keeps for a resend is not yet in
+        a checkpoint: keep it (reconnecting to a replay that restarted, so the resend
+        happens) until the driver stops the actors, after which replay's final checkpoint
+        holds everything. Closing it here dropped those inserts if replay crashed next."""
+        self.state = "finished"
+        self.finished = True  # done acting: the driver need not wait for this actor
+        while not self.stopping.wait(1.0):
+            writer = self._writer
+            if writer is not None and not writer.failed:
+                continue
+            try:
+                self._detach_replay()
+                self._connect_replay()
+            except grpc.RpcError as err:
+                self.log.info("keeping the writer for a resend: replay %s; again in 1 s", err.code().name)
 
     def _detach_replay(self) -> None:
         """A stream that failed for good: keep what its writer holds for the next one."""
