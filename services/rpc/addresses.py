@@ -141,7 +141,14 @@ def resolver(namespace: str, role: str, timeout: float = 60.0):
     def resolve() -> str:
         deadline = time.monotonic() + timeout
         while True:
-            address = ray.get(registry(namespace).get.remote(role), timeout=timeout)
+            try:
+                address = ray.get(registry(namespace).get.remote(role), timeout=timeout)
+            except ray.exceptions.RayActorError:
+                # The registry's node was lost and Ray restarts it (with its state file): ask again.
+                if time.monotonic() > deadline:
+                    raise
+                time.sleep(1.0)
+                continue
             if address:
                 return address
             if time.monotonic() > deadline:
