@@ -177,3 +177,15 @@ def status_of(call) -> grpc.StatusCode:
     except grpc.RpcError as err:
         return err.code()
     raise AssertionError("the call succeeded")
+
+
+def raw_insert(target: str):
+    """(channel, Insert call) taking request bytes as built, so a test can send exactly what
+    it made, and resend it."""
+    from services.proto_gen.decadqn.v1 import replay_pb2
+    from services.replay.messages import SERVICE_NAME
+    from services.rpc import grpc_common
+
+    channel = grpc_common.open_channel(target)
+    call = channel.stream_stream(f"/{SERVICE_NAME}/Insert", response_deserializer=replay_pb2.InsertResponse.FromString)
+    return channel, call

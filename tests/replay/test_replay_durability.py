@@ -3,37 +3,35 @@ threads, a replay killed between two checkpoints, and a port a live server holds
 real servers on 127.0.0.1 (the crash: a server process killed with SIGKILL)."""
 from __future__ import annotations
 
+import functools
 import signal
 import socket
 import threading
 import urllib.request
 
 import pytest
-from replaytest_utils import SMALL, ServerProcess, batch_of, check_batch, free_port, make_sequence, spec_file, wait_for
+from replaytest_utils import (
+    SMALL,
+    ServerProcess,
+    batch_of,
+    check_batch,
+    free_port,
+    make_sequence,
+    raw_insert,
+    spec_file,
+    wait_for,
+)
 
 from services.params.server import ParameterServer
-from services.proto_gen.decadqn.v1 import replay_pb2
 from services.replay.client import ReplayClient, make_insert_request
-from services.replay.messages import SERVICE_NAME
 from services.replay.server import ReplayServer, ServerConfig, TableConfig
 from services.replay.table import WriterLog
-from services.rpc import grpc_common
 
 
 @pytest.fixture
-def serve():
-    servers = []
-
-    def start(**kw) -> tuple[ReplayServer, str]:
-        tables = kw.pop("tables", None) or [TableConfig(max_size=4096, spec=SMALL)]
-        srv = ReplayServer(ServerConfig(host="127.0.0.1", port=kw.pop("port", 0), tables=tables, **kw))
-        port = srv.start()
-        servers.append(srv)
-        return srv, f"127.0.0.1:{port}"
-
-    yield start
-    for srv in servers:
-        srv.stop(grace=1, checkpoint=False)
+def serve(serve):
+    """The shared server, with room for every sequence these tests insert."""
+    return functools.partial(serve, max_size=4096)
 
 
 def _stored_uids(target: str, n: int) -> list[int]:
@@ -42,8 +40,7 @@ def _stored_uids(target: str, n: int) -> list[int]:
 
 
 def _send_raw(target: str, requests: list[bytes]) -> list:
-    channel = grpc_common.open_channel(target)
-    call = channel.stream_stream(f"/{SERVICE_NAME}/Insert", response_deserializer=replay_pb2.InsertResponse.FromString)
+    channel, call = raw_insert(target)
     with channel:
         return list(call(iter(requests), timeout=30))
 

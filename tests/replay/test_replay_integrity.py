@@ -14,40 +14,16 @@ import tracemalloc
 import grpc
 import numpy as np
 import pytest
-from replaytest_utils import SMALL, batch_of, check_batch, make_sequence, status_of, wait_for
+from replaytest_utils import SMALL, batch_of, check_batch, make_sequence, raw_insert, status_of, wait_for
 
 from services.proto_gen.decadqn.v1 import replay_pb2
 from services.replay import server as server_mod
 from services.replay.checkpoint import CheckpointError
 from services.replay.client import ReplayClient, make_insert_request
-from services.replay.messages import SERVICE_NAME, encode_insert
+from services.replay.messages import encode_insert
 from services.replay.server import ReplayServer, ServerConfig, TableConfig
 from services.replay.spec import FieldSpec, TableSpec
 from services.replay.wire import len_prefix, varint
-from services.rpc import grpc_common
-
-
-@pytest.fixture
-def serve():
-    servers = []
-
-    def start(**kw) -> tuple[ReplayServer, str]:
-        tables = kw.pop("tables", None) or [TableConfig(max_size=64, spec=SMALL)]
-        srv = ReplayServer(ServerConfig(host="127.0.0.1", port=0, tables=tables, **kw))
-        port = srv.start()
-        servers.append(srv)
-        return srv, f"127.0.0.1:{port}"
-
-    yield start
-    for srv in servers:
-        srv.stop(grace=1, checkpoint=False)
-
-
-def _raw_insert(target: str):
-    """Insert as bytes, so a test can send exactly what it built (and resend it)."""
-    channel = grpc_common.open_channel(target)
-    call = channel.stream_stream(f"/{SERVICE_NAME}/Insert", response_deserializer=replay_pb2.InsertResponse.FromString)
-    return channel, call
 
 
 def _tensor_entry(name: str, dtype: str, packed_shape: bytes, data: bytes) -> bytes:
@@ -64,7 +40,7 @@ def test_a_megabyte_of_packed_shape_is_refused_by_its_rank(serve):
     srv, target = serve()
     huge = varint(1) * (1 << 20)  # rank 1M: before the limit, a million varints decoded under the GIL
     request = _tensor_entry("obs", "uint8", huge, b"")
-    channel, call = _raw_insert(target)
+    channel, call = raw_insert(target)
     with channel:
         with pytest.raises(grpc.RpcError) as err:
             list(call(iter([request]), timeout=30))
@@ -88,7 +64,7 @@ def test_too_many_map_entries_and_spec_fields_are_refused(serve):
     deep_spec.fields.add(name="f", dtype="uint8", shape=[1] * 40)
     body = deep_spec.SerializeToString()
     with_deep = _tensor_entry("f", "uint8", varint(1), b"\0") + len_prefix(3, len(body)) + body
-    channel, call = _raw_insert(target)
+    channel, call = raw_insert(target)
     with channel:
         for request, text in ((many, "entries"), (with_spec, "fields"), (with_deep, "rank")):
             with pytest.raises(grpc.RpcError) as err:
@@ -161,7 +137,7 @@ def test_a_resent_insert_is_stored_once_and_acknowledged_as_before(serve, tmp_pa
     srv, target = serve(checkpoint_dir=str(tmp_path))
     first = make_insert_request(batch_of([1, 2], SMALL), "replay", None, 5.0, ("writer-a", 1))
     second = make_insert_request(batch_of([3], SMALL), "replay", None, 5.0, ("writer-a", 2))
-    channel, call = _raw_insert(target)
+    channel, call = raw_insert(target)
     with channel:
         acks = list(call(iter([first, second, first, second]), timeout=30))
     assert [(a.first_key, a.count, a.duplicate) for a in acks] == [(0, 2, False), (2, 1, False),
@@ -174,7 +150,7 @@ def test_a_resent_insert_is_stored_once_and_acknowledged_as_before(serve, tmp_pa
     client.checkpoint()
     srv.stop(grace=1, checkpoint=False)
     again, target = serve(checkpoint_dir=str(tmp_path))
-    channel, call = _raw_insert(target)
+    channel, call = raw_insert(target)
     third = make_insert_request(batch_of([4], SMALL), "replay", None, 5.0, ("writer-a", 3))
     with channel:
         acks = list(call(iter([second, third]), timeout=30))
@@ -186,7 +162,7 @@ def test_a_resent_insert_is_stored_once_and_acknowledged_as_before(serve, tmp_pa
 def test_inserts_without_a_writer_id_stay_at_least_once(serve):
     srv, target = serve()
     plain = encode_insert("replay", batch_of([1], SMALL))
-    channel, call = _raw_insert(target)
+    channel, call = raw_insert(target)
     with channel:
         acks = list(call(iter([plain, plain]), timeout=30))
     assert [a.duplicate for a in acks] == [False, False]
@@ -203,7 +179,7 @@ def test_the_writer_numbers_its_requests_so_its_resends_are_duplicates(serve):
     # A resend of the writer's last request, by its key: a duplicate.
     wid = writer._numbering.writer_id
     again = make_insert_request(batch_of([4], SMALL), "replay", None, 5.0, (wid, 5))
-    channel, call = _raw_insert(target)
+    channel, call = raw_insert(target)
     with channel:
         (ack,) = list(call(iter([again]), timeout=30))
     assert ack.duplicate and ack.first_key == 4
