@@ -100,13 +100,13 @@ class ReplayClient(grpc_common.ChannelClient):
 
     # -- unary ---------------------------------------------------------------------
     def info(self, table: str | None = None, timeout: float | None = None,
-             writer_id: str = "", writer_prefix: str = "") -> replay_pb2.TableInfo:
+             writer_id: str = "", writer_prefix: str = "", retry: bool = True) -> replay_pb2.TableInfo:
         """Size, counters, spec and rate-limiter state of one table (and of one writer's
         requests, given its id; of the sequences stored from writers whose id starts with
-        writer_prefix)."""
+        writer_prefix). retry=False: one attempt (a caller with a backoff of its own)."""
         request = replay_pb2.InfoRequest(table=table or self.table, writer_id=writer_id, writer_prefix=writer_prefix)
-        response = self._retry(lambda: self._stub.Info(request, timeout=timeout or self.timeout))
-        return response.tables[0]
+        call = lambda: self._stub.Info(request, timeout=timeout or self.timeout)
+        return (self._retry(call) if retry else call()).tables[0]
 
     def spec(self, table: str | None = None, timeout: float | None = None) -> TableSpec | None:
         info = self.info(table, timeout)
@@ -334,8 +334,8 @@ class ReplayWriter:
         """Held back by unconfirmed requests: ask how far the server's checkpoints got (the
         acks that would say so come only with new requests)."""
         try:
-            request = replay_pb2.InfoRequest(table=self.table, writer_id=self.writer_id)
-            info = self._client._stub.Info(request, timeout=min(self.timeout, 10.0)).tables[0]
+            info = self._client.info(self.table, timeout=min(self.timeout, 10.0), writer_id=self.writer_id,
+                                     retry=False)
         except grpc.RpcError:
             return  # the stream's own reconnect deals with a lost server
         with self._cond:
@@ -442,8 +442,7 @@ class ReplayWriter:
         # One attempt: the stream's own backoff retries, and once that gives up the caller
         # (an actor) resolves the replay's address again. Retries nested in each attempt
         # kept a writer on a dead address for minutes.
-        request = replay_pb2.InfoRequest(table=self.table, writer_id=self.writer_id)
-        info = self._client._stub.Info(request, timeout=self._client.timeout).tables[0]
+        info = self._client.info(self.table, writer_id=self.writer_id, retry=False)
         with self._cond:
             if self._server_id and info.server_id != self._server_id:
                 durable = info.writer.durable_number

@@ -487,9 +487,8 @@ class ReplayServer:
             info.writer.writer_id = writer_id
             info.writer.durable_number = table.durable_number(writer_id, self.persistent)
         if account is not None:
-            w = info.writer
-            w.requests, w.sequences, w.highest = account.requests, account.sequences, account.highest
-            w.floor, w.gaps = account.floor, account.gaps
+            for name, value in account.items():
+                setattr(info.writer, name, value)
         return info
 
     def writer_accounts(self) -> dict[str, dict[str, dict[str, int]]]:

@@ -467,15 +467,19 @@ class Table:
         with self._cond:
             return self.writers.gaps
 
-    def writer_account(self, writer: str) -> "WriterAccount | None":
+    @staticmethod
+    def _counts(a: WriterAccount) -> dict[str, int]:
+        return {"requests": a.requests, "sequences": a.sequences, "highest": a.highest, "floor": a.floor,
+                "gaps": a.gaps}
+
+    def writer_account(self, writer: str) -> dict[str, int] | None:
         with self._cond:
             account = self.writers.account(writer)
-            return None if account is None else WriterAccount.from_json(account.to_json())
+            return None if account is None else self._counts(account)
 
     def writer_accounts(self) -> dict[str, dict[str, int]]:
         with self._cond:
-            return {w: {"requests": a.requests, "sequences": a.sequences, "highest": a.highest, "gaps": a.gaps}
-                    for w, a in self.writers.accounts().items()}
+            return {w: self._counts(a) for w, a in self.writers.accounts().items()}
 
     def prefix_sequences(self, prefix: str) -> int:
         with self._cond:
