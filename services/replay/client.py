@@ -146,14 +146,16 @@ class ReplayClient(grpc_common.ChannelClient):
                             timeout or self.timeout, max_unconfirmed_bytes, resume, id_prefix)
 
     def sample(self, batch_size: int, *, num_batches: int | None = None, prefetch: int = 2,
-               table: str | None = None, timeout: float | None = None, with_keys: bool = False) -> "SampleIterator":
+               table: str | None = None, timeout: float | None = None, with_keys: bool = False,
+               reopen: bool = True) -> "SampleIterator":
         """Iterate over batches (dicts of read-only [B, ...] arrays) fetched ahead by a
         background thread. num_batches None: until close(). timeout: how long one batch may
         wait for the rate limiter (default: the client's timeout; math.inf: forever, e.g. a
         learner waiting for min_size). with_keys adds "_key" [B] int64 (field names cannot
-        start with "_")."""
+        start with "_"). reopen False: an UNAVAILABLE stream is raised, not reopened, for a
+        caller that must meet every new server itself (a restarted replay's rate limiter)."""
         return SampleIterator(self, table or self.table, batch_size, num_batches, prefetch,
-                              timeout or self.timeout, with_keys)
+                              timeout or self.timeout, with_keys, reopen)
 
     def sample_batch(self, batch_size: int, *, table: str | None = None, timeout: float | None = None,
                      with_keys: bool = False) -> Batch:
@@ -538,12 +540,12 @@ class SampleIterator:
     stream on UNAVAILABLE; any other error is raised by next()."""
 
     def __init__(self, client: ReplayClient, table: str, batch_size: int, num_batches: int | None,
-                 prefetch: int, timeout: float, with_keys: bool):
+                 prefetch: int, timeout: float, with_keys: bool, reopen: bool = True):
         if batch_size < 1 or prefetch < 1:
             raise ValueError("batch_size and prefetch must be >= 1")
         self._client, self.table, self.batch_size = client, table, batch_size
         self._remaining = num_batches
-        self.timeout, self._with_keys = timeout, with_keys
+        self.timeout, self._with_keys, self._reopen = timeout, with_keys, reopen
         self._queue: queue.Queue = queue.Queue(maxsize=prefetch)
         self._closed = threading.Event()
         self._call = None
@@ -625,7 +627,7 @@ class SampleIterator:
             except grpc.RpcError as err:
                 if self._closed.is_set():
                     return
-                if grpc_common.is_retryable(err):
+                if self._reopen and grpc_common.is_retryable(err):
                     delays = delays or iter(grpc_common.backoff_delays(self._client.retries))
                     delay = next(delays, None)
                     if delay is not None:

@@ -190,7 +190,10 @@ class BatchStream:
                 # A batch may wait for the rate limiter as long as it takes (actors restarting, a
                 # held run): math.inf, not None, which would mean the client's short default and
                 # end the run after reconnect_timeout_s of normal waiting.
-                self._iterator = client.sample(self.batch_size, prefetch=self.prefetch, timeout=math.inf)
+                # reopen=False: a stream the iterator reopened by itself could reach a restarted
+                # replay unseen, its rate limiter never set to what this learner has taken.
+                self._iterator = client.sample(self.batch_size, prefetch=self.prefetch, timeout=math.inf,
+                                               reopen=False)
                 for batch in self._iterator:
                     down_since = None
                     self.received += 1

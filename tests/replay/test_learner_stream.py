@@ -1,0 +1,91 @@
+"""The learner's sample stream meets every replay server it reaches. A replay restarted
+from its checkpoint on the same address counts that checkpoint's samples, not what this
+learner took: the stream must notice the new server and set the count (before: the sample
+iterator reopened the stream by itself, unseen, and a run came out 2 updates short of its
+target). Against real servers on 127.0.0.1."""
+from __future__ import annotations
+
+import logging
+import time
+
+from replaytest_utils import SMALL, batch_of
+
+from services.replay.client import ReplayClient
+from services.replay.server import ReplayServer, ServerConfig, TableConfig
+from services.roles.learner import BatchStream
+
+BATCH, INSERTS = 4, 16
+
+
+def _server(port: int, ckpt: str) -> ReplayServer:
+    # One sample per insert, min_size and error_buffer INSERTS: the INSERTS sequences allow
+    # exactly INSERTS / BATCH batches, so the limiter's count decides how many the stream gets.
+    table = TableConfig(max_size=256, spec=SMALL, min_size=INSERTS, samples_per_insert=1.0,
+                        error_buffer=float(INSERTS))
+    return ReplayServer(ServerConfig(host="127.0.0.1", port=port, tables=[table], checkpoint_dir=ckpt,
+                                     checkpoint_interval_s=3600))
+
+
+def _until(predicate, timeout: float, what: str):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        got = predicate()
+        if got:
+            return got
+        time.sleep(0.05)
+    raise AssertionError(f"waited {timeout:.0f}s for {what}")
+
+
+def _started(srv: ReplayServer):
+    try:
+        return srv.start()
+    except (RuntimeError, OSError):
+        return None
+
+
+def test_a_replay_restarted_on_the_same_address_gets_the_learners_sample_count(tmp_path):
+    old = _server(0, str(tmp_path))
+    port = old.start()
+    target = f"127.0.0.1:{port}"
+    ReplayClient(target).insert(batch_of(list(range(INSERTS)), SMALL))
+    old.checkpoint_all()  # 16 inserts, 0 samples: what the restarted server will count
+    now = {"server": old}
+    calls: list[tuple[int, int]] = []
+
+    def on_new_server(taken: int) -> int:
+        calls.append((taken, stream.received))
+        return next(iter(now["server"].tables.values())).align_samples(taken)
+
+    stream = BatchStream(lambda: target, None, batch_size=BATCH, group=1, prefetch=1, depth=1,
+                         reconnect_timeout_s=60, connect_timeout_s=10, log=logging.getLogger("test"),
+                         on_new_server=on_new_server)
+    new = None
+    try:
+        got = 0
+        for _ in range(2):  # the learner takes 2; the old server has drawn more, in flight
+            assert stream.get(timeout=30) is not None, "no batch from the first server"
+            got += 1
+        old.stop(grace=0, checkpoint=False)  # a crash: the checkpoint has none of these samples
+        new = _server(port, str(tmp_path))
+        _until(lambda: _started(new), 60, f"port {port} free again")
+        now["server"] = new
+        assert next(iter(new.tables.values())).limiter.samples == 0  # as checkpointed
+        # The learner goes on taking what comes: every batch the run's inserts allow, each
+        # once, those the old server gave and the rest from the new one. Unaligned, the new
+        # one would give all 4 again.
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            if stream.get(timeout=3) is not None:
+                got += 1
+            elif calls:
+                break
+        assert len(calls) == 1, f"the stream met the restarted replay {len(calls)} times"
+        taken, received = calls[0]
+        assert taken == received * BATCH and 2 <= received <= INSERTS // BATCH, calls
+        assert stream.received == got == INSERTS // BATCH, (stream.received, got, calls)
+        assert next(iter(new.tables.values())).limiter.samples == INSERTS
+    finally:
+        stream.close()
+        for srv in (old, new):
+            if srv is not None:
+                srv.stop(grace=0, checkpoint=False)
