@@ -1,7 +1,7 @@
 # Ray runtime environment for submitting decadqn jobs from the repository root:
 #
-#   ray job submit --address http://HEAD:8265 --runtime-env deploy/ray/runtime_env.yaml --working-dir . -- \
-#     python -m services.cli sweep configs/sweeps/ci.yaml --out /shared/sweeps/ci
+#   ray job submit --address http://HEAD:8265 --runtime-env deploy/ray/runtime_env.yaml -- \
+#     decadqn sweep configs/sweeps/ci.yaml --out /shared/sweeps/ci
 #
 # The working directory (the repository, ~2 MB) is uploaded to the cluster and unpacked on
 # every node; the nodes must already have the project's dependencies (the image in

@@ -172,6 +172,84 @@ def _node_of(log: Path, role: str, start: int) -> str | None:
     return m[1] if m else None
 
 
+DOCS = REPO / "docs" / "distributed.md"
+DOCS_S = 1500  # the whole sequence: a 3-host cluster, a short cluster run, its report, teardown
+
+
+def docs_sequence() -> list[str]:
+    """The commands of docs/distributed.md's namespace sequence, as written (a command's
+    continuation lines joined)."""
+    text = DOCS.read_text()
+    found = re.search(r"<!-- netns-sequence -->\s*```bash\n(.*?)```\s*<!-- /netns-sequence -->", text, re.S)
+    assert found, f"{DOCS}: no ```bash block between <!-- netns-sequence --> markers"
+    commands, current = [], ""
+    for line in found[1].splitlines():
+        current += line[:-1] + " " if line.endswith("\\") else line
+        if not line.endswith("\\"):
+            if current.strip():
+                commands.append(current.strip())
+            current = ""
+    return commands
+
+
+def test_the_docs_namespace_sequence_runs_as_written(tmp_path, report):
+    """docs/distributed.md's copy-paste sequence, run by bash from the repository as a
+    newcomer's root shell would (no Ray or service variables of this session), with RUNS in
+    this test's directory and the tool's state file beside it: every step must succeed, the
+    run must complete across the hosts, and `down` must leave nothing."""
+    why = _can_make_namespaces()
+    if why:
+        pytest.skip(why)
+    if not (REPO / ".venv" / "bin" / "activate").exists():
+        pytest.skip(f"the docs activate {REPO}/.venv, which this checkout does not have (run `make`)")
+    listed = subprocess.run(["ip", "netns", "list"], capture_output=True, text=True).stdout
+    assert not re.search(r"^dq-h\d", listed, re.M), \
+        f"a cluster of prefix dq is up already ({listed.split()}): `python deploy/netns/netns_cluster.py down` first"
+    commands = docs_sequence()
+    assert any("netns_cluster.py up" in c for c in commands) and commands[-1].endswith(
+        "down   # ends with \"nothing left behind\"") or "netns_cluster.py down" in commands[-1], commands
+    runs, out = tmp_path / "runs", tmp_path / "sequence.log"
+    script = ["set -e"]
+    for i, command in enumerate(commands):
+        script += [f"echo \"@@step {i} $(date +%s.%N)\"", command]
+    script.append('echo "@@end $(date +%s.%N)"')
+    keep = {k: v for k, v in os.environ.items()
+            if not k.startswith(("RAY_", "DECADQN_TOKEN", "VIRTUAL_ENV")) and k != "PYTHONPATH"}
+    env = {**keep, "RUNS": str(runs), "DECADQN_NETNS_STATE": str(tmp_path / "netns-state.json"),
+           "PATH": os.environ["PATH"].replace(f"{BIN}{os.pathsep}", "")}
+    try:
+        with out.open("w") as log:
+            r = subprocess.run(["bash", "-c", "\n".join(script)], cwd=REPO, env=env, stdout=log,
+                               stderr=subprocess.STDOUT, text=True, timeout=DOCS_S)
+    finally:
+        if (tmp_path / "netns-state.json").exists():  # a step failed before `down`: take the hosts down
+            subprocess.run([PYTHON, str(REPO / "deploy" / "netns" / "netns_cluster.py"), "down"],
+                           env=env, cwd=REPO, capture_output=True, timeout=300)
+    text = out.read_text()
+    marks = [(line.split()[1], float(line.split()[-1])) for line in text.splitlines() if line.startswith("@@")]
+    times = [(commands[int(a)].split("#")[0].strip()[:70], b_t - a_t)
+             for (a, a_t), (_, b_t) in zip(marks, marks[1:]) if a != "end"]
+    for what, seconds in times:
+        report(f"{seconds:6.1f} s  {what}")
+    assert r.returncode == 0, f"the docs' sequence failed (exit {r.returncode}); its output:\n{text[-6000:]}"
+    assert len(times) == len(commands), f"not every step ran:\n{text[-3000:]}"
+    run = run_dirs(runs / "netns")
+    assert len(run) == 1, f"one run expected in {runs / 'netns'}, found {run}"
+    summary = json.loads((run[0] / "summary.json").read_text())
+    nodes = {n for starts in summary["role_nodes"].values() for n in starts}
+    report(f"summary: completed {summary['completed']}, env_steps {summary['env_steps']}, "
+           f"grad_steps {summary['grad_steps']}, role_nodes {summary['role_nodes']}, inserts {summary['inserts']}")
+    assert summary["completed"] and summary["failure"] is None, summary
+    assert summary["env_steps"] == 16384
+    assert summary["role_nodes"]["learner"] == summary["role_nodes"]["replay"], summary["role_nodes"]
+    assert len(nodes) >= 2, f"the run stayed on one host: {summary['role_nodes']}"
+    assert summary["inserts"]["lost"] == 0 and summary["inserts"]["acknowledged"] == summary["inserts"]["stored"]
+    assert (runs / "netns" / "report" / "results.md").exists(), text[-3000:]
+    assert "nothing left behind" in text.splitlines()[-2] or "nothing left behind" in text, text[-2000:]
+    listed = subprocess.run(["ip", "netns", "list"], capture_output=True, text=True).stdout
+    assert not re.search(r"^dq-h\d", listed, re.M), f"namespaces left: {listed}"
+
+
 def test_job_submit_without_the_ray_token_is_refused(cluster):
     """The token is what stands between the cluster and anyone who can reach its port."""
     c = cluster["cluster"]
