@@ -234,11 +234,13 @@ class FusedTrainer:
         self._chunks[n] = chunk
         return chunk
 
-    def train(self, run=None, progress: bool | None = None, on_row=None):
+    def train(self, run=None, progress: bool | None = None, on_row=None, on_chunk=None):
         """Run to total_timesteps; log a curve row every log_interval and test every test_interval.
 
         `on_row` sees every train and test row as it is written (the services export them as
-        Prometheus metrics); the core itself stays free of any exporter. Returns
+        Prometheus metrics); the core itself stays free of any exporter. `on_chunk(state)`
+        sees the state after every log chunk (benchmarks/neural_vs_exact.py reads each
+        snapshot's greedy policy, to tell a converged seed from a lucky last one). Returns
         {"summary", "rows", "tests"}. A vmapped run (train.num_seeds > 1) takes a list of
         run directories and of on_row callbacks, one per seed (None for none), and returns
         the list of each seed's result.
@@ -291,6 +293,8 @@ class FusedTrainer:
                 m_i = m if S_ == 1 else jax.tree_util.tree_map(lambda x: x[:, i], m)  # noqa: B023
                 env_i, grad_i = self._seed(host, i)
                 emit(i, train_row(m_i, int(env_i), int(grad_i), sps), rows)
+            if on_chunk is not None:
+                on_chunk(state)
             if bar is not None:
                 bar.update(n * self.steps_per_iteration)
                 row = rows[0][-1]

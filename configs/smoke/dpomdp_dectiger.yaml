@@ -10,6 +10,10 @@ run:
   name: smoke
 network:
   hidden: 32
+  # Dec-ADQN's U with one hidden mixer layer: Dec-Tiger's reward depends on the hidden state
+  # and the joint action together, which the additive U (mixer_layers 0: f(history) + g(state)
+  # + sum_i h_i(u_i)) cannot represent (its L_U plateaus; docs/results/dpomdp.md has both).
+  mixer_layers: 1
 algo:
   mixer_embed_dim: 16
   hypernet_hidden: 32

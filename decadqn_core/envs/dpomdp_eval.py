@@ -30,30 +30,51 @@ def observation_histories(n_observations: int, depth: int) -> np.ndarray:
     return np.stack(np.unravel_index(np.arange(n_observations ** depth), (n_observations,) * depth), -1)
 
 
-def greedy_observation_tables(agent: AgentNetwork, params, model: DecPOMDP, horizon: int) -> list[list[np.ndarray]]:
-    """tables[i][t][k]: agent i's greedy action after its depth-t observation history k.
+class GreedyTables:
+    """tables[i][t][k]: agent i's greedy action after its depth-t observation history k, as
+    one compiled program per (network, problem, horizon): `self(params)` for one set of
+    parameters, `self.seeds(params)` for parameters with a leading seed axis (a vmapped
+    run's), all seeds in one call. A benchmark reads many snapshots: compiling once matters.
 
     The recurrent network is causal, so one pass over the O_i^(h-1) longest histories (with
     the start input first) gives the action at every prefix: the depth-t history k is the
     prefix of the longest history k * O_i^(h-1-t)."""
-    num_actions = agent.module.num_actions
-    leaves = [observation_histories(o, horizon - 1) for o in model.n_observations]  # (O_i^(h-1), h-1)
-    b = max(len(x) for x in leaves)
-    # Slot i of the batch carries agent i's longest histories (padded with its last one when
-    # the agents have different observation counts), start input first: the network, with
-    # its own parameters or id for slot i, sees exactly what agent i sees.
-    seq = np.stack([np.concatenate([np.full((b, 1), -1), x[np.minimum(np.arange(b), len(x) - 1)]], 1)
-                    for x in leaves], -1).transpose(1, 0, 2)  # (h, B, N), -1 = start
-    avail = jnp.arange(num_actions)[None, :] < jnp.asarray(model.n_actions)[:, None]  # (N, A)
 
-    def run(p, obs_index):
-        first = jnp.zeros(obs_index.shape[:2], bool).at[0].set(True)
-        _, q = agent.apply(p, agent.initial_state((obs_index.shape[1],)), encode_observations(model, obs_index), first)
-        return greedy(q, avail)  # (h, B, N)
+    def __init__(self, agent: AgentNetwork, model: DecPOMDP, horizon: int):
+        self.model, self.horizon = model, horizon
+        num_actions = agent.module.num_actions
+        leaves = [observation_histories(o, horizon - 1) for o in model.n_observations]  # (O_i^(h-1), h-1)
+        b = max(len(x) for x in leaves)
+        # Slot i of the batch carries agent i's longest histories (padded with its last one
+        # when the agents have different observation counts), start input first: the network,
+        # with its own parameters or id for slot i, sees exactly what agent i sees.
+        seq = np.stack([np.concatenate([np.full((b, 1), -1), x[np.minimum(np.arange(b), len(x) - 1)]], 1)
+                        for x in leaves], -1).transpose(1, 0, 2)  # (h, B, N), -1 = start
+        avail = jnp.arange(num_actions)[None, :] < jnp.asarray(model.n_actions)[:, None]  # (N, A)
+        obs = encode_observations(model, jnp.asarray(seq))
+        first = jnp.zeros(seq.shape[:2], bool).at[0].set(True)
 
-    acts = np.asarray(jax.jit(run)(params, jnp.asarray(seq)))
-    return [[acts[t, np.arange(o ** t) * o ** (horizon - 1 - t), i].astype(np.int64) for t in range(horizon)]
-            for i, o in enumerate(model.n_observations)]
+        def run(p):
+            _, q = agent.apply(p, agent.initial_state((seq.shape[1],)), obs, first)
+            return greedy(q, avail)  # (h, B, N)
+
+        self._one, self._many = jax.jit(run), jax.jit(jax.vmap(run))
+
+    def _tables(self, acts: np.ndarray) -> list[list[np.ndarray]]:
+        h = self.horizon
+        return [[acts[t, np.arange(o ** t) * o ** (h - 1 - t), i].astype(np.int64) for t in range(h)]
+                for i, o in enumerate(self.model.n_observations)]
+
+    def __call__(self, params) -> list[list[np.ndarray]]:
+        return self._tables(np.asarray(self._one(params)))
+
+    def seeds(self, params) -> list[list[list[np.ndarray]]]:
+        return [self._tables(a) for a in np.asarray(self._many(params))]
+
+
+def greedy_observation_tables(agent: AgentNetwork, params, model: DecPOMDP, horizon: int) -> list[list[np.ndarray]]:
+    """tables[i][t][k]: agent i's greedy action after its depth-t observation history k."""
+    return GreedyTables(agent, model, horizon)(params)
 
 
 def neural_policy(agent: AgentNetwork, params, model: DecPOMDP, horizon: int) -> JointPolicy:
