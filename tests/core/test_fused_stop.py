@@ -13,7 +13,10 @@ def test_the_last_chunk_runs_only_what_is_left():
                  ["train.total_timesteps=1000", "train.log_interval=384", "train.test_interval=0",
                   "train.learning_starts=128"])
     trainer = FusedTrainer(cfg)
-    out = trainer.train(progress=False)
+    seen = []  # on_chunk: the state after each chunk, as a snapshot reader gets it
+    out = trainer.train(progress=False, on_chunk=lambda state: seen.append(
+        (int(state.env_step), int(state.train.grad_steps))))
     assert [r["env_steps"] for r in out["rows"]] == [384, 768, 896]
+    assert seen == [(r["env_steps"], r["grad_steps"]) for r in out["rows"]]
     learning = sum(trainer.learns_after(i) for i in range(7))
     assert out["summary"]["env_steps"] == 896 and out["summary"]["grad_steps"] == learning * cfg.train.num_epochs
