@@ -2,7 +2,7 @@
 # defaults against `algo.authors_code: true` (U's initialisation, the target U's history on
 # greedy actions, one optimizer state applied twice; docs/algorithms.md), 3 seeds each.
 # Each variant is an "environment" of its own, so that `decadqn report` puts the two side
-# by side with their IQM and bootstrap intervals (docs/results/authors_variants_smax.md).
+# by side with their IQM and bootstrap intervals. On 2 CPUs one 3m run takes ~6 min.
 #
 #   decadqn sweep configs/sweeps/authors_variants_smax.yaml --out runs/sweeps/authors_variants_smax
 #   decadqn report runs/sweeps/authors_variants_smax
