@@ -129,7 +129,7 @@ def test_ray_runtime_env_uploads_the_repo_without_venv_and_runs():
     examples = (ROOT / "deploy" / "ray" / "submit_examples.md").read_text()
     for sweep in re.findall(r"configs/sweeps/\S+\.yaml", examples):
         assert (ROOT / sweep).exists(), sweep
-    assert "--runtime-env deploy/ray/runtime_env.yaml --working-dir ." in examples
+    assert "--runtime-env deploy/ray/runtime_env.yaml -- \\\n  decadqn" in examples  # the one way to submit
 
 
 def test_images_are_parameters_not_a_local_tag():
