@@ -35,14 +35,14 @@ from decadqn_core.fused import FusedTrainer
 from decadqn_core.presets import CONFIG_DIR
 from decadqn_core.tabular.dapi import certify, run_restarts
 from decadqn_core.tabular.evaluation import joint_value
-from decadqn_core.tabular.policy import JointPolicy
 from decadqn_core.tabular.problems import PUBLISHED_OPTIMA
 
 PRESET = CONFIG_DIR / "smoke" / "dpomdp_dectiger.yaml"
 PROBLEMS = (("dectiger", 3), ("dectiger", 4), ("broadcastChannel", 3), ("broadcastChannel", 4),
             ("recycling", 3), ("recycling", 4))
 SNAPSHOTS = 20  # log chunks per run; the last --last of them decide "converged"
-CHUNK_ITERATIONS = 24  # rollouts per chunk: SNAPSHOTS x 24 x 16 envs x 2h env steps a run
+CHUNK_ITERATIONS = 24  # rollouts per chunk
+NUM_ENVS = 16  # the preset's, set explicitly: a run's length is counted from it
 DISCOUNT = 1.0
 KEEP = "## What it shows"
 NAMES = {"dec_adqn": "Dec-ADQN", "iql": "IQL", "vdn": "VDN", "qmix": "QMIX", "qplex": "QPLEX"}
@@ -57,11 +57,15 @@ def label(name: str) -> str:
     return VARIANTS[name][0] if name in VARIANTS else NAMES[name]
 
 
+def chunk_env_steps(horizon: int) -> int:
+    return CHUNK_ITERATIONS * NUM_ENVS * 2 * horizon  # two episodes a rollout
+
+
 def problem_config(problem: str, horizon: int, name: str, overrides: list[str]) -> C.Config:
     algo, extra = (VARIANTS[name][1], VARIANTS[name][2]) if name in VARIANTS else (name, [])
-    per_chunk = CHUNK_ITERATIONS * 16 * 2 * horizon  # num_envs 16 (the preset), two episodes a rollout
+    per_chunk = chunk_env_steps(horizon)
     return C.load(PRESET, [f"env.problem={problem}", f"env.horizon={horizon}", f"train.num_steps={2 * horizon}",
-                           f"algo.name={algo}", "run.progress_bar=false", "train.num_envs=16",
+                           f"algo.name={algo}", "run.progress_bar=false", f"train.num_envs={NUM_ENVS}",
                            f"train.log_interval={per_chunk}", f"train.total_timesteps={SNAPSHOTS * per_chunk}",
                            "train.test_interval=0",  # sampled tests are not needed: the value is exact
                            *extra, *overrides])
@@ -83,13 +87,13 @@ def train_seeds(cfg: C.Config, seeds: list[int], model, horizon: int, optimum: f
         snapshots: list[float] = []
 
         def on_chunk(state, into=snapshots):
-            policy = JointPolicy.from_observation_tables(model, tables(state.train.params["agent"]))
+            policy = tables.policy(state.train.params["agent"])
             into.append(joint_value(model, policy, DISCOUNT))
 
         t0 = time.perf_counter()
         res = trainer.train(progress=False, on_chunk=on_chunk)
         wall = time.perf_counter() - t0
-        policy = JointPolicy.from_observation_tables(model, tables(trainer.final_state.train.params["agent"]))
+        policy = tables.policy(trainer.final_state.train.params["agent"])
         cert = certify(model, policy, DISCOUNT)
         value = joint_value(model, policy, DISCOUNT)
         assert abs(value - snapshots[-1]) < 1e-9  # the last snapshot is the final policy
@@ -270,7 +274,7 @@ def main(argv=None) -> int:
         "overrides": ", ".join(f"`{o}`" for o in args.overrides), "hidden": n.hidden,
         "num_envs": cfg.train.num_envs, "lr": cfg.train.lr, "snapshots": SNAPSHOTS, "last": args.last,
         "eps_finish": cfg.train.eps_finish, "eps_decay": cfg.train.eps_decay,
-        "env_steps": sorted({f"h{h}: {SNAPSHOTS * CHUNK_ITERATIONS * 16 * 2 * h}" for _, h in problems}),
+        "env_steps": sorted({f"h{h}: {SNAPSHOTS * chunk_env_steps(h)}" for _, h in problems}),
         "critic": (f"`network.mixer_layers={n.mixer_layers}` hidden mixer layer(s) of width "
                    f"{n.mixer_hidden or '64·(N+1)'}, `action_into_rnn={n.action_into_rnn}`"),
     }

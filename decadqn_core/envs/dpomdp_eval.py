@@ -32,9 +32,9 @@ def observation_histories(n_observations: int, depth: int) -> np.ndarray:
 
 class GreedyTables:
     """tables[i][t][k]: agent i's greedy action after its depth-t observation history k, as
-    one compiled program per (network, problem, horizon): `self(params)` for one set of
-    parameters, `self.seeds(params)` for parameters with a leading seed axis (a vmapped
-    run's), all seeds in one call. A benchmark reads many snapshots: compiling once matters.
+    one compiled program per (network, problem, horizon): `self(params)` the tables,
+    `self.policy(params)` the JointPolicy. A benchmark reads many snapshots: compiling once
+    matters.
 
     The recurrent network is causal, so one pass over the O_i^(h-1) longest histories (with
     the start input first) gives the action at every prefix: the depth-t history k is the
@@ -58,18 +58,15 @@ class GreedyTables:
             _, q = agent.apply(p, agent.initial_state((seq.shape[1],)), obs, first)
             return greedy(q, avail)  # (h, B, N)
 
-        self._one, self._many = jax.jit(run), jax.jit(jax.vmap(run))
+        self._run = jax.jit(run)
 
-    def _tables(self, acts: np.ndarray) -> list[list[np.ndarray]]:
-        h = self.horizon
+    def __call__(self, params) -> list[list[np.ndarray]]:
+        acts, h = np.asarray(self._run(params)), self.horizon
         return [[acts[t, np.arange(o ** t) * o ** (h - 1 - t), i].astype(np.int64) for t in range(h)]
                 for i, o in enumerate(self.model.n_observations)]
 
-    def __call__(self, params) -> list[list[np.ndarray]]:
-        return self._tables(np.asarray(self._one(params)))
-
-    def seeds(self, params) -> list[list[list[np.ndarray]]]:
-        return [self._tables(a) for a in np.asarray(self._many(params))]
+    def policy(self, params) -> JointPolicy:
+        return JointPolicy.from_observation_tables(self.model, self(params))
 
 
 def greedy_observation_tables(agent: AgentNetwork, params, model: DecPOMDP, horizon: int) -> list[list[np.ndarray]]:
@@ -79,7 +76,7 @@ def greedy_observation_tables(agent: AgentNetwork, params, model: DecPOMDP, hori
 
 def neural_policy(agent: AgentNetwork, params, model: DecPOMDP, horizon: int) -> JointPolicy:
     """The deterministic joint policy the network executes (as a JointPolicy over AOHs)."""
-    return JointPolicy.from_observation_tables(model, greedy_observation_tables(agent, params, model, horizon))
+    return GreedyTables(agent, model, horizon).policy(params)
 
 
 def exact_value(agent: AgentNetwork, params, model: DecPOMDP, horizon: int, discount: float | None = None) -> float:

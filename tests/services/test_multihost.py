@@ -206,8 +206,7 @@ def test_the_docs_namespace_sequence_runs_as_written(tmp_path, report):
     assert not re.search(r"^dq-h\d", listed, re.M), \
         f"a cluster of prefix dq is up already ({listed.split()}): `python deploy/netns/netns_cluster.py down` first"
     commands = docs_sequence()
-    assert any("netns_cluster.py up" in c for c in commands) and commands[-1].endswith(
-        "down   # ends with \"nothing left behind\"") or "netns_cluster.py down" in commands[-1], commands
+    assert any("netns_cluster.py up" in c for c in commands) and "netns_cluster.py down" in commands[-1], commands
     runs, out = tmp_path / "runs", tmp_path / "sequence.log"
     script = ["set -e"]
     for i, command in enumerate(commands):
@@ -245,7 +244,7 @@ def test_the_docs_namespace_sequence_runs_as_written(tmp_path, report):
     assert len(nodes) >= 2, f"the run stayed on one host: {summary['role_nodes']}"
     assert summary["inserts"]["lost"] == 0 and summary["inserts"]["acknowledged"] == summary["inserts"]["stored"]
     assert (runs / "netns" / "report" / "results.md").exists(), text[-3000:]
-    assert "nothing left behind" in text.splitlines()[-2] or "nothing left behind" in text, text[-2000:]
+    assert "nothing left behind" in text, text[-2000:]
     listed = subprocess.run(["ip", "netns", "list"], capture_output=True, text=True).stdout
     assert not re.search(r"^dq-h\d", listed, re.M), f"namespaces left: {listed}"
 
