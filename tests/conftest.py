@@ -39,6 +39,15 @@ if _WORKER is None:
         "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0", "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "0",
     })
 
+    # Compile with most of XLA's optimisation off (LLVM -O0, no expensive passes): nearly all
+    # of the suite's time is compiling programs that then run for a moment (measured: a tiny
+    # cramped_room IQL run compiles in 17 s instead of 43 s, while SMAX 3m steps at half the
+    # speed). Set in the environment, so CLI runs, Ray roles and sweep tasks inherit it. Tests
+    # whose time is running, not compiling (the `learning` marker), compile at full
+    # optimisation: `full_optimisation` below. JAX_DISABLE_MOST_OPTIMIZATIONS=0 in the
+    # environment runs the whole suite at full optimisation.
+    os.environ.setdefault("JAX_DISABLE_MOST_OPTIMIZATIONS", "1")
+
     # The runs of the tests announce their exporters in a directory of this session, not in
     # the machine's /tmp/decadqn/prometheus_sd that a developer's own Prometheus may watch.
     os.environ["DECADQN_PROM_SD_DIR"] = tempfile.mkdtemp(prefix="decadqn-prom-sd-")
@@ -80,6 +89,25 @@ def prometheus_server(request):
         with open(_SESSION / "not_run.jsonl", "a") as f:
             f.write(json.dumps([request.node.nodeid, "no `prometheus` on PATH"]) + "\n")
     return binary
+
+
+# -- how much XLA optimises --------------------------------------------------------------
+@pytest.fixture(autouse=True)
+def full_optimisation(request, monkeypatch):
+    """A `learning` test runs long programs: it compiles them at full optimisation, in this
+    process and in the processes it starts (those that copy os.environ at the time). A module
+    fixture that starts such a run sets JAX_DISABLE_MOST_OPTIMIZATIONS=0 in that run's environment itself."""
+    if request.node.get_closest_marker("learning") is None:
+        yield
+        return
+    import jax
+    before = jax.config.read("jax_disable_most_optimizations")
+    monkeypatch.setenv("JAX_DISABLE_MOST_OPTIMIZATIONS", "0")
+    jax.config.update("jax_disable_most_optimizations", False)
+    try:
+        yield
+    finally:
+        jax.config.update("jax_disable_most_optimizations", before)
 
 
 # -- what a test reports ----------------------------------------------------------------

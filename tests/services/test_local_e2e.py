@@ -175,6 +175,9 @@ def local_run(tmp_path_factory) -> Seen:
     tmp = tmp_path_factory.mktemp("local-run")
     prometheus_bin = shutil.which("prometheus")
     env = train_env(tmp)
+    # A learning run (40,960 env steps): compiled at full optimisation, as `learning` tests are
+    # (tests/conftest.py, full_optimisation); a module fixture comes before that fixture.
+    env["JAX_DISABLE_MOST_OPTIMIZATIONS"] = "0"
     sd = tmp / "sd"
     wandb_home = str(tmp / "wandb-home")
     env.update(DECADQN_PROM_SD_DIR=str(sd), WANDB_MODE="offline", WANDB_DIR=wandb_home,
