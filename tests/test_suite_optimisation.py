@@ -7,7 +7,8 @@ import sys
 import jax
 import pytest
 
-PROBE = "import jax, os; print(jax.config.read('jax_disable_most_optimizations'), os.environ['JAX_DISABLE_MOST_OPTIMIZATIONS'])"
+PROBE = ("import jax, os; print(jax.config.read('jax_disable_most_optimizations'), "
+         "os.environ['JAX_DISABLE_MOST_OPTIMIZATIONS'])")
 
 
 def _set_by_env() -> bool:

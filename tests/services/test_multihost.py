@@ -239,7 +239,8 @@ def test_the_docs_namespace_sequence_runs_as_written(tmp_path, report):
     report(f"summary: completed {summary['completed']}, env_steps {summary['env_steps']}, "
            f"grad_steps {summary['grad_steps']}, role_nodes {summary['role_nodes']}, inserts {summary['inserts']}")
     assert summary["completed"] and summary["failure"] is None, summary
-    assert summary["env_steps"] == 16384
+    total = int(re.search(r"train\.total_timesteps=(\d+)", " ".join(commands)).group(1))
+    assert summary["env_steps"] == total and summary["grad_steps"] > 0, summary
     assert summary["role_nodes"]["learner"] == summary["role_nodes"]["replay"], summary["role_nodes"]
     assert len(nodes) >= 2, f"the run stayed on one host: {summary['role_nodes']}"
     assert summary["inserts"]["lost"] == 0 and summary["inserts"]["acknowledged"] == summary["inserts"]["stored"]
