@@ -328,6 +328,11 @@ def validate(cfg: Config) -> Config:
             raise ConfigError(f"network.{key}: must be >= 0, got {getattr(n, key)}")
     if t.num_seeds < 1:
         raise ConfigError(f"train.num_seeds: must be >= 1, got {t.num_seeds}")
+    if t.num_seeds > 1 and e.name == "dpomdp":
+        # Measured on XLA's CPU backend: the vmapped program never returns, for every algorithm
+        # (docs/algorithms.md, "Known limits"). A hang is worse than a refusal.
+        raise ConfigError(f"train.num_seeds: vmapped seeds on env.name: dpomdp hang in XLA (got {t.num_seeds}); "
+                          "run the seeds as separate runs (a sweep's `seeds:`, or train.seed)")
     if a.authors_optimizer and a.joint_optimizer:
         raise ConfigError("algo.authors_optimizer: one optimizer state applied twice, with joint_optimizer's one "
                           "pass over the summed loss: choose one")
