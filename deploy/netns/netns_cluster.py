@@ -180,11 +180,16 @@ class NetnsCluster:
     def alive_nodes(self, python: str = sys.executable) -> list[str]:
         """Addresses of the nodes the GCS counts alive, asked from the head host."""
         code = ("import json, ray; ray.init(address=%r, log_to_driver=False, configure_logging=False); "
-                "print(json.dumps(sorted(n['NodeManagerAddress'] for n in ray.nodes() if n['Alive'])))" % self.gcs)
+                "print('NODES', json.dumps(sorted(n['NodeManagerAddress'] for n in ray.nodes() if n['Alive'])))"
+                % self.gcs)
         r = self.run(0, [python, "-c", code], timeout=120, env=self.env)
-        if r.returncode != 0:
-            raise RuntimeError(f"asking the head for its nodes failed:\n{r.stdout[-2000:]}{r.stderr[-2000:]}")
-        return json.loads(r.stdout.strip().splitlines()[-1])
+        # Ray may log to stdout after the answer (seen under load: a timestamped line last), so
+        # the answer is the line that says it is.
+        answer = [line[len("NODES "):] for line in r.stdout.splitlines() if line.startswith("NODES ")]
+        if r.returncode != 0 or not answer:
+            raise RuntimeError(f"asking the head for its nodes failed (exit {r.returncode}):\n"
+                               f"{r.stdout[-2000:]}{r.stderr[-2000:]}")
+        return json.loads(answer[-1])
 
     def wait_nodes(self, ray: str, count: int, timeout: float) -> list[str]:
         deadline = time.monotonic() + timeout
