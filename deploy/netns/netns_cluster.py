@@ -27,6 +27,7 @@ import tempfile
 import time
 
 RAY_PORT, DASHBOARD_PORT = 6379, 8265
+START_RETRIES = 2  # per host, for `ray start`'s fixed 30 s registration limit
 STATE = Path(os.environ.get("DECADQN_NETNS_STATE", "/run/decadqn-netns.json"))
 
 
@@ -67,6 +68,8 @@ def _free_subnet() -> ipaddress.IPv4Network:
 
 
 class NetnsCluster:
+    poll_s = 2.0  # between the questions wait_nodes asks the head
+
     def __init__(self, prefix: str = "dq", hosts: int = 3, workdir: str | os.PathLike | None = None,
                  subnet: str | None = None):
         if not 2 <= hosts <= 8:
@@ -78,6 +81,9 @@ class NetnsCluster:
         self.workdir = Path(workdir) if workdir else Path(tempfile.mkdtemp(prefix=f"{prefix}-netns-", dir="/tmp"))
         self.bridge = f"{prefix}-br"
         self.procs: dict[int, subprocess.Popen] = {}
+        self._node_args: dict[int, tuple] = {}
+        self._retries: dict[int, int] = {}
+        self._log_from: dict[int, int] = {}
         self.env: dict = dict(os.environ)  # what start_ray ran Ray with (its auth token included)
         self.logs: dict[int, Path] = {}
 
@@ -146,6 +152,13 @@ class NetnsCluster:
 
     def join(self, i: int, cpus: float = 2, resources: dict | None = None) -> None:
         """Start Ray on host i (the head for i = 0, else a node joining the head's cluster)."""
+        self._node_args[i] = (cpus, resources)
+        self._spawn(i)
+        if i == 0:
+            self.wait_nodes(self._ray, 1, 300)
+
+    def _spawn(self, i: int) -> None:
+        cpus, resources = self._node_args[i]
         ray, object_store_bytes = self._ray, self._object_store_bytes
         args = [ray, "start", "--block", f"--node-ip-address={self.address(i)}", f"--num-cpus={cpus:g}",
                 f"--object-store-memory={object_store_bytes}", f"--temp-dir={self.workdir / f'ray{i}'}",
@@ -158,10 +171,28 @@ class NetnsCluster:
         else:
             args.append(f"--address={self.gcs}")
         self.logs[i] = self.workdir / f"ray{i}.log"
-        self.procs[i] = subprocess.Popen(self.exec(i, args), env=self.env, stdout=self.logs[i].open("w"),
+        # Appended, so the log keeps a retried start; what this start said begins at the offset.
+        self._log_from[i] = self.logs[i].stat().st_size if self.logs[i].exists() else 0
+        self.procs[i] = subprocess.Popen(self.exec(i, args), env=self.env, stdout=self.logs[i].open("a"),
                                          stderr=subprocess.STDOUT, start_new_session=True, cwd=self.workdir)
-        if i == 0:
-            self.wait_nodes(ray, 1, 300)
+
+    def _restart_slow_start(self, i: int) -> bool:
+        """`ray start` gives a raylet 30 s (fixed in Ray) to register with the GCS; on a loaded
+        machine it can take longer, and `ray start` exits 1. Start host i once more, up to
+        START_RETRIES times; any other exit is an error."""
+        said = ""
+        if self.logs.get(i) and self.logs[i].exists():
+            with self.logs[i].open("rb") as f:
+                f.seek(self._log_from.get(i, 0))
+                said = f.read().decode(errors="replace")
+        if "timed out during startup" not in said or self._retries.get(i, 0) >= START_RETRIES:
+            return False
+        self._retries[i] = self._retries.get(i, 0) + 1
+        print(f"ray start on {self.ns(i)} timed out registering (a loaded machine): starting it again "
+              f"({self._retries[i]} of {START_RETRIES})", file=sys.stderr)
+        self._kill_namespace(self.ns(i))
+        self._spawn(i)
+        return True
 
     def auth_env(self, env: dict) -> dict:
         """The environment of every node and client: token authentication on, with one
@@ -195,8 +226,8 @@ class NetnsCluster:
         deadline = time.monotonic() + timeout
         last = None
         while time.monotonic() < deadline:
-            for i, p in self.procs.items():
-                if p.poll() is not None:
+            for i, p in list(self.procs.items()):
+                if p.poll() is not None and not self._restart_slow_start(i):
                     raise RuntimeError(f"ray start on {self.ns(i)} exited {p.returncode}:\n{self.tail(i)}")
             try:
                 last = self.alive_nodes(str(Path(ray).with_name("python")))
@@ -204,7 +235,7 @@ class NetnsCluster:
                     return last
             except (RuntimeError, subprocess.TimeoutExpired) as err:
                 last = str(err)[-300:]
-            time.sleep(2)
+            time.sleep(self.poll_s)
         raise RuntimeError(f"waited {timeout:g}s for {count} Ray nodes; last: {last}\n" +
                            "\n".join(self.tail(i) for i in self.procs))
 
