@@ -28,6 +28,9 @@ import time
 
 RAY_PORT, DASHBOARD_PORT = 6379, 8265
 START_RETRIES = 2  # per host, for `ray start`'s fixed 30 s registration limit
+# What `ray start` says when a node's registration with the GCS outlasted Ray's fixed limits:
+# the raylet's own (30 s), or a head's client server waiting for the node's info.
+SLOW_START = ("timed out during startup", "Timed out waiting for node info")
 STATE = Path(os.environ.get("DECADQN_NETNS_STATE", "/run/decadqn-netns.json"))
 
 
@@ -177,15 +180,16 @@ class NetnsCluster:
                                          stderr=subprocess.STDOUT, start_new_session=True, cwd=self.workdir)
 
     def _restart_slow_start(self, i: int) -> bool:
-        """`ray start` gives a raylet 30 s (fixed in Ray) to register with the GCS; on a loaded
-        machine it can take longer, and `ray start` exits 1. Start host i once more, up to
-        START_RETRIES times; any other exit is an error."""
+        """`ray start` gives a node's registration with the GCS fixed limits (30 s for the
+        raylet; the head's client server waits for the node's info as long); on a loaded
+        machine it can take longer, and `ray start` exits 1 (SLOW_START). Start host i once
+        more, up to START_RETRIES times; any other exit is an error."""
         said = ""
         if self.logs.get(i) and self.logs[i].exists():
             with self.logs[i].open("rb") as f:
                 f.seek(self._log_from.get(i, 0))
                 said = f.read().decode(errors="replace")
-        if "timed out during startup" not in said or self._retries.get(i, 0) >= START_RETRIES:
+        if not any(m in said for m in SLOW_START) or self._retries.get(i, 0) >= START_RETRIES:
             return False
         self._retries[i] = self._retries.get(i, 0) + 1
         print(f"ray start on {self.ns(i)} timed out registering (a loaded machine): starting it again "

@@ -22,6 +22,7 @@ plan="$PLANS/plan-$host"
 step="$(head -n 1 "$plan")"; sed -i 1d "$plan"
 case "$step" in
   timeout) echo "Exception: The current node timed out during startup. This could happen because ..."; exit 1;;
+  client-timeout) echo "RuntimeError: Timed out waiting for node info for node_id=30abd16482."; exit 1;;
   fail) echo "ray start: something else went wrong"; exit 1;;
   *) touch "$PLANS/registered-$host-$$"; exec sleep 600;;
 esac
@@ -69,13 +70,14 @@ def cluster(tmp_path, monkeypatch):
 
 def test_a_host_that_timed_out_registering_is_started_again(cluster, capsys):
     c, plan = cluster
-    plan(0, "run")
+    plan(0, "client-timeout", "run")  # the head's client server gave up on the node's info
     plan(1, "timeout", "timeout", "run")
     c.join(0)
     c.join(1)
     assert c.wait_nodes(c._ray, 2, 60) == ["0", "1"]
-    assert c._retries == {1: 2}
-    assert "ray start on dqslow-h1 timed out registering" in capsys.readouterr().err
+    assert c._retries == {0: 1, 1: 2}
+    err = capsys.readouterr().err
+    assert "ray start on dqslow-h0 timed out registering" in err and "ray start on dqslow-h1" in err
     # Its log keeps both failed starts.
     assert Path(c.logs[1]).read_text().count("timed out during startup") == 2
 
