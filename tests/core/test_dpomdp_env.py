@@ -19,10 +19,7 @@ from decadqn_core.tabular.evaluation import joint_value
 from decadqn_core.tabular.policy import JointPolicy
 from decadqn_core.update import build
 
-EPISODES = 20_000
-# Compile the 20k-episode rollouts with less optimisation: they run for milliseconds, while
-# full XLA optimisation takes seconds on a loaded CPU.
-FAST_COMPILE = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
+EPISODES = 20_000  # run for milliseconds; compiled as the whole suite is, most optimisation off (tests/conftest.py)
 
 
 def agent_and_params(cfg, seed):
@@ -68,7 +65,7 @@ def table_returns(env, model, obs_tables, key, episodes=EPISODES):
         (_, _, _, ret), flags = jax.lax.scan(body, init, (jnp.arange(h), jax.random.split(k_run, h)))
         return ret, flags
 
-    return jax.jit(jax.vmap(episode), compiler_options=FAST_COMPILE)(jax.random.split(key, episodes))
+    return jax.jit(jax.vmap(episode))(jax.random.split(key, episodes))
 
 
 def assert_within_4_se(returns, value):
@@ -172,7 +169,7 @@ def test_greedy_table_is_what_the_network_does_in_the_env(network, seed):
         return ret
 
     keys = jax.random.split(jax.random.PRNGKey(2), EPISODES)
-    returns = jax.jit(jax.vmap(episode), compiler_options=FAST_COMPILE)(keys)
+    returns = jax.jit(jax.vmap(episode))(keys)
     assert_within_4_se(returns, joint_value(model, JointPolicy.from_observation_tables(model, tables), 1.0))
 
 
