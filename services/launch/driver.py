@@ -185,6 +185,7 @@ class DistributedRun:
         state = self.run.path / REGISTRY_STATE
         state.unlink(missing_ok=True)
         self.registry = ray_roles.start_registry(self.namespace, self._opts("registry"), str(state))
+        log.info("registry on node %s", ray.get(self.registry.node.remote(), timeout=300))
         if sc.replay_address:
             from services.replay.client import ReplayClient
 

@@ -46,6 +46,12 @@ class Registry:
                 if name.lstrip("_") in saved:
                     setattr(self, name, saved[name.lstrip("_")])
 
+    def node(self) -> str:
+        """The address of the node Ray placed this registry on."""
+        import ray
+
+        return ray.util.get_node_ip_address()
+
     def _save(self) -> None:
         if self._path:
             write_atomic(self._path, json.dumps({name.lstrip("_"): getattr(self, name) for name in self._FIELDS}))

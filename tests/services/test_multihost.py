@@ -147,11 +147,16 @@ def _check_held_run(c, certs, run: Path, namespace: str, head_probe: Probe, othe
 
 
 def _logs(runs: Path) -> str:
-    out = []
+    """The last lines of every role's log, then each log's last line of its own (what a
+    reader of only the end of a CI log should see: where each role stopped)."""
+    out, last = [], []
     for run in run_dirs(runs) if runs.exists() else []:
         for p in sorted((run / "logs").glob("*.log")):
-            out.append(f"--- {p.name} ---\n" + "\n".join(p.read_text(errors="replace").splitlines()[-15:]))
-    return "\n".join(out)
+            lines = p.read_text(errors="replace").splitlines()
+            out.append(f"--- {p.name} ---\n" + "\n".join(lines[-15:]))
+            said = [line for line in lines if "is unavailable" not in line]  # the driver's polls of a restart
+            last.append(f"last of {p.name}: {said[-1][:300] if said else '(empty)'}")
+    return "\n".join(out + ["--- where each role stopped ---"] + last)
 
 
 def _wait(predicate, timeout: float, what: str, show):
@@ -161,7 +166,7 @@ def _wait(predicate, timeout: float, what: str, show):
         if value:
             return value
         if time.monotonic() > deadline:
-            pytest.fail(f"timed out after {timeout:g}s waiting for {what}\n{show()}")
+            pytest.fail(f"timed out after {timeout:g}s waiting for {what}\n{show()}\n(timed out waiting for {what})")
         time.sleep(2)
 
 
@@ -297,7 +302,8 @@ def test_a_run_survives_losing_its_services_host_and_an_actor_host_with_inserts_
 
     def job_logs() -> str:
         out = _on(c, 0, [RAY, "job", "logs", "--address", c.dashboard, job])
-        return "\n".join((out.stdout + out.stderr).splitlines()[-40:]) + "\n" + _logs(runs)
+        return ("\n".join((out.stdout + out.stderr).splitlines()[-40:]) + "\n" + _logs(runs)
+                + f"\njob {job}: {job_status()}")
 
     def job_status() -> str:
         out = _on(c, 0, [RAY, "job", "status", "--address", c.dashboard, job])
@@ -341,6 +347,9 @@ def test_a_run_survives_losing_its_services_host_and_an_actor_host_with_inserts_
         other_probe.close()  # host 2 is lost below
     nodes = {a: _node_of(run / "logs" / f"{a}.log", a, 1) for a in ("actor0", "actor1")}
     head, services, actors, spare = c.addresses
+    # The registry stays with the driver: on a host that is lost below, every role's claims
+    # and lookups would wait for Ray to restart it.
+    assert re.search(rf"registry on node {re.escape(head)}\b", driver_log()), driver_log()[-3000:]
     token = (run / "token").read_text().strip()
 
     def replay() -> dict | None:
@@ -417,8 +426,12 @@ def test_a_run_survives_losing_its_services_host_and_an_actor_host_with_inserts_
     c.kill_host(2)
     report(f"killed {c.ns(2)} ({actors}: {lost_actor}) while inserting (replay: {before_actor_loss['inserts']} "
            f"inserts)")
-    _wait(lambda: _node_of(run / "logs" / f"{lost_actor}.log", lost_actor, 2), RESCHEDULE_S,
-          f"{lost_actor} to be restarted on the head", job_logs)
+    def restarted() -> str | None:
+        if job_ended():
+            pytest.fail(f"the job ended before {lost_actor} was restarted:\n{job_logs()}")
+        return _node_of(run / "logs" / f"{lost_actor}.log", lost_actor, 2)
+
+    _wait(restarted, RESCHEDULE_S, f"{lost_actor} to be restarted on the head", job_logs)
     assert _node_of(run / "logs" / f"{lost_actor}.log", lost_actor, 2) == head
     head_probe.close()
     _wait(lambda: "summary written" in driver_log() or job_ended(), FINISH_S, "the run's summary", job_logs)
