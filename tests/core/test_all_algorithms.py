@@ -24,6 +24,7 @@ TINY = ["network.hidden=8", "network.conv_channels=2", "train.num_envs=4", "trai
     # Dec-ADQN on SMAX 3m: the fused learning test's run makes the same checks (assert_trained).
     ("smoke/smax_3m", "qplex"),
 ])
+@pytest.mark.slow  # a training program or long wait: make test, not make check
 def test_algorithm_trains(preset, algo):
     overrides = TINY + [f"algo.name={algo}"]
     if "smax" in preset:

@@ -50,6 +50,7 @@ def _dense_kernels(tree, skip=("rnn",)):
             if jax.tree_util.keystr(p).endswith("['kernel']") and not any(s in jax.tree_util.keystr(p) for s in skip)}
 
 
+@pytest.mark.slow  # a training program or long wait: make test, not make check
 def test_the_authors_u_starts_orthogonal_at_0_001_with_the_observation_bias_at_1():
     learner, spec = learner_for(cfg_of(network={"critic_init": "authors"}))
     critic = learner.init(jax.random.PRNGKey(0)).params["critic"]["params"]
@@ -73,6 +74,7 @@ def test_the_authors_u_starts_orthogonal_at_0_001_with_the_observation_bias_at_1
     assert spreads[0] < 1e-3 < spreads[1], spreads
 
 
+@pytest.mark.slow  # a training program or long wait: make test, not make check
 def test_the_greedy_history_target_runs_u_on_the_greedy_joint_actions():
     cfg = cfg_of(target_u_history="greedy")
     learner, spec = learner_for(cfg)
@@ -93,6 +95,7 @@ def test_the_greedy_history_target_runs_u_on_the_greedy_joint_actions():
     assert abs(float(ours["target_mean"]) - float(metrics["target_mean"])) > 1e-4  # the history matters here
 
 
+@pytest.mark.slow  # a training program or long wait: make test, not make check
 def test_the_authors_optimizer_is_one_radam_state_applied_twice():
     learner, spec = learner_for(cfg_of(authors_optimizer=True))
     assert learner.two_pass
@@ -121,6 +124,7 @@ def test_the_authors_optimizer_is_one_radam_state_applied_twice():
                                                       jax.tree_util.tree_leaves(new.params)))
 
 
+@pytest.mark.slow  # a training program or long wait: make test, not make check
 def test_the_authors_qplex_starts_orthogonal_at_1_with_zero_biases():
     learner, _ = learner_for(cfg_of("qplex", qplex_init="authors"))
     mixer = learner.init(jax.random.PRNGKey(0)).params["critic"]["params"]
@@ -139,6 +143,7 @@ def test_the_authors_qplex_starts_orthogonal_at_1_with_zero_biases():
                if jax.tree_util.keystr(p).endswith("['bias']"))
 
 
+@pytest.mark.slow  # a training program or long wait: make test, not make check
 def test_the_authors_qplex_target_takes_max_q_from_the_online_agents():
     online, spec = learner_for(cfg_of("qplex", qplex_target_max="online"))
     reference, _ = learner_for(cfg_of("qplex"))

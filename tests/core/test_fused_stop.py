@@ -2,11 +2,14 @@
 40,000-step dpomdp preset, so ε reached its floor earlier than the schedule said."""
 from __future__ import annotations
 
+import pytest
+
 from decadqn_core import config as C
 from decadqn_core import presets
 from decadqn_core.fused import FusedTrainer
 
 
+@pytest.mark.slow  # a training program or long wait: make test, not make check
 def test_the_last_chunk_runs_only_what_is_left():
     # 128 env steps an iteration: 1000 steps are 7 iterations (896 steps); a row every 3.
     cfg = C.load(presets.resolve("configs/smoke/matrix_climb.yaml"),

@@ -65,6 +65,7 @@ def test_missing_package_names_the_field(monkeypatch):
     loggers.check_available(C.load(CLIMB, ["logging.wandb=true", "logging.wandb_mode=disabled"]).logging)
 
 
+@pytest.mark.slow  # a training program or long wait: make test, not make check
 def test_fused_run_logs_its_curve_rows_and_provenance(tmp_path):
     from services.launch.fused_run import train
 

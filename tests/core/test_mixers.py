@@ -4,6 +4,7 @@ import itertools
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from decadqn_core.networks.mixers import QMixMixer, QPlexMixer
 
@@ -18,6 +19,7 @@ def test_qmix_is_monotonic_in_every_utility():
     assert np.any(np.asarray(grads) > 1e-4)
 
 
+@pytest.mark.slow  # a training program or long wait: make test, not make check
 def test_qplex_joint_greedy_is_the_individual_greedy():
     n, a = 2, 3
     mixer = QPlexMixer(n, a, num_kernel=2, adv_hypernet_layers=3, adv_hypernet_embed=8, hypernet_embed=8)

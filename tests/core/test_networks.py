@@ -6,6 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+import pytest
 
 from decadqn_core import config as C
 from decadqn_core.algos import common as AC
@@ -43,6 +44,7 @@ def test_independent_agents_have_independent_parameters():
     assert jax.tree_util.tree_leaves(params)[0].shape[0] == 2
 
 
+@pytest.mark.slow  # a training program or long wait: make test, not make check
 def test_burn_in_warms_the_state_without_gradient():
     cfg = matrix_cfg(burn_in=2, num_steps=4)
     learner, spec = learner_for(cfg)
@@ -74,6 +76,7 @@ def _critic_setup(action_into_rnn):
     return learner, state, AC.time_major(batch)
 
 
+@pytest.mark.slow  # a training program or long wait: make test, not make check
 def test_counterfactual_action_changes_u_only_at_its_step():
     for into_rnn in (False, True):
         learner, state, tm = _critic_setup(into_rnn)
@@ -91,6 +94,7 @@ def test_counterfactual_action_changes_u_only_at_its_step():
         assert later_changed.any() == into_rnn
 
 
+@pytest.mark.slow  # a training program or long wait: make test, not make check
 def test_dec_adqn_agents_gradient_ignores_online_critic():
     learner, state, tm = _critic_setup(False)
     model = learner.model
@@ -115,6 +119,7 @@ def test_per_agent_clip_keeps_agents_apart():
     assert np.asarray(joint["w"])[1, 0] < 0.01  # a joint clip would have shrunk agent 1
 
 
+@pytest.mark.slow  # a training program or long wait: make test, not make check
 def test_target_networks_follow_every_interval_times_epochs_steps():
     cfg = matrix_cfg(target_update_interval=3, num_epochs=2)
     learner, spec = learner_for(cfg)
@@ -131,6 +136,7 @@ def test_target_networks_follow_every_interval_times_epochs_steps():
     assert int(state.grad_steps) == 6
 
 
+@pytest.mark.slow  # a training program or long wait: make test, not make check
 def test_shared_agents_are_one_network_told_apart_by_their_id():
     N, D, H, A = 3, 5, 8, 4
     shared = AgentNetwork(AgentQ("vector", H, 4, A), N, shared=True, agent_id=True)
@@ -161,6 +167,7 @@ def test_image_agents_get_the_id_as_constant_channels():
     np.testing.assert_array_equal(np.asarray(x[0, 0, 1, 2, 3, 30:]), [0.0, 1.0])
 
 
+@pytest.mark.slow  # a training program or long wait: make test, not make check
 def test_joint_optimizer_option_clips_u_and_the_agents_together():
     # A huge eps makes Adam's step proportional to the (clipped) gradient, so the clip shows.
     def agent_step(joint: bool):

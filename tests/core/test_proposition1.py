@@ -12,6 +12,7 @@ from helpers import CLIMB, learner_for
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from decadqn_core import config as C
 from decadqn_core.algos import common as AC
@@ -47,6 +48,7 @@ def _batch(key):
     }, pairs
 
 
+@pytest.mark.slow  # a training program or long wait: make test, not make check
 def test_trained_q_i_is_the_conditional_expectation_of_y():
     cfg = C.from_dict({
         "env": {"name": "matrix_game", "payoff": CLIMB, "rew_shaping_horizon": 0},

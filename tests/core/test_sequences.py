@@ -5,6 +5,7 @@ import functools
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from decadqn_core import config as C
 from decadqn_core import sequences as S
@@ -36,6 +37,7 @@ def _run(rollouts=6):
     return cfg, learner, params, seqs, recs
 
 
+@pytest.mark.slow  # a training program or long wait: make test, not make check
 def test_sequences_follow_the_contract():
     cfg, learner, params, seqs, recs = _run()
     T = S.sequence_length(K, BURN)
@@ -97,6 +99,7 @@ def test_every_transition_has_a_loss_in_exactly_one_sequence():
         assert not mask[np.asarray(w["truncated"][:-1])].any()
 
 
+@pytest.mark.slow  # a training program or long wait: make test, not make check
 def test_stored_initial_state_is_the_agents_state_at_that_step():
     cfg, learner, params, seqs, recs = _run()
     agent = learner.model.agent

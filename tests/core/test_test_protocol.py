@@ -5,6 +5,7 @@ import json
 
 import jax
 import numpy as np
+import pytest
 
 from decadqn_core import config as C
 from decadqn_core.acting import select_actions
@@ -17,6 +18,7 @@ from services.observe.run_plot import finish
 PAYOFF = np.array([[11, -30, 0], [-30, 7, 6], [0, 0, 5]], float)
 
 
+@pytest.mark.slow  # a training program or long wait: make test, not make check
 def test_greedy_eps_and_random_tests_on_the_climbing_game(tmp_path):
     n, eps = 4096, 0.5
     cfg = C.load(CONFIG_DIR / "smoke" / "matrix_climb.yaml",

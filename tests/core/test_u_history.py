@@ -33,6 +33,7 @@ def test_smax_presets_are_episode_aligned():
     assert not C.load(CONFIG_DIR / "paper" / "overcooked_v2_cramped_room.yaml").train.reset_every_rollout
 
 
+@pytest.mark.slow  # a training program or long wait: make test, not make check
 def test_episode_aligned_sequences_start_at_an_episodes_first_step():
     cfg = C.load(CONFIG_DIR / "smoke" / "smax_3m.yaml", SMALL)
     trainer = FusedTrainer(cfg)
@@ -49,6 +50,7 @@ def test_episode_aligned_sequences_start_at_an_episodes_first_step():
     assert not control["first"][:, 0].all(), "continuing rollouts were expected to start mid-episode"
 
 
+@pytest.mark.slow  # a training program or long wait: make test, not make check
 def test_the_actor_cuts_the_same_episode_aligned_sequences():
     from services.roles.actor import ActorLoop  # the distributed path: its own jitted act function
 
@@ -70,6 +72,7 @@ def test_burn_in_is_refused_with_episode_aligned_rollouts():
         C.load(CONFIG_DIR / "smoke" / "smax_3m.yaml", ["train.burn_in=4"])
 
 
+@pytest.mark.slow  # a training program or long wait: make test, not make check
 def test_u_burn_in_steps_carry_no_loss():
     b, T, B = 3, 9, 4
     cfg = matrix_cfg(burn_in=b, num_steps=T - b - 1)

@@ -36,6 +36,7 @@ def assert_rows_close(got, want, where):
 
 
 @pytest.mark.parametrize("loop", ["scan", "host"])
+@pytest.mark.slow  # a training program or long wait: make test, not make check
 def test_vmapped_seeds_give_the_curves_of_separate_runs(tmp_path, loop):
     cfg = climb(f"train.loop={loop}", f"train.num_seeds={SEEDS}")
     paths = [tmp_path / f"packed-{i}" for i in range(SEEDS)]

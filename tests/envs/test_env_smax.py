@@ -54,6 +54,7 @@ def _episode_lengths(first: np.ndarray) -> np.ndarray:
     return length
 
 
+@pytest.mark.slow  # a training program or long wait: make test, not make check
 def test_random_available_rollout_terminates_or_truncates_at_max_steps():
     # With a 20-step limit random play on 3m sometimes decides the battle and sometimes not.
     env = make_env(_cfg(map="3m", max_steps=20))
@@ -73,6 +74,7 @@ def test_random_available_rollout_terminates_or_truncates_at_max_steps():
     assert np.abs(np.asarray(traj.reward)).sum() > 0
 
 
+@pytest.mark.slow  # a training program or long wait: make test, not make check
 def test_decided_battles_terminate_with_win_flag_and_scaled_reward():
     """From one start: nothing changed / enemies wiped / allies wiped / both wiped, one step each."""
     from jaxmarl.environments.smax import HeuristicEnemySMAX, map_name_to_scenario

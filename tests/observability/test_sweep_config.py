@@ -23,6 +23,7 @@ def write(tmp_path, **body):
     return path
 
 
+@pytest.mark.slow  # a training program or long wait: make test, not make check
 def test_the_paper_sweeps_cover_the_papers_experiments(tmp_path):
     expected = {
         "paper_overcooked_v2.yaml": (5 * 5 * 5, {"cramped_room", "asymm_advantages", "coord_ring", "forced_coord",
@@ -123,6 +124,7 @@ def test_summary_table_lists_every_state():
     assert "finished (skipped)" in table and "failed" in table and "3072" in table
 
 
+@pytest.mark.slow  # a training program or long wait: make test, not make check
 def test_packed_seeds_train_as_one_task_and_read_as_separate_runs(tmp_path):
     path = write(tmp_path, seeds=[0, 1, 2, 4], pack_seeds=2,
                  overrides={"train.total_timesteps": 1024, "train.test_interval": 512, "train.log_interval": 512})

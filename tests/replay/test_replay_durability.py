@@ -188,6 +188,7 @@ def test_a_replay_killed_between_checkpoints_loses_no_acknowledged_insert(tmp_pa
         server.stop()
 
 
+@pytest.mark.slow  # a training program or long wait: make test, not make check
 def test_a_writer_holding_undurable_inserts_waits_for_a_checkpoint(serve, tmp_path):
     """The resend buffer is bounded: beyond it append waits until a checkpoint holds what
     it keeps, or times out saying so."""

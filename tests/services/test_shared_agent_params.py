@@ -19,6 +19,7 @@ SMALL = ["network.hidden=8", "train.num_envs=2", "train.num_steps=12", "train.ba
          "train.buffer_size=16", "train.learning_starts=0", "train.test_interval=0", "env.max_steps=10"]
 
 
+@pytest.mark.slow  # a training program or long wait: make test, not make check
 def test_learner_and_actors_hold_one_agent_parameter_set(tmp_path):
     cfg = C.load(CONFIG_DIR / "smoke" / "smax_3m.yaml", SMALL)
     assert cfg.network.share_agent_params and cfg.network.agent_id
