@@ -170,15 +170,16 @@ def role_env(sc: RC.ServicesConfig, threads: int | None = None) -> dict:
 
 def start_registry(namespace: str, options: dict | None = None, state_path: str | None = None):
     """The run's registry, on the driver's node unless options place it: with num_cpus=0,
-    Ray's default could put it on any worker host, and losing that host would then stall
-    every role's claims and lookups while Ray restarts it. The driver's node going takes
-    the run with it anyway. Soft, so a registry whose node is gone restarts elsewhere."""
+    Ray's default puts it on any host, and losing that host would stall every role's
+    claims and lookups while Ray restarts it. Hard affinity: the driver's node going ends
+    the run anyway, and a soft one was not kept (Ray 2.60, a 3-host cluster: 0-CPU actors
+    with soft affinity to the driver's node landed there 3 times in 9)."""
     options = dict(options or {})
     if "scheduling_strategy" not in options:
         from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
 
         options["scheduling_strategy"] = NodeAffinitySchedulingStrategy(
-            node_id=ray.get_runtime_context().get_node_id(), soft=True)
+            node_id=ray.get_runtime_context().get_node_id(), soft=False)
     return ray.remote(Registry).options(name=REGISTRY_NAME, namespace=namespace, num_cpus=0, max_restarts=-1,
                                         **options).remote(state_path)
 
