@@ -185,7 +185,10 @@ class DistributedRun:
         state = self.run.path / REGISTRY_STATE
         state.unlink(missing_ok=True)
         self.registry = ray_roles.start_registry(self.namespace, self._opts("registry"), str(state))
-        log.info("registry on node %s", ray.get(self.registry.node.remote(), timeout=300))
+        try:
+            log.info("registry on node %s", ray.get(self.registry.node.remote(), timeout=300))
+        except ray.exceptions.GetTimeoutError:  # a loaded machine: the roles wait for it as before
+            log.warning("registry: not placed after 300 s; starting the roles")
         if sc.replay_address:
             from services.replay.client import ReplayClient
 
