@@ -30,9 +30,8 @@ from decadqn_core.rollout import (
     episode_summary,
     final_test_summary,
     init_carry,
-    make_evaluate,
     make_rollout,
-    make_test,
+    make_tests,
     random_keys,
 )
 from decadqn_core.update import TrainState, build, critic_hidden_size
@@ -89,9 +88,8 @@ class FusedTrainer:
                                         t.reset_every_rollout)
         self.rollout = make_rollout(self.env, self.agent, cfg, t.num_steps)
         self.num_seeds = t.num_seeds
-        self.evaluate = jax.jit(self._per_seed(make_test(self.env, self.agent, t.test_episodes, t.test_eps)))
-        # Compiled only when a run asks for the baseline (at its end).
-        self.evaluate_random = jax.jit(self._per_seed(make_evaluate(self.env, self.agent, t.test_episodes, eps=1.0)))
+        self.evaluate, self.evaluate_random = make_tests(self.env, self.agent, t.test_episodes, t.test_eps,
+                                                         self.num_seeds)
         self.steps_per_iteration = t.num_envs * t.num_steps
         self.total_iterations = num_updates(cfg)
         # Compiled once per trainer and shared by every chunk size.

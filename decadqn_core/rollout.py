@@ -138,20 +138,29 @@ def make_evaluate(env: EnvAdapter, agent: AgentNetwork, num_envs: int, eps: floa
     return evaluate
 
 
-def make_test(env: EnvAdapter, agent: AgentNetwork, num_envs: int, test_eps: float = 0.0):
-    """The test of every mode: the greedy test, plus at test_eps > 0 an ε-greedy one on the
-    same key whose results are named test_eps_* (test_eps_return, ...)."""
-    greedy = make_evaluate(env, agent, num_envs)
-    if test_eps <= 0:
-        return greedy
-    noisy = make_evaluate(env, agent, num_envs, eps=test_eps)
+def make_tests(env: EnvAdapter, agent: AgentNetwork, num_envs: int, test_eps: float = 0.0, seeds: int = 1):
+    """The test of every mode and the random baseline under its protocol, as (test, random):
+    host functions of (agent_params, key). test is the greedy test, plus at test_eps > 0 an
+    ε-greedy one on the same key whose results are named test_eps_* (test_eps_return, ...);
+    random is eps=1. All are calls of one jitted evaluation with ε an argument, so a run
+    compiles its test scan once rather than once per ε (a compile of a whole episode's scan,
+    seconds on a CPU, costs more than running it). seeds > 1: params and key carry a leading
+    seed axis (the fused trainer's vmapped seeds); ε is shared."""
+    def evaluate(agent_params, key, eps):
+        return make_evaluate(env, agent, num_envs, eps)(agent_params, key)
+
+    program = jax.jit(jax.vmap(evaluate, in_axes=(0, 0, None)) if seeds > 1 else evaluate)
 
     def test(agent_params, key):
-        res = greedy(agent_params, key)
-        res.update({"test_eps_" + k[len("test_"):]: v for k, v in noisy(agent_params, key).items()})
+        res = program(agent_params, key, 0.0)
+        if test_eps > 0:
+            res.update({"test_eps_" + k[len("test_"):]: v for k, v in program(agent_params, key, test_eps).items()})
         return res
 
-    return test
+    def random(agent_params, key):
+        return program(agent_params, key, 1.0)
+
+    return test, random
 
 
 def random_keys(test: dict) -> dict:

@@ -16,7 +16,7 @@ import jax
 from decadqn_core import config as C
 from decadqn_core.envs import make_env
 from decadqn_core.fused import eval_key
-from decadqn_core.rollout import make_evaluate, make_test, random_keys
+from decadqn_core.rollout import make_tests, random_keys
 from decadqn_core.update import build
 from services import run_config as RC
 from services.params.client import VariableClient
@@ -46,8 +46,7 @@ class EvaluatorLoop(Worker):
         self.state = "compiling"
         env = make_env(cfg.env)
         agent = build(cfg, env.spec).model.agent
-        self._evaluate = jax.jit(make_test(env, agent, cfg.train.test_episodes, cfg.train.test_eps))
-        self._evaluate_random = jax.jit(make_evaluate(env, agent, cfg.train.test_episodes, eps=1.0))
+        self._evaluate, self._evaluate_random = make_tests(env, agent, cfg.train.test_episodes, cfg.train.test_eps)
         self.state = "waiting"
         interval = cfg.train.test_interval
         while not self.stopping.wait(0.5):

@@ -311,8 +311,11 @@ def test_the_final_policy_beats_a_random_one_on_the_same_episodes(local_run):
     agent = build(cfg, env.spec).model.agent
     key = eval_key(cfg, cfg.train.total_timesteps)
     params = core.agent_params()
-    greedy = jax.device_get(jax.jit(make_evaluate(env, agent, JUDGE_EPISODES))(params, key))
-    rand = jax.device_get(jax.jit(make_evaluate(env, agent, JUDGE_EPISODES, eps=1.0))(params, key))
+    # One program for both policies (ε is an argument): a second compile of this scan at full
+    # optimisation would cost as much as running it.
+    judge = jax.jit(lambda p, k, eps: make_evaluate(env, agent, JUDGE_EPISODES, eps=eps)(p, k))
+    greedy = jax.device_get(judge(params, key, 0.0))
+    rand = jax.device_get(judge(params, key, 1.0))
     learned, random_return = float(greedy["test_return"]), float(rand["test_return"])
     print(f"final policy {learned:.2f} (win rate {float(greedy['test_win_rate']):.3f}) "
           f"against random {random_return:.2f} on {JUDGE_EPISODES} episodes")
