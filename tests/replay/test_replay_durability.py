@@ -23,6 +23,7 @@ from replaytest_utils import (
 )
 
 from services.params.server import ParameterServer
+from services.replay import client as replay_client
 from services.replay.client import ReplayClient, make_insert_request
 from services.replay.server import ReplayServer, ServerConfig, TableConfig
 from services.replay.table import WriterLog
@@ -188,10 +189,12 @@ def test_a_replay_killed_between_checkpoints_loses_no_acknowledged_insert(tmp_pa
         server.stop()
 
 
-@pytest.mark.slow  # a training program or long wait: make test, not make check
-def test_a_writer_holding_undurable_inserts_waits_for_a_checkpoint(serve, tmp_path):
+def test_a_writer_holding_undurable_inserts_waits_for_a_checkpoint(serve, tmp_path, monkeypatch):
     """The resend buffer is bounded: beyond it append waits until a checkpoint holds what
     it keeps, or times out saying so."""
+    # The writer waits its timeout plus a margin for a server that is slow to answer (30 s):
+    # here nothing answers late, so the refusal needs only the timeout.
+    monkeypatch.setattr(replay_client, "_MARGIN_S", 0.0)
     _, target = serve(checkpoint_dir=str(tmp_path), checkpoint_interval_s=3600)
     client = ReplayClient(target)
     one = len(make_insert_request(batch_of([0], SMALL), "replay", None, 5.0, ("x" * 32, 1)))

@@ -3,6 +3,7 @@ any process on the cluster's network can see and do. Prints one JSON line.
 
     registry GCS NAMESPACE        the run's registry: addresses, starts, claimed sequences
     release GCS NAMESPACE         release the run's hold
+    hold GCS NAMESPACE AT         hold the run after AT sequences (claims past it are refused)
     connect ADDRESS replay|params TOKEN|- CA|-   one call; its status code name, or OK
     writer ADDRESS TOKEN CA WRITER_ID  replay's account of one writer (floor, highest, gaps, durable)
     serve                         one of the above per line of stdin (a JSON list), an answer
@@ -17,7 +18,7 @@ import sys
 
 def main(argv: list[str]) -> dict:
     cmd = argv[0]
-    if cmd in ("registry", "release"):
+    if cmd in ("registry", "release", "hold"):
         import ray
 
         from services.rpc.addresses import REGISTRY_NAME
@@ -28,6 +29,9 @@ def main(argv: list[str]) -> dict:
         if cmd == "release":
             ray.get(reg.hold.remote(None), timeout=60)
             return {"released": True}
+        if cmd == "hold":
+            ray.get(reg.hold.remote(int(argv[3])), timeout=60)
+            return {"held_at": int(argv[3])}
         return {"replay": ray.get(reg.get.remote("replay"), timeout=60),
                 "params": ray.get(reg.get.remote("params"), timeout=60),
                 "starts": ray.get(reg.starts.remote(), timeout=60),

@@ -48,6 +48,7 @@ PROBE = str(Path(__file__).with_name("multihost_probe.py"))
 CLUSTER_UP_S, CLI_S, HELD_S, RESCHEDULE_S, FINISH_S = 300, 180, 900, 600, 900
 TOTAL, HOLD = 12288, 3840  # env steps: 48 rollouts of 16 envs x 16 steps, held after 15
 SEQ_PER_ROLLOUT = 16
+LEAD = 2 * SEQ_PER_ROLLOUT  # one rollout of each actor in flight at a time while the test watches
 REPLAY_CKPT_S = 20
 # h0: head, actors; h1: learner and replay; h2: actors; h3: joins when h1 is lost.
 CPUS = [1, 1, 1, 1]
@@ -361,11 +362,25 @@ def test_a_run_survives_losing_its_services_host_and_an_actor_host_with_inserts_
         return info if info.get("status") == "OK" else None
 
     held_at = replay()
-    _wait(lambda: head_probe.ask("release", c.gcs, namespace).get("released"), CLI_S, "the hold's release", job_logs)
+    # The run is on a leash from here to the last loss: each poll of a wait that needs the run
+    # to move lets the actors claim LEAD sequences past what they hold, never the budget's
+    # last two rollouts. Released outright, a fast machine finished the whole run in the
+    # seconds the test spent waiting for the first restart, and nothing was left to observe.
+    budget = TOTAL // 16 - 2 * SEQ_PER_ROLLOUT  # in sequences of 16 env steps, as the registry counts
+
+    def leash() -> None:
+        claimed = head_probe("registry", c.gcs, namespace)["claimed"]
+        if claimed >= budget:
+            pytest.fail(f"the run claimed {claimed} sequences, its budget before the test's last check: raise "
+                        f"TOTAL\n{job_logs()}")
+        head_probe("hold", c.gcs, namespace, str(min(claimed + LEAD, budget)))
+
+    leash()
 
     # (a) The services host, while the actors insert and the learner samples, with sequences
     # acknowledged since replay's last checkpoint: a replay that restarts from it lacks them.
     def going_with_undurable() -> dict | None:
+        leash()
         info = replay()
         if job_ended():
             pytest.fail(f"the job ended before the services host was lost:\n{job_logs()}")
@@ -408,6 +423,7 @@ def test_a_run_survives_losing_its_services_host_and_an_actor_host_with_inserts_
         return found
 
     def recovered() -> dict | None:
+        leash()
         info = replay()
         met = writers_met()
         if not (info and met is not None and info["server_id"] != at_loss["server_id"]
@@ -433,6 +449,7 @@ def test_a_run_survives_losing_its_services_host_and_an_actor_host_with_inserts_
 
     _wait(restarted, RESCHEDULE_S, f"{lost_actor} to be restarted on the head", job_logs)
     assert _node_of(run / "logs" / f"{lost_actor}.log", lost_actor, 2) == head
+    _wait(lambda: head_probe.ask("release", c.gcs, namespace).get("released"), CLI_S, "the hold's release", job_logs)
     head_probe.close()
     _wait(lambda: "summary written" in driver_log() or job_ended(), FINISH_S, "the run's summary", job_logs)
     _wait(lambda: job_status() in ("SUCCEEDED", "FAILED", "STOPPED"), CLI_S, "the job to finish", job_logs)
