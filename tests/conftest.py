@@ -154,6 +154,7 @@ def pytest_terminal_summary(terminalreporter):
             "{jax_subprocesses} subprocesses + {jax_pytest} pytest processes; compile cache hits {cache_hits}, "
             "misses {cache_misses}; XLA compile requests {backend_compiles} ({backend_compile_s} s)".format(**cost))
     tr.line("compile time by program: {slowest_programs}".format(**cost))
+    tr.line("compile time / JAX-importing subprocesses by test file: {by_file}".format(**cost))
     reports_file = _SESSION / "reports.jsonl"
     if reports_file.exists():
         tr.section("reports", sep="-")

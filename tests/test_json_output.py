@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import os
 from pathlib import Path
 import subprocess
 import sys
@@ -156,3 +157,31 @@ def test_import_jaxmarl_sends_the_chatter_to_stderr_and_keeps_the_callers_stream
     assert one_document(out.stdout) == {"kept": True, "stdout": "", "make": True}
     if _jaxmarl_chatters():
         assert CHATTER in out.stderr
+
+
+@pytest.mark.parametrize("load_all", [False, True])
+def test_jaxmarl_environments_decadqn_does_not_adapt_are_stand_ins_that_refuse_use(load_all):
+    """Their import is most of jaxmarl's (JAX work at module level): decadqn leaves them out
+    unless asked, and a use of one says what to do instead of failing somewhere inside."""
+    code = (
+        "import json, sys\n"
+        "from decadqn_core.envs._jaxmarl_common import UNUSED_ENVIRONMENTS, import_jaxmarl\n"
+        "jaxmarl = import_jaxmarl()\n"
+        "env = jaxmarl.make('overcooked_v2', layout='cramped_room')\n"
+        "try:\n"
+        "    jaxmarl.make('storm')\n"
+        "    refused = None\n"
+        "except ImportError as err:\n"
+        "    refused = str(err)\n"
+        "real = [n for n in UNUSED_ENVIRONMENTS if hasattr(sys.modules[f'jaxmarl.environments.{n}'], '__file__')]\n"
+        "print(json.dumps({'agents': env.num_agents, 'refused': refused, 'real': real}))\n"
+    )
+    env = {**os.environ, "DECADQN_JAXMARL_ALL": "1" if load_all else "0"}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, env=env)
+    assert out.returncode == 0, out.stderr
+    doc = one_document(out.stdout)
+    assert doc["agents"] == 2
+    if load_all:
+        assert doc["refused"] is None and len(doc["real"]) == 6
+    else:
+        assert doc["real"] == [] and "DECADQN_JAXMARL_ALL=1" in doc["refused"], doc

@@ -13,5 +13,8 @@ overrides:
   train.test_interval: 1000
   train.log_interval: 512
 concurrency: 2
+# Each algorithm's two seeds train as one vmapped task (docs/sweeps.md, packed seeds): two
+# processes to start and compile instead of four, with the four runs' directories as before.
+pack_seeds: 2
 resources:
   num_cpus: 1

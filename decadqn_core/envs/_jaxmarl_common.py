@@ -4,6 +4,7 @@ from __future__ import annotations
 import contextlib
 import os
 import sys
+import types
 from typing import Any, Sequence
 import warnings
 
@@ -30,9 +31,44 @@ def import_jaxmarl():
     cached and print nothing.
     """
     if "jaxmarl" not in sys.modules:
+        _stand_in_for_unused_environments()
         with _stdout_to_stderr():
             import jaxmarl  # noqa: F401
     return sys.modules["jaxmarl"]
+
+
+# jaxmarl's environments/__init__ imports every environment it has, and some do JAX work at
+# module level: STORM, the coin game, JaxNav (matplotlib too), Hanabi, MPE, the switch riddle
+# cost ~3.2 s of a ~4.6 s import on a 2-core CPU, in every process that makes an environment
+# (each role, each CLI run, each sweep task). decadqn adapts only SMAX and the Overcookeds.
+UNUSED_ENVIRONMENTS = ("storm", "coin_game", "jaxnav", "hanabi", "mpe", "switch_riddle")
+
+
+def _stand_in_for_unused_environments() -> None:
+    """Modules for the environments above whose every name is a callable that raises: the
+    package's `from .storm import InTheGrid` finds the stand-in, and only using one fails.
+    A process that imported jaxmarl itself before decadqn has them all, and DECADQN_JAXMARL_ALL=1
+    keeps them all too."""
+    if os.environ.get("DECADQN_JAXMARL_ALL") == "1":
+        return
+    for name in UNUSED_ENVIRONMENTS:
+        full = f"jaxmarl.environments.{name}"
+        if full not in sys.modules:
+            sys.modules[full] = _StandIn(full)
+
+
+class _StandIn(types.ModuleType):
+    def __getattr__(self, attr: str):
+        if attr.startswith("__"):
+            raise AttributeError(attr)
+        module = self.__name__
+
+        def unavailable(*_args, **_kwargs):
+            raise ImportError(f"{module}.{attr}: decadqn did not load this jaxmarl environment (it adapts SMAX and "
+                              "Overcooked); import jaxmarl before decadqn, or set DECADQN_JAXMARL_ALL=1, to have "
+                              "them all")
+        unavailable.__name__ = attr
+        return unavailable
 
 
 @contextlib.contextmanager

@@ -375,6 +375,9 @@ def test_sigterm_stops_a_held_run_as_ctrl_c_does(tmp_path):
     hold = 2048
     proc = subprocess.Popen([DECADQN, "train", "--mode", "local", "--config", "configs/smoke/matrix_climb.yaml",
                              "--set", f"run.run_dir={runs}", "--set", "train.total_timesteps=200000",
+                             # One actor and no evaluator: the stop is the same for any number of
+                             # roles, and two processes fewer to import JAX and compile on 2 cores.
+                             "--set", "services.num_actors=1", "--set", "train.test_interval=0",
                              "--no-progress", "--hold-at-env-steps", str(hold)], cwd=REPO, env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
     output: list[str] = []

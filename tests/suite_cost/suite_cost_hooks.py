@@ -28,7 +28,12 @@ def _record(kind: str, **fields) -> None:
         if _FILE is None:
             _FILE = open(Path(root) / f"{os.getpid()}-{time.monotonic_ns()}.jsonl", "a", buffering=1)
         pytest_pids = os.environ.get("DECADQN_SUITE_PYTEST_PIDS", "").split(os.pathsep)
-        _FILE.write(json.dumps({"kind": kind, "pytest": str(os.getpid()) in pytest_pids, **fields}) + "\n")
+        # The test file this is on behalf of: pytest sets the variable around each test in its
+        # own processes, and what the test starts (CLI runs, Ray nodes and their workers)
+        # inherits the value of the moment it was started.
+        test = os.environ.get("PYTEST_CURRENT_TEST", "").split("::")[0]
+        _FILE.write(json.dumps({"kind": kind, "pytest": str(os.getpid()) in pytest_pids, "test": test,
+                                **fields}) + "\n")
     except OSError:
         pass  # the directory went away with the session: nothing left to count for
 
@@ -114,6 +119,7 @@ def summarise(root: str | os.PathLike) -> dict:
     totals = {"jax_processes": 0, "jax_subprocesses": 0, "jax_pytest": 0, "ray_heads": 0, "ray_nodes": 0,
               "cache_hits": 0, "cache_misses": 0, "backend_compiles": 0, "backend_compile_s": 0.0}
     by_program: dict[str, list] = {}
+    by_file: dict[str, list] = {}  # test file -> [compile seconds, JAX-importing subprocesses]
     for path in Path(root).glob("*-*.jsonl"):
         for line in path.read_text(errors="replace").splitlines():
             try:
@@ -121,9 +127,11 @@ def summarise(root: str | os.PathLike) -> dict:
             except ValueError:
                 continue  # a line cut short by a SIGKILL
             kind = rec.get("kind")
+            per_file = by_file.setdefault(rec.get("test") or "(outside a test)", [0.0, 0])
             if kind == "jax_import":
                 totals["jax_processes"] += 1
                 totals["jax_pytest" if rec.get("pytest") else "jax_subprocesses"] += 1
+                per_file[1] += 0 if rec.get("pytest") else 1
             elif kind == "ray_head":
                 totals["ray_heads"] += 1
             elif kind == "ray_node":
@@ -138,7 +146,10 @@ def summarise(root: str | os.PathLike) -> dict:
                 entry = by_program.setdefault(rec.get("fun", "?"), [0, 0.0])
                 entry[0] += 1
                 entry[1] += rec.get("secs", 0.0)
+                per_file[0] += rec.get("secs", 0.0)
     totals["backend_compile_s"] = round(totals["backend_compile_s"], 1)
     top = sorted(by_program.items(), key=lambda kv: -kv[1][1])[:8]
     totals["slowest_programs"] = ", ".join(f"{name} {n}x {secs:.0f} s" for name, (n, secs) in top)
+    files = sorted(by_file.items(), key=lambda kv: -kv[1][0])[:12]
+    totals["by_file"] = ", ".join(f"{name.removeprefix('tests/')} {secs:.0f} s/{n}" for name, (secs, n) in files)
     return totals
