@@ -10,6 +10,7 @@ Prints compile seconds per way and their ratio."""
 from __future__ import annotations
 
 import argparse
+import os
 import time
 
 import jax
@@ -26,9 +27,7 @@ from decadqn_core.update import build
 def per_eps(env, agent, n, test_eps, params, key) -> tuple[float, dict]:
     started = time.perf_counter()
     results = {}
-    for eps in (0.0, test_eps, 1.0):
-        if eps == test_eps and test_eps <= 0:
-            continue
+    for eps in [0.0, 1.0] + ([test_eps] if test_eps > 0 else []):
         results[eps] = jax.device_get(jax.jit(make_evaluate(env, agent, n, eps=eps))(params, key))
     return time.perf_counter() - started, results
 
@@ -59,7 +58,7 @@ def main() -> None:
     key = eval_key(cfg, 0)
     t = cfg.train
     print(f"{args.config}: {t.test_episodes} test episodes, test_eps {t.test_eps}, backend {jax.default_backend()}, "
-          f"XLA flags: JAX_DISABLE_MOST_OPTIMIZATIONS={jax.config.jax_disable_most_optimizations}")
+          f"JAX_DISABLE_MOST_OPTIMIZATIONS={os.environ.get('JAX_DISABLE_MOST_OPTIMIZATIONS', '0')}")
     times = {"a program per ε": [], "one program, ε an argument": []}
     ways = [("a program per ε", per_eps), ("one program, ε an argument", one_program)]
     for r in range(args.repeats):
