@@ -6,9 +6,10 @@ scrape config and dashboards.
 One run serves every check here (a local run costs minutes on 2 cores): the module fixture
 drives it through its life once and keeps what it saw; each test asserts one promise.
 
-1. The run is held at HOLD env steps (still in flight however fast the machine), so the
-   scrape always meets a training run: every role's exporter is found through file-based
-   discovery and every shipped dashboard query has data.
+1. Prometheus scrapes the run from its start, and the run is held at HOLD env steps (still
+   in flight however fast the machine), so the checks always meet a training run: every
+   role's exporter is found through file-based discovery and every shipped dashboard query
+   has data.
 2. It is interrupted like Ctrl-C in a terminal (SIGINT to its whole process group), which
    must checkpoint and stop every role and write the summary; the lingering exporters keep
    the final numbers for Prometheus, and a second Ctrl-C ends the linger.
@@ -200,14 +201,19 @@ def local_run(tmp_path_factory) -> Seen:
     try:
         run = wait_for(lambda: run_dirs(runs)[0] if runs.exists() and run_dirs(runs) else None, 300,
                        "the run directory", alive=alive, tail=tail)
+        if prometheus_bin is not None:
+            # Scraping from the start, as a dashboard would: a rate needs two samples with an
+            # increase between them, and once the run is held its inserts stand still (started
+            # at the hold, a loaded machine's Prometheus first scraped replay after its last
+            # insert, and the insert-latency panel had no data).
+            port = free_port()
+            prom = Prometheus(prometheus_bin, scrape_config_for_test(sd, port, tmp / "ray_sd.json"), tmp / "prom",
+                              port)
         wait_for(lambda: any(r["env_steps"] >= 16384 for r in read_rows(run, "test")), 1200,
                  "a test row past 16384 env steps", alive=alive, tail=tail)
         wait_for(lambda: any("held at " in line for line in output), 600,
                  f"the run held at {HOLD} env steps", alive=alive, tail=tail)
-        if prometheus_bin is not None:
-            port = free_port()
-            prom = Prometheus(prometheus_bin, scrape_config_for_test(sd, port, tmp / "ray_sd.json"), tmp / "prom",
-                              port)
+        if prom is not None:
             prom_seen = {}
             try:
                 _scrape_while_held(prom, sd, prom_seen, alive, tail)
