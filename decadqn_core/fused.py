@@ -20,10 +20,10 @@ import jax.numpy as jnp
 
 from decadqn_core import sequences as S
 from decadqn_core.acting import epsilon
+from decadqn_core.budget import num_updates
 from decadqn_core.config import Config
 from decadqn_core.curves import train_row
 from decadqn_core.envs import make_env
-from decadqn_core.optim import num_updates
 from decadqn_core.progress import bar as progress_bar
 from decadqn_core.rollout import (
     Carry,

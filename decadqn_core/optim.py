@@ -10,16 +10,8 @@ import jax
 import jax.numpy as jnp
 import optax
 
+from decadqn_core.budget import total_grad_steps
 from decadqn_core.config import Config
-
-
-def num_updates(cfg: Config) -> int:
-    t = cfg.train
-    return max(1, t.total_timesteps // (t.num_envs * t.num_steps))
-
-
-def total_grad_steps(cfg: Config) -> int:
-    return num_updates(cfg) * cfg.train.num_epochs
 
 
 def learning_rate(cfg: Config):

@@ -13,8 +13,8 @@ import os
 from typing import Optional
 
 from decadqn_core import config as C
+from decadqn_core.budget import num_updates
 from decadqn_core.config import Config, ConfigError
-from decadqn_core.optim import num_updates
 
 
 @dataclasses.dataclass(frozen=True)

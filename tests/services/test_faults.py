@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import os
+from pathlib import Path
 import signal
 import threading
 import zipfile
@@ -47,6 +48,11 @@ def status(handle) -> dict:
         return ray.get(handle.call.remote("status"), timeout=60)
     except (ray.exceptions.RayActorError, ray.exceptions.GetTimeoutError):
         return {}
+
+
+def jaxlib_mapped(pid: int) -> bool:
+    """Whether the process has JAX's native library loaded (`import jax` maps jaxlib's .so)."""
+    return "/jaxlib/" in Path(f"/proc/{pid}/maps").read_text()
 
 
 def replay_info(run) -> dict:
@@ -142,6 +148,9 @@ def test_actor_learner_and_replay_crashes(tmp_path, ray_local):
     wait(lambda: replay_info(run).get("inserts", 0) > back["inserts"] + 2 * t.num_envs, 600,
          "actors inserting into the restarted replay")
     wait(lambda: status(run.learner).get("grad_steps", 0) > grads + 2, 600, "the learner sampling again")
+    # The restarted replay has restored, served inserts and samples, and still holds no JAX
+    # (test_layers.py checks the imports; this, the live process): the learner's does.
+    assert not jaxlib_mapped(replay_info(run)["pid"]) and jaxlib_mapped(status(run.learner)["pid"])
 
     assert run.claimed_env_steps() < cap, "the run reached its cap before the last check: raise total_timesteps"
     run.release()
