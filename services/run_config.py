@@ -101,6 +101,11 @@ class ServicesConfig:
     reconnect_timeout_s: float = 180.0
     # Threads each role's XLA may use; roles share the machine.
     jax_threads: int = 1
+    # Niceness the roles (and the registry) add to their node's: 0 runs them at the
+    # priority the run was started with (`nice decadqn train` still works). Ray's default
+    # for workers is 15, at which any busy process beside a local run takes the CPU from
+    # every role (docs/distributed.md); 15 restores it.
+    role_niceness: int = 0
     # JAX persistent compilation cache shared by the roles and runs: "user" is this user's
     # private $XDG_CACHE_HOME/decadqn/jax (0700; the system temp directory is shared by every
     # user), "" disables, any other path is used as given.
@@ -137,6 +142,9 @@ def validate(sc: ServicesConfig, cfg: Config) -> ServicesConfig:
         raise ConfigError(f"services.keep_checkpoints: must be >= 1, got {sc.keep_checkpoints}")
     if sc.jax_threads < 1:
         raise ConfigError(f"services.jax_threads: must be >= 1, got {sc.jax_threads}")
+    if not 0 <= sc.role_niceness <= 19:
+        raise ConfigError(f"services.role_niceness: must be in 0..19 (an increment; lowering it needs root), "
+                          f"got {sc.role_niceness}")
     if sc.samples_per_insert is not None and not sc.samples_per_insert > 0:
         raise ConfigError(f"services.samples_per_insert: must be > 0, got {sc.samples_per_insert}")
     if sc.error_buffer_rollouts < 1:

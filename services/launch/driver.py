@@ -184,7 +184,8 @@ class DistributedRun:
         # The registry's state lives for one session (a resumed run starts its budget from replay).
         state = self.run.path / REGISTRY_STATE
         state.unlink(missing_ok=True)
-        self.registry = ray_roles.start_registry(self.namespace, self._opts("registry"), str(state))
+        self.registry = ray_roles.start_registry(self.namespace, self._opts("registry"), str(state),
+                                                 niceness=sc.role_niceness)
         try:
             log.info("registry on node %s", ray.get(self.registry.node.remote(), timeout=300))
         except ray.exceptions.GetTimeoutError:  # a loaded machine: the roles wait for it as before

@@ -163,12 +163,20 @@ def role_env(sc: RC.ServicesConfig, threads: int | None = None) -> dict:
     from services.observe import metrics as M
 
     env = jax_env(threads or sc.jax_threads, sc.compile_cache)
+    env.update(niceness_env(sc.role_niceness))
     # An operator's metrics overrides (discovery directory, bind host) reach every role.
     env.update({k: v for k, v in os.environ.items() if k in M.ENV_VARS})
     return {"env_vars": env}
 
 
-def start_registry(namespace: str, options: dict | None = None, state_path: str | None = None):
+def niceness_env(niceness: int) -> dict[str, str]:
+    """A Ray worker renices itself by RAY_worker_niceness from its environment (default 15)
+    when it starts; in a role's runtime_env it sets that role's."""
+    return {"RAY_worker_niceness": str(niceness)}
+
+
+def start_registry(namespace: str, options: dict | None = None, state_path: str | None = None,
+                   niceness: int = 0):
     """The run's registry, on the driver's node unless options place it: with num_cpus=0,
     Ray's default puts it on any host, and losing that host would stall every role's
     claims and lookups while Ray restarts it. Hard affinity: the driver's node going ends
@@ -180,6 +188,7 @@ def start_registry(namespace: str, options: dict | None = None, state_path: str 
 
         options["scheduling_strategy"] = NodeAffinitySchedulingStrategy(
             node_id=ray.get_runtime_context().get_node_id(), soft=False)
+    options.setdefault("runtime_env", {"env_vars": niceness_env(niceness)})
     return ray.remote(Registry).options(name=REGISTRY_NAME, namespace=namespace, num_cpus=0, max_restarts=-1,
                                         **options).remote(state_path)
 

@@ -102,6 +102,12 @@ def test_actor_learner_and_replay_crashes(tmp_path, ray_local):
          "the roles to start")
     before = wait(lambda: (s := status(run.actors[0])).get("rollouts", 0) >= 3 and s, 600, "actor0 rollouts")
     wait(lambda: status(run.learner).get("grad_steps", 0) >= 4, 600, "the first updates")
+    # Ray renices its workers by 15; the run's roles keep the run's own priority
+    # (services.role_niceness 0), so that a busy process beside the run does not starve them.
+    own = os.getpriority(os.PRIO_PROCESS, 0)
+    pids = {"actor0": before["pid"], "learner": status(run.learner)["pid"], "replay": replay_info(run)["pid"]}
+    niceness = {name: os.getpriority(os.PRIO_PROCESS, pid) for name, pid in pids.items()}
+    assert niceness == dict.fromkeys(niceness, own), (own, niceness)
     freeze()
     os.kill(before["pid"], signal.SIGKILL)
     # Restarted, compiled and connected: waiting at the hold, like actor1.

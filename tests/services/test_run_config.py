@@ -23,6 +23,8 @@ pytestmark = pytest.mark.timeout(120)
     ({"error_buffer_rollouts": 0.5}, "services.error_buffer_rollouts"),
     ({"replay_address": "nohost"}, "services.replay_address: expected host:port"),
     ({"samples_per_insert": 0}, "services.samples_per_insert: must be > 0"),
+    ({"role_niceness": -5}, "services.role_niceness: must be in 0..19"),
+    ({"role_niceness": 20}, "services.role_niceness: must be in 0..19"),
 ])
 def test_bad_services_values_name_the_key(services, message):
     cfg = C.replace(smoke_cfg(), services=services)
