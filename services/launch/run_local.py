@@ -6,6 +6,7 @@ actors, evaluator and replay fit on a 2-core machine.
 """
 from __future__ import annotations
 
+import logging
 import os
 import warnings
 
@@ -13,6 +14,8 @@ from decadqn_core import config as C
 from decadqn_core.curves import RunDir
 from services import run_config as RC
 from services.launch.driver import DistributedRun, write_run_file
+
+log = logging.getLogger("decadqn.driver")
 
 
 def preflight(cfg: C.Config) -> None:
@@ -44,6 +47,64 @@ def namespace_for(run: RunDir) -> str:
     return f"decadqn-{run.path.name}"
 
 
+# Ray gives a new node's raylet a fixed 30 s to register with the GCS; on a loaded machine it
+# can take longer and ray.init raises (seen on a 2-core machine running the test suite), the
+# same failure the netns tool retries for `ray start`.
+NODE_START_TRIES = 3
+NODE_START_TIMEOUT = "timed out during startup"
+
+
+def init_local_ray(tries: int = NODE_START_TRIES, **kwargs) -> None:
+    """ray.init(address="local", **kwargs), started again (at most `tries` times in all) when
+    the node did not register in Ray's time; each failed try's processes are stopped first.
+    Any other error is raised at once."""
+    import ray
+
+    for attempt in range(1, tries + 1):
+        before = _ray_children()
+        try:
+            ray.init(address="local", **kwargs)
+            return
+        except Exception as err:
+            if NODE_START_TIMEOUT not in str(err) or attempt == tries:
+                raise
+            log.warning("ray.init: the node did not register within Ray's 30 s (try %d of %d); starting it again",
+                        attempt, tries)
+            ray.shutdown()
+            _stop(_ray_children() - before)
+
+
+def _ray_children() -> set:
+    """This process's descendants that are Ray's (GCS, raylet, its Python daemons)."""
+    import psutil
+
+    found = set()
+    for child in psutil.Process().children(recursive=True):
+        try:
+            cmd = " ".join(child.cmdline())
+        except psutil.Error:
+            continue
+        if "gcs_server" in cmd or "raylet" in cmd or f"{os.sep}ray{os.sep}" in cmd:
+            found.add(child)
+    return found
+
+
+def _stop(processes: set, grace_s: float = 10.0) -> None:
+    import psutil
+
+    for p in processes:
+        try:
+            p.terminate()
+        except psutil.Error:
+            pass
+    _, alive = psutil.wait_procs(list(processes), timeout=grace_s)
+    for p in alive:
+        try:
+            p.kill()
+        except psutil.Error:
+            pass
+
+
 def run(cfg: C.Config, run: RunDir, progress: bool | None = None, hold_at_env_steps: int | None = None) -> dict:
     import ray
 
@@ -54,9 +115,8 @@ def run(cfg: C.Config, run: RunDir, progress: bool | None = None, hold_at_env_st
     warnings.filterwarnings("ignore", message=r"os\.fork\(\) was called")
     # address="local": a Ray of this run's own, even when a `ray start` cluster runs on this
     # machine (ray.init() without an address would join that one and refuse num_cpus).
-    ray.init(address="local", num_cpus=sc.num_cpus or os.cpu_count(), namespace=namespace_for(run),
-             include_dashboard=False,
-             log_to_driver=False, object_store_memory=256 << 20, configure_logging=False)
+    init_local_ray(num_cpus=sc.num_cpus or os.cpu_count(), namespace=namespace_for(run), include_dashboard=False,
+                   log_to_driver=False, object_store_memory=256 << 20, configure_logging=False)
     try:
         return DistributedRun(cfg, run, mode="local", namespace=namespace_for(run), progress=progress,
                               hold_at_env_steps=hold_at_env_steps).train()
