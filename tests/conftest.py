@@ -13,14 +13,18 @@ import tempfile
 
 from ci_deps import missing_dependency
 import pytest
+from ray_head import SHARED_HEAD_FILES, SHARED_HEAD_SCOPE, RayHead
 
 _WORKER = os.environ.get("PYTEST_XDIST_WORKER")  # set in a worker: the controller made the session's files
+
+_MADE: list[Path] = []  # the controller's temporary directories, removed at the session's end
 
 if _WORKER is None:
     # Ray's token authentication (on by default in 2.60) with a token of this test session, set
     # before Ray is imported anywhere: Ray reads the mode once, and a cluster started by
     # ray.init would otherwise write ~/.ray/auth_token.
-    _ray_token = Path(tempfile.mkdtemp(prefix="decadqn-ray-token-")) / "auth_token"
+    _MADE.append(Path(tempfile.mkdtemp(prefix="decadqn-ray-token-")))
+    _ray_token = _MADE[-1] / "auth_token"
     _ray_token.write_text("decadqn-tests-" + os.urandom(16).hex())
     os.environ["RAY_AUTH_MODE"] = "token"
     os.environ["RAY_AUTH_TOKEN_PATH"] = str(_ray_token)
@@ -50,14 +54,21 @@ if _WORKER is None:
 
     # The runs of the tests announce their exporters in a directory of this session, not in
     # the machine's /tmp/decadqn/prometheus_sd that a developer's own Prometheus may watch.
-    os.environ["DECADQN_PROM_SD_DIR"] = tempfile.mkdtemp(prefix="decadqn-prom-sd-")
+    _MADE.append(Path(tempfile.mkdtemp(prefix="decadqn-prom-sd-")))
+    os.environ["DECADQN_PROM_SD_DIR"] = str(_MADE[-1])
 
     # What the suite cost: every process the suite starts (CLI runs, Ray roles, Ray heads)
     # loads tests/suite_cost/sitecustomize.py through PYTHONPATH and counts into this
     # session's directory; the totals are printed at the end, so a change that starts more
-    # clusters or processes shows.
+    # clusters or processes shows. The records go with the session's other directories at its
+    # end, unless DECADQN_SUITE_COST_DIR names a directory of the caller's (then kept, to be
+    # broken down further; a session that a test starts inside this one counts into this one's).
     _SUITE_COST = Path(__file__).parent / "suite_cost"
-    os.environ["DECADQN_SUITE_COST_DIR"] = tempfile.mkdtemp(prefix="decadqn-suite-cost-")
+    if os.environ.get("DECADQN_SUITE_COST_DIR"):
+        Path(os.environ["DECADQN_SUITE_COST_DIR"]).mkdir(parents=True, exist_ok=True)
+    else:
+        _MADE.append(Path(tempfile.mkdtemp(prefix="decadqn-suite-cost-")))
+        os.environ["DECADQN_SUITE_COST_DIR"] = str(_MADE[-1])
     os.environ["PYTHONPATH"] = os.pathsep.join(p for p in (str(_SUITE_COST), os.environ.get("PYTHONPATH")) if p)
     sys.path.insert(0, str(_SUITE_COST))
 
@@ -142,6 +153,56 @@ def _rank(item) -> int:
 
 def pytest_collection_modifyitems(config, items):
     items.sort(key=_rank)  # stable: within a rank, the collection order
+    strays = sorted({i.nodeid.split("::")[0] for i in items if "shared_ray_head" in getattr(i, "fixturenames", ())}
+                    - SHARED_HEAD_FILES)
+    if strays:
+        raise pytest.UsageError(f"{', '.join(strays)} use(s) the shared_ray_head fixture: add the file to tests/"
+                                "ray_head.py's SHARED_HEAD_FILES, so that it runs on the worker that has the head")
+
+
+@pytest.hookimpl(optionalhook=True)  # pytest-xdist's hook: absent without xdist
+def pytest_xdist_make_scheduler(config, log):
+    """`--dist loadfile`, with SHARED_HEAD_FILES as one scope: the files that share the
+    session's Ray head run on one worker, one after another, so that the session starts one
+    head and no fault test's kills meet a sweep's run. Any other --dist: xdist's own."""
+    if config.getvalue("dist") != "loadfile":
+        return None
+    from xdist.scheduler import LoadFileScheduling
+
+    class SharedHeadScheduling(LoadFileScheduling):
+        def _split_scope(self, nodeid: str) -> str:
+            scope = super()._split_scope(nodeid)
+            return SHARED_HEAD_SCOPE if scope in SHARED_HEAD_FILES else scope
+
+    return SharedHeadScheduling(config, log)
+
+
+@pytest.fixture(scope="session")
+def shared_ray_head():
+    """The session's Ray cluster for the tests that only need one (tests/ray_head.py), with
+    the session's token, so that a test's own process joins it with
+    ray.init(address=shared_ray_head.gcs_address)."""
+    current = _SESSION / f"shared-head-test-{os.getpid()}"
+    current.write_text("")
+    head = RayHead(num_cpus=2, token=Path(os.environ["RAY_AUTH_TOKEN_PATH"]),
+                   env={"DECADQN_SUITE_TEST_FILE": str(current)})
+    head.current_test = current
+    yield head
+    head.stop()
+
+
+@pytest.fixture(autouse=True)
+def _shared_head_counts_for_the_test(request):
+    """The shared head's workers outlive each test: what they cost goes on the test that is
+    running now (tests/suite_cost/suite_cost_hooks.py reads the file)."""
+    if "shared_ray_head" in request.fixturenames:
+        request.getfixturevalue("shared_ray_head").current_test.write_text(request.node.nodeid)
+    yield
+
+
+def pytest_unconfigure(config):
+    for made in _MADE:  # after the summary, which reads the cost records
+        shutil.rmtree(made, ignore_errors=True)
 
 
 def pytest_terminal_summary(terminalreporter):

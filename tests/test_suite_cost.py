@@ -44,3 +44,18 @@ def test_a_subprocess_records_the_test_that_started_it(tmp_path):
                    check=True, timeout=60)
     (rec,) = [json.loads(line) for p in tmp_path.glob("*.jsonl") for line in p.read_text().splitlines()]
     assert rec["test"] == "tests/x/test_y.py" and rec["kind"] == "ray_node"
+
+
+def test_a_worker_of_the_shared_head_records_the_test_running_now(tmp_path):
+    # Its PYTEST_CURRENT_TEST is that of the test that started the head, long gone.
+    current = tmp_path / "current"
+    current.write_text("tests/services/test_faults.py::test_actor_learner_and_replay_crashes")
+    env = {**os.environ, "DECADQN_SUITE_COST_DIR": str(tmp_path), "DECADQN_SUITE_TEST_FILE": str(current),
+           "PYTEST_CURRENT_TEST": "tests/services/test_sigterm.py::t (call)",
+           "PYTHONPATH": str(Path(hooks.__file__).parent)}
+    code = ("import pathlib, suite_cost_hooks as h; h._record('ray_node')\n"
+            f"pathlib.Path({str(current)!r}).write_text('tests/observability/test_sweep_ray.py::t')\n"
+            "h._record('jax_import')\n")
+    subprocess.run([sys.executable, "-c", code], env=env, check=True, timeout=60)
+    recs = [json.loads(line) for p in tmp_path.glob("*.jsonl") for line in p.read_text().splitlines()]
+    assert [r["test"] for r in recs] == ["tests/services/test_faults.py", "tests/observability/test_sweep_ray.py"]

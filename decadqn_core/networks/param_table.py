@@ -1,6 +1,8 @@
 """`decadqn params`: per-component parameter counts, like the paper's Tables 2 and 3.
 
 Shapes come from `jax.eval_shape`, so even the paper-size networks cost no memory here.
+JAX, the environments and the networks are imported once the config is known to be good:
+a mistyped preset is refused in a fraction of a second, not after JAX's import.
 """
 from __future__ import annotations
 
@@ -9,15 +11,13 @@ import json
 import math
 import sys
 
-import jax
-
 from decadqn_core import config as C
 from decadqn_core import presets
-from decadqn_core.envs import make_env
-from decadqn_core.update import build
 
 
 def _count(tree) -> int:
+    import jax
+
     return sum(math.prod(x.shape) for x in jax.tree_util.tree_leaves(tree))
 
 
@@ -28,6 +28,11 @@ def _top(params: dict) -> dict:
 
 def count_params(cfg: C.Config) -> dict:
     """{'agent': {component: n, 'total': n}, 'critic': {...} (empty for IQL/VDN)} for ONE agent."""
+    import jax
+
+    from decadqn_core.envs import make_env
+    from decadqn_core.update import build
+
     spec = make_env(cfg.env).spec
     learner = build(cfg, spec)
     shapes = jax.eval_shape(learner.init, jax.random.PRNGKey(0))

@@ -47,6 +47,7 @@ spec:
   runtimeEnvYAML: |
     env_vars:
       PYTHONUNBUFFERED: "1"
+      RAY_JOB_STOP_WAIT_TIME_S: "600"  # as deploy/ray/runtime_env.yaml: the stop checkpoints first
       DECADQN_PROM_SD_DIR: /runs/prometheus_sd
       DECADQN_METRICS_HOST: 0.0.0.0
   submissionMode: K8sJobMode

@@ -17,3 +17,7 @@ excludes:
 env_vars:
   # Each run's Python output reaches the job log as it happens.
   PYTHONUNBUFFERED: "1"
+  # `ray job stop` sends the driver SIGTERM and SIGKILLs it this many seconds later (Ray's
+  # default is 3): the driver's stop checkpoints the learner and the whole replay buffer
+  # first (docs/distributed.md, Stopping). A second `ray job stop` does not cut it short.
+  RAY_JOB_STOP_WAIT_TIME_S: "600"

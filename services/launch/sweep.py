@@ -214,7 +214,8 @@ def existing_state(run: PlannedRun) -> str:
 
 # -- one run, inside a Ray task -----------------------------------------------------------------
 def _prepare_process(num_cpus: float, num_gpus: float, jax_threads: int, compile_cache: str) -> None:
-    """Process settings for JAX, before it is imported (each run gets a fresh worker)."""
+    """Process settings for JAX, before it is imported (each run gets a fresh worker); JAX
+    itself is not imported here."""
     threads = jax_threads or max(1, math.ceil(num_cpus))
     if num_gpus == 0 and threads == 1 and "XLA_FLAGS" not in os.environ:
         # XLA:CPU would otherwise run its Eigen pool over every core, which the runs share.
@@ -225,11 +226,19 @@ def _prepare_process(num_cpus: float, num_gpus: float, jax_threads: int, compile
         # Runs sharing a GPU must not each preallocate most of its memory.
         os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
     compile_cache = resolve_compile_cache(compile_cache)
-    if compile_cache:
+    if not compile_cache:
+        return
+    if "jax" in sys.modules:
         import jax
 
         jax.config.update("jax_compilation_cache_dir", compile_cache)
         jax.config.update("jax_persistent_cache_min_compile_time_secs", compile_cache_min_secs())
+    else:
+        # JAX reads these when it is imported. Set here instead of importing JAX to set them:
+        # a local or cluster run's task only starts `decadqn train` (which inherits them) and
+        # would pay JAX's import (seconds, ~230 MiB) for nothing.
+        os.environ["JAX_COMPILATION_CACHE_DIR"] = compile_cache
+        os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = str(compile_cache_min_secs())
 
 
 def execute(job: dict) -> list[dict]:

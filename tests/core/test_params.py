@@ -1,5 +1,4 @@
 """Parameter counts of the `paper` presets against the paper's Tables 2 and 3."""
-import json
 import subprocess
 import sys
 
@@ -96,18 +95,18 @@ def test_smax_agent_sees_its_one_hot_id(map_name):
     assert counts["agent"]["obs_embedder"] == d * 512 + 512
 
 
-@pytest.mark.subprocess
-def test_params_cli_json():
-    out = subprocess.run([sys.executable, "-m", "services.cli", "params", "--env", "cramped_room", "--json"],
-                         capture_output=True, text=True, timeout=300)
-    assert out.returncode == 0, out.stderr
-    data = json.loads(out.stdout)  # the whole of stdout: one JSON document
-    assert data["critic"]["mixer"] == 3073
+# `decadqn params --env cramped_room --json` as a subprocess, one JSON document with the
+# critic's 3073 parameters: tests/test_json_output.py (the installed script; the document
+# equals count_params, whose 3073 is test_dec_adqn_overcooked_v2_mixer_is_3073 above).
 
 
 @pytest.mark.subprocess
-def test_params_cli_rejects_unknown_preset_with_choices():
-    out = subprocess.run([sys.executable, "-m", "services.cli", "params", "--env", "kitchen"],
+def test_params_cli_rejects_unknown_preset_with_choices_before_importing_jax():
+    # -X importtime lists every module the command imported, on stderr.
+    out = subprocess.run([sys.executable, "-X", "importtime", "-m", "services.cli", "params", "--env", "kitchen"],
                          capture_output=True, text=True, timeout=300)
     assert out.returncode == 2
     assert "unknown preset 'kitchen'" in out.stderr and "cramped_room" in out.stderr
+    imported = {line.split("|")[-1].strip() for line in out.stderr.splitlines() if line.startswith("import time:")}
+    assert "decadqn_core.config" in imported
+    assert not {m for m in imported if m.split(".")[0] in ("jax", "jaxlib", "flax", "jaxmarl")}

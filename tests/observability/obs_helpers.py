@@ -2,19 +2,17 @@
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 import re
-import shutil
 import signal
 import socket
 import subprocess
-import sys
 import time
 import urllib.error
 import urllib.parse
 import urllib.request
 
+from ray_head import VENV_BIN, RayHead  # noqa: F401 (re-exported; tests in several folders share it)
 import yaml
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -120,80 +118,3 @@ def metric_names_in(expr: str) -> set[str]:
     return set(METRIC_NAME.findall(expr))
 
 
-# The interpreter running the tests is the project's venv; its `ray` and `python` run the cluster.
-VENV_BIN = Path(sys.executable).parent
-
-
-class RayHead:
-    """A real single-node Ray cluster from `ray start --head --block`, on loopback, with its
-    own temp dir, ports and auth token, so it never touches another Ray on this machine;
-    stopped by signalling its own `ray start` process (never `ray stop`, which stops every
-    Ray here)."""
-
-    def __init__(self, num_cpus: int = 2):
-        import secrets
-        import tempfile
-
-        # Short: Ray's Unix socket paths live under the temp dir and must fit 107 bytes.
-        self.temp = Path(tempfile.mkdtemp(prefix="rt", dir="/tmp"))
-        token = self.temp / "token"
-        token.write_text(secrets.token_hex(32))
-        self.env = {**os.environ, "RAY_AUTH_MODE": "token", "RAY_AUTH_TOKEN_PATH": str(token),
-                    "PATH": f"{VENV_BIN}{os.pathsep}{os.environ.get('PATH', '')}"}
-        self.env.pop("RAY_ADDRESS", None)
-        # Ray's workers inherit the raylet's environment: the runs announce themselves here.
-        self.sd_dir = self.temp / "prometheus_sd"
-        self.sd_dir.mkdir()
-        self.env["DECADQN_PROM_SD_DIR"] = str(self.sd_dir)
-        ports: list[int] = []  # distinct: free_port() may hand out the same one twice
-        while len(ports) < 7:
-            port = free_port()
-            if port not in ports:
-                ports.append(port)
-        self.dashboard_port, self.metrics_port = ports[1], ports[6]
-        self.dashboard = f"http://127.0.0.1:{self.dashboard_port}"
-        self.log = self.temp / "ray_start.log"
-        self.proc = subprocess.Popen(
-            [str(VENV_BIN / "ray"), "start", "--head", "--block", "--node-ip-address=127.0.0.1",
-             f"--port={ports[0]}", f"--num-cpus={num_cpus}", "--include-dashboard=true",
-             "--dashboard-host=127.0.0.1", f"--dashboard-port={ports[1]}",
-             f"--dashboard-agent-listen-port={ports[2]}", f"--dashboard-agent-grpc-port={ports[3]}",
-             f"--ray-client-server-port={ports[4]}", f"--runtime-env-agent-port={ports[5]}",
-             f"--metrics-export-port={ports[6]}", f"--temp-dir={self.temp / 'ray'}", "--disable-usage-stats"],
-            stdout=self.log.open("w"), stderr=subprocess.STDOUT, env=self.env, start_new_session=True)
-        up_s = 300  # generous: the loop ends as soon as the dashboard answers; a loaded machine is slow
-        deadline = time.monotonic() + up_s
-        while True:
-            if self.proc.poll() is not None:
-                raise RuntimeError("ray start failed:\n" + self.log.read_text())
-            try:
-                urllib.request.urlopen(self.dashboard + "/api/version", timeout=2)
-                break
-            except urllib.error.HTTPError:
-                break  # it answers (401 without the token): it is up
-            except OSError as err:
-                if time.monotonic() > deadline:
-                    self.stop()
-                    raise RuntimeError(f"the Ray dashboard did not come up within {up_s} s:\n"
-                                       + self.log.read_text()) from err
-                time.sleep(0.5)
-
-    @property
-    def sd_file(self) -> Path:
-        return self.temp / "ray" / "prom_metrics_service_discovery.json"
-
-    def submit(self, *entrypoint: str, timeout: float = 300, cwd: Path = ROOT) -> subprocess.CompletedProcess:
-        return subprocess.run(
-            [str(VENV_BIN / "ray"), "job", "submit", "--address", self.dashboard,
-             "--runtime-env", str(ROOT / "deploy" / "ray" / "runtime_env.yaml"), "--working-dir", ".", "--",
-             *entrypoint], cwd=cwd, env=self.env, capture_output=True, text=True, timeout=timeout)
-
-    def stop(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)  # `ray start --block` stops what it started
-            try:
-                self.proc.wait(60)
-            except subprocess.TimeoutExpired:
-                os.killpg(self.proc.pid, signal.SIGKILL)
-                self.proc.wait(10)
-        shutil.rmtree(self.temp, ignore_errors=True)

@@ -165,3 +165,25 @@ def test_pack_seeds_needs_a_fused_sweep(tmp_path):
     with pytest.raises(C.ConfigError, match="pack_seeds"):
         S.load(write(tmp_path, pack_seeds=2, mode="local"))
     assert S.main([str(write(tmp_path, mode="local")), "--pack-seeds", "4", "--dry-run"]) == 2
+
+
+def test_a_task_sets_the_compile_cache_for_jax_without_importing_it(tmp_path):
+    # A local or cluster run's task only starts `decadqn train`: JAX's import (seconds, a
+    # few hundred MiB) would be for nothing. JAX reads the two variables when it is imported
+    # (this process: tests/conftest.py set them before JAX was imported here).
+    import os
+    import subprocess
+    import sys
+
+    import jax
+
+    assert jax.config.jax_compilation_cache_dir == os.environ["JAX_COMPILATION_CACHE_DIR"]
+    code = ("import json, os, sys\n"
+            "from services.launch.sweep import _prepare_process\n"
+            f"_prepare_process(1, 0, 0, {str(tmp_path / 'cache')!r})\n"
+            "print(json.dumps({'jax': 'jax' in sys.modules, 'dir': os.environ['JAX_COMPILATION_CACHE_DIR'],\n"
+            "                  'secs': os.environ['JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS']}))\n")
+    env = {k: v for k, v in os.environ.items() if not k.startswith("JAX_")} | {"DECADQN_COMPILE_CACHE_MIN_SECS": "2"}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, cwd=ROOT, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert json.loads(out.stdout) == {"jax": False, "dir": str(tmp_path / "cache"), "secs": "2.0"}

@@ -8,7 +8,7 @@ import subprocess
 import sys
 import time
 
-from obs_helpers import ROOT, Prometheus, RayHead, free_port, scrape_config_for_test
+from obs_helpers import ROOT, Prometheus, free_port, scrape_config_for_test
 import pytest
 import yaml
 
@@ -33,10 +33,8 @@ def submit(head, *entrypoint: str):
 
 
 @pytest.fixture(scope="module")
-def ray_head():
-    head = RayHead(num_cpus=2)
-    yield head
-    head.stop()
+def ray_head(shared_ray_head):
+    return shared_ray_head  # the session's (tests/ray_head.py): the sweeps are jobs on it
 
 
 def summary_of(sweep_dir):

@@ -29,7 +29,6 @@ from svc_helpers import smoke_cfg
 from decadqn_core.curves import RunDir
 from services import run_config as RC
 from services.launch.driver import DistributedRun, write_run_file
-from services.launch.run_local import init_local_ray
 from services.roles import checkpoint as ckpt
 from services.roles.learner import LearnerCore
 
@@ -64,10 +63,10 @@ def replay_info(run) -> dict:
 
 
 @pytest.fixture
-def ray_local():
-    # Token authentication as conftest.py set it up for the session.
-    # As a local run starts its Ray: again when the node did not register in Ray's 30 s.
-    init_local_ray(num_cpus=2, include_dashboard=False, log_to_driver=False, object_store_memory=256 << 20)
+def ray_local(shared_ray_head):
+    # This process drives the run on the session's Ray (tests/ray_head.py), as a local run's
+    # driver does on the Ray it starts; its roles are that cluster's workers on this machine.
+    ray.init(address=shared_ray_head.gcs_address, log_to_driver=False)
     yield
     ray.shutdown()
 

@@ -371,35 +371,3 @@ def test_prometheus_scrapes_every_role_and_every_dashboard_query_has_data(local_
     first = local_run.first
     assert seen["final"]["updates"] == first["grad_steps"]
     assert seen["final"]["test_return"] == pytest.approx(first["final_test_return"], abs=1e-6)
-
-
-def test_sigterm_stops_a_held_run_as_ctrl_c_does(tmp_path):
-    """`kill PID`, `ray job stop` or a scheduler's preemption send SIGTERM to the driver
-    alone: the run checkpoints every role and writes its summary, as on Ctrl-C."""
-    env = train_env(tmp_path)
-    runs = tmp_path / "runs"
-    hold = 2048
-    proc = subprocess.Popen([DECADQN, "train", "--mode", "local", "--config", "configs/smoke/matrix_climb.yaml",
-                             "--set", f"run.run_dir={runs}", "--set", "train.total_timesteps=200000",
-                             # One actor and no evaluator: the stop is the same for any number of
-                             # roles, and two processes fewer to import JAX and compile on 2 cores.
-                             "--set", "services.num_actors=1", "--set", "train.test_interval=0",
-                             "--no-progress", "--hold-at-env-steps", str(hold)], cwd=REPO, env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
-    output: list[str] = []
-    threading.Thread(target=lambda: output.extend(proc.stdout), daemon=True).start()
-    tail = lambda: log_tail(run_dirs(runs)[0] if runs.exists() and run_dirs(runs) else None, output)
-    try:
-        wait_for(lambda: any("held at " in line for line in output), 600, f"the run held at {hold} env steps",
-                 alive=lambda: proc.poll() is None, tail=tail)
-        proc.send_signal(signal.SIGTERM)
-        wait_for(lambda: proc.poll() is not None, 600, "the run to checkpoint and exit after SIGTERM", tail=tail)
-    finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
-    assert proc.returncode == 130, tail()
-    (run,) = run_dirs(runs)
-    summary = json.loads((run / "summary.json").read_text())
-    assert summary["interrupted"] and not summary["completed"] and summary["env_steps"] <= hold
-    assert summary["learner_checkpoint"] and list((run / "checkpoints" / "replay" / "replay").glob("ckpt-*.npz"))
-    assert "SIGTERM: checkpointing and stopping every role" in (run / "logs" / "driver.log").read_text()

@@ -12,7 +12,6 @@ import pytest
 import ray
 
 from services.launch.driver import Poller, RestartWatch, RoleFailed
-from services.launch.run_local import init_local_ray
 from services.rpc.addresses import Registry
 
 # Ray's workers cannot import this test module: ship its classes by value.
@@ -22,9 +21,9 @@ pytestmark = [pytest.mark.timeout(600), pytest.mark.filterwarnings("ignore:os.fo
 
 
 @pytest.fixture(scope="module")
-def ray_local():
-    # As a local run starts its Ray: again when the node did not register in Ray's 30 s.
-    init_local_ray(num_cpus=2, include_dashboard=False, log_to_driver=False, object_store_memory=128 << 20)
+def ray_local(shared_ray_head):
+    # The session's Ray (tests/ray_head.py), joined from this process: the roles below are its workers.
+    ray.init(address=shared_ray_head.gcs_address, log_to_driver=False)
     yield
     ray.shutdown()
 

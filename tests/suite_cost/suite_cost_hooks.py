@@ -30,8 +30,11 @@ def _record(kind: str, **fields) -> None:
         pytest_pids = os.environ.get("DECADQN_SUITE_PYTEST_PIDS", "").split(os.pathsep)
         # The test file this is on behalf of: pytest sets the variable around each test in its
         # own processes, and what the test starts (CLI runs, Ray nodes and their workers)
-        # inherits the value of the moment it was started.
-        test = os.environ.get("PYTEST_CURRENT_TEST", "").split("::")[0]
+        # inherits the value of the moment it was started. The workers of a Ray head that
+        # outlives a test (the session's shared one) read the current test from the file the
+        # head names instead (tests/conftest.py writes it at each test's start).
+        current = os.environ.get("DECADQN_SUITE_TEST_FILE")
+        test = (Path(current).read_text() if current else os.environ.get("PYTEST_CURRENT_TEST", "")).split("::")[0]
         _FILE.write(json.dumps({"kind": kind, "pytest": str(os.getpid()) in pytest_pids, "test": test,
                                 **fields}) + "\n")
     except OSError:
