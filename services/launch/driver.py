@@ -35,6 +35,9 @@ log = logging.getLogger("decadqn.driver")
 RUN_FILE = "run.json"
 TOKEN_FILE = "token"
 REGISTRY_STATE = "registry.json"
+# `ray job stop` SIGKILLs a job's driver RAY_JOB_STOP_WAIT_TIME_S after its SIGTERM; below
+# this the driver warns that its stop (final test, checkpoints) may be cut short.
+JOB_STOP_GRACE_MIN_S = 60
 
 
 class RoleFailed(RuntimeError):
@@ -375,6 +378,13 @@ class DistributedRun:
         """The run's provenance and loggers (cfg.logging) come from the driver alone, and are
         closed however training ends: done, Ctrl-C, a failed role or a failed driver."""
         self.run.begin(self.cfg, self.mode)
+        grace = job_stop_grace(os.environ)
+        if grace is not None:
+            short = grace < JOB_STOP_GRACE_MIN_S
+            (log.warning if short else log.info)(
+                "a Ray job: `ray job stop` SIGKILLs this driver %d s after its SIGTERM (RAY_JOB_STOP_WAIT_TIME_S)%s",
+                grace, "; its stop (final test, checkpoints) may not finish in that time: submit with "
+                "--runtime-env deploy/ray/runtime_env.yaml, which sets 600" if short else "")
         try:
             with _StopSignals() as self._signals:
                 return self._train()
@@ -559,6 +569,19 @@ class DistributedRun:
                 signals.lingering = self.metrics.linger_ended
             self.metrics.close()
         return summary
+
+
+def job_stop_grace(environ) -> int | None:
+    """The seconds `ray job stop` leaves this driver between SIGTERM and SIGKILL when it runs
+    as a Ray job, else None. The job's supervisor reads RAY_JOB_STOP_WAIT_TIME_S (Ray's
+    default 3) from its environment, the job's runtime env, which the driver inherits; a job's
+    driver has Ray's RAY_JOB_CONFIG_JSON_ENV_VAR."""
+    if "RAY_JOB_CONFIG_JSON_ENV_VAR" not in environ:
+        return None
+    try:
+        return int(environ.get("RAY_JOB_STOP_WAIT_TIME_S", 3))
+    except ValueError:
+        return 0  # Ray's supervisor fails on it, and the stop is a SIGKILL at best
 
 
 class _StopSignals:

@@ -16,13 +16,23 @@ from run_waits import log_tail, wait_for
 from svc_helpers import REPO, run_dirs
 import yaml
 
+from services.launch.driver import job_stop_grace
+
 SHIPPED_RUNTIME_ENV = REPO / "deploy" / "ray" / "runtime_env.yaml"
 RAYJOB = REPO / "deploy" / "kuberay" / "rayjob.yaml"
 
 
+def test_a_driver_knows_how_long_ray_job_stop_gives_it():
+    job = {"RAY_JOB_CONFIG_JSON_ENV_VAR": "{}"}
+    assert job_stop_grace({}) is None  # not a Ray job: a terminal, a scheduler of its own
+    assert job_stop_grace(job) == 3  # Ray's default
+    assert job_stop_grace({**job, "RAY_JOB_STOP_WAIT_TIME_S": "600"}) == 600
+    assert job_stop_grace({**job, "RAY_JOB_STOP_WAIT_TIME_S": "ten"}) == 0
+
+
 def test_the_shipped_runtime_envs_give_ray_job_stop_time_to_checkpoint():
-    # Ray's 3 s default ends the driver during its checkpoints (the test below reports how
-    # long the stop of a tiny run took).
+    # Ray's 3 s default SIGKILLs a driver whose stop takes longer: a final test of a paper
+    # preset, the checkpoint of a big replay buffer (the tiny run below stops in about 1-2 s).
     runtime_env = yaml.safe_load(SHIPPED_RUNTIME_ENV.read_text())
     rayjob = next(d for d in yaml.safe_load_all(RAYJOB.read_text()) if d and d.get("kind") == "RayJob")
     for env_vars in (runtime_env["env_vars"], yaml.safe_load(rayjob["spec"]["runtimeEnvYAML"])["env_vars"]):
@@ -79,4 +89,7 @@ def test_ray_job_stop_checkpoints_every_role_of_a_held_cluster_run(tmp_path, sha
     assert summary["learner_checkpoint"] and list((run / "checkpoints" / "replay" / "replay").glob("ckpt-*.npz"))
     said = driver_log()
     assert "SIGTERM: checkpointing and stopping every role" in said, tail()
+    # The shipped runtime env reached the job's supervisor (whose environment the driver has):
+    # a stop longer than Ray's 3 s would not have been SIGKILLed.
+    assert "`ray job stop` SIGKILLs this driver 600 s after its SIGTERM" in said, said
     assert os.path.exists(summary["learner_checkpoint"])
