@@ -37,6 +37,16 @@ def test_summary_counts_processes_and_compiles_per_test_file(tmp_path):
     assert s["by_file"].startswith("services/test_a.py 5 s/1, core/test_b.py 2 s/0")
 
 
+def test_every_file_that_started_a_jax_subprocess_is_listed(tmp_path):
+    # Twelve files that compiled longer, and one that compiled little but started a run.
+    _write(tmp_path / "1-1.jsonl", [{"kind": "backend_compile", "pytest": True, "test": f"tests/test_{i}.py",
+                                     "secs": 10.0 + i, "fun": "jit(f)"} for i in range(12)])
+    _write(tmp_path / "2-1.jsonl", [{"kind": "jax_import", "pytest": False, "test": "tests/test_cli.py"}])
+    listed = hooks.summarise(tmp_path)["by_file"].split(", ")
+    assert len(listed) == 13 and listed[0] == "test_11.py 21 s/0"
+    assert listed[-1] == "test_cli.py 0 s/1"
+
+
 def test_a_subprocess_records_the_test_that_started_it(tmp_path):
     env = {**os.environ, "DECADQN_SUITE_COST_DIR": str(tmp_path), "PYTEST_CURRENT_TEST": "tests/x/test_y.py::t (call)",
            "PYTHONPATH": str(Path(hooks.__file__).parent)}

@@ -83,6 +83,11 @@ def test_ray_job_stop_checkpoints_every_role_of_a_held_cluster_run(tmp_path, sha
     report(f"`ray job stop` of the held run took {took:.1f} s (Ray's default grace before SIGKILL: 3 s)")
     assert status() == "STOPPED", tail()
     (run,) = run_dirs(runs)
+    # Ray reports a stopped job as STOPPED whatever its exit code: the CLI's last lines say it
+    # left by the interrupted path (the one that exits 130, as after Ctrl-C).
+    said_to_job = "".join(job_logs())
+    assert f"resume with: decadqn train --resume {run}" in said_to_job, said_to_job[-3000:]
+    assert "interrupted: " in said_to_job and "Traceback" not in said_to_job, said_to_job[-3000:]
     summary = json.loads((run / "summary.json").read_text())
     assert summary["mode"] == "cluster"
     assert summary["interrupted"] and not summary["completed"] and summary["env_steps"] <= hold

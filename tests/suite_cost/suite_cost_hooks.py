@@ -153,6 +153,8 @@ def summarise(root: str | os.PathLike) -> dict:
     totals["backend_compile_s"] = round(totals["backend_compile_s"], 1)
     top = sorted(by_program.items(), key=lambda kv: -kv[1][1])[:8]
     totals["slowest_programs"] = ", ".join(f"{name} {n}x {secs:.0f} s" for name, (n, secs) in top)
-    files = sorted(by_file.items(), key=lambda kv: -kv[1][0])[:12]
+    # The files that compiled longest, and every file that started a JAX-importing subprocess.
+    ranked = sorted(by_file.items(), key=lambda kv: -kv[1][0])
+    files = ranked[:12] + [kv for kv in ranked[12:] if kv[1][1]]
     totals["by_file"] = ", ".join(f"{name.removeprefix('tests/')} {secs:.0f} s/{n}" for name, (secs, n) in files)
     return totals
