@@ -319,6 +319,12 @@ class DistributedRun:
             r["policy_lag"] = max(0.0, float(learner_steps) - r["param_version"])
             self._lag_sum += r["policy_lag"]
             self._lag_n += 1
+        if ready and self.metrics is not None:
+            # Exported as soon as it is known, not with the rollouts' train row: rollouts that
+            # ran before the learner's first report (a held run's actors can take all their
+            # steps before it) are lagged only after their row was logged, and the gauge
+            # would have had no value at all.
+            self.metrics.set_staleness(float(np.mean([r["policy_lag"] for r in ready])))
         self._learner_progress = trace[-64:]
 
     def _log_test(self, row: dict) -> None:
@@ -330,10 +336,9 @@ class DistributedRun:
         Prometheus metrics."""
         self.run.log(row)
         if self.metrics is not None:
+            # The parameter version is the learner's and the actors' to export; the
+            # staleness is set where the rollouts' lags are known (_policy_lag).
             self.metrics.observe_row(row)
-            # The parameter version is the learner's and the actors' to export.
-            if row.get("kind") == "train" and row.get("policy_lag_mean") is not None:
-                self.metrics.set_staleness(row["policy_lag_mean"])
 
     def env_steps(self) -> int:
         t = self.cfg.train
