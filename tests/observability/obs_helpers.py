@@ -5,25 +5,18 @@ import json
 from pathlib import Path
 import re
 import signal
-import socket
 import subprocess
 import time
 import urllib.error
 import urllib.parse
 import urllib.request
 
-from ray_head import VENV_BIN, RayHead  # noqa: F401 (re-exported; tests in several folders share it)
+from ray_head import VENV_BIN, RayHead, free_port  # noqa: F401 (re-exported; tests in several folders share them)
 import yaml
 
 ROOT = Path(__file__).resolve().parents[2]
 SHIPPED_CONFIG = ROOT / "deploy" / "prometheus" / "prometheus.yml"
 DASHBOARD_DIR = ROOT / "deploy" / "grafana" / "dashboards"
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def scrape_config_for_test(sd_dir: Path, port: int, ray_sd_file: Path) -> dict:
