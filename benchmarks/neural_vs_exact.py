@@ -75,8 +75,8 @@ def train_seeds(cfg: C.Config, seeds: list[int], model, horizon: int, optimum: f
                 last: int) -> list[dict]:
     """Per seed: its final policy's exact value, PBP certificate and every snapshot's value.
     One FusedTrainer serves every seed: a seed changes only the initial key (checked: the
-    configs differ in train.seed alone). Not train.num_seeds (one vmapped program): on this
-    XLA CPU build the vmapped dpomdp programs hang in execution (docs/results/dpomdp.md)."""
+    configs differ in train.seed alone). Seeds one after another, as the table in
+    docs/results/dpomdp.md was made (vmapped seeds no longer hang: docs/algorithms.md)."""
     trainer = FusedTrainer(cfg)
     tables = GreedyTables(trainer.agent, model, horizon)
     out = []

@@ -113,6 +113,9 @@ class AlgoConfig:
     # (the authors' qplex_rnn2.py), and the target mixer's max_i Q_i from the target network
     # (the reference) or the online one (qplex_rnn2.py).
     qplex_init: Literal["reference", "authors"] = "reference"
+    # Dec-ADQN: "half_sum" (1/2 MSE for U and each Q_i, the agents' summed) or "mean" (plain
+    # MSE for U, the agents' MSE averaged over agents: adqn_rnn322.py).
+    loss_norm: Literal["half_sum", "mean"] = "half_sum"
     qplex_target_max: Literal["target", "online"] = "target"
     # Baselines: select the next action with the online agent, evaluate it with the target.
     double_q: bool = True
@@ -328,11 +331,6 @@ def validate(cfg: Config) -> Config:
             raise ConfigError(f"network.{key}: must be >= 0, got {getattr(n, key)}")
     if t.num_seeds < 1:
         raise ConfigError(f"train.num_seeds: must be >= 1, got {t.num_seeds}")
-    if t.num_seeds > 1 and e.name == "dpomdp":
-        # Measured on XLA's CPU backend: the vmapped program never returns, for every algorithm
-        # (docs/algorithms.md, "Known limits"). A hang is worse than a refusal.
-        raise ConfigError(f"train.num_seeds: vmapped seeds on env.name: dpomdp hang in XLA (got {t.num_seeds}); "
-                          "run the seeds as separate runs (a sweep's `seeds:`, or train.seed)")
     if a.authors_optimizer and a.joint_optimizer:
         raise ConfigError("algo.authors_optimizer: one optimizer state applied twice, with joint_optimizer's one "
                           "pass over the summed loss: choose one")
@@ -372,8 +370,8 @@ def from_dict(data: dict) -> Config:
 
 # What algo.authors_code sets: the authors' choices where ours differ (docs/algorithms.md).
 AUTHORS_CODE = {"network": {"critic_init": "authors"},
-                "algo": {"target_u_history": "greedy", "authors_optimizer": True, "qplex_init": "authors",
-                         "qplex_target_max": "online"}}
+                "algo": {"target_u_history": "greedy", "authors_optimizer": True, "loss_norm": "mean",
+                         "qplex_init": "authors", "qplex_target_max": "online"}}
 
 
 def _deep_merge(base: dict, over: dict) -> dict:

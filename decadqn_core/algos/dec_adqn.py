@@ -60,18 +60,23 @@ def greedy_history_values(model, critic_params, tm, pi_hat_all):
     return u
 
 
-def loss_from_values(w, u, u_next, q_sel, gamma, variance_reduced=False):
+def loss_from_values(w, u, u_next, q_sel, gamma, variance_reduced=False, loss_norm="half_sum"):
     """The Dec-ADQN objective given network outputs over the window of T' steps.
 
     u [T', B]: U(tau_t, s_t, u_t); u_next [T', B]: U_target(tau_t, s_t, pi_hat(tau_t));
-    q_sel [T', B, N]: Q_i(tau_i_t, u_i_t). Returns (loss, metrics).
+    q_sel [T', B, N]: Q_i(tau_i_t, u_i_t). loss_norm "half_sum": 1/2 MSE for U and for each
+    agent, the agents' summed (each Q_i its own regression); "mean": plain MSE for U and the
+    agents' MSE averaged over agents (adqn_rnn322.py), so each agent's gradient is 2/N of
+    ours. Returns (loss, metrics); metrics["loss_q"] is per agent and sums to the agents' term.
     """
     mask = C.td_mask(w)
     y = jax.lax.stop_gradient(C.bellman_target(w, u_next, gamma))
-    loss_u = 0.5 * C.masked_mean((y - u[:-1]) ** 2, mask)
+    n_agents = q_sel.shape[-1]
+    u_scale, q_scale = (0.5, 0.5) if loss_norm == "half_sum" else (1.0, 1.0 / n_agents)
+    loss_u = u_scale * C.masked_mean((y - u[:-1]) ** 2, mask)
     q_target = jax.lax.stop_gradient(u[:-1]) if variance_reduced else y
     sq = (q_target[..., None] - q_sel[:-1]) ** 2
-    loss_q = 0.5 * jnp.sum(sq * mask[..., None], (0, 1)) / jnp.maximum(jnp.sum(mask), 1.0)
+    loss_q = q_scale * jnp.sum(sq * mask[..., None], (0, 1)) / jnp.maximum(jnp.sum(mask), 1.0)
     metrics = {
         "loss_u": loss_u,
         "loss_q": loss_q,
@@ -99,4 +104,4 @@ def loss(model, params, target, tm):
         u_next = greedy_history_values(model, target["critic"], tm, pi_all)
     else:
         _, u_next = critic_values(model, target["critic"], tm, pi_hat)
-    return loss_from_values(w, u, u_next, q_sel, model.gamma, algo.variance_reduced)
+    return loss_from_values(w, u, u_next, q_sel, model.gamma, algo.variance_reduced, algo.loss_norm)

@@ -13,6 +13,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from decadqn_core.networks.init import orthogonal
 from decadqn_core.networks.layers import ResetGRU, embedder
 
 
@@ -27,7 +28,7 @@ class AgentQ(nn.Module):
         """h0 [B, H], obs [T, B, *obs], first [T, B] -> (h_T [B, H], q [T, B, A])."""
         e = embedder(self.obs_kind, self.hidden, self.conv_channels, "obs_embedder")(obs)
         h, out = ResetGRU(self.hidden, name="rnn")(h0, e, first)
-        q = nn.Dense(self.num_actions, kernel_init=nn.initializers.orthogonal(1.0), name="q_head")(out)
+        q = nn.Dense(self.num_actions, kernel_init=orthogonal(1.0), name="q_head")(out)
         return h, q
 
 

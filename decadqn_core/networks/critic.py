@@ -19,6 +19,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from decadqn_core.networks.init import orthogonal
 from decadqn_core.networks.layers import ResetGRU, embedder
 
 
@@ -44,7 +45,7 @@ class CriticU(nn.Module):
     def _dense_init(self, bias: float = 0.0) -> tuple | None:
         if self.init_style != "authors":
             return None
-        return nn.initializers.orthogonal(self.init_scale), nn.initializers.constant(bias)
+        return orthogonal(self.init_scale), nn.initializers.constant(bias)
 
     @nn.compact
     def __call__(self, h0, obs, state, action, alt_action, first):

@@ -7,6 +7,8 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from decadqn_core.networks.init import orthogonal
+
 
 class ImageEmbedder(nn.Module):
     """Two 3x3 convolutions then one Dense layer, over any number of leading axes.
@@ -37,7 +39,7 @@ class VectorEmbedder(nn.Module):
     @nn.compact
     def __call__(self, x):
         # Orthogonal(1) kernel, zero bias: JaxMARL's RNN Q-network.
-        kernel_init, bias_init = self.dense_init or (nn.initializers.orthogonal(1.0), nn.initializers.zeros)
+        kernel_init, bias_init = self.dense_init or (orthogonal(1.0), nn.initializers.zeros)
         dense = nn.Dense(self.features, kernel_init=kernel_init, bias_init=bias_init, name="dense")
         return nn.relu(dense(x.astype(jnp.float32)))
 
@@ -78,7 +80,7 @@ class _GRUCellParams(nn.Module):
     @nn.compact
     def __call__(self):
         F, H = self.in_features, self.features
-        lecun, orth = nn.initializers.lecun_normal(), nn.initializers.orthogonal()
+        lecun, orth = nn.initializers.lecun_normal(), orthogonal()
         ins = [_DenseParams(F, H, True, lecun, name=n)() for n in ("ir", "iz", "in")]
         hid = [_DenseParams(H, H, n == "hn", orth, name=n)() for n in ("hr", "hz", "hn")]
         return (jnp.concatenate([k for k, _ in ins], 1), jnp.concatenate([b for _, b in ins]),

@@ -8,6 +8,8 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from decadqn_core.networks.init import orthogonal
+
 
 def _flat_state(state, lead_ndim):
     return state.reshape((*state.shape[:lead_ndim], -1)).astype(jnp.float32)
@@ -23,7 +25,7 @@ class QMixMixer(nn.Module):
     def __call__(self, q, state):
         """q [..., N] chosen utilities, state [..., *s] -> Q_tot [...]."""
         s = _flat_state(state, q.ndim - 1)
-        init = nn.initializers.orthogonal(self.init_scale)
+        init = orthogonal(self.init_scale)
 
         # Both layers of every hypernetwork start at orthogonal(init_scale), as JaxMARL's qmix_rnn.py.
         def hyper(out, hidden, name):
@@ -37,27 +39,6 @@ class QMixMixer(nn.Module):
         w2 = jnp.abs(hyper(self.embed_dim, self.hypernet_hidden, "hyper_w2"))
         b2 = hyper(1, self.embed_dim, "hyper_b2")[..., 0]
         return jnp.sum(hidden * w2, -1) + b2
-
-
-def orthogonal_gram_schmidt(scale: float = 1.0):
-    """An orthogonal initializer (Haar-distributed, as flax's) by Gram-Schmidt on a Gaussian
-    matrix, in plain XLA ops. flax's uses a QR decomposition (a LAPACK call), and XLA's CPU
-    backend was measured to hang executing an init that runs it inside nn.vmap (QPLEX's
-    vmapped kernels, on 2 cores): the program never finished."""
-    def init(key, shape, dtype=jnp.float32):
-        rows, cols = shape
-        a = jax.random.normal(key, (max(rows, cols), min(rows, cols)), dtype)
-        mask = jnp.arange(a.shape[1])
-
-        def column(j, q):
-            v = a[:, j]
-            for _ in range(2):  # twice: Gram-Schmidt loses orthogonality in float32 once
-                v = v - q @ ((q.T @ v) * (mask < j))
-            return q.at[:, j].set(v / jnp.linalg.norm(v))
-
-        q = jax.lax.fori_loop(0, a.shape[1], column, jnp.zeros_like(a))
-        return scale * (q if rows >= cols else q.T)
-    return init
 
 
 class TorchLinear(nn.Module):
@@ -78,7 +59,7 @@ class TorchLinear(nn.Module):
         bound = 1.0 / float(fan_in) ** 0.5
         uniform = lambda key, shape, dtype=jnp.float32: jax.random.uniform(key, shape, dtype, -bound, bound)
         if self.init_style == "authors":
-            kernel_init, bias_init = orthogonal_gram_schmidt(1.0), nn.initializers.zeros
+            kernel_init, bias_init = orthogonal(1.0), nn.initializers.zeros
         else:
             kernel_init = bias_init = uniform
         kernel = self.param("kernel", kernel_init, (fan_in, self.features))

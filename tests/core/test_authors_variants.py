@@ -35,7 +35,7 @@ def batch_for(learner, spec, seed=0, T=6, B=8):
 def test_one_switch_sets_every_variant_and_an_explicit_key_still_wins():
     cfg = cfg_of(authors_code=True)
     assert (cfg.network.critic_init, cfg.algo.target_u_history, cfg.algo.authors_optimizer, cfg.algo.qplex_init,
-            cfg.algo.qplex_target_max) == ("authors", "greedy", True, "authors", "online")
+            cfg.algo.qplex_target_max, cfg.algo.loss_norm) == ("authors", "greedy", True, "authors", "online", "mean")
     assert cfg_of(authors_code=True, target_u_history="taken").algo.target_u_history == "taken"
     plain = cfg_of()
     assert (plain.network.critic_init, plain.algo.target_u_history, plain.algo.authors_optimizer,
@@ -93,6 +93,23 @@ def test_the_greedy_history_target_runs_u_on_the_greedy_joint_actions():
     taken = dataclasses.replace(learner.model, cfg=cfg_of())
     _, ours = jax.jit(lambda p, tg, b: learner.algorithm.loss(taken, p, tg, b))(state.params, target, tm)
     assert abs(float(ours["target_mean"]) - float(metrics["target_mean"])) > 1e-4  # the history matters here
+
+
+def test_the_authors_loss_norm_reaches_the_loss_of_a_learner():
+    # The same params, target and batch: plain MSE for U is twice ours; each agent's term is
+    # MSE_i / N against our MSE_i / 2 (N = 2 on the climbing game: equal here, so the total
+    # differs by U's term alone).
+    learner, spec = learner_for(cfg_of(loss_norm="mean"))
+    state = learner.init(jax.random.PRNGKey(1))
+    tm = CM.time_major(batch_for(learner, spec, seed=5))
+    theirs = jax.jit(lambda p, b: learner.algorithm.loss(learner.model, p, state.target, b))(state.params, tm)
+    ours_model = dataclasses.replace(learner.model, cfg=cfg_of())
+    ours = jax.jit(lambda p, b: learner.algorithm.loss(ours_model, p, state.target, b))(state.params, tm)
+    np.testing.assert_allclose(theirs[1]["loss_u"], 2 * ours[1]["loss_u"], rtol=1e-5)
+    np.testing.assert_allclose(theirs[1]["loss_q"], ours[1]["loss_q"] * 2 / spec.num_agents, rtol=1e-5)
+    np.testing.assert_allclose(theirs[0] - ours[0], ours[1]["loss_u"], rtol=1e-4)
+    with pytest.raises(C.ConfigError, match="algo.loss_norm"):
+        cfg_of(loss_norm="sum")
 
 
 @pytest.mark.slow  # a training program or long wait: make test, not make check

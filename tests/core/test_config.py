@@ -90,8 +90,6 @@ def test_paper_presets_carry_table_1():
     (["train.gamma=1.5"], "train.gamma: must be in (0, 1]"),
     (["train.buffer_size=8"], "train.buffer_size: 8 sequences cannot fill a batch"),
     (["env.name=smax", "env.map=3m", "env.fix_unit_types=true"], "env.fix_unit_types"),
-    (["env.name=dpomdp", "env.problem=dectiger", "env.horizon=3", "train.num_seeds=2"],
-     "train.num_seeds: vmapped seeds on env.name: dpomdp hang"),
 ])
 def test_bad_values_name_the_key(override, message):
     with pytest.raises(C.ConfigError) as err:

@@ -48,6 +48,25 @@ def test_dec_adqn_hand_computed():
     np.testing.assert_allclose(float(loss), 5.375 + 10 / 3 + 31 / 3, rtol=1e-6)
 
 
+def test_dec_adqn_authors_loss_norm_hand_computed():
+    # algo.loss_norm: mean (adqn_rnn322.py): plain MSE for U, the agents' MSE averaged over the
+    # N = 2 agents; the same batch as test_dec_adqn_hand_computed.
+    w = window([1, 2, 3, 4], [False, True, False, False])
+    u = col([0.5, 1.0, 2.0, 9.0])
+    q = agents([1.0, 2.0, 3.0, 0.0], [0.0, 0.0, 0.0, 0.0])
+    loss, m = dec_adqn_loss(w, u, col([7.0, 4.0, 6.0, 8.0]), q, GAMMA, loss_norm="mean")
+    # L_U = mean((3-0.5)^2, (2-1)^2, (7-2)^2) = 32.25/3 = 10.75
+    np.testing.assert_allclose(float(m["loss_u"]), 10.75, rtol=1e-6)
+    # L_Q = 1/2 * (MSE_0 + MSE_1) = 1/2 * (20/3 + 62/3): each agent's share is MSE_i / 2
+    np.testing.assert_allclose(np.asarray(m["loss_q"]), [10 / 3, 31 / 3], rtol=1e-6)
+    np.testing.assert_allclose(float(loss), 10.75 + 41 / 3, rtol=1e-6)
+    # With three agents ours (1/2 each, summed) and theirs (1/3 each) differ: N/2 = 1.5.
+    q3 = agents([1.0, 2.0, 3.0, 0.0], [0.0, 0.0, 0.0, 0.0], [3.0, 2.0, 6.0, 0.0])
+    _, ours = dec_adqn_loss(w, u, col([7.0, 4.0, 6.0, 8.0]), q3, GAMMA)
+    _, theirs = dec_adqn_loss(w, u, col([7.0, 4.0, 6.0, 8.0]), q3, GAMMA, loss_norm="mean")
+    np.testing.assert_allclose(np.asarray(ours["loss_q"]) / np.asarray(theirs["loss_q"]), [1.5] * 3, rtol=1e-6)
+
+
 def test_dec_adqn_variance_reduced_regresses_to_u():
     w = window([1, 2, 3, 4], [False, True, False, False])
     u = col([0.5, 1.0, 2.0, 9.0])
