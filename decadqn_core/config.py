@@ -173,6 +173,10 @@ class TrainConfig:
     # lax.scan, "host" as one jitted call per rollout and per update. "auto": scan, except on
     # XLA:CPU with convolutions, whose gradients run ~10x slower inside a loop there.
     loop: Literal["auto", "scan", "host"] = "auto"
+    # A process whose loop makes no progress for this many seconds (a fused chunk or test, a
+    # learner's update or wait, an actor's rollout) dumps its stacks and exits 70
+    # (decadqn_core/watchdog.py); 0 disables. Covers the first chunk's compile: minutes.
+    watchdog_s: float = 900.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -329,6 +333,8 @@ def validate(cfg: Config) -> Config:
     for key in ("critic_width", "critic_state_embed", "critic_action_embed", "mixer_layers", "mixer_hidden"):
         if getattr(n, key) < 0:
             raise ConfigError(f"network.{key}: must be >= 0, got {getattr(n, key)}")
+    if t.watchdog_s < 0:
+        raise ConfigError(f"train.watchdog_s: must be >= 0 (0 disables the stall watchdog), got {t.watchdog_s}")
     if t.num_seeds < 1:
         raise ConfigError(f"train.num_seeds: must be >= 1, got {t.num_seeds}")
     if a.authors_optimizer and a.joint_optimizer:

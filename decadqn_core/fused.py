@@ -35,6 +35,7 @@ from decadqn_core.rollout import (
     random_keys,
 )
 from decadqn_core.update import TrainState, build, critic_hidden_size
+from decadqn_core.watchdog import Watchdog
 
 
 def eval_key(cfg: Config, env_step: int, seed_index: int = 0):
@@ -232,7 +233,8 @@ class FusedTrainer:
         self._chunks[n] = chunk
         return chunk
 
-    def train(self, run=None, progress: bool | None = None, on_row=None, on_chunk=None):
+    def train(self, run=None, progress: bool | None = None, on_row=None, on_chunk=None, on_stall=None,
+              on_beat=None):
         """Run to total_timesteps; log a curve row every log_interval and test every test_interval.
 
         `on_row` sees every train and test row as it is written (the services export them as
@@ -242,7 +244,20 @@ class FusedTrainer:
         {"summary", "rows", "tests"}. A vmapped run (train.num_seeds > 1) takes a list of
         run directories and of on_row callbacks, one per seed (None for none), and returns
         the list of each seed's result.
+
+        A stall watchdog (train.watchdog_s) watches the loop: no chunk or test finished in that
+        long, it writes every thread's stack to each run directory's stall.txt and to stderr,
+        calls `on_stall(report)` and exits the process (decadqn_core/watchdog.py);
+        `on_beat(unix_s)` sees every sign of progress.
         """
+        runs = list(run) if isinstance(run, (list, tuple)) else [run]
+        reports = [r.path / "stall.txt" for r in runs if r is not None and hasattr(r, "path")]
+        watchdog = Watchdog(self.cfg.train.watchdog_s, f"fused run ({self.num_seeds} seed(s))", reports=reports,
+                            on_stall=on_stall, on_beat=on_beat)
+        with watchdog:
+            return self._train(run, progress, on_row, on_chunk, watchdog.beat)
+
+    def _train(self, run, progress, on_row, on_chunk, beat):
         S_ = self.num_seeds
         runs = list(run) if isinstance(run, (list, tuple)) else [run]
         hooks = list(on_row) if isinstance(on_row, (list, tuple)) else [on_row]
@@ -252,7 +267,9 @@ class FusedTrainer:
         cfg, t = self.cfg, self.cfg.train
         progress = cfg.run.progress_bar if progress is None else progress
         chunk_iters = max(1, min(t.log_interval // self.steps_per_iteration, self.total_iterations))
+        beat("initialising (compiles the init program)")
         state = self.init()
+        beat("first chunk (compiles the training program)")
         bar = progress_bar(self.total_iterations * self.steps_per_iteration, progress)
         rows, tests = [[] for _ in range(S_)], [[] for _ in range(S_)]
 
@@ -266,6 +283,7 @@ class FusedTrainer:
         def test():
             for i, row in enumerate(self._test_rows(state)):
                 emit(i, row, tests)
+            beat(f"test at {self._env_step(state)} env steps")
 
         next_test = 0
         t_start = time.perf_counter()
@@ -283,6 +301,7 @@ class FusedTrainer:
             done_iters += n
             m = jax.device_get(metrics)
             host = jax.device_get((state.env_step, state.train.grad_steps))
+            beat(f"chunk {done_iters}/{self.total_iterations} iterations done")
             now = time.perf_counter()
             steps = self._env_step(state)
             sps = (steps - last_row_steps) / max(now - last_row_time, 1e-9)

@@ -34,8 +34,11 @@ def train(cfg: C.Config, run, *, run_label: str | None = None, progress: bool | 
             served_all.append(served)
             hooks.append(_exporting(served))
             r.begin(cfg_i, "fused")
+        live = [s for s in served_all if s is not None]
         out = FusedTrainer(cfg).train(runs if seeds > 1 else runs[0], progress=progress,
-                                      on_row=hooks if seeds > 1 else hooks[0])
+                                      on_row=hooks if seeds > 1 else hooks[0],
+                                      on_stall=lambda _: [s.set_stalled() for s in live],
+                                      on_beat=lambda t: [s.set_progress_time(t) for s in live])
     finally:
         for served in served_all:
             if served is not None:

@@ -103,6 +103,11 @@ RUN_METRICS: tuple[MetricDef, ...] = (
               "Mean age, in learner updates, of the parameters that generated the sequences sampled so far."),
     # run lifecycle
     MetricDef("decadqn_run_start_time_seconds", "gauge", "Unix time at which this process started the run."),
+    MetricDef("decadqn_progress_time_seconds", "gauge",
+              "Unix time of this process's last progress (a chunk, an update, a rollout, a legitimate wait): "
+              "alert on time() minus it above the watchdog's limit."),
+    MetricDef("decadqn_stalled", "gauge",
+              "1 when this process's stall watchdog fired (no progress for train.watchdog_s); it then exits."),
 )
 
 # curve-row key -> gauge (the same value, one for one)
@@ -137,10 +142,12 @@ ROLE_METRICS: dict[str, frozenset[str] | None] = {
     "driver": frozenset({*_ROW_GAUGES.values(), *(n for pair in _ROW_PER_AGENT.values() for n in pair),
                          "decadqn_test_env_steps", "decadqn_param_staleness_versions",
                          "decadqn_run_start_time_seconds"}),
-    "learner": frozenset({"decadqn_learner_updates_total", "decadqn_params_published_total", "decadqn_param_version",
+    "learner": frozenset({"decadqn_progress_time_seconds", "decadqn_stalled",
+                          "decadqn_learner_updates_total", "decadqn_params_published_total", "decadqn_param_version",
                           "decadqn_learner_data_wait_seconds_total", "decadqn_learner_sample_age_updates",
                           "decadqn_run_start_time_seconds"}),
-    "actor": frozenset({"decadqn_env_steps_total", "decadqn_episodes_total", "decadqn_param_version",
+    "actor": frozenset({"decadqn_progress_time_seconds", "decadqn_stalled",
+                        "decadqn_env_steps_total", "decadqn_episodes_total", "decadqn_param_version",
                         "decadqn_epsilon", "decadqn_run_start_time_seconds"}),
     "evaluator": frozenset({"decadqn_test_return", "decadqn_test_shaped_return", "decadqn_test_win_rate",
                             "decadqn_test_env_steps", "decadqn_param_version", "decadqn_run_start_time_seconds"}),
@@ -294,6 +301,12 @@ class RunMetrics:
 
     def set_start_time(self, unix_s: float) -> None:
         self._gauge("decadqn_run_start_time_seconds", unix_s)
+
+    def set_progress_time(self, unix_s: float) -> None:
+        self._gauge("decadqn_progress_time_seconds", unix_s)
+
+    def set_stalled(self) -> None:
+        self._gauge("decadqn_stalled", 1)
 
 
 class _LazyChild:

@@ -62,6 +62,7 @@ class ActorLoop(Worker):
         self._stats: collections.deque = collections.deque(maxlen=100_000)
         self._stats_lock = threading.Lock()
         self.rollouts = 0
+        self._watchdog = None  # the stall watchdog of main(); decadqn_core/watchdog.py
         self.env_steps = 0  # this incarnation's
         self.inserted = 0
         self.lost = 0  # sequences sent that no replay acknowledged before this actor gave up on them
@@ -119,6 +120,8 @@ class ActorLoop(Worker):
     def _first_connect(self) -> None:
         deadline = time.monotonic() + self.sc.reconnect_timeout_s
         while True:
+            if self._watchdog is not None:
+                self._watchdog.beat("inserting a rollout")
             try:
                 self._connect_replay()
                 return
@@ -166,13 +169,16 @@ class ActorLoop(Worker):
         self.log.info("acting: incarnation %d, parameters v%d, replay at %s, %d inserts so far, writer %s",
                       self.incarnation, self.param_version, self._client.target, self.global_inserts,
                       self._writer.writer_id)
+        self._watchdog = self.stall_watchdog(t.watchdog_s, self.metrics).start()
         try:
             while not self.stopping.is_set():
+                self._watchdog.beat(f"rollout {self.rollouts}")
                 # The global env step this rollout starts at, as the fused trainer counts it.
                 env_step = self.global_inserts * t.num_steps
                 if self._claim is not None:
                     before = self._claim(t.num_envs)
                     while before == HELD and not self.stopping.is_set():
+                        self._watchdog.beat("held")
                         self.state = "held"
                         self.stopping.wait(0.2)
                         before = self._claim(t.num_envs)
@@ -207,6 +213,7 @@ class ActorLoop(Worker):
                     self.metrics.set_param_version(self.param_version)
                     self.metrics.set_epsilon(row["eps"])
         finally:
+            self._watchdog.stop()
             self._drop_replay()
             self.params.close()
             self.state = "stopped"
@@ -248,6 +255,8 @@ class ActorLoop(Worker):
         self.state = "finished"
         self.finished = True  # done acting: the driver need not wait for this actor
         while not self.stopping.wait(1.0):
+            if self._watchdog is not None:
+                self._watchdog.beat("finished, keeping the writer for a resend")
             writer = self._writer
             if writer is not None and not writer.failed:
                 continue

@@ -323,8 +323,10 @@ class LearnerLoop(Worker):
         first = True
         last_batch = time.monotonic()
         starved, waited = False, 0.0
+        watchdog = self.stall_watchdog(cfg.train.watchdog_s, self.metrics).start()
         try:
             while not self.stopping.is_set() and core.grad_steps < self.target:
+                watchdog.beat(f"{self.state} at {core.grad_steps} gradient steps")
                 started = time.perf_counter()
                 batches = self._stream.get(timeout=0.5)
                 waited += time.perf_counter() - started
@@ -368,6 +370,7 @@ class LearnerLoop(Worker):
                 self.state = "done"
                 self.log.info("finished at %d gradient steps (target %d%s)", core.grad_steps, self.target,
                               "; replay holds the run's last sequences and admits no more samples" if starved else "")
+            watchdog.stop()
             self._stream.close()
             self.checkpoint()
             # Keep serving the final parameters (evaluator, late actors) until stopped.
@@ -378,6 +381,7 @@ class LearnerLoop(Worker):
                 self.checkpoint()
             raise
         finally:
+            watchdog.stop()
             if self._stream is not None:
                 self._stream.close()
             self.server.stop()

@@ -10,6 +10,7 @@ import threading
 import time
 import traceback
 
+from decadqn_core.watchdog import Watchdog
 from decadqn_files.private import compile_cache_min_secs, resolve_compile_cache
 
 
@@ -75,6 +76,21 @@ class Worker:
 
     def main(self) -> None:
         raise NotImplementedError
+
+    def stall_watchdog(self, limit_s: float, metrics=None) -> Watchdog:
+        """The role's stall watchdog (decadqn_core/watchdog.py): its report goes to the role's
+        log, beside it as <role>.stall.txt, and to stderr; the metric says it fired, then the
+        process exits and the driver restarts the role as after a crash."""
+        files = [Path(h.baseFilename).with_suffix(".stall.txt") for h in self.log.handlers
+                 if isinstance(h, logging.FileHandler)]
+
+        def on_stall(report: str) -> None:
+            self.log.error("%s", report)
+            if metrics is not None:
+                metrics.set_stalled()
+
+        return Watchdog(limit_s, self.name, reports=files, on_stall=on_stall,
+                        on_beat=None if metrics is None else metrics.set_progress_time)
 
     def join(self, timeout: float | None = None) -> bool:
         self._thread.join(timeout)
