@@ -111,7 +111,7 @@ def train_into(cfg: C.Config, path, *, run_label: str | None = None, progress: b
     runs = []
     for i, p in enumerate(paths):
         run = RunDir(p)
-        for name in ("curves.jsonl", "summary.json"):
+        for name in ("curves.jsonl", "summary.json", "stall.txt"):
             (run.path / name).unlink(missing_ok=True)
         run.write_config(seed_config(cfg, i) if len(paths) > 1 else cfg)
         runs.append(run)

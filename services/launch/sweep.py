@@ -404,6 +404,7 @@ def run_sweep(sc: SweepConfig, runs: list[PlannedRun], address: str | None = Non
             for r, entry in group:
                 # A new attempt: an earlier one's error must not mark this one failed on a shared disk.
                 (r.path / ERROR_FILE).unlink(missing_ok=True)
+                (r.path / "stall.txt").unlink(missing_ok=True)
                 _record(entry, state="running", skipped=False)
             first = group[0][0]
             job = {"keys": [r.key for r, _ in group], "paths": [str(r.path) for r, _ in group],
@@ -423,7 +424,8 @@ def run_sweep(sc: SweepConfig, runs: list[PlannedRun], address: str | None = Non
             except (ray.exceptions.RayError, OSError) as exc:
                 # The worker or its node died (after the retries): its runs failed, the sweep goes on.
                 results = [{"key": r.key, "state": "failed", "wall_s": 0.0, "summary": None,
-                            "error": f"{type(exc).__name__}: {exc}"[-ERROR_TAIL:], "files": {}} for r, _ in group]
+                            "error": (_stall_report(r.path) or f"{type(exc).__name__}: {exc}")[-ERROR_TAIL:],
+                            "files": {}} for r, _ in group]
             for (r, entry), result in zip(group, results):
                 _adopt_files(r.path, result)
                 _record(entry, result)
@@ -433,6 +435,15 @@ def run_sweep(sc: SweepConfig, runs: list[PlannedRun], address: str | None = Non
                       f" (final test return {entry.get('final_test_return')}){tail}", flush=True)
         _write_summary(sc, entries, started, done=not pending and not in_flight)
     return entries
+
+
+def _stall_report(path: Path) -> str | None:
+    """The watchdog's report of a run whose process it ended (decadqn_core/watchdog.py): its
+    first line says what stalled, the stacks follow."""
+    try:
+        return (path / "stall.txt").read_text()[:ERROR_TAIL // 2] or None
+    except OSError:
+        return None
 
 
 def _adopt_files(path: Path, result: dict) -> None:
