@@ -1,6 +1,7 @@
-"""The run's account of its inserts, per writer: what replay acknowledged to the actors
-(their last reports) against what replay stored. The summary's `inserts`: acknowledged =
-stored + lost, each writer counted once, whatever restarted in between."""
+"""The run's account of its inserts, per writer: what replay acknowledged to the actors, as
+the driver heard it (their last reports), against what replay stored. The summary's
+`inserts`, each writer counted once, whatever restarted in between, every count exact:
+acknowledged + stored_unheard = stored + lost."""
 from __future__ import annotations
 
 from collections.abc import Mapping
@@ -21,16 +22,19 @@ class InsertAccounts:
 
     def summary(self, stored: Mapping[str, Mapping]) -> dict:
         """stored: replay's per-writer accounts (ReplayServer.writer_accounts of the run's
-        table). A writer replay stored more for than the driver heard acknowledged (an
-        actor that died between two polls) counts what was stored: nothing is lost there
-        that anyone was told was kept."""
+        table). Per writer: `acknowledged`, what the driver heard; `stored`; `lost`, heard and
+        not stored; `stored_unheard`, stored beyond what the driver heard (an actor that died
+        between two polls: acknowledged to it, never reported). A max of the two (what this
+        once reported as acknowledged) hid the second in the first: 160 heard and 320 stored
+        read "320, 320, lost 0"."""
         writers = sorted(set(self.acked) | set(stored))
         rows = {}
         for w in writers:
             kept = int(stored.get(w, {}).get("sequences", 0))
-            acked = max(self.acked.get(w, 0), kept)
-            rows[w] = {"acknowledged": acked, "stored": kept, "lost": acked - kept,
-                       "resent_requests": self.resent.get(w, 0), "gaps": int(stored.get(w, {}).get("gaps", 0))}
-        total = {k: sum(r[k] for r in rows.values()) for k in ("acknowledged", "stored", "lost", "resent_requests",
-                                                               "gaps")}
+            heard = self.acked.get(w, 0)
+            rows[w] = {"acknowledged": heard, "stored": kept, "lost": max(0, heard - kept),
+                       "stored_unheard": max(0, kept - heard), "resent_requests": self.resent.get(w, 0),
+                       "gaps": int(stored.get(w, {}).get("gaps", 0))}
+        total = {k: sum(r[k] for r in rows.values())
+                 for k in ("acknowledged", "stored", "lost", "stored_unheard", "resent_requests", "gaps")}
         return {**total, "writers": len(rows), "per_writer": rows}

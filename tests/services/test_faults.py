@@ -173,7 +173,8 @@ def test_actor_learner_and_replay_crashes(tmp_path, ray_local):
     assert s["replay"]["inserts"] == RC.total_inserts(cfg), s["replay"]
     assert s["grad_steps"] == RC.target_grad_steps(cfg), (s["grad_steps"], log_tail(run_dir.path))
     ins = s["inserts"]
-    assert ins["lost"] == 0 and ins["acknowledged"] == ins["stored"] == RC.total_inserts(cfg), ins
+    assert ins["lost"] == 0 and ins["stored"] == RC.total_inserts(cfg), ins
+    assert ins["acknowledged"] + ins["stored_unheard"] == ins["stored"], ins
 
     # Every stored sequence is whole: its K new steps are all real (padding exists only in
     # the burn-in overlap of an env's first rollout), its recurrent state finite.

@@ -249,7 +249,8 @@ def test_the_docs_namespace_sequence_runs_as_written(tmp_path, report):
     assert summary["env_steps"] == total and summary["grad_steps"] > 0, summary
     assert summary["role_nodes"]["learner"] == summary["role_nodes"]["replay"], summary["role_nodes"]
     assert len(nodes) >= 2, f"the run stayed on one host: {summary['role_nodes']}"
-    assert summary["inserts"]["lost"] == 0 and summary["inserts"]["acknowledged"] == summary["inserts"]["stored"]
+    ins = summary["inserts"]
+    assert ins["lost"] == 0 and ins["acknowledged"] + ins["stored_unheard"] == ins["stored"], ins
     assert (runs / "netns" / "report" / "results.md").exists(), text[-3000:]
     assert "nothing left behind" in text, text[-2000:]
     listed = subprocess.run(["ip", "netns", "list"], capture_output=True, text=True).stdout
