@@ -15,7 +15,7 @@ import uuid
 import grpc
 
 from services.proto_gen.decadqn.v1 import replay_pb2
-from services.replay.checkpoint import Checkpointer, CheckpointError
+from services.replay.checkpoint import Checkpointer, CheckpointError, FencedError
 from services.replay.messages import DEFAULT_TABLE, SERVICE_NAME, InsertMessage, decode_insert, encode_sample
 from services.replay.metrics import ReplayMetrics
 from services.replay.rate_limiter import RateLimiter
@@ -205,6 +205,8 @@ class ReplayServicer:
     def _insert_one(self, request: InsertMessage, context) -> replay_pb2.InsertResponse | None:
         """Validate and store one request; None when the client left while it waited."""
         started = time.perf_counter()
+        if self._s.fenced:
+            self._reject(context, Rejection(grpc.StatusCode.UNAVAILABLE, "fenced", self._s.fenced))
         self._check_parsed(request, context)
         table = self._table(request.table, context)
         try:
@@ -389,7 +391,9 @@ class ReplayServer:
             self.tables[tc.name] = Table(tc.name, tc.max_size, limiter, tc.spec, tc.seed)
         self.checkpointer = None
         if config.checkpoint_dir:
-            self.checkpointer = Checkpointer(config.checkpoint_dir, config.checkpoint_keep)
+            # The epoch is taken before the restore: from here on an older server on this
+            # directory can neither checkpoint nor acknowledge durability (checkpoint.py).
+            self.checkpointer = Checkpointer(config.checkpoint_dir, config.checkpoint_keep, fence=True)
             for tc, table in zip(config.tables, self.tables.values()):
                 self.checkpointer.restore_latest(table)
                 if tc.spec is None and table.spec is not None:  # the checkpoint's spec allocated the ring
@@ -407,6 +411,7 @@ class ReplayServer:
             self.metrics.writer_gaps.labels(name).set(table.writer_gaps())
         self._grpc: grpc.Server | None = None
         self._health = None
+        self.fenced: str | None = None  # why, once a newer server took the checkpoint directory
         self.server_id = uuid.uuid4().hex
         self.stopping = threading.Event()
         self._ticker: threading.Thread | None = None
@@ -497,7 +502,14 @@ class ReplayServer:
 
     def checkpoint_table(self, table: Table) -> replay_pb2.TableInfo:
         started = time.monotonic()
-        path, meta = self.checkpointer.save(table)
+        try:
+            path, meta = self.checkpointer.save(table)
+        except FencedError as err:
+            if self.fenced is None:
+                log.error("replay fenced: %s; inserts are refused (UNAVAILABLE) so that writers move to the newer "
+                          "server and resend there what this one never made durable", err)
+            self.fenced = str(err)
+            raise
         table.mark_durable(meta["writers"])
         self._durable_at[table.name] = (meta["inserts"], meta["created_unix"])
         self._saved_at[table.name] = (meta["inserts"], meta["samples"])
@@ -522,6 +534,8 @@ class ReplayServer:
                 continue
             try:
                 self.checkpoint_table(table)
+            except FencedError:
+                return  # said once by checkpoint_table; no table of this server may checkpoint now
             except (OSError, CheckpointError) as err:
                 log.error("table %s: checkpoint failed: %s", name, err)
 

@@ -100,3 +100,34 @@ def test_unreadable_latest_checkpoint_falls_back_and_spec_mismatch_refuses(tmp_p
     (tmp_path / "other.json").write_text(json.dumps(other))
     result = run_cli("--port", "0", "--spec", str(tmp_path / "other.json"), "--checkpoint-dir", str(tmp_path / "ckpt"))
     assert result.returncode == 2 and "differs" in result.stderr
+
+
+def test_an_older_server_on_the_same_directory_is_fenced_and_loses_nothing_of_the_newer(tmp_path):
+    """Split brain: an old replay still running (after a partition) beside its replacement, both
+    on one checkpoint directory. Before the fence both wrote and pruned checkpoints: the old
+    one's file, numbered after the new one's, was what the next restore read, and the new
+    server's acknowledged inserts were gone for good."""
+    import grpc
+
+    with ServerProcess(*_args(tmp_path)) as old, ReplayClient(old.target, timeout=60) as to_old:
+        to_old.insert(batch_of(range(0, 10), SMALL))
+        to_old.checkpoint()
+        with ServerProcess(*_args(tmp_path)) as new, ReplayClient(new.target, timeout=60) as to_new:
+            assert to_new.info().size == 10  # restored the old one's checkpoint
+            to_new.insert(batch_of(range(10, 20), SMALL))
+            kept = to_new.checkpoint().last_checkpoint_path
+            to_old.insert(batch_of(range(100, 110), SMALL))  # a stale writer still reaches the old one
+            with pytest.raises(grpc.RpcError) as refused:
+                to_old.checkpoint()
+            assert refused.value.code() == grpc.StatusCode.FAILED_PRECONDITION
+            assert "newer replay server" in refused.value.details()
+            with pytest.raises(grpc.RpcError) as moved:  # and it sends writers on to the newer one
+                to_old.insert(batch_of(range(110, 112), SMALL))
+            assert moved.value.code() == grpc.StatusCode.UNAVAILABLE and "epoch" in moved.value.details()
+            assert to_old.info().size == 20  # still serving: its table is untouched
+            assert new.kill() == -signal.SIGKILL
+    files = sorted(p.name for p in (tmp_path / "ckpt").rglob("ckpt-*.npz"))
+    assert kept.endswith(files[-1]), (kept, files)  # the old server neither wrote nor pruned one
+    with ServerProcess(*_args(tmp_path)) as third, ReplayClient(third.target, timeout=60) as client:
+        assert client.info().size == 20
+        assert set(_contents(client, 20)) == set(range(20))  # the newer server's inserts, none of the old's

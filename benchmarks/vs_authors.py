@@ -1,0 +1,262 @@
+"""Our Dec-ADQN beside the authors' own script, learning curves at equal env steps (issue 31).
+
+    .venv/bin/python benchmarks/vs_authors.py --authors PATH [--maps 3m 2s3z] [--seeds 3] \
+        [--steps 1000000] [--sides authors ours authors_code] [--out docs/results/vs_authors]
+
+PATH is the authors' `adqn_rnn322.py` or the folder that holds it (their fork's
+`baselines/QLearning`, with its `config/`); nothing of it is imported or copied here. It runs
+unchanged in a subprocess whose `wandb.init`/`wandb.log` are replaced by a recorder before the
+script starts (with WANDB_MODE=disabled it reports nothing), with hydra overrides for the map,
+the hidden size, the length, the seeds and the greedy test interval; it needs `make bench-deps`.
+
+Ours runs as `decadqn train --mode fused` at their settings (ql_rnn_smax.yaml: 12 envs x 128
+steps, buffer 4992, first update after 32 rollouts, 8 epochs, RAdam 5e-5, clip 10, shared
+agents with ids, rewards x10), the seeds vmapped as theirs are, with our greedy test at the
+same env steps as theirs (their TEST_INTERVAL is a fraction of updates; ours is set to the
+same number of env steps): 512 greedy episodes each side. `ours` is our default, `authors_code`
+ours with algo.authors_code=true.
+
+The claim: our default's greedy win rate at the last common test is within the 95% interval
+of the authors' (IQM over seeds, stratified bootstrap); refuted when it falls outside.
+Resumable: each finished (side, map) is kept in OUT/results.json and skipped on a rerun.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+from pathlib import Path
+import subprocess
+import sys
+import tempfile
+import time
+
+import yaml
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+STEPS_PER_ROLLOUT = 12 * 128
+THEIR_SETTINGS = ["train.num_envs=12", "train.num_steps=128", "train.buffer_size=4992",
+                  "train.learning_starts=49152", "train.num_epochs=8", "train.lr=5e-5", "train.optimizer=radam",
+                  "train.max_grad_norm=10", "network.share_agent_params=true", "network.agent_id=true",
+                  "train.test_episodes=512", "run.progress_bar=false"]
+SIDES = {"ours": [], "authors_code": ["algo.authors_code=true"]}
+
+# Runs the authors' script as __main__ with wandb's two calls recorded to a JSON-lines file.
+RECORDER = """
+import json, os, runpy, sys
+import numpy as np
+import wandb
+out = open(os.environ["VS_AUTHORS_LOG"], "a")
+class _Run:
+    def __getattr__(self, name):
+        return lambda *a, **k: None
+def _init(*a, **k):
+    return _Run()
+def _log(metrics, *a, **k):
+    row = {}
+    for key, v in metrics.items():
+        try:
+            row[key] = float(np.asarray(v))
+        except (TypeError, ValueError):
+            pass
+    out.write(json.dumps(row) + "\\n")
+    out.flush()
+wandb.init, wandb.log = _init, _log
+script = sys.argv[1]
+sys.argv = [script] + sys.argv[2:]
+sys.path.insert(0, os.path.dirname(script))
+runpy.run_path(script, run_name="__main__")
+"""
+
+
+def test_every_updates(steps: int, fraction: float) -> int:
+    return max(1, int((steps // STEPS_PER_ROLLOUT) * fraction))
+
+
+def run_authors(script: Path, smax_map: str, args, workdir: Path) -> dict:
+    log = workdir / "authors_metrics.jsonl"
+    log.unlink(missing_ok=True)
+    cmd = [sys.executable, "-c", RECORDER, str(script), "+alg=ql_rnn_smax", f"alg.MAP_NAME={smax_map}",
+           f"alg.HIDDEN_SIZE={args.hidden}", f"alg.TOTAL_TIMESTEPS={args.steps}",
+           f"alg.TEST_INTERVAL={args.test_fraction}", "alg.TEST_DURING_TRAINING=True", f"NUM_SEEDS={args.seeds}",
+           f"SEED={args.seed}", "WANDB_MODE=offline", "WANDB_LOG_ALL_SEEDS=True", "SAVE_PATH=null",
+           f"hydra.run.dir={workdir / 'hydra'}"]
+    env = dict(os.environ, JAX_PLATFORMS="cpu", VS_AUTHORS_LOG=str(log), WANDB_SILENT="true")
+    wall = _run(cmd, script.parent, env, workdir / "authors.log")
+    every = test_every_updates(args.steps, args.test_fraction)
+    seeds: dict[int, dict] = {}
+    for line in log.read_text().splitlines():
+        row = json.loads(line)
+        tagged = [k for k in row if k.startswith("rng") and k.endswith("/update_steps")]
+        if not tagged:
+            continue
+        seed = int(tagged[0][3:].split("/")[0])
+        updates = int(row[tagged[0]])
+        pre = f"rng{seed}/"
+        if updates % every != 0 or f"{pre}test_returned_won_episode" not in row:
+            continue
+        s = seeds.setdefault(seed, {"env_steps": [], "test_win_rate": [], "test_return": []})
+        s["env_steps"].append(int(row[f"{pre}env_step"]))
+        s["test_win_rate"].append(row[f"{pre}test_returned_won_episode"])
+        s["test_return"].append(row[f"{pre}test_returned_episode_returns"])
+    return {"wall_s": wall, "seeds": [seeds[k] for k in sorted(seeds)]}
+
+
+def run_ours(side: str, smax_map: str, args, workdir: Path) -> dict:
+    interval = test_every_updates(args.steps, args.test_fraction) * STEPS_PER_ROLLOUT
+    run_dir = workdir / "runs"
+    sets = [*THEIR_SETTINGS, f"network.hidden={args.hidden}", f"train.total_timesteps={args.steps}",
+            f"train.num_seeds={args.seeds}", f"train.seed={args.seed}", f"train.test_interval={interval}",
+            f"run.run_dir={run_dir}", f"run.name={side}", *SIDES[side]]
+    cmd = [sys.executable, "-m", "services.cli", "train", "--mode", "fused", "--config", f"smax/{smax_map}"]
+    for s in sets:
+        cmd += ["--set", s]
+    env = dict(os.environ, JAX_PLATFORMS="cpu", PYTHONPATH=str(REPO))
+    wall = _run(cmd, REPO, env, workdir / f"{side}.log")
+    seeds = []
+    for d in sorted(run_dir.iterdir()):
+        rows = [json.loads(line) for line in (d / "curves.jsonl").read_text().splitlines()]
+        tests = [r for r in rows if r.get("kind") == "test" and r["env_steps"] > 0]
+        # Our env scales SMAX's reward (env.reward_scale, x10 here); their test env does not.
+        scale = yaml.safe_load((d / "config.yaml").read_text())["env"]["reward_scale"]
+        seeds.append({"env_steps": [r["env_steps"] for r in tests],
+                      "test_win_rate": [r.get("test_win_rate") for r in tests],
+                      "test_return": [r["test_return"] / scale for r in tests]})
+    return {"wall_s": wall, "seeds": seeds}
+
+
+def _run(cmd: list, cwd: Path, env: dict, log: Path) -> float:
+    t0 = time.perf_counter()
+    with open(log, "w") as f:
+        rc = subprocess.run(cmd, cwd=cwd, env=env, stdout=f, stderr=subprocess.STDOUT).returncode
+    if rc != 0:
+        tail = "\n".join(log.read_text().splitlines()[-25:])
+        raise SystemExit(f"{cmd[0]} ... {cmd[-1]} exited {rc}; {log}:\n{tail}")
+    return time.perf_counter() - t0
+
+
+def at_common_steps(results: dict, smax_map: str, sides: list[str], metric: str) -> tuple[list[int], dict]:
+    """The test env steps every seed of every side has, within one rollout, and each side's
+    [seeds x steps] scores there."""
+    def nearest(seed, step):
+        i = min(range(len(seed["env_steps"])), key=lambda j: abs(seed["env_steps"][j] - step))
+        return seed[metric][i] if abs(seed["env_steps"][i] - step) <= STEPS_PER_ROLLOUT else None
+
+    present = [s for s in sides if f"{s}:{smax_map}" in results]
+    if not present:
+        return [], {}
+    ref = results[f"{present[0]}:{smax_map}"]["seeds"][0]["env_steps"]
+    table = {s: [[nearest(seed, x) for x in ref] for seed in results[f"{s}:{smax_map}"]["seeds"]] for s in present}
+    keep = [i for i in range(len(ref)) if all(row[i] is not None for rows in table.values() for row in rows)]
+    return [ref[i] for i in keep], {s: [[row[i] for i in keep] for row in rows] for s, rows in table.items()}
+
+
+def report(results: dict, args, command: str) -> str:
+    import numpy as np
+
+    from services.observe.robust_stats import per_task_iqm
+
+    lines = ["# Our Dec-ADQN beside the authors' script (SMAX, greedy tests at equal env steps)", "",
+             f"Made by `{command}` on this repository's CPU machine (JAX_PLATFORMS=cpu); the claim and "
+             "what refutes it: the script's docstring.", "",
+             f"Hidden {args.hidden}, {args.seeds} vmapped seeds from {args.seed} each side, their settings "
+             "(ql_rnn_smax.yaml), 512 greedy test episodes each side at the same env steps.", ""]
+    plots = []
+    for smax_map in args.maps:
+        steps, wins = at_common_steps(results, smax_map, args.sides, "test_win_rate")
+        _, rets = at_common_steps(results, smax_map, args.sides, "test_return")
+        if not steps:
+            continue
+        lines += [f"## {smax_map}", "", "| side | wall | final win rate IQM [95% CI] | final return IQM [95% CI] | "
+                  "per seed (win) |", "|---|---|---|---|---|"]
+        final_w = {s: np.asarray([row[-1] for row in v], float) for s, v in wins.items()}
+        final_r = {s: np.asarray([row[-1] for row in v], float) for s, v in rets.items()}
+        iw, ir = per_task_iqm(final_w, 2000, 0), per_task_iqm(final_r, 2000, 1)
+        for s in wins:
+            lines.append(f"| {s} | {results[f'{s}:{smax_map}']['wall_s'] / 60:.0f} min | {iw[s]['value']:.2f} "
+                         f"[{iw[s]['ci'][0]:.2f}, {iw[s]['ci'][1]:.2f}] | {ir[s]['value']:.2f} "
+                         f"[{ir[s]['ci'][0]:.2f}, {ir[s]['ci'][1]:.2f}] | "
+                         f"{', '.join(f'{x:.2f}' for x in final_w[s])} |")
+        if "authors" in iw:
+            lo, hi = iw["authors"]["ci"]
+            for s in wins:
+                if s != "authors":
+                    inside = lo <= iw[s]["value"] <= hi
+                    lines.append(f"\n{s} at {steps[-1]} env steps: win-rate IQM {iw[s]['value']:.2f} is "
+                                 f"{'within' if inside else 'outside'} the authors' interval [{lo:.2f}, {hi:.2f}].")
+        lines.append("")
+        plots.append((smax_map, steps, wins, rets))
+    if plots:
+        lines += [f"![curves]({_plot(plots, args.out)})", ""]
+    missing = [f"{s}:{m}" for m in args.maps for s in args.sides if f"{s}:{m}" not in results]
+    if missing:
+        lines += [f"Not run yet: {', '.join(missing)} (rerun the same command: finished runs are kept).", ""]
+    return "\n".join(lines)
+
+
+def _plot(plots, out: Path) -> str:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    fig, axes = plt.subplots(2, len(plots), figsize=(5 * len(plots), 6.5), squeeze=False)
+    for j, (smax_map, steps, wins, rets) in enumerate(plots):
+        for i, (name, data) in enumerate((("greedy win rate", wins), ("greedy return", rets))):
+            ax = axes[i][j]
+            for side, rows in data.items():
+                a = np.asarray(rows, float)
+                ax.plot(steps, a.mean(0), label=side)
+                ax.fill_between(steps, a.min(0), a.max(0), alpha=0.2)
+            ax.set_title(f"SMAX {smax_map}: {name}")
+            ax.set_xlabel("env steps")
+            ax.legend()
+    fig.tight_layout()
+    fig.savefig(out / "curves.png", dpi=90)
+    return "curves.png"
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--authors", type=Path, required=True, help="adqn_rnn322.py or the folder that holds it")
+    ap.add_argument("--maps", nargs="+", default=["3m", "2s3z"])
+    ap.add_argument("--sides", nargs="+", default=["authors", "ours", "authors_code"],
+                    choices=["authors", *SIDES])
+    ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--steps", type=int, default=1_000_000)
+    ap.add_argument("--hidden", type=int, default=64)
+    ap.add_argument("--test-fraction", type=float, default=0.05, help="their TEST_INTERVAL (fraction of updates)")
+    ap.add_argument("--out", type=Path, default=REPO / "docs" / "results" / "vs_authors")
+    args = ap.parse_args(argv)
+    script = (args.authors / "adqn_rnn322.py" if args.authors.is_dir() else args.authors).resolve()
+    if not script.exists():
+        raise SystemExit(f"--authors: {script} not found (the authors' adqn_rnn322.py or its folder)")
+    args.out.mkdir(parents=True, exist_ok=True)
+    store = args.out / "results.json"
+    results = json.loads(store.read_text()) if store.exists() else {}
+    command = "python benchmarks/vs_authors.py " + " ".join(argv if argv is not None else sys.argv[1:])
+    for smax_map in args.maps:
+        for side in args.sides:
+            key = f"{side}:{smax_map}"
+            if key in results:
+                print(f"{key}: kept from {store}")
+                continue
+            work = Path(tempfile.mkdtemp(prefix=f"vs_authors_{side}_{smax_map}_"))
+            print(f"{key}: running ({work})", flush=True)
+            out = run_authors(script, smax_map, args, work) if side == "authors" else run_ours(side, smax_map,
+                                                                                             args, work)
+            results[key] = {**out, "steps": args.steps, "seeds_n": args.seeds, "hidden": args.hidden}
+            store.write_text(json.dumps(results, indent=1))
+            print(f"{key}: done in {out['wall_s']:.0f} s", flush=True)
+            (args.out / "README.md").write_text(report(results, args, command))
+    text = report(results, args, command)
+    (args.out / "README.md").write_text(text)
+    print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
