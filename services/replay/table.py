@@ -7,8 +7,9 @@ half-written sequence, and an insert is stored whole or not at all.
 """
 from __future__ import annotations
 
+import bisect
 from collections import OrderedDict
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 import threading
@@ -48,6 +49,76 @@ class Stats:
     last_checkpoint_path: str = ""
 
 
+class NumberRanges:
+    """A set of request numbers as sorted, disjoint [lo, hi] ranges: exact at any size, and
+    small where numbers go missing together (a lost stream's requests are consecutive)."""
+
+    def __init__(self, ranges: Iterable[Iterable[int]] = ()):
+        self._r: list[list[int]] = sorted([int(lo), int(hi)] for lo, hi in ranges)
+
+    def _find(self, n: int) -> int:
+        i = bisect.bisect_right(self._r, [n, float("inf")]) - 1
+        return i if i >= 0 and self._r[i][0] <= n <= self._r[i][1] else -1
+
+    def __contains__(self, n: int) -> bool:
+        return self._find(n) >= 0
+
+    def add(self, n: int) -> None:
+        if n in self:
+            return
+        i = bisect.bisect_left(self._r, [n, n])
+        left = i > 0 and self._r[i - 1][1] == n - 1
+        right = i < len(self._r) and self._r[i][0] == n + 1
+        if left and right:
+            self._r[i - 1][1] = self._r[i][1]
+            del self._r[i]
+        elif left:
+            self._r[i - 1][1] = n
+        elif right:
+            self._r[i][0] = n
+        else:
+            self._r.insert(i, [n, n])
+
+    def discard(self, n: int) -> None:
+        i = self._find(n)
+        if i < 0:
+            return
+        lo, hi = self._r[i]
+        pieces = [p for p in ([lo, n - 1], [n + 1, hi]) if p[0] <= p[1]]
+        self._r[i:i + 1] = pieces
+
+    def __len__(self) -> int:
+        return sum(hi - lo + 1 for lo, hi in self._r)
+
+    def __bool__(self) -> bool:
+        return bool(self._r)
+
+    def __eq__(self, other) -> bool:
+        return isinstance(other, NumberRanges) and self._r == other._r
+
+    def __repr__(self) -> str:
+        return f"NumberRanges({self._r})"
+
+    def __iter__(self):
+        for lo, hi in self._r:
+            yield from range(lo, hi + 1)
+
+    def to_json(self) -> list[list[int]]:
+        return [list(r) for r in self._r]
+
+    @classmethod
+    def from_json(cls, data) -> "NumberRanges":
+        """Pairs, or the plain numbers that checkpoints before the ranges held."""
+        out = cls()
+        for item in data:
+            if isinstance(item, (list, tuple)):
+                out._r.append([int(item[0]), int(item[1])])
+            else:
+                out.add(int(item))
+        out._r.sort()
+        return out
+
+
 @dataclass
 class WriterAccount:
     """What one writer's numbered requests did. Each number is stored at most once, so the
@@ -56,7 +127,7 @@ class WriterAccount:
     floor: int = 0  # every number <= floor was stored (or given up on; see WriterLog)
     above: dict[int, int] = field(default_factory=dict)  # stored numbers > floor -> first key
     recent: OrderedDict[int, int] = field(default_factory=OrderedDict)  # newest stored -> first key
-    given_up: OrderedDict[int, None] = field(default_factory=OrderedDict)  # <= floor, never stored
+    given_up: NumberRanges = field(default_factory=NumberRanges)  # <= floor, never stored (all of them)
     highest: int = 0
     requests: int = 0
     sequences: int = 0
@@ -67,7 +138,7 @@ class WriterAccount:
 
     def to_json(self) -> dict:
         return {"floor": self.floor, "above": [[n, k] for n, k in self.above.items()],
-                "recent": [[n, k] for n, k in self.recent.items()], "given_up": list(self.given_up),
+                "recent": [[n, k] for n, k in self.recent.items()], "given_up": self.given_up.to_json(),
                 "highest": self.highest, "requests": self.requests, "sequences": self.sequences}
 
     @classmethod
@@ -78,7 +149,7 @@ class WriterAccount:
                        highest=int(last), requests=int(last))
         return cls(floor=int(data["floor"]), above={int(n): int(k) for n, k in data["above"]},
                    recent=OrderedDict((int(n), int(k)) for n, k in data["recent"]),
-                   given_up=OrderedDict((int(n), None) for n in data["given_up"]),
+                   given_up=NumberRanges.from_json(data["given_up"]),
                    highest=int(data["highest"]), requests=int(data["requests"]), sequences=int(data["sequences"]))
 
 
@@ -88,20 +159,30 @@ class WriterLog:
     up to a writer's `floor` was, and the stored ones above it are kept one by one, so
     requests that overtake each other (several streams, a resend after a reconnect) are
     all stored once. A gap that stays open while `window` later numbers are stored is given
-    up on (the floor moves past it, the number is remembered as never stored, up to
-    `given_up` of them: a resend that late is still stored, at-least-once beyond that).
-    Bounded in writers: the least recently seen are forgotten first (a writer lives for an
-    actor's life; a run has a few hundred)."""
+    up on: the floor moves past it and the number is remembered as never stored, every one
+    of them (as ranges), so a resend however late is stored, never answered "duplicate".
 
-    def __init__(self, max_writers: int = 4096, window: int = 1024, recent: int = 64, given_up: int = 4096):
-        self.max_writers, self.window, self.recent, self.max_given_up = max_writers, window, recent, given_up
-        self._log: OrderedDict[str, WriterAccount] = OrderedDict()
+    No writer is forgotten (a forgotten writer's resend was stored twice and its account
+    restarted, showing false gaps): a run whose actors restart often makes many writers, so
+    beyond `active_writers` the least recently seen lose their `recent` first keys (a
+    duplicate of theirs is answered with first key 0), which keeps an idle account to its
+    floor, its few open numbers and its ranges."""
+
+    def __init__(self, active_writers: int = 4096, window: int = 1024, recent: int = 64):
+        self.active_writers, self.window, self.recent = active_writers, window, recent
+        self._log: OrderedDict[str, WriterAccount] = OrderedDict()  # active, least recently seen first
+        self._idle: dict[str, WriterAccount] = {}  # past active_writers: kept, without `recent`
+        self._idle_gaps = 0  # their gaps, which do not change while they are idle
+
+    def _get(self, writer: str) -> WriterAccount | None:
+        account = self._log.get(writer)
+        return account if account is not None else self._idle.get(writer)
 
     def seen(self, key: tuple[str, int] | None) -> int | None:
         """The earlier first key (0 if too old to remember) when `key` was stored, else None."""
         if not key or not key[0]:
             return None
-        account = self._log.get(key[0])
+        account = self._get(key[0])
         number = key[1]
         if account is None or number in account.given_up:
             return None
@@ -115,7 +196,12 @@ class WriterLog:
         if not key or not key[0]:
             return
         writer, number = key
-        account = self._log.pop(writer, None) or WriterAccount()
+        account = self._log.pop(writer, None)
+        if account is None:
+            account = self._idle.pop(writer, None)
+            if account is not None:
+                self._idle_gaps -= account.gaps
+        account = account or WriterAccount()
         self._log[writer] = account
         account.requests += 1
         account.sequences += count
@@ -124,12 +210,18 @@ class WriterLog:
         while len(account.recent) > self.recent:
             account.recent.popitem(last=False)
         if number in account.given_up:  # given up on as lost, and stored after all
-            del account.given_up[number]
+            account.given_up.discard(number)
         elif number > account.floor:
             account.above[number] = first_key
         self._advance(account)
-        while len(self._log) > self.max_writers:
-            self._log.popitem(last=False)
+        self._retire()
+
+    def _retire(self) -> None:
+        while len(self._log) > self.active_writers:
+            old, idle = self._log.popitem(last=False)
+            idle.recent.clear()
+            self._idle[old] = idle
+            self._idle_gaps += idle.gaps
 
     def _advance(self, account: WriterAccount) -> None:
         while True:
@@ -139,35 +231,36 @@ class WriterLog:
             if len(account.above) <= self.window:
                 return
             account.floor += 1  # the lowest gap: not in `above`, by the loop before
-            account.given_up[account.floor] = None
-            while len(account.given_up) > self.max_given_up:
-                account.given_up.popitem(last=False)
+            account.given_up.add(account.floor)
 
     def floor(self, writer: str) -> int:
-        account = self._log.get(writer)
+        account = self._get(writer)
         return 0 if account is None else account.floor
 
     def account(self, writer: str) -> WriterAccount | None:
-        return self._log.get(writer)
+        return self._get(writer)
 
     def accounts(self) -> dict[str, WriterAccount]:
-        return dict(self._log)
+        return {**self._idle, **self._log}
 
     @property
     def gaps(self) -> int:
-        return sum(a.gaps for a in self._log.values())
+        return self._idle_gaps + sum(a.gaps for a in self._log.values())
 
     def __len__(self) -> int:
-        return len(self._log)
+        return len(self._log) + len(self._idle)
 
     def to_json(self) -> dict:
-        return {w: a.to_json() for w, a in self._log.items()}
+        """Idle writers first, then the active ones least recently seen first: the order
+        from_json rebuilds the same split from."""
+        return {w: a.to_json() for w, a in {**self._idle, **self._log}.items()}
 
     @classmethod
     def from_json(cls, data: Mapping) -> "WriterLog":
         out = cls()
         for writer, entry in data.items():
             out._log[writer] = WriterAccount.from_json(entry)
+        out._retire()
         return out
 
 
@@ -459,8 +552,6 @@ class Table:
         with self._cond:
             for w, floor in floors.items():
                 self.durable[w] = max(floor, self.durable.get(w, 0))
-            for w in [w for w in self.durable if self.writers.account(w) is None]:
-                del self.durable[w]  # forgotten by the bounded log
 
     # Readers of the writer log from other threads take the table's lock: inserts change it.
     def writer_gaps(self) -> int:

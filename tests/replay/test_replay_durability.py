@@ -26,7 +26,7 @@ from services.params.server import ParameterServer
 from services.replay import client as replay_client
 from services.replay.client import ReplayClient, make_insert_request
 from services.replay.server import ReplayServer, ServerConfig, TableConfig
-from services.replay.table import WriterLog
+from services.replay.table import NumberRanges, WriterLog
 
 
 @pytest.fixture
@@ -122,6 +122,54 @@ def test_the_writer_log_gives_up_on_a_gap_only_after_a_window_and_still_stores_i
     assert log.account("w").gaps == 0 and log.seen(("w", 2)) == 8 and not log.account("w").given_up
     again = WriterLog.from_json(log.to_json())
     assert again.account("w") == log.account("w")
+
+
+def test_a_resend_later_than_4096_given_up_numbers_is_still_stored_not_called_a_duplicate():
+    # Before: the given-up numbers were a FIFO of 4096; an older one then read as stored
+    # (<= floor, not remembered as missing) and its late resend was answered "duplicate".
+    log = WriterLog(window=4)
+    for n in range(2, 2 * 6000 + 1, 2):  # every odd number goes missing: 6000 gaps, all given up
+        log.record(("w", n), n, 1)
+    a = log.account("w")
+    assert a.gaps == 6000 and len(a.given_up) >= 5990
+    assert log.seen(("w", 1)) is None and log.seen(("w", 2)) == 0  # 1 was never stored; 2 was
+    log.record(("w", 1), 99_999, 1)  # the oldest gap's resend, very late: stored
+    assert log.account("w").gaps == 5999 and 1 not in log.account("w").given_up
+    assert log.seen(("w", 1)) == 99_999
+    again = WriterLog.from_json(log.to_json())  # exact through a checkpoint, as ranges
+    assert again.account("w") == log.account("w") and len(log.to_json()["w"]["given_up"]) < 6000
+
+
+def test_a_writer_is_never_forgotten_beyond_4096_writers_so_its_resend_is_not_stored_twice():
+    # Before: the 4097th writer evicted the least recently seen; that writer's resend was then
+    # stored again and its account restarted (a false gap count, a false loss in the summary).
+    log = WriterLog()
+    for n in (1, 2, 3):
+        log.record(("old", n), 10 * n, 1)
+    for w in range(5000):  # every actor restart makes a writer; a long run makes thousands
+        log.record((f"w{w}", 1), 0, 1)
+    assert len(log) == 5001
+    assert log.seen(("old", 2)) == 0  # a duplicate (first key no longer remembered), not new
+    assert log.account("old").requests == 3 and log.account("old").floor == 3
+    log.record(("old", 4), 40, 1)  # it comes back: its account carries on, active again
+    assert (log.account("old").requests, log.account("old").gaps, log.seen(("old", 4))) == (4, 0, 40)
+    assert log.gaps == 0
+    log.record(("w7", 3), 0, 1)  # an idle writer with a gap: counted exactly, active or idle
+    assert log.gaps == 1
+    again = WriterLog.from_json(log.to_json())
+    assert len(again) == 5001 and again.gaps == 1 and again.account("w7") == log.account("w7")
+
+
+def test_number_ranges_are_exact_and_load_the_plain_numbers_of_older_checkpoints():
+    r = NumberRanges()
+    for n in (5, 3, 4, 9, 1):
+        r.add(n)
+    assert r.to_json() == [[1, 1], [3, 5], [9, 9]] and len(r) == 5 and 4 in r and 2 not in r
+    r.discard(4)
+    assert r.to_json() == [[1, 1], [3, 3], [5, 5], [9, 9]]
+    r.add(2)
+    assert r.to_json() == [[1, 3], [5, 5], [9, 9]]
+    assert NumberRanges.from_json([7, 2, 3]) == NumberRanges([[2, 3], [7, 7]])
 
 
 def test_a_v1_checkpoints_writer_entries_load_as_a_floor():
