@@ -35,10 +35,13 @@ def train(cfg: C.Config, run, *, run_label: str | None = None, progress: bool | 
             hooks.append(_exporting(served))
             r.begin(cfg_i, "fused")
         live = [s for s in served_all if s is not None]
-        out = FusedTrainer(cfg).train(runs if seeds > 1 else runs[0], progress=progress,
+        trainer = FusedTrainer(cfg)
+        out = trainer.train(runs if seeds > 1 else runs[0], progress=progress,
                                       on_row=hooks if seeds > 1 else hooks[0],
                                       on_stall=lambda _: [s.set_stalled() for s in live],
                                       on_beat=lambda t: [s.set_progress_time(t) for s in live])
+        for i, r in enumerate(runs):
+            save_final(trainer, i, r)
     finally:
         for served in served_all:
             if served is not None:
@@ -46,6 +49,23 @@ def train(cfg: C.Config, run, *, run_label: str | None = None, progress: bool | 
         for r in runs:
             r.end()
     return [o["summary"] for o in out] if seeds > 1 else out["summary"]
+
+
+def save_final(trainer, i: int, run: RunDir):
+    """Seed i's final learner state (online and target networks, U, the optimizer state, the
+    counters) in the run directory, in the learner checkpoint format that local and cluster
+    runs write (services/roles/checkpoint.py: checksummed, atomic): `decadqn eval` and
+    `decadqn render` read either. Returns the file."""
+    import jax
+
+    from services.roles import checkpoint as ckpt
+
+    state = trainer._seed(jax.device_get(trainer.final_state), i)
+    counters = {"grad_steps": int(state.train.grad_steps), "env_steps": int(state.env_step)}
+    path = ckpt.save(run.path / "checkpoints" / "learner", state.train, state.key, counters,
+                     (run.path / "config.yaml").read_text())
+    print(f"parameters: {path}", flush=True)
+    return path
 
 
 def _label(run_label, i: int, run: RunDir) -> str:
