@@ -19,6 +19,8 @@ install: $(STAMP)
 
 demo: $(STAMP)
 	$(BIN)/decadqn train --mode local --config configs/smoke/demo_smax_3m.yaml
+	@# The run just made: its greedy policy drawn (the GIF's path is the last line).
+	$(BIN)/decadqn render "$$(ls -td runs/*-local-*/ | head -1)"
 
 test: $(STAMP) check-prometheus
 	$(BIN)/ruff check .

@@ -12,6 +12,7 @@ COMMANDS = {
     "tabular": ("decadqn_core.tabular.cli", "main", "exact decentralized asymmetric policy iteration on a .dpomdp"),
     "replay": ("services.replay.cli", "main", "run the replay service standalone"),
     "eval": ("services.launch.eval_cli", "main", "the greedy policy of a saved run on N seeded test episodes"),
+    "render": ("services.launch.render_cli", "main", "greedy episodes of a saved run: a GIF (SMAX) or a text trace"),
     "sweep": ("services.launch.sweep", "main", "algorithms x environments x seeds over a Ray cluster"),
     "report": ("services.observe.report", "main", "learning-curve plots and result tables of a sweep directory"),
 }

@@ -27,7 +27,9 @@ def _win_interval(p: float, n: int) -> list[float]:
     return [max(0.0, centre - half), min(1.0, centre + half)]
 
 
-def evaluate_run(run_dir: str | Path, episodes: int | None = None, seed: int = 0) -> dict:
+def load_saved(run_dir: str | Path, episodes: int | None = None):
+    """(config, a one-seed FusedTrainer for its env and networks, the saved TrainState, the
+    checkpoint's counters and path) of a run directory."""
     import jax
 
     from decadqn_core import config as C
@@ -39,8 +41,8 @@ def evaluate_run(run_dir: str | Path, episodes: int | None = None, seed: int = 0
     if not cfg_path.exists():
         raise FileNotFoundError(f"{run_dir}: no config.yaml (give a run directory `decadqn train` made)")
     cfg = C.load(cfg_path)
-    n = episodes or cfg.train.test_episodes
-    cfg = C.replace(cfg, train={"num_seeds": 1, "test_episodes": n, "test_eps": 0.0, "watchdog_s": 0})
+    cfg = C.replace(cfg, train={"num_seeds": 1, "test_episodes": episodes or cfg.train.test_episodes,
+                                "test_eps": 0.0, "watchdog_s": 0})
     trainer = FusedTrainer(cfg)
     template = trainer.learner.init(jax.random.PRNGKey(0))
     found = ckpt.load_latest(run_dir / "checkpoints" / "learner", template)
@@ -48,6 +50,14 @@ def evaluate_run(run_dir: str | Path, episodes: int | None = None, seed: int = 0
         raise FileNotFoundError(f"{run_dir}: no saved parameters in checkpoints/learner/ (a run made before "
                                 "fused runs saved theirs, or one stopped before its first checkpoint)")
     train, _, counters, _, path = found
+    return cfg, trainer, train, {**counters, "path": path}
+
+
+def evaluate_run(run_dir: str | Path, episodes: int | None = None, seed: int = 0) -> dict:
+    import jax
+
+    cfg, trainer, train, counters = load_saved(run_dir, episodes)
+    n, path = cfg.train.test_episodes, counters["path"]
     key = jax.random.PRNGKey(seed)
     greedy = {k: float(v) for k, v in jax.device_get(trainer.evaluate(train.params["agent"], key)).items()}
     rand = {k: float(v) for k, v in jax.device_get(trainer.evaluate_random(train.params["agent"], key)).items()}
