@@ -524,6 +524,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--metric", type=_metric_arg, action="append", default=[], metavar="TASK=KEY",
                     help="report TASK by another test column, e.g. cramped_room=test_eps_return (the ε-test "
                          f"of runs with train.test_eps > 0); one of {', '.join(METRICS)} (repeatable)")
+    ap.add_argument("--marl-eval", dest="marl_eval", metavar="OUT.json",
+                    help="also write the runs in marl-eval's JSON layout (services/observe/marl_eval.py), "
+                         "checked against its rules")
     ap.add_argument("--pairs", choices=("all", "first"), default="all",
                     help="probability of improvement of every pair of algorithms (default), or only of the "
                          "first (Dec-ADQN) against each other: fewer bootstraps")
@@ -540,6 +543,21 @@ def main(argv: list[str] | None = None) -> int:
         print(f"decadqn report: no finished runs under {args.sweep_dir} "
               f"({r['unfinished']} unfinished)", file=sys.stderr)
         return 1
+    if args.marl_eval:
+        from services.observe import marl_eval
+
+        used = [run for run in find_runs(args.sweep_dir) if run.finished or args.include_unfinished]
+        for run in used:
+            run.metric_key = dict(args.metric).get(run.environment, "")
+        doc, notes = marl_eval.export(used)
+        Path(args.marl_eval).write_text(json.dumps(doc, indent=1))
+        problems = {env: p for env, p in marl_eval.check(doc).items() if p}
+        for note in notes:
+            print(f"marl-eval: {note}")
+        if problems:
+            print(f"decadqn report: {args.marl_eval} breaks marl-eval's rules: {problems}", file=sys.stderr)
+            return 1
+        print(f"marl-eval: {args.marl_eval} ({len(used)} runs; valid for marl-eval)")
     print((r["out"] / "results.md").read_text())
     print(f"wrote {', '.join(str(p) for p in r['pngs'])}, {r['out'] / 'results.md'}, {r['out'] / 'results.json'}")
     return 0
