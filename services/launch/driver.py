@@ -563,7 +563,13 @@ class DistributedRun:
             "learner_checkpoint": learner_status.get("last_checkpoint"),
             "replay": {k: replay_status.get(k) for k in ("size", "inserts", "samples")} if replay_status else None,
             "inserts": self.inserts.summary(replay_status.get("writers", {})) if replay_status else None,
+            # Empty: replay's last checkpoint holds everything it stored. Otherwise what was
+            # acknowledged since its previous checkpoint is only in the writers' resend buffers.
+            "replay_final_checkpoint_errors": replay_status.get("final_checkpoint_errors") if replay_status else None,
         }
+        if summary["replay_final_checkpoint_errors"]:
+            log.error("shutdown: replay stopped without its final checkpoint: %s",
+                      summary["replay_final_checkpoint_errors"])
         self.run.write_summary(summary)
         log.info("shutdown: summary written after %.0f s", elapsed)
         if self.metrics is not None:

@@ -270,6 +270,7 @@ class ReplayWriter:
         self.acked_sequences = state.acked_sequences
         self.duplicates = state.duplicates  # sequences of acks of resends the server had already stored
         self.resent_requests = state.resent_requests  # acknowledged requests sent again to a restarted server
+        self.checkpoint_error = ""  # the replay's, as its Info last said (a durability wait asks)
         self._queue: queue.Queue = queue.Queue()
         self._call = None
         self._thread = threading.Thread(target=self._run, name="replay-writer", daemon=True)
@@ -324,7 +325,9 @@ class ReplayWriter:
                 if remaining <= 0:
                     what = (f"{self._in_flight} bytes unacknowledged" if full else
                             f"{self._unconfirmed_bytes} bytes acknowledged but in no checkpoint yet "
-                            "(max_unconfirmed_bytes; the replay's checkpoint interval sets how long they stay)")
+                            "(max_unconfirmed_bytes; the replay's checkpoint interval sets how long they stay"
+                            + (f"; its checkpoints fail: {self.checkpoint_error}" if self.checkpoint_error else "")
+                            + ")")
                     raise TimeoutError(f"replay writer: {what} for {self.timeout}s")
                 if not (kept and time.monotonic() - asked > 0.5):
                     self._cond.wait(min(remaining, 0.5))
@@ -340,6 +343,11 @@ class ReplayWriter:
                                      retry=False)
         except grpc.RpcError:
             return  # the stream's own reconnect deals with a lost server
+        if info.checkpoint_error and info.checkpoint_error != self.checkpoint_error:
+            # Said at once: the wait for durability will not end while checkpoints fail.
+            log.warning("replay writer %s: waiting on durability, but the replay's checkpoints fail (%d so far): "
+                        "%s", self.writer_id, info.checkpoint_failures, info.checkpoint_error)
+        self.checkpoint_error = info.checkpoint_error
         with self._cond:
             if info.server_id == self._server_id:
                 self._trim(info.writer.durable_number)

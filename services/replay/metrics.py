@@ -42,6 +42,8 @@ class ReplayMetrics:
         self.checkpoint_duration = Histogram(p + "checkpoint_duration_seconds", "Time to write one checkpoint.",
                                              ["table"], buckets=(0.01, 0.1, 0.5, 1, 2.5, 5, 10, 30, 60, 120),
                                              registry=r)
+        self.checkpoint_failures = Counter(p + "checkpoint_failures", "Checkpoint attempts that failed.", ["table"],
+                                           registry=r)
         self.last_checkpoint = Gauge(p + "last_checkpoint_timestamp_seconds",
                                      "Unix time of the last checkpoint written.", ["table"], registry=r)
         self._http = None

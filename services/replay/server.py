@@ -412,6 +412,10 @@ class ReplayServer:
         self._grpc: grpc.Server | None = None
         self._health = None
         self.fenced: str | None = None  # why, once a newer server took the checkpoint directory
+        # Per table: the newest checkpoint attempt's error ("" after a success) and the failures.
+        self.checkpoint_errors: dict[str, str] = {}
+        self.final_checkpoint_errors: list[str] = []  # what stop()'s last checkpoint could not write
+        self.checkpoint_failures: dict[str, int] = {}
         self.server_id = uuid.uuid4().hex
         self.stopping = threading.Event()
         self._ticker: threading.Thread | None = None
@@ -485,6 +489,8 @@ class ReplayServer:
         info = table_info(table.info())
         info.server_id = self.server_id
         info.durable_inserts, info.last_checkpoint_unix = self._durable_at.get(table.name, (0, 0.0))
+        info.checkpoint_error = self.checkpoint_errors.get(table.name, "")
+        info.checkpoint_failures = self.checkpoint_failures.get(table.name, 0)
         if writer_prefix:
             info.prefix_sequences = table.prefix_sequences(writer_prefix)
         account = table.writer_account(writer_id) if writer_id else None
@@ -509,7 +515,12 @@ class ReplayServer:
                 log.error("replay fenced: %s; inserts are refused (UNAVAILABLE) so that writers move to the newer "
                           "server and resend there what this one never made durable", err)
             self.fenced = str(err)
+            self._checkpoint_failed(table.name, err)
             raise
+        except Exception as err:
+            self._checkpoint_failed(table.name, err)
+            raise
+        self.checkpoint_errors[table.name] = ""
         table.mark_durable(meta["writers"])
         self._durable_at[table.name] = (meta["inserts"], meta["created_unix"])
         self._saved_at[table.name] = (meta["inserts"], meta["samples"])
@@ -526,7 +537,15 @@ class ReplayServer:
         info.inserted_bytes, info.sampled_bytes = meta["stats"]["inserted_bytes"], meta["stats"]["sampled_bytes"]
         return info
 
-    def checkpoint_all(self, only_changed: bool = False) -> None:
+    def _checkpoint_failed(self, name: str, err: BaseException) -> None:
+        self.checkpoint_errors[name] = f"{type(err).__name__}: {err}"
+        self.checkpoint_failures[name] = self.checkpoint_failures.get(name, 0) + 1
+        self.metrics.checkpoint_failures.labels(name).inc()
+
+    def checkpoint_all(self, only_changed: bool = False) -> list[str]:
+        """Checkpoint every table (only_changed: those whose counters moved); returns the
+        failures, each said in the log and in Info (checkpoint_error)."""
+        failed = []
         for name, table in self.tables.items():
             if table.spec is None:
                 continue
@@ -534,14 +553,21 @@ class ReplayServer:
                 continue
             try:
                 self.checkpoint_table(table)
-            except FencedError:
-                return  # said once by checkpoint_table; no table of this server may checkpoint now
-            except (OSError, CheckpointError) as err:
+            except FencedError as err:
+                return [*failed, f"{name}: {err}"]  # no table of this server may checkpoint now
+            except Exception as err:  # noqa: BLE001 - any failure is reported; the loop must live on
                 log.error("table %s: checkpoint failed: %s", name, err)
+                failed.append(f"{name}: {type(err).__name__}: {err}")
+        return failed
 
     def _checkpoint_loop(self) -> None:
+        # A loop that died silently left writers waiting on durability for their whole timeout
+        # (an hour) before anything was said: every failure is caught, counted and retried.
         while not self.stopping.wait(self.config.checkpoint_interval_s):
-            self.checkpoint_all(only_changed=True)
+            try:
+                self.checkpoint_all(only_changed=True)
+            except Exception:  # noqa: BLE001
+                log.exception("replay checkpoint loop: unexpected failure; retrying at the next interval")
 
     def wait(self, timeout: float | None = None) -> bool:
         return self.stopping.wait(timeout)
@@ -561,5 +587,8 @@ class ReplayServer:
         if self._ticker is not None:
             self._ticker.join(timeout=60)
         if checkpoint and self.checkpointer is not None:
-            self.checkpoint_all(only_changed=True)
+            self.final_checkpoint_errors = self.checkpoint_all(only_changed=True)
+            if self.final_checkpoint_errors:
+                log.error("replay stopped WITHOUT its final checkpoint: %s; what was acknowledged since the last "
+                          "checkpoint is only in the writers' resend buffers", self.final_checkpoint_errors)
         self.metrics.stop()

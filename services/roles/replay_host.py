@@ -55,6 +55,8 @@ class ReplayHost:
         return {"size": d["size"], "inserts": d["inserts"], "samples": d["samples"],
                 "cursor": d["rate_limiter"]["cursor"], "restored": self.restored, "address": self.address,
                 "pid": os.getpid(), "writer_gaps": d["writer_gaps"],
+                "checkpoint_errors": [e for e in self.server.checkpoint_errors.values() if e],
+                "final_checkpoint_errors": list(self.server.final_checkpoint_errors),
                 **({"writers": next(iter(self.server.writer_accounts().values()))} if writers else {})}
 
     def align_samples(self, consumed: int) -> int:

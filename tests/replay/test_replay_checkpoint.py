@@ -131,3 +131,41 @@ def test_an_older_server_on_the_same_directory_is_fenced_and_loses_nothing_of_th
     with ServerProcess(*_args(tmp_path)) as third, ReplayClient(third.target, timeout=60) as client:
         assert client.info().size == 20
         assert set(_contents(client, 20)) == set(range(20))  # the newer server's inserts, none of the old's
+
+
+def test_failing_checkpoints_are_said_in_seconds_and_a_stop_without_its_final_one_says_so(tmp_path):
+    """Before: a failing checkpoint loop was one log line per attempt, Info said nothing, and a
+    writer held back on durability timed out after its whole timeout (an hour for the actors)
+    with no word of why; a failed final checkpoint at stop was only logged."""
+    import shutil
+    import time
+
+    with ServerProcess(*_args(tmp_path, "--checkpoint-interval", "0.3")) as server, \
+            ReplayClient(server.target, timeout=60) as client:
+        client.insert(batch_of(range(0, 4), SMALL))
+        wait_for(lambda: client.info().checkpoints >= 1, what="the first checkpoint", show=server.tail)
+        table_dir = tmp_path / "ckpt" / client.info().name
+        shutil.rmtree(table_dir)
+        table_dir.write_text("a file where the table's directory was")  # every later write fails
+        client.insert(batch_of(range(4, 8), SMALL))
+        broke = time.monotonic()
+        info = wait_for(lambda: (i := client.info()).checkpoint_error and i, timeout=30,
+                        what="Info's checkpoint_error", show=server.tail)
+        assert time.monotonic() - broke < 10  # seconds, not the writers' timeout
+        assert "FileExistsError" in info.checkpoint_error and info.checkpoint_failures >= 1
+        # A writer held back on durability says why within its (here short) timeout.
+        writer = client.writer(max_unconfirmed_bytes=1, timeout=3.0)
+        writer.append_batch(batch_of(range(8, 10), SMALL))
+        writer.flush()  # acknowledged, and (checkpoints failing) never durable: the next one waits
+        with pytest.raises(TimeoutError, match="its checkpoints fail: FileExistsError"):
+            writer.append_batch(batch_of(range(10, 12), SMALL))
+        assert writer.checkpoint_error.startswith("FileExistsError")
+        table_dir.unlink()  # the disk is fixed: the next checkpoint succeeds and the error clears
+        wait_for(lambda: not client.info().checkpoint_error, timeout=30, what="the error to clear",
+                 show=server.tail)
+        writer.close()
+        client.insert(batch_of(range(20, 22), SMALL))
+        shutil.rmtree(table_dir)
+        table_dir.write_text("broken again, for the final checkpoint")
+        server.stop()
+    assert "WITHOUT its final checkpoint" in server.output, server.tail()

@@ -120,7 +120,7 @@ class RateLimiterInfo(_message.Message):
     def __init__(self, min_size: _Optional[int] = ..., samples_per_insert: _Optional[float] = ..., error_buffer: _Optional[float] = ..., cursor: _Optional[float] = ..., min_diff: _Optional[float] = ..., max_diff: _Optional[float] = ..., insert_blocked_seconds: _Optional[float] = ..., sample_blocked_seconds: _Optional[float] = ..., insert_waiting: _Optional[int] = ..., sample_waiting: _Optional[int] = ...) -> None: ...
 
 class TableInfo(_message.Message):
-    __slots__ = ("name", "max_size", "size", "inserts", "samples", "inserted_bytes", "sampled_bytes", "spec", "rate_limiter", "checkpoints", "last_checkpoint_path", "first_key", "server_id", "writer", "writers", "writer_gaps", "prefix_sequences", "durable_inserts", "last_checkpoint_unix")
+    __slots__ = ("name", "max_size", "size", "inserts", "samples", "inserted_bytes", "sampled_bytes", "spec", "rate_limiter", "checkpoints", "last_checkpoint_path", "first_key", "server_id", "writer", "writers", "writer_gaps", "prefix_sequences", "durable_inserts", "last_checkpoint_unix", "checkpoint_error", "checkpoint_failures")
     NAME_FIELD_NUMBER: _ClassVar[int]
     MAX_SIZE_FIELD_NUMBER: _ClassVar[int]
     SIZE_FIELD_NUMBER: _ClassVar[int]
@@ -140,6 +140,8 @@ class TableInfo(_message.Message):
     PREFIX_SEQUENCES_FIELD_NUMBER: _ClassVar[int]
     DURABLE_INSERTS_FIELD_NUMBER: _ClassVar[int]
     LAST_CHECKPOINT_UNIX_FIELD_NUMBER: _ClassVar[int]
+    CHECKPOINT_ERROR_FIELD_NUMBER: _ClassVar[int]
+    CHECKPOINT_FAILURES_FIELD_NUMBER: _ClassVar[int]
     name: str
     max_size: int
     size: int
@@ -159,7 +161,9 @@ class TableInfo(_message.Message):
     prefix_sequences: int
     durable_inserts: int
     last_checkpoint_unix: float
-    def __init__(self, name: _Optional[str] = ..., max_size: _Optional[int] = ..., size: _Optional[int] = ..., inserts: _Optional[int] = ..., samples: _Optional[int] = ..., inserted_bytes: _Optional[int] = ..., sampled_bytes: _Optional[int] = ..., spec: _Optional[_Union[TableSpec, _Mapping]] = ..., rate_limiter: _Optional[_Union[RateLimiterInfo, _Mapping]] = ..., checkpoints: _Optional[int] = ..., last_checkpoint_path: _Optional[str] = ..., first_key: _Optional[int] = ..., server_id: _Optional[str] = ..., writer: _Optional[_Union[WriterInfo, _Mapping]] = ..., writers: _Optional[int] = ..., writer_gaps: _Optional[int] = ..., prefix_sequences: _Optional[int] = ..., durable_inserts: _Optional[int] = ..., last_checkpoint_unix: _Optional[float] = ...) -> None: ...
+    checkpoint_error: str
+    checkpoint_failures: int
+    def __init__(self, name: _Optional[str] = ..., max_size: _Optional[int] = ..., size: _Optional[int] = ..., inserts: _Optional[int] = ..., samples: _Optional[int] = ..., inserted_bytes: _Optional[int] = ..., sampled_bytes: _Optional[int] = ..., spec: _Optional[_Union[TableSpec, _Mapping]] = ..., rate_limiter: _Optional[_Union[RateLimiterInfo, _Mapping]] = ..., checkpoints: _Optional[int] = ..., last_checkpoint_path: _Optional[str] = ..., first_key: _Optional[int] = ..., server_id: _Optional[str] = ..., writer: _Optional[_Union[WriterInfo, _Mapping]] = ..., writers: _Optional[int] = ..., writer_gaps: _Optional[int] = ..., prefix_sequences: _Optional[int] = ..., durable_inserts: _Optional[int] = ..., last_checkpoint_unix: _Optional[float] = ..., checkpoint_error: _Optional[str] = ..., checkpoint_failures: _Optional[int] = ...) -> None: ...
 
 class WriterInfo(_message.Message):
     __slots__ = ("writer_id", "requests", "sequences", "highest", "floor", "durable_number", "gaps")
