@@ -40,18 +40,21 @@ def _orthonormalise_block(v):
 
 def orthonormal_columns(a):
     """Q of the QR decomposition of a [m, n] (m >= n) with a positive diagonal in R, by block
-    Gram-Schmidt with re-orthogonalisation. Plain XLA ops only."""
+    classical Gram-Schmidt run twice per block (BCGS2: project out the earlier blocks, then
+    orthonormalise within the block; again): the second round removes what the first lost
+    to rounding, where one round left 64 x 64 kernels orthogonal to only 2e-4. Plain XLA ops."""
     m, n = a.shape
     if m < n:
         raise ValueError(f"orthonormal_columns: needs rows >= columns, got {a.shape}")
     blocks = []
     for start in range(0, n, _BLOCK):
         v = a[:, start:start + _BLOCK]
-        if blocks:
-            q = jnp.concatenate(blocks, 1)
-            for _ in range(2):
+        q = jnp.concatenate(blocks, 1) if blocks else None
+        for _ in range(2):
+            if q is not None:
                 v = v - q @ (q.T @ v)
-        blocks.append(_orthonormalise_block(v))
+            v = _orthonormalise_block(v)
+        blocks.append(v)
     return jnp.concatenate(blocks, 1)
 
 

@@ -13,14 +13,14 @@ from decadqn_core.presets import CONFIG_DIR
 
 
 @pytest.mark.parametrize("shape, axis", [((3, 5), -1), ((5, 3), -1), ((64, 64), -1), ((70, 40), -1),
-                                          ((2, 3, 8), -1), ((8, 3, 2), 0)])
+                                          ((2, 3, 8), -1), ((8, 3, 2), 0), ((448, 448), -1)])
 def test_orthogonal_has_orthonormal_rows_or_columns_like_flax(shape, axis):
-    w = np.asarray(orthogonal(2.0, axis)(jax.random.PRNGKey(0), shape))
     ref = np.asarray(nn.initializers.orthogonal(2.0, axis)(jax.random.PRNGKey(0), shape))
-    assert w.shape == ref.shape == shape
-    m = np.moveaxis(w, axis, -1).reshape(-1, shape[axis]) / 2.0
-    gram = m.T @ m if m.shape[0] >= m.shape[1] else m @ m.T
-    np.testing.assert_allclose(gram, np.eye(gram.shape[0]), atol=2e-5)
+    for seed in range(6):  # one pass of block Gram-Schmidt left some 64 x 64 draws orthogonal to 2e-4 only
+        w = np.asarray(orthogonal(2.0, axis)(jax.random.PRNGKey(seed), shape), np.float64)
+        assert w.shape == ref.shape == shape
+        m = np.moveaxis(w, axis, -1).reshape(-1, shape[axis]) / 2.0
+        np.testing.assert_allclose(np.linalg.svd(m, compute_uv=False), 1.0, atol=2e-6, err_msg=f"seed {seed}")
 
 
 def test_orthogonal_is_haar_distributed():

@@ -51,6 +51,9 @@ PLANTED = textwrap.dedent("""
     cfg = C.load(sys.argv[1], ["train.total_timesteps=4096", "train.log_interval=512", "train.test_interval=0",
                                "train.watchdog_s=" + sys.argv[3], "run.progress_bar=false",
                                "run.run_dir=" + sys.argv[2]])
+    trainer = FusedTrainer(C.replace(cfg, train={"watchdog_s": 0}))
+    trainer.train(None)  # compiles every program, so that the watched run below starts at once
+    trainer.cfg = cfg  # the same run, now with the watchdog's limit
     run = RunDir.create(cfg, "fused")
     print("RUN", run.path, flush=True)
     chunks = []
@@ -61,14 +64,14 @@ PLANTED = textwrap.dedent("""
             threading.Event().wait()  # blocks in a lock, as a wedged XLA call does
     def on_stall(report):
         print("ON_STALL", report.splitlines()[0][:60], flush=True)
-    FusedTrainer(cfg).train(run, on_chunk=stall_in_the_second_chunk, on_stall=on_stall)
+    trainer.train(run, on_chunk=stall_in_the_second_chunk, on_stall=on_stall)
     print("FINISHED", flush=True)
 """)
 
 
 @pytest.mark.subprocess  # a fused training program in a process the watchdog ends
 def test_a_planted_stall_fails_a_fused_run_with_its_stacks_within_the_limit(tmp_path):
-    limit = 30.0  # above the first chunk's compile on a loaded 2-core machine: the stall is planted after it
+    limit = 4.0  # the programs are compiled before the watched run starts
     script = tmp_path / "planted.py"
     script.write_text(PLANTED)
     env = dict(os.environ, JAX_PLATFORMS="cpu", PYTHONPATH=str(REPO))
