@@ -335,6 +335,8 @@ class DistributedRun:
         """A curve row into the run directory (and its loggers) and, when enabled, the run's
         Prometheus metrics."""
         self.run.log(row)
+        if getattr(self, "_rows_to_stdout", False):
+            print(row_line(row), flush=True)
         if self.metrics is not None:
             # The parameter version is the learner's and the actors' to export; the
             # staleness is set where the rollouts' lags are known (_policy_lag).
@@ -413,6 +415,7 @@ class DistributedRun:
         try:
             self.start()
             bar = progress_bar(total, self.progress)
+            self._rows_to_stdout = bar is None  # a job's log (no terminal): the rows, one line each
             self._signals.deferred = True
             while True:
                 self._signals.check()
@@ -640,6 +643,19 @@ class _StopSignals:
     def __exit__(self, *exc) -> None:
         for sig, previous in self._previous.items():
             signal.signal(sig, previous)
+
+
+def row_line(row: dict) -> str:
+    """One curve row as a log line (`ray job logs` of a run without a progress bar)."""
+    def f(key, name=None, fmt="{:.3g}"):
+        v = row.get(key)
+        return f" {name or key} " + fmt.format(v) if isinstance(v, (int, float)) else ""
+
+    if row.get("kind") == "test":
+        return f"test at {row['env_steps']} env steps:" + f("test_return", "return") + f("test_win_rate", "win rate")
+    return (f"train at {row.get('env_steps')} env steps, {row.get('grad_steps')} updates:"
+            + f("train_return", "return") + f("train_win_rate", "win rate") + f("loss") + f("eps")
+            + f("env_steps_per_s", "env steps/s", "{:.0f}"))
 
 
 def _frac(wait: float, busy: float) -> float | None:

@@ -146,5 +146,10 @@ def run_distributed(cfg: C.Config, mode: str, run_dir: Path | None, hold_at_env_
     print(f"curve: {run.curves}")
     print(f"summary: {run.path / 'summary.json'}")
     if s["interrupted"] or not s["completed"]:
-        print(f"resume with: decadqn train --resume {run.path}")
+        # A cluster run resumes as it started, as a Ray job (a plain `decadqn train --resume`
+        # on a client machine has no cluster to run on: "no Ray cluster at ...").
+        again = f"decadqn train --resume {run.path}"
+        if mode == "cluster":
+            again = f"ray job submit --runtime-env deploy/ray/runtime_env.yaml -- {again}"
+        print(f"resume with: {again}")
     return 130 if s["interrupted"] else 0
