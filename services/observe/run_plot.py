@@ -72,6 +72,12 @@ def headline(summary: dict, smax: bool) -> str:
     if any(summary.get("random_" + k) is not None for k, _ in keys):
         rand = ", ".join(f"{name} {_fmt(summary.get('random_' + k))}" for k, name in keys)
         text += f" | random policy: {rand} (same test episodes)"
+        learned_ret, random_ret = summary.get("final_test_return"), summary.get("random_test_return")
+        if learned_ret is not None and random_ret is not None and learned_ret < random_ret:
+            # Said, not left to the reader: a short run's greedy policy often stands still.
+            text += (" -- below the random policy: too few updates to learn this task yet "
+                     f"({summary.get('grad_steps', 'n/a')} gradient steps); a longer run, or a preset "
+                     "meant to learn (configs/smoke/demo_smax_3m.yaml on SMAX), gets past it")
     return text
 
 
