@@ -1,0 +1,161 @@
+"""Where the time of a fused run goes, against this machine's limit (issue 31).
+
+    .venv/bin/python benchmarks/roofline.py [--algos vdn qmix dec_adqn] [--map 3m] [--hidden 64] \
+        [--out docs/results/roofline.md]
+
+For each algorithm on SMAX at the authors' settings (12 envs x 128 steps, batch 32 sequences
+of 128 steps, shared agents with ids): XLA's cost analysis of the two compiled programs a
+fused iteration is made of, one gradient step (FusedTrainer._learn_step: a sampled batch and
+the update) and one rollout (FusedTrainer._collect), i.e. their FLOPs and bytes accessed; the
+measured wall time of each (median of --reps calls after a warm-up); the achieved FLOP/s; and
+this machine's dense float32 matmul peak measured in the same run (a 2048^3 jitted matmul):
+the utilisation per program. Timings are of a warm, already compiled program with nothing
+else of this project running; the FLOP and byte counts are exact properties of the programs.
+"""
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+import statistics
+import sys
+import time
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+THEIR_SETTINGS = ["train.num_envs=12", "train.num_steps=128", "train.buffer_size=4992", "train.batch_size=32",
+                  "train.num_epochs=8", "network.share_agent_params=true", "network.agent_id=true",
+                  "train.test_interval=0", "run.progress_bar=false", "train.watchdog_s=0"]
+
+
+def timed(fn, reps: int) -> float:
+    import jax
+
+    jax.block_until_ready(fn())  # warm-up (and compile)
+    times = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn())
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def matmul_peak(n: int = 2048, reps: int = 5) -> float:
+    import jax
+    import jax.numpy as jnp
+
+    a = jax.random.normal(jax.random.PRNGKey(0), (n, n), jnp.float32)
+    b = jax.random.normal(jax.random.PRNGKey(1), (n, n), jnp.float32)
+    f = jax.jit(lambda x, y: x @ y)
+    return 2 * n ** 3 / timed(lambda: f(a, b), reps)
+
+
+def matmul_flops(fn, *args) -> float:
+    """2 x the multiply-adds of every dot_general and convolution in fn's jaxpr, with scan
+    bodies counted `length` times. (XLA's cost analysis counts a while loop's body once: it
+    reports a 128-step GRU as one step.) Loops of unknown trip count (while) count once."""
+    import jax
+    import numpy as np
+
+    def count(jaxpr) -> float:
+        total = 0.0
+        for eqn in jaxpr.eqns:
+            name = eqn.primitive.name
+            if name == "dot_general":
+                (lc, rc), (lb, _) = eqn.params["dimension_numbers"]
+                lhs, rhs = (v.aval.shape for v in eqn.invars)
+                contract = np.prod([lhs[d] for d in lc]) if lc else 1
+                out = np.prod(eqn.outvars[0].aval.shape)
+                total += 2.0 * float(out) * float(contract)
+            elif name == "conv_general_dilated":
+                rhs = eqn.invars[1].aval.shape
+                out = np.prod(eqn.outvars[0].aval.shape)
+                total += 2.0 * float(out) * float(np.prod(rhs)) / float(rhs[0])
+            for sub in jax.core.subjaxprs(eqn) if hasattr(jax.core, "subjaxprs") else _subjaxprs(eqn):
+                total += count(sub) * (eqn.params.get("length", 1) if name == "scan" else 1)
+        return total
+
+    return count(jax.make_jaxpr(fn)(*args).jaxpr)
+
+
+def _subjaxprs(eqn):
+    for v in eqn.params.values():
+        for x in (v if isinstance(v, (list, tuple)) else [v]):
+            if hasattr(x, "jaxpr") and hasattr(x.jaxpr, "eqns"):
+                yield x.jaxpr
+            elif hasattr(x, "eqns"):
+                yield x
+
+
+def cost(compiled) -> tuple[float, float]:
+    analysis = compiled.cost_analysis()
+    if isinstance(analysis, (list, tuple)):
+        analysis = analysis[0]
+    return float(analysis.get("flops", 0.0)), float(analysis.get("bytes accessed", 0.0))
+
+
+def programs(algo: str, smax_map: str, hidden: int, reps: int) -> list[dict]:
+    import jax
+
+    from decadqn_core import config as C
+    from decadqn_core.fused import FusedTrainer
+
+    cfg = C.load(REPO / "configs" / "paper" / f"smax_{smax_map}.yaml",
+                 [f"algo.name={algo}", f"network.hidden={hidden}", *THEIR_SETTINGS])
+    trainer = FusedTrainer(cfg)
+    state = trainer.init()
+    # A buffer holding data to sample: collect until one batch fits.
+    collect = jax.jit(trainer._collect)
+    key = None
+    while key is None or int(state.buffer.size) < cfg.train.batch_size:
+        state, _, key = collect(state)
+    learn = jax.jit(trainer._learn_step)
+    out = []
+    for name, fn, args in (("gradient step", learn, (state.train, state.buffer, key)),
+                           ("rollout", collect, (state,))):
+        compiled = fn.lower(*args).compile()
+        xla_flops, nbytes = cost(compiled)
+        flops = matmul_flops(fn, *args)
+        seconds = timed(lambda fn=compiled, args=args: fn(*args), reps)
+        out.append({"algo": algo, "program": name, "flops": flops, "xla_flops": xla_flops, "bytes": nbytes,
+                    "seconds": seconds})
+    return out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--algos", nargs="+", default=["vdn", "qmix", "dec_adqn"])
+    ap.add_argument("--map", default="3m")
+    ap.add_argument("--hidden", type=int, default=64)
+    ap.add_argument("--reps", type=int, default=10)
+    ap.add_argument("--out", type=Path, default=None)
+    args = ap.parse_args(argv)
+    import jax
+
+    peak = matmul_peak()
+    rows = [r for a in args.algos for r in programs(a, args.map, args.hidden, args.reps)]
+    peak_after = matmul_peak()
+    lines = [f"Machine: {jax.devices()[0].device_kind} ({jax.default_backend()}), dense float32 matmul peak "
+             f"{peak / 1e9:.1f} GFLOP/s before and {peak_after / 1e9:.1f} after the programs (2048^3, median).", "",
+             f"SMAX {args.map}, hidden {args.hidden}, the authors' settings (batch 32 x 128 steps, 12 envs x 128 "
+             "steps); XLA cost analysis of the compiled programs, median wall time of warm calls.", "",
+             "GFLOP: the matmul and convolution FLOPs of the program's jaxpr, scan bodies times their "
+             "length (what the matmul peak bounds); XLA GFLOP and MB: XLA's cost analysis, which counts a loop "
+             "body once (so a 128-step GRU as one step).", "",
+             "| algorithm | program | GFLOP | XLA GFLOP | XLA MB accessed | time (ms) | GFLOP/s | of peak |",
+             "|---|---|---|---|---|---|---|---|"]
+    best = max(peak, peak_after)
+    for r in rows:
+        rate = r["flops"] / r["seconds"]
+        lines.append(f"| {r['algo']} | {r['program']} | {r['flops'] / 1e9:.3f} | {r['xla_flops'] / 1e9:.3f} | "
+                     f"{r['bytes'] / 1e6:.1f} | {r['seconds'] * 1e3:.1f} | {rate / 1e9:.2f} | "
+                     f"{100 * rate / best:.1f}% |")
+    text = "\n".join(lines)
+    print(text)
+    if args.out:
+        args.out.write_text(f"Made by `python benchmarks/roofline.py {' '.join(argv or sys.argv[1:])}`.\n\n{text}\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
