@@ -3,9 +3,10 @@
 The run's config.yaml and newest learner checkpoint (as `decadqn eval` reads them) give the
 environment and the agents; one episode at a time is played greedily, one env step per frame,
 on the host. SMAX frames draw every unit at its position (allies blue, enemies red, the disc's
-area its health, a dead unit a cross) with the step's reward and the outcome; the exact
+area its health, a dead unit a cross) with the step's reward and the outcome; OvercookedV1
+and V2 frames are jaxmarl's own visualizers' (the grid, agents, pots and items); the exact
 problems and the matrix games (no picture to draw) get a text trace of each step's joint
-action and reward. OvercookedV1/V2 are not drawn yet (the command says so).
+action and reward.
 """
 from __future__ import annotations
 
@@ -14,7 +15,7 @@ import io
 from pathlib import Path
 import sys
 
-DRAWN = ("smax",)
+DRAWN = ("smax", "overcooked_v2", "overcooked")
 TRACED = ("dpomdp", "matrix_game")
 
 
@@ -102,6 +103,51 @@ def smax_gif(episodes, cfg, path: Path, fps: int = 6) -> int:
     return len(images)
 
 
+def overcooked_gif(episodes, cfg, path: Path, fps: int = 6) -> int:
+    """jaxmarl's visualizers draw each frame: OvercookedV2Visualizer's state renderer, or v1's
+    grid renderer on the maze map without the fixed padding of its agent_view_size 5."""
+    import jax
+    import numpy as np
+    from PIL import Image
+
+    from decadqn_core.envs._jaxmarl_common import import_jaxmarl
+
+    import_jaxmarl()
+    if cfg.env.name == "overcooked_v2":
+        from jaxmarl.viz.overcooked_v2_visualizer import OvercookedV2Visualizer
+
+        viz = OvercookedV2Visualizer()
+        draw = lambda st: np.asarray(viz._render_state(st))  # noqa: E731
+    else:
+        from jaxmarl.viz.overcooked_visualizer import TILE_PIXELS, OvercookedVisualizer
+
+        pad = 5 - 2  # jaxmarl v1 pads the maze by its hard-coded agent_view_size 5
+
+        def draw(st):
+            grid = np.asarray(st.maze_map[pad:-pad, pad:-pad, :])
+            return OvercookedVisualizer._render_grid(grid, tile_size=TILE_PIXELS, highlight_mask=None,
+                                                     agent_dir_idx=st.agent_dir_idx, agent_inv=st.agent_inv)
+
+    from PIL import ImageDraw
+
+    images = []
+    for e, frames in enumerate(episodes):
+        total = 0.0
+        for t, (st, _action, reward, _won, done) in enumerate(frames):
+            total += reward
+            one = jax.tree_util.tree_map(lambda x: x[0], st)
+            grid = Image.fromarray(np.asarray(draw(one), dtype=np.uint8))
+            # A caption band: which step of which episode, and the return so far (it also keeps
+            # frames of a standing-still policy apart, which a GIF writer would merge).
+            frame = Image.new("RGB", (max(grid.width, 160), grid.height + 14), "white")
+            frame.paste(grid, (0, 14))
+            ImageDraw.Draw(frame).text((2, 1), f"ep {e} step {t} return {total:g}{' (end)' if done else ''}",
+                                       fill="black")
+            images.append(frame.convert("P", palette=Image.ADAPTIVE))
+    images[0].save(path, save_all=True, append_images=images[1:], duration=int(1000 / fps), loop=0)
+    return len(images)
+
+
 def trace(episodes, cfg) -> str:
     lines = []
     for e, frames in enumerate(episodes):
@@ -132,13 +178,13 @@ def main(argv=None) -> int:
         return 2
     name = cfg.env.name
     if name not in DRAWN + TRACED:
-        print(f"decadqn render: env.name {name!r} is not drawn yet (SMAX is; dpomdp and matrix games get a "
-              "text trace)", file=sys.stderr)
+        print(f"decadqn render: env.name {name!r} is not drawn yet (SMAX and Overcooked are; dpomdp and matrix "
+              "games get a text trace)", file=sys.stderr)
         return 2
     out = args.out or args.run_dir / "render" / ("episodes.gif" if name in DRAWN else "episodes.txt")
     out.parent.mkdir(parents=True, exist_ok=True)
     if name in DRAWN:
-        n = smax_gif(episodes, cfg, out)
+        n = (smax_gif if name == "smax" else overcooked_gif)(episodes, cfg, out)
         print(f"gif: {out} ({n} frames, {out.stat().st_size} bytes, {args.episodes} episode(s))")
     else:
         out.write_text(trace(episodes, cfg))

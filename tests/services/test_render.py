@@ -41,6 +41,16 @@ def test_a_smax_run_renders_as_a_gif_of_its_episodes(tmp_path, capsys):
     assert frames == sum(len(e) for e in episodes) and all(2 <= len(e) <= 13 for e in episodes)
 
 
+@pytest.mark.slow  # compiles an OvercookedV2 step and jaxmarl's renderer
+def test_an_overcooked_v2_run_renders_with_jaxmarls_visualizer(tmp_path, capsys):
+    path = saved(tmp_path, "overcooked_v2_cramped_room.yaml", "network.hidden=8", "env.max_steps=6")
+    assert render_cli.main([str(path)]) == 0
+    with Image.open(path / "render" / "episodes.gif") as im:
+        assert im.n_frames == 7  # the reset and six steps
+        assert len({tuple(p) for p in np.asarray(im.convert("RGB")).reshape(-1, 3)[::31]}) > 3
+    assert "(7 frames" in capsys.readouterr().out
+
+
 @pytest.mark.slow  # compiles the climbing game's step
 def test_a_matrix_game_run_renders_as_a_text_trace_with_its_payoff(tmp_path, capsys):
     path = saved(tmp_path, "matrix_climb.yaml")
