@@ -234,7 +234,7 @@ class FusedTrainer:
         return chunk
 
     def train(self, run=None, progress: bool | None = None, on_row=None, on_chunk=None, on_stall=None,
-              on_beat=None):
+              on_beat=None, resume=None):
         """Run to total_timesteps; log a curve row every log_interval and test every test_interval.
 
         `on_row` sees every train and test row as it is written (the services export them as
@@ -249,15 +249,30 @@ class FusedTrainer:
         long, it writes every thread's stack to each run directory's stall.txt and to stderr,
         calls `on_stall(report)` and exits the process (decadqn_core/watchdog.py);
         `on_beat(unix_s)` sees every sign of progress.
+
+        `resume`: (state, next_test) that an earlier session left (`resume_point`), to carry on
+        where it stopped: the same iterations, keys and tests as an unbroken run.
         """
         runs = list(run) if isinstance(run, (list, tuple)) else [run]
         reports = [r.path / "stall.txt" for r in runs if r is not None and hasattr(r, "path")]
         watchdog = Watchdog(self.cfg.train.watchdog_s, f"fused run ({self.num_seeds} seed(s))", reports=reports,
                             on_stall=on_stall, on_beat=on_beat)
         with watchdog:
-            return self._train(run, progress, on_row, on_chunk, watchdog.beat)
+            return self._train(run, progress, on_row, on_chunk, watchdog.beat, resume)
 
-    def _train(self, run, progress, on_row, on_chunk, beat):
+    def request_stop(self) -> None:
+        """Stop after the chunk in flight (Ctrl-C, SIGTERM): the state then is whole (a chunk
+        donates its input, so a state caught mid-chunk is gone) and resume_point() has it."""
+        self._stop_requested = True
+
+    def resume_point(self) -> tuple | None:
+        """(the state after the last finished chunk, the env step of the next test): what an
+        interrupted run saves so that `train(resume=...)` continues it exactly."""
+        if getattr(self, "_latest", None) is None:
+            return None
+        return self._latest, self._next_test
+
+    def _train(self, run, progress, on_row, on_chunk, beat, resume=None):
         S_ = self.num_seeds
         runs = list(run) if isinstance(run, (list, tuple)) else [run]
         hooks = list(on_row) if isinstance(on_row, (list, tuple)) else [on_row]
@@ -268,7 +283,8 @@ class FusedTrainer:
         progress = cfg.run.progress_bar if progress is None else progress
         chunk_iters = max(1, min(t.log_interval // self.steps_per_iteration, self.total_iterations))
         beat("initialising (compiles the init program)")
-        state = self.init()
+        state, next_test = (self.init(), 0) if resume is None else resume
+        self._latest, self._next_test = None, next_test
         beat("first chunk (compiles the training program)")
         bar = progress_bar(self.total_iterations * self.steps_per_iteration, progress)
         rows, tests = [[] for _ in range(S_)], [[] for _ in range(S_)]
@@ -285,14 +301,16 @@ class FusedTrainer:
                 emit(i, row, tests)
             beat(f"test at {self._env_step(state)} env steps")
 
-        next_test = 0
         t_start = time.perf_counter()
-        done_iters = 0
-        last_row_time, last_row_steps = t_start, 0
+        done_iters = int(first_seed(state.iteration))
+        last_row_time, last_row_steps = t_start, self._env_step(state)
+        start_steps = last_row_steps
+        self._stop_requested = stopped = False
         while done_iters < self.total_iterations:
             if t.test_interval > 0 and self._env_step(state) >= next_test:
                 test()
                 next_test += t.test_interval
+                self._next_test = next_test
             # The last chunk runs only what is left, so the run stops at total_timesteps (whole
             # log chunks overshot it: 48,000 env steps for 40,000); a program of its own,
             # compiled only when total_timesteps is not a multiple of log_interval.
@@ -302,6 +320,7 @@ class FusedTrainer:
             m = jax.device_get(metrics)
             host = jax.device_get((state.env_step, state.train.grad_steps))
             beat(f"chunk {done_iters}/{self.total_iterations} iterations done")
+            self._latest, self._next_test = state, next_test
             now = time.perf_counter()
             steps = self._env_step(state)
             sps = (steps - last_row_steps) / max(now - last_row_time, 1e-9)
@@ -319,12 +338,15 @@ class FusedTrainer:
                 if tests[0]:
                     post["test"] = round(tests[0][-1]["test_return"], 2)
                 bar.set_postfix({k: v for k, v in post.items() if v is not None})
-        if t.test_interval > 0:
+            if self._stop_requested and done_iters < self.total_iterations:
+                stopped = True
+                break
+        if t.test_interval > 0 and not stopped:
             test()
         if bar is not None:
             bar.close()
         elapsed = time.perf_counter() - t_start
-        baselines = self.random_baselines(state) if t.test_interval > 0 else [{}] * S_
+        baselines = self.random_baselines(state) if t.test_interval > 0 and not stopped else [{}] * S_
         host = jax.device_get((state.env_step, state.train.grad_steps))
         out = []
         for i in range(S_):
@@ -333,8 +355,9 @@ class FusedTrainer:
             summary = {
                 "env_steps": env_i, "grad_steps": grad_i, "wall_s": elapsed,
                 # Each seed's own rate; the program's is num_seeds times as many.
-                "env_steps_per_s": env_i / elapsed,
+                "env_steps_per_s": (env_i - start_steps) / elapsed,
                 **final_test_summary(last, baselines[i], t.test_eps),
+                "interrupted": stopped, "completed": not stopped,
             }
             if S_ > 1:
                 summary.update(num_seeds_vmapped=S_, seed_index=i)

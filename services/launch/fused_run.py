@@ -9,7 +9,7 @@ from decadqn_core import config as C
 from decadqn_core.curves import RunDir
 
 
-def train(cfg: C.Config, run, *, run_label: str | None = None, progress: bool | None = None):
+def train(cfg: C.Config, run, *, run_label: str | None = None, progress: bool | None = None, resume=None):
     """Train cfg into `run`, exporting its curve rows as metrics (services.metrics of cfg) and
     to the loggers of cfg.logging, with the run's provenance.json.
 
@@ -36,12 +36,18 @@ def train(cfg: C.Config, run, *, run_label: str | None = None, progress: bool | 
             r.begin(cfg_i, "fused")
         live = [s for s in served_all if s is not None]
         trainer = FusedTrainer(cfg)
-        out = trainer.train(runs if seeds > 1 else runs[0], progress=progress,
-                                      on_row=hooks if seeds > 1 else hooks[0],
-                                      on_stall=lambda _: [s.set_stalled() for s in live],
-                                      on_beat=lambda t: [s.set_progress_time(t) for s in live])
+        if resume is not None:
+            resume = _load_resume(trainer, runs[0])
+        with _stop_on_signals(trainer):
+            out = trainer.train(runs if seeds > 1 else runs[0], progress=progress,
+                                on_row=hooks if seeds > 1 else hooks[0],
+                                on_stall=lambda _: [s.set_stalled() for s in live],
+                                on_beat=lambda t: [s.set_progress_time(t) for s in live], resume=resume)
         for i, r in enumerate(runs):
             save_final(trainer, i, r)
+        if not (out[0] if seeds > 1 else out)["summary"]["completed"]:
+            for r in runs:
+                save_resume(trainer, r)
     finally:
         for served in served_all:
             if served is not None:
@@ -49,6 +55,73 @@ def train(cfg: C.Config, run, *, run_label: str | None = None, progress: bool | 
         for r in runs:
             r.end()
     return [o["summary"] for o in out] if seeds > 1 else out["summary"]
+
+
+RESUME_DIR = ("checkpoints", "fused")
+
+
+class _stop_on_signals:
+    """Ctrl-C or SIGTERM asks the trainer to stop after its chunk (a state caught mid-chunk
+    is gone: the chunk donates it); a second one stops at once."""
+
+    def __init__(self, trainer):
+        self.trainer = trainer
+
+    def __enter__(self):
+        import signal
+        import threading
+
+        self.saved = {}
+        if threading.current_thread() is not threading.main_thread():
+            return self  # a sweep task in a worker thread: its process owns the signals
+
+        def handler(signum, frame):
+            if getattr(self.trainer, "_stop_requested", False):
+                raise KeyboardInterrupt
+            print(f"\n{signal.Signals(signum).name}: stopping after this chunk to save the run "
+                  "(again to stop at once)", flush=True)
+            self.trainer.request_stop()
+
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            self.saved[sig] = signal.signal(sig, handler)
+        return self
+
+    def __exit__(self, *exc):
+        import signal
+
+        for sig, old in self.saved.items():
+            signal.signal(sig, old)
+
+
+def save_resume(trainer, run: RunDir):
+    """Everything a stopped single-seed fused run needs to go on exactly as if unbroken: the
+    whole fused state (networks, optimizer, replay buffer, envs, keys) and the next test's
+    env step, in the learner checkpoint format (checksummed, atomic)."""
+    import jax
+
+    from services.roles import checkpoint as ckpt
+
+    state, next_test = trainer.resume_point()
+    if trainer.num_seeds > 1:
+        return None  # vmapped seeds: their parameters are saved, not a resumable state (docs)
+    counters = {"iteration": int(state.iteration), "env_steps": int(state.env_step),
+                "grad_steps": int(state.train.grad_steps), "next_test": int(next_test)}
+    path = ckpt.save(run.path.joinpath(*RESUME_DIR), jax.device_get(state), state.key, counters,
+                     (run.path / "config.yaml").read_text(), keep=1)
+    print(f"resume state: {path}", flush=True)
+    return path
+
+
+def _load_resume(trainer, run: RunDir):
+    from services.roles import checkpoint as ckpt
+
+    found = ckpt.load_latest(run.path.joinpath(*RESUME_DIR), trainer.init())
+    if found is None:
+        raise FileNotFoundError(f"{run.path}: no resume state in {'/'.join(RESUME_DIR)}/ (a fused run saves one "
+                                "when it is stopped before its end)")
+    state, _, counters, _, path = found
+    print(f"resuming from {path} ({counters['env_steps']} env steps)", flush=True)
+    return state, counters["next_test"]
 
 
 def save_final(trainer, i: int, run: RunDir):
@@ -91,9 +164,9 @@ def _exporting(served):
     return on_row
 
 
-def run_fused(cfg: C.Config) -> int:
+def run_fused(cfg: C.Config, resume_dir=None) -> int:
     """What `decadqn train --mode fused` does: a new run directory (one per seed of a vmapped
-    run), training, a short report."""
+    run), training, a short report; resume_dir: carry on a stopped one."""
     import sys
 
     from decadqn_core.fused import seed_config
@@ -106,10 +179,21 @@ def run_fused(cfg: C.Config) -> int:
         print(f"decadqn train: {exc}", file=sys.stderr)
         return 2
     seeds = cfg.train.num_seeds
-    runs = [RunDir.create(seed_config(cfg, i) if seeds > 1 else cfg, "fused") for i in range(seeds)]
+    if resume_dir is not None:
+        if seeds > 1:
+            print("decadqn train: --resume: a vmapped fused run (train.num_seeds > 1) saves each seed's parameters, "
+                  "not a resumable state; rerun it, or run the seeds as separate runs", file=sys.stderr)
+            return 2
+        runs = [RunDir(resume_dir)]
+    else:
+        runs = [RunDir.create(seed_config(cfg, i) if seeds > 1 else cfg, "fused") for i in range(seeds)]
     for run in runs:
         print(f"run directory: {run.path}", flush=True)
-    summaries = train(cfg, runs if seeds > 1 else runs[0])
+    try:
+        summaries = train(cfg, runs if seeds > 1 else runs[0], resume=resume_dir)
+    except FileNotFoundError as exc:
+        print(f"decadqn train: {exc}", file=sys.stderr)
+        return 2
     for run, s in zip(runs, summaries if seeds > 1 else [summaries]):
         seed = f"seed {cfg.train.seed + s.get('seed_index', 0)}: " if seeds > 1 else ""
         print(f"{seed}done: {s['env_steps']} env steps, {s['grad_steps']} gradient steps in {s['wall_s']:.0f} s "
@@ -118,7 +202,10 @@ def run_fused(cfg: C.Config) -> int:
             print(line)
         print(f"curve: {run.curves}")
         print(f"summary: {run.path / 'summary.json'}")
-    return 0
+        if not s.get("completed", True):
+            print(f"interrupted: resume with: decadqn train --resume {run.path}")
+    first = summaries[0] if seeds > 1 else summaries
+    return 0 if first.get("completed", True) else 130
 
 
 def train_into(cfg: C.Config, path, *, run_label: str | None = None, progress: bool | None = False):

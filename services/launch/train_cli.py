@@ -23,7 +23,8 @@ def parse(argv: list[str]) -> argparse.Namespace:
     ap = argparse.ArgumentParser(prog="decadqn train")
     ap.add_argument("--mode", default=None, help=f"one of {list(MODES)} (default fused; on --resume, the run's)")
     ap.add_argument("--config", help="a YAML path or a preset name (e.g. smoke/overcooked_v2_cramped_room)")
-    ap.add_argument("--resume", metavar="RUN_DIR", help="continue a stopped or crashed local/cluster run")
+    ap.add_argument("--resume", metavar="RUN_DIR", help="continue a stopped run (fused: one stopped by Ctrl-C or "
+                    "SIGTERM; local/cluster: also one that crashed)")
     ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                     help="override a config value, e.g. --set train.lr=1e-3 (repeatable)")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -62,9 +63,12 @@ def main(argv: list[str]) -> int:
             run_dir = Path(args.resume)
             if not (run_dir / "config.yaml").exists():
                 return _fail(f"--resume {run_dir}: no config.yaml there; not a run directory")
-            mode = args.mode or read_run_file(run_dir)["mode"]
-            if mode == "fused":
-                return _fail("--resume: fused runs keep no checkpoints; resume works for local and cluster runs")
+            try:
+                mode = args.mode or read_run_file(run_dir)["mode"]
+            except C.ConfigError:
+                if not (run_dir / "checkpoints" / "fused").is_dir():
+                    raise
+                mode = "fused"  # a stopped fused run: its resume state, no distributed run file
             cfg = C.load(run_dir / "config.yaml", args.overrides)
         else:
             run_dir = None
@@ -91,7 +95,7 @@ def main(argv: list[str]) -> int:
             return _fail("--hold-at-env-steps holds the actors of a local or cluster run; fused mode has none")
         from services.launch.fused_run import run_fused
 
-        return run_fused(cfg)
+        return run_fused(cfg, run_dir)
     return run_distributed(cfg, mode, run_dir, args.hold_at_env_steps)
 
 

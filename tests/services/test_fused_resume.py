@@ -1,0 +1,105 @@
+"""A fused run stopped between two chunks and resumed goes on exactly as an unbroken one: the
+same curve rows (losses, returns, tests), the same final parameters."""
+import json
+import os
+from pathlib import Path
+import signal
+import subprocess
+import sys
+
+import jax
+import numpy as np
+import pytest
+
+from decadqn_core import config as C
+from decadqn_core.curves import RunDir
+from decadqn_core.presets import CONFIG_DIR
+from services.launch import fused_run
+from services.roles import checkpoint as ckpt
+
+REPO = Path(__file__).resolve().parents[2]
+OVERRIDES = ["train.total_timesteps=4096", "train.test_interval=1024", "train.log_interval=512",
+             "run.progress_bar=false", "train.seed=2"]
+NUMERIC = ("loss", "loss_u", "train_return", "q_mean", "grad_norm", "eps", "test_return", "test_win_rate")
+
+
+def rows(path):
+    return [json.loads(line) for line in (path / "curves.jsonl").read_text().splitlines()]
+
+
+def same_rows(got, want):
+    assert [(r["kind"], r["env_steps"], r["grad_steps"]) for r in got] == \
+        [(r["kind"], r["env_steps"], r["grad_steps"]) for r in want]
+    for g, w in zip(got, want):
+        for k in NUMERIC:
+            if k in w:
+                np.testing.assert_allclose(g[k], w[k], rtol=1e-5, atol=1e-6, err_msg=f"{k} at {w['env_steps']}")
+
+
+@pytest.mark.slow  # two training runs
+def test_a_stopped_and_resumed_fused_run_equals_an_unbroken_one(tmp_path, monkeypatch):
+    cfg = C.load(CONFIG_DIR / "smoke" / "matrix_climb.yaml", OVERRIDES)
+    whole = RunDir(tmp_path / "whole")
+    whole.write_config(cfg)
+    fused_run.train(cfg, whole)
+
+    broken = RunDir(tmp_path / "broken")
+    broken.write_config(cfg)
+    from decadqn_core.fused import FusedTrainer
+    chunks = []
+    real_train = FusedTrainer.train
+
+    def stop_after_three(self, *a, **k):  # the stop a Ctrl-C asks for, after the third chunk
+        def on_chunk(state):
+            chunks.append(1)
+            if len(chunks) == 3:
+                self.request_stop()
+        return real_train(self, *a, on_chunk=on_chunk, **k)
+
+    monkeypatch.setattr(FusedTrainer, "train", stop_after_three)
+    first = fused_run.train(cfg, broken)
+    monkeypatch.setattr(FusedTrainer, "train", real_train)
+    assert first["interrupted"] and not first["completed"] and first["env_steps"] == 3 * 512
+    assert ckpt.list_checkpoints(broken.path / "checkpoints" / "fused")
+    second = fused_run.train(cfg, broken, resume=broken.path)
+    assert second["completed"] and second["env_steps"] == 4096
+    same_rows(rows(broken.path), rows(whole.path))
+    # The final parameters, bit for bit.
+    template = FusedTrainer(cfg).learner.init(jax.random.PRNGKey(0))
+    a = ckpt.load_latest(whole.path / "checkpoints" / "learner", template)[0]
+    b = ckpt.load_latest(broken.path / "checkpoints" / "learner", template)[0]
+    assert ckpt.digest(a.params) == ckpt.digest(b.params)
+
+
+@pytest.mark.subprocess  # the CLI, stopped by a real SIGINT, then --resume
+def test_ctrl_c_of_a_fused_run_saves_it_and_train_resume_finishes_it(tmp_path):
+    env = dict(os.environ, JAX_PLATFORMS="cpu", PYTHONPATH=str(REPO))
+    cmd = [sys.executable, "-m", "services.cli", "train", "--mode", "fused", "--config",
+           str(CONFIG_DIR / "smoke" / "matrix_climb.yaml"), "--set", "train.total_timesteps=204800",
+           "--set", "train.log_interval=512", "--set", f"run.run_dir={tmp_path}", "--set", "run.progress_bar=false"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env, cwd=REPO)
+    out = []
+    for line in proc.stdout:  # held: the signal goes only once training is under way
+        out.append(line)
+        if line.startswith("metrics:") or '"kind"' in line or len(out) > 200:
+            break
+    run_dir = next(Path(line.split()[-1]) for line in out if line.startswith("run directory:"))
+    import time
+    deadline = time.monotonic() + 300
+    while not (run_dir / "curves.jsonl").exists() and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert (run_dir / "curves.jsonl").exists(), "".join(out)
+    proc.send_signal(signal.SIGINT)
+    rest, _ = proc.communicate(timeout=300)
+    text = "".join(out) + rest
+    assert proc.returncode == 130, text[-3000:]
+    assert "resume with: decadqn train --resume" in text and "Traceback" not in text, text[-3000:]
+    steps = json.loads((run_dir / "summary.json").read_text())["env_steps"]
+    assert 0 < steps < 204800
+    done = subprocess.run([sys.executable, "-m", "services.cli", "train", "--resume", str(run_dir), "--set",
+                           "train.total_timesteps=204800"], capture_output=True, text=True, env=env, cwd=REPO,
+                          timeout=600)
+    assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
+    assert json.loads((run_dir / "summary.json").read_text())["env_steps"] == 204800
+    kinds = [(r["kind"], r["env_steps"]) for r in rows(run_dir)]
+    assert len(kinds) == len(set(kinds))  # no row twice: the resumed session carried on, not over
