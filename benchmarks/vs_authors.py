@@ -76,32 +76,35 @@ def test_every_updates(steps: int, fraction: float) -> int:
 
 
 def run_authors(script: Path, smax_map: str, args, workdir: Path) -> dict:
-    log = workdir / "authors_metrics.jsonl"
-    log.unlink(missing_ok=True)
-    cmd = [sys.executable, "-c", RECORDER, str(script), "+alg=ql_rnn_smax", f"alg.MAP_NAME={smax_map}",
-           f"alg.HIDDEN_SIZE={args.hidden}", f"alg.TOTAL_TIMESTEPS={args.steps}",
-           f"alg.TEST_INTERVAL={args.test_fraction}", "alg.TEST_DURING_TRAINING=True", f"NUM_SEEDS={args.seeds}",
-           f"SEED={args.seed}", "WANDB_MODE=offline", "WANDB_LOG_ALL_SEEDS=True", "SAVE_PATH=null",
-           f"hydra.run.dir={workdir / 'hydra'}"]
-    env = dict(os.environ, JAX_PLATFORMS="cpu", VS_AUTHORS_LOG=str(log), WANDB_SILENT="true")
-    wall = _run(cmd, script.parent, env, workdir / "authors.log")
+    """One process per seed (NUM_SEEDS=1, SEED=seed+k): with NUM_SEEDS > 1 their script's
+    vmapped init runs flax's orthogonal initializer as a batched LAPACK QR, which on this
+    2-core machine sat at 0% CPU in its first jitted call (50 min, killed) as ours did before
+    decadqn_core/networks/init.py. Their SEED=k is our train.seed=k: both seed a PRNGKey."""
+    wall, seeds = 0.0, []
     every = test_every_updates(args.steps, args.test_fraction)
-    seeds: dict[int, dict] = {}
-    for line in log.read_text().splitlines():
-        row = json.loads(line)
-        tagged = [k for k in row if k.startswith("rng") and k.endswith("/update_steps")]
-        if not tagged:
-            continue
-        seed = int(tagged[0][3:].split("/")[0])
-        updates = int(row[tagged[0]])
-        pre = f"rng{seed}/"
-        if updates % every != 0 or f"{pre}test_returned_won_episode" not in row:
-            continue
-        s = seeds.setdefault(seed, {"env_steps": [], "test_win_rate": [], "test_return": []})
-        s["env_steps"].append(int(row[f"{pre}env_step"]))
-        s["test_win_rate"].append(row[f"{pre}test_returned_won_episode"])
-        s["test_return"].append(row[f"{pre}test_returned_episode_returns"])
-    return {"wall_s": wall, "seeds": [seeds[k] for k in sorted(seeds)]}
+    for k in range(args.seeds):
+        log = workdir / f"authors_metrics{k}.jsonl"
+        log.unlink(missing_ok=True)
+        cmd = [sys.executable, "-c", RECORDER, str(script), "+alg=ql_rnn_smax", f"alg.MAP_NAME={smax_map}",
+               f"alg.HIDDEN_SIZE={args.hidden}", f"alg.TOTAL_TIMESTEPS={args.steps}",
+               f"alg.TEST_INTERVAL={args.test_fraction}", "alg.TEST_DURING_TRAINING=True", "NUM_SEEDS=1",
+               f"SEED={args.seed + k}", "WANDB_MODE=offline", "WANDB_LOG_ALL_SEEDS=True", "SAVE_PATH=null",
+               f"hydra.run.dir={workdir / f'hydra{k}'}"]
+        env = dict(os.environ, JAX_PLATFORMS="cpu", VS_AUTHORS_LOG=str(log), WANDB_SILENT="true")
+        wall += _run(cmd, script.parent, env, workdir / f"authors{k}.log")
+        s = {"env_steps": [], "test_win_rate": [], "test_return": []}
+        for line in log.read_text().splitlines():
+            row = json.loads(line)
+            # Their callback also writes every key under rng<first word of the seed's key>/.
+            if row.get("update_steps") is None or int(row["update_steps"]) % every != 0:
+                continue
+            if "test_returned_won_episode" not in row:
+                continue
+            s["env_steps"].append(int(row["env_step"]))
+            s["test_win_rate"].append(row["test_returned_won_episode"])
+            s["test_return"].append(row["test_returned_episode_returns"])
+        seeds.append(s)
+    return {"wall_s": wall, "seeds": seeds}
 
 
 def run_ours(side: str, smax_map: str, args, workdir: Path) -> dict:
