@@ -153,16 +153,24 @@ def test_failing_checkpoints_are_said_in_seconds_and_a_stop_without_its_final_on
                         what="Info's checkpoint_error", show=server.tail)
         assert time.monotonic() - broke < 10  # seconds, not the writers' timeout
         assert "FileExistsError" in info.checkpoint_error and info.checkpoint_failures >= 1
-        # A writer held back on durability says why within its (here short) timeout.
-        writer = client.writer(max_unconfirmed_bytes=1, timeout=3.0)
+        # A writer held back on durability learns why in seconds, not at its timeout.
+        import threading
+
+        writer = client.writer(max_unconfirmed_bytes=1, timeout=120.0)
         writer.append_batch(batch_of(range(8, 10), SMALL))
         writer.flush()  # acknowledged, and (checkpoints failing) never durable: the next one waits
-        with pytest.raises(TimeoutError, match="its checkpoints fail: FileExistsError"):
-            writer.append_batch(batch_of(range(10, 12), SMALL))
-        assert writer.checkpoint_error.startswith("FileExistsError")
-        table_dir.unlink()  # the disk is fixed: the next checkpoint succeeds and the error clears
+        held = threading.Thread(target=writer.append_batch, args=(batch_of(range(10, 12), SMALL),), daemon=True)
+        held.start()
+        waited = time.monotonic()
+        wait_for(lambda: writer.checkpoint_error, timeout=30, what="the writer to hear the checkpoint error",
+                 show=server.tail)
+        assert writer.checkpoint_error.startswith("FileExistsError") and time.monotonic() - waited < 10
+        assert held.is_alive()  # still held back: nothing it sent is durable
+        table_dir.unlink()  # the disk is fixed: the next checkpoint succeeds, the error clears, it goes on
         wait_for(lambda: not client.info().checkpoint_error, timeout=30, what="the error to clear",
                  show=server.tail)
+        held.join(60)
+        assert not held.is_alive()
         writer.close()
         client.insert(batch_of(range(20, 22), SMALL))
         shutil.rmtree(table_dir)
