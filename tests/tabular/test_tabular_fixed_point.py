@@ -67,8 +67,10 @@ CLIMB = [[11, -30, 0], [-30, 7, 6], [0, 0, 5]]
 
 
 def climb_run(eps_floor, seed):
+    # Steps of 1/n^0.7: a one-step game's rarely taken actions forget the early policy's
+    # targets too slowly at the default 0.85 (Dec-Tiger's choice) to converge within the cap.
     s = TabularSettings(episodes_per_iter=64, updates_per_iter=256, eps_decay_episodes=5000, eps_floor=eps_floor,
-                        snapshot_every=5, stable=4, tol=0.01, max_episodes=400_000, seed=seed)
+                        snapshot_every=5, stable=4, tol=0.01, max_episodes=400_000, seed=seed, lr_power=0.7)
     return s, TabularLearner(matrix_game(CLIMB), 1, s).run()
 
 
