@@ -177,6 +177,9 @@ class TrainConfig:
     # learner's update or wait, an actor's rollout) dumps its stacks and exits 70
     # (decadqn_core/watchdog.py); 0 disables. Covers the first chunk's compile: minutes.
     watchdog_s: float = 900.0
+    # Fused runs: also save the learner state (checkpoints/learner/) every this many env steps
+    # (0: at the end and at a stop only); the newest two are kept.
+    save_interval: int = 0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -333,6 +336,8 @@ def validate(cfg: Config) -> Config:
     for key in ("critic_width", "critic_state_embed", "critic_action_embed", "mixer_layers", "mixer_hidden"):
         if getattr(n, key) < 0:
             raise ConfigError(f"network.{key}: must be >= 0, got {getattr(n, key)}")
+    if t.save_interval < 0:
+        raise ConfigError(f"train.save_interval: must be >= 0 env steps (0: at the end only), got {t.save_interval}")
     if t.watchdog_s < 0:
         raise ConfigError(f"train.watchdog_s: must be >= 0 (0 disables the stall watchdog), got {t.watchdog_s}")
     if t.num_seeds < 1:

@@ -18,6 +18,8 @@ def train(cfg: C.Config, run, *, run_label: str | None = None, progress: bool | 
     the S seeds' run directories (each written as the run of its seed alone, with its own
     metrics endpoint) and the list of their summaries is returned.
     """
+    import jax
+
     from decadqn_core.fused import FusedTrainer, seed_config
     from services.observe import metrics as M
 
@@ -38,8 +40,18 @@ def train(cfg: C.Config, run, *, run_label: str | None = None, progress: bool | 
         trainer = FusedTrainer(cfg)
         if resume is not None:
             resume = _load_resume(trainer, runs[0])
+        every = cfg.train.save_interval
+        saved_at = [0]
+
+        def on_chunk(state):
+            steps = int(jax.device_get(state.env_step).reshape(-1)[0])
+            if every and steps - saved_at[0] >= every:
+                trainer.final_state, saved_at[0] = state, steps
+                for i, r in enumerate(runs):
+                    save_final(trainer, i, r)
+
         with _stop_on_signals(trainer):
-            out = trainer.train(runs if seeds > 1 else runs[0], progress=progress,
+            out = trainer.train(runs if seeds > 1 else runs[0], progress=progress, on_chunk=on_chunk,
                                 on_row=hooks if seeds > 1 else hooks[0],
                                 on_stall=lambda _: [s.set_stalled() for s in live],
                                 on_beat=lambda t: [s.set_progress_time(t) for s in live], resume=resume)

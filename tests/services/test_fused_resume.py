@@ -49,12 +49,14 @@ def test_a_stopped_and_resumed_fused_run_equals_an_unbroken_one(tmp_path, monkey
     chunks = []
     real_train = FusedTrainer.train
 
-    def stop_after_three(self, *a, **k):  # the stop a Ctrl-C asks for, after the third chunk
-        def on_chunk(state):
+    def stop_after_three(self, *a, on_chunk=None, **k):  # the stop a Ctrl-C asks for, after the third chunk
+        def stopping(state):
+            if on_chunk is not None:
+                on_chunk(state)
             chunks.append(1)
             if len(chunks) == 3:
                 self.request_stop()
-        return real_train(self, *a, on_chunk=on_chunk, **k)
+        return real_train(self, *a, on_chunk=stopping, **k)
 
     monkeypatch.setattr(FusedTrainer, "train", stop_after_three)
     first = fused_run.train(cfg, broken)
@@ -69,6 +71,30 @@ def test_a_stopped_and_resumed_fused_run_equals_an_unbroken_one(tmp_path, monkey
     a = ckpt.load_latest(whole.path / "checkpoints" / "learner", template)[0]
     b = ckpt.load_latest(broken.path / "checkpoints" / "learner", template)[0]
     assert ckpt.digest(a.params) == ckpt.digest(b.params)
+
+
+@pytest.mark.slow  # a training run
+def test_save_interval_keeps_the_newest_learner_states_as_the_run_goes(tmp_path):
+    cfg = C.load(CONFIG_DIR / "smoke" / "matrix_climb.yaml", [*OVERRIDES, "train.save_interval=1024"])
+    run = RunDir(tmp_path / "run")
+    run.write_config(cfg)
+    seen = []
+    from decadqn_core.fused import FusedTrainer
+    real_train = FusedTrainer.train
+
+    def watching(self, *a, on_chunk=None, **k):
+        def look(state):
+            on_chunk(state)
+            seen.append([p.name for p in ckpt.list_checkpoints(run.path / "checkpoints" / "learner")])
+        return real_train(self, *a, on_chunk=look, **k)
+
+    import unittest.mock
+    with unittest.mock.patch.object(FusedTrainer, "train", watching):
+        summary = fused_run.train(cfg, run)
+    # Saved every 1024 env steps (two 512-step chunks) as it went, the newest two kept.
+    assert [len(x) for x in seen] == [0, 1, 1, 2, 2, 2, 2, 2]
+    final = ckpt.list_checkpoints(run.path / "checkpoints" / "learner")
+    assert final[-1].name == f"ckpt-{summary['grad_steps']:010d}.msgpack"
 
 
 @pytest.mark.subprocess  # the CLI, stopped by a real SIGINT, then --resume
