@@ -36,14 +36,21 @@ def count_params(cfg: C.Config) -> dict:
     spec = make_env(cfg.env).spec
     learner = build(cfg, spec)
     shapes = jax.eval_shape(learner.init, jax.random.PRNGKey(0))
-    agent = _top(shapes.params["agent"])
-    if not learner.model.agent.shared:
-        agent = {k: v // spec.num_agents for k, v in agent.items()}
+    return counts_of(shapes.params, cfg, spec.name, spec.num_agents)
+
+
+def counts_of(params: dict, cfg: C.Config, env: str, num_agents: int) -> dict:
+    """count_params' table from a run's parameters (or their shapes), without building anything:
+    what a run writes beside its checkpoint (param_counts.json) so that `decadqn report` need
+    not import JAX to count."""
+    agent = _top(params["agent"])
+    if not cfg.network.share_agent_params:
+        agent = {k: v // num_agents for k, v in agent.items()}
     agent["total"] = sum(agent.values())
-    critic = _top(shapes.params["critic"]) if shapes.params["critic"] else {}
+    critic = _top(params["critic"]) if params["critic"] else {}
     if critic:
         critic["total"] = sum(critic.values())
-    return {"env": spec.name, "algo": cfg.algo.name, "num_agents": spec.num_agents, "agent": agent, "critic": critic}
+    return {"env": env, "algo": cfg.algo.name, "num_agents": num_agents, "agent": agent, "critic": critic}
 
 
 def _fmt(n: int) -> str:

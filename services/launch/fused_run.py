@@ -149,6 +149,12 @@ def save_final(trainer, i: int, run: RunDir):
     counters = {"grad_steps": int(state.train.grad_steps), "env_steps": int(state.env_step)}
     path = ckpt.save(run.path / "checkpoints" / "learner", state.train, state.key, counters,
                      (run.path / "config.yaml").read_text())
+    import json
+
+    from decadqn_core.networks.param_table import counts_of
+
+    counts = counts_of(state.train.params, trainer.cfg, trainer.spec.name, trainer.spec.num_agents)
+    run.write_atomic("param_counts.json", json.dumps(counts, default=int))
     print(f"parameters: {path}", flush=True)
     return path
 

@@ -319,12 +319,21 @@ def robust(groups: dict, reps: int, seed: int, norm: dict[str, tuple[float, floa
 
 
 def param_counts(groups: dict) -> dict:
-    from decadqn_core import config as C
-    from decadqn_core.networks.param_table import count_params
-
+    """Per task and algorithm, the parameter table: from a run's param_counts.json (fused runs
+    write it beside their checkpoint), else by building the networks (which imports JAX: slow
+    to start, so only for runs without the file)."""
     out = {}
     for env, by_algo in groups.items():
-        out[env] = {algo: count_params(C.from_dict(runs[0].config)) for algo, runs in by_algo.items()}
+        out[env] = {}
+        for algo, runs in by_algo.items():
+            saved = next((r.path / "param_counts.json" for r in runs if (r.path / "param_counts.json").exists()), None)
+            if saved is not None:
+                out[env][algo] = json.loads(saved.read_text())
+                continue
+            from decadqn_core import config as C
+            from decadqn_core.networks.param_table import count_params
+
+            out[env][algo] = count_params(C.from_dict(runs[0].config))
     return out
 
 

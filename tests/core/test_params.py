@@ -110,3 +110,19 @@ def test_params_cli_rejects_unknown_preset_with_choices_before_importing_jax():
     imported = {line.split("|")[-1].strip() for line in out.stderr.splitlines() if line.startswith("import time:")}
     assert "decadqn_core.config" in imported
     assert not {m for m in imported if m.split(".")[0] in ("jax", "jaxlib", "flax", "jaxmarl")}
+
+
+@pytest.mark.parametrize("algo, shared", [("dec_adqn", True), ("qmix", False)])
+def test_the_counts_a_run_writes_from_its_parameters_equal_count_params(algo, shared):
+    import jax
+
+    from decadqn_core.envs import make_env
+    from decadqn_core.networks.param_table import counts_of
+    from decadqn_core.update import build
+
+    cfg = C.load(presets.resolve("smoke/smax_3m"),
+                 [f"algo.name={algo}", f"network.share_agent_params={str(shared).lower()}",
+                  f"network.agent_id={str(shared).lower()}", "network.hidden=8"])
+    spec = make_env(cfg.env).spec
+    params = build(cfg, spec).init(jax.random.PRNGKey(0)).params
+    assert counts_of(params, cfg, spec.name, spec.num_agents) == count_params(cfg)

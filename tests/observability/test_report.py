@@ -92,3 +92,21 @@ def test_report_fails_clearly_without_runs(tmp_path, capsys):
     assert cli(["report", str(tmp_path)]) == 1
     assert "no finished runs" in capsys.readouterr().err
     assert cli(["report", str(tmp_path / "missing")]) == 2
+
+
+def test_report_counts_parameters_from_the_runs_files_without_importing_jax(tmp_path):
+    import subprocess
+    import sys
+
+    from decadqn_core.networks.param_table import count_params
+
+    root = tmp_path / "sweep"
+    cfg = write_run(root / "climb" / "vdn" / "seed0", "smoke/matrix_climb", "vdn", 0, [(0, 0.0), (1000, 5.0)])
+    counts = count_params(cfg)
+    (root / "climb" / "vdn" / "seed0" / "param_counts.json").write_text(json.dumps(counts))
+    probe = ("import json, sys; from services.observe import report as R; "
+             f"r = R.report({str(root)!r}, reps=0); print(json.dumps(r['params'])); print('jax' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    params, jax_loaded = out.stdout.strip().splitlines()[-2:]
+    assert json.loads(params) == {"climb": {"vdn": counts}} and jax_loaded == "False"
