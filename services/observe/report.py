@@ -455,6 +455,14 @@ def markdown(res: dict, counts: dict, runs: list[Run], unfinished: list[Run], ro
         for algo, c in by_algo.items():
             critic = c["critic"].get("total", 0) if c["critic"] else 0
             lines.append(f"| {env} | {ALGO_NAMES.get(algo, algo)} | {c['agent']['total']:,} | {critic:,} |")
+    drawn = [r for r in sorted(runs, key=lambda r: (r.environment, r.algorithm, r.seed))
+             if (r.path / "render" / "episodes.gif").exists()]
+    if drawn:
+        # What `decadqn render RUN_DIR` drew of each final policy, beside the curves above.
+        lines += ["", "## Final policies", "", "Greedy episodes of the saved final parameters "
+                  "(`decadqn render RUN_DIR`), relative to the sweep directory.", ""]
+        lines += [f"* {r.environment}, {ALGO_NAMES.get(r.algorithm, r.algorithm)}, seed {r.seed}: "
+                  f"![final policy]({_rel(r.path / 'render' / 'episodes.gif', root)})" for r in drawn]
     lines += ["", "## Runs", "", "| task | algorithm | seed | state | env steps | final value | directory |",
               "|---|---|---|---|---|---|---|"]
     for r in sorted(runs + unfinished, key=lambda r: (r.environment, r.algorithm, r.seed)):

@@ -110,3 +110,17 @@ def test_report_counts_parameters_from_the_runs_files_without_importing_jax(tmp_
     assert out.returncode == 0, out.stderr[-2000:]
     params, jax_loaded = out.stdout.strip().splitlines()[-2:]
     assert json.loads(params) == {"climb": {"vdn": counts}} and jax_loaded == "False"
+
+
+def test_report_shows_the_frames_render_drew_beside_the_curves(tmp_path):
+    root = tmp_path / "sweep"
+    write_run(root / "climb" / "vdn" / "seed0", "smoke/matrix_climb", "vdn", 0, [(0, 0.0), (1000, 5.0)])
+    write_run(root / "climb" / "vdn" / "seed1", "smoke/matrix_climb", "vdn", 1, [(0, 0.0), (1000, 6.0)])
+    gif = root / "climb" / "vdn" / "seed1" / "render" / "episodes.gif"
+    gif.parent.mkdir()
+    gif.write_bytes(b"GIF89a")
+    R.report(root, reps=0)
+    text = (root / "report" / "results.md").read_text()
+    assert "## Final policies" in text
+    assert "climb, VDN, seed 1: ![final policy](climb/vdn/seed1/render/episodes.gif)" in text
+    assert "seed 0: ![" not in text
