@@ -54,16 +54,17 @@ NODE_START_TRIES = 3
 NODE_START_TIMEOUT = "timed out during startup"
 
 
-def init_local_ray(tries: int = NODE_START_TRIES, **kwargs) -> None:
-    """ray.init(address="local", **kwargs), started again (at most `tries` times in all) when
-    the node did not register in Ray's time; each failed try's processes are stopped first.
-    Any other error is raised at once."""
+def init_local_ray(tries: int = NODE_START_TRIES, address: str | None = "local", **kwargs) -> None:
+    """ray.init(address=address, **kwargs), started again (at most `tries` times in all) when
+    the node it starts did not register in Ray's time; each failed try's processes are
+    stopped first. Any other error is raised at once. (address None: a sweep's, which joins
+    a `ray start` cluster of this machine if there is one, else starts a node.)"""
     import ray
 
     for attempt in range(1, tries + 1):
         before = _ray_children()
         try:
-            ray.init(address="local", **kwargs)
+            ray.init(address=address, **kwargs)
             return
         except Exception as err:
             if NODE_START_TIMEOUT not in str(err) or attempt == tries:

@@ -389,7 +389,11 @@ def run_sweep(sc: SweepConfig, runs: list[PlannedRun], address: str | None = Non
         kwargs: dict[str, Any] = {"address": address, "log_to_driver": True}
         if address is None and not os.environ.get("RAY_ADDRESS") and local_cpus:
             kwargs["num_cpus"] = local_cpus
-        ray.init(**kwargs)
+        # The node a local sweep starts gets Ray's fixed 30 s to register, which a loaded
+        # machine can miss: started again, as a local run's is (services/launch/run_local.py).
+        from services.launch.run_local import init_local_ray
+
+        init_local_ray(**kwargs)
     print(f"ray: {ray.cluster_resources()}", flush=True)
     gcs = ray.get_runtime_context().gcs_address
     task = ray.remote(max_calls=1)(execute)  # a fresh worker per run: JAX state and GPU memory go with it

@@ -73,3 +73,20 @@ def test_any_other_error_is_raised_at_once(stand_in):
     with pytest.raises(ValueError, match="num_cpus"):
         run_local.init_local_ray(num_cpus=1)
     assert len(s.calls) == 1
+
+
+def test_a_local_sweep_starts_its_node_again_too(stand_in, tmp_path, monkeypatch):
+    """A sweep on this machine (no address) started its Ray with one ray.init: a loaded machine's
+    missed registration ended the sweep before any run."""
+    from services.launch import sweep as S
+
+    s = stand_in(failures=1)
+    monkeypatch.delenv("RAY_ADDRESS", raising=False)
+    monkeypatch.setattr(ray, "is_initialized", lambda: False)
+    monkeypatch.setattr(ray, "cluster_resources", lambda: (_ for _ in ()).throw(RuntimeError("stop here")))
+    sc = S.SweepConfig(name="t", algorithms=("vdn",), seeds=(0,), environments={}, out=str(tmp_path))
+    runs = [S.PlannedRun(key="e/vdn/seed0", environment="e", algorithm="vdn", seed=0, path=tmp_path / "e",
+                         config={}, label="e")]
+    with pytest.raises(RuntimeError, match="stop here"):
+        S.run_sweep(sc, runs, local_cpus=2)
+    assert s.calls == [{"address": None, "log_to_driver": True, "num_cpus": 2}] * 2
