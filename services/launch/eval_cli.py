@@ -70,7 +70,25 @@ def evaluate_run(run_dir: str | Path, episodes: int | None = None, seed: int = 0
             out[name].update(win_rate=r["test_win_rate"], win_rate_ci95=_win_interval(r["test_win_rate"], n))
         if cfg.env.name in ("overcooked_v2", "overcooked"):
             out[name]["shaped_return"] = r["test_shaped_return"]
+    if cfg.env.name == "dpomdp":
+        out["exact"] = exact_of(cfg, trainer, train)
     return out
+
+
+def exact_of(cfg, trainer, train) -> dict:
+    """A dpomdp run's greedy policy, exactly: its value J(π) and its PBP certificate (each
+    agent's exact best-response gain), beside the best value DAPI finds from 20 starts."""
+    from decadqn_core.envs.dpomdp import load_model
+    from decadqn_core.envs.dpomdp_eval import neural_policy
+    from decadqn_core.tabular.dapi import certify, run_restarts
+
+    model = load_model(cfg.env.problem)
+    horizon = cfg.env.horizon
+    policy = neural_policy(trainer.agent, train.params["agent"], model, horizon)
+    cert = certify(model, policy)
+    best = max(run_restarts(model, horizon, 20, seed=0).values)
+    return {"problem": cfg.env.problem, "horizon": horizon, "value": cert.value, "pbp": cert.certified,
+            "best_response_gains": list(cert.gaps), "dapi_best_of_20": best}
 
 
 def main(argv=None) -> int:
@@ -100,4 +118,10 @@ def main(argv=None) -> int:
             line += f"  win rate {r['win_rate']:.3f} [{r['win_rate_ci95'][0]:.3f}, {r['win_rate_ci95'][1]:.3f}]"
         print(line)
     print(f"  ({out['episodes']} episodes, seed {out['seed']})")
+    if "exact" in out:
+        x = out["exact"]
+        gains = [round(g, 4) for g in x["best_response_gains"]]
+        print(f"  exact: J = {x['value']:.4f} on {x['problem']} h{x['horizon']}, "
+              f"{'PBP' if x['pbp'] else 'not PBP'} (best-response gains {gains}); "
+              f"DAPI's best of 20 starts {x['dapi_best_of_20']:.4f}")
     return 0

@@ -66,3 +66,22 @@ def test_eval_reports_the_greedy_payoff_exactly_beside_the_random_policy(saved_r
 def test_eval_of_a_directory_without_a_run_says_so(tmp_path, capsys):
     assert eval_cli.main([str(tmp_path)]) == 2
     assert "no config.yaml" in capsys.readouterr().err
+
+
+@pytest.mark.slow  # a training program
+def test_eval_of_a_dpomdp_run_gives_its_exact_value_and_pbp_certificate(tmp_path):
+    from decadqn_core.envs.dpomdp import load_model
+    from decadqn_core.envs.dpomdp_eval import neural_policy
+    from decadqn_core.tabular.dapi import certify
+
+    cfg = C.load(CONFIG_DIR / "smoke" / "dpomdp_dectiger.yaml",
+                 ["train.total_timesteps=1920", "run.progress_bar=false"])
+    train_into(cfg, tmp_path)
+    out = eval_cli.evaluate_run(tmp_path, episodes=16)
+    x = out["exact"]
+    trainer = FusedTrainer(C.load(tmp_path / "config.yaml"))
+    train = ckpt.load_latest(tmp_path / "checkpoints" / "learner", trainer.learner.init(jax.random.PRNGKey(0)))[0]
+    tiger = load_model("dectiger")
+    cert = certify(tiger, neural_policy(trainer.agent, train.params["agent"], tiger, 3))
+    assert (x["value"], x["pbp"], x["best_response_gains"]) == (cert.value, cert.certified, list(cert.gaps))
+    assert x["dapi_best_of_20"] == pytest.approx(5.1908, abs=1e-3)  # Dec-Tiger h3's optimum
