@@ -374,6 +374,8 @@ def from_dict(data: dict) -> Config:
     algo = (algo_section or {}).get("name", AlgoConfig.name) if isinstance(algo_section, dict) else AlgoConfig.name
     if algo in per_algo:
         data = _deep_merge(data, per_algo[algo])
+    # After the per_algo merge: a preset may turn the authors' code on for one algorithm.
+    algo_section = data.get("algo")
     if isinstance(algo_section, dict) and algo_section.get("authors_code") is True:
         data = _deep_merge(AUTHORS_CODE, data)
     return validate(build_typed(Config, data))

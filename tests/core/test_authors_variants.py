@@ -175,3 +175,14 @@ def test_the_authors_qplex_target_takes_max_q_from_the_online_agents():
     moved = {"agent": jax.tree_util.tree_map(lambda x: x * 1.5, state.params["agent"]),
              "critic": state.target["critic"]}
     assert loss(online, moved) != pytest.approx(loss(reference, moved), rel=1e-6)
+
+
+def test_authors_code_set_for_one_algorithm_in_per_algo_turns_every_choice_on():
+    # It was read before the per_algo merge: a preset's per_algo authors_code set the flag alone.
+    data = {"env": {"name": "matrix_game", "payoff": CLIMB, "rew_shaping_horizon": 0}, "network": {"hidden": 8},
+            "per_algo": {"dec_adqn": {"algo": {"authors_code": True}}}}
+    cfg = C.from_dict(data)
+    assert (cfg.algo.authors_code, cfg.algo.authors_optimizer, cfg.network.critic_init, cfg.algo.loss_norm) == (
+        True, True, "authors", "mean")
+    other = C.from_dict({**data, "algo": {"name": "vdn"}})
+    assert not other.algo.authors_code and other.network.critic_init == "ours"
