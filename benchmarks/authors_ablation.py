@@ -33,18 +33,24 @@ THEIR_SETTINGS = ["train.num_envs=12", "train.num_steps=128", "train.buffer_size
                   "train.max_grad_norm=10", "network.share_agent_params=true", "network.agent_id=true",
                   "run.progress_bar=false"]
 
+# Our choices, each given explicitly: the SMAX paper presets turn the authors' code on for
+# Dec-ADQN (docs/algorithms.md), and the ablation is of each of their choices on top of ours.
+OURS = ["algo.authors_code=false", "network.critic_init=ours", "algo.target_u_history=taken",
+        "algo.authors_optimizer=false", "algo.loss_norm=half_sum"]
+
 VARIANTS = {
     "default": [],
     "two_pass": ["algo.authors_optimizer=true"],
     "critic_init": ["network.critic_init=authors"],
     "greedy_history": ["algo.target_u_history=greedy"],
     "loss_norm": ["algo.loss_norm=mean"],
-    "all": ["algo.authors_code=true"],
+    "all": ["algo.authors_code=true", "network.critic_init=authors", "algo.target_u_history=greedy",
+            "algo.authors_optimizer=true", "algo.loss_norm=mean"],
     # Not one of theirs: the default at twice the learning rate, to test the effective-LR reading.
     "lr_2x": ["train.lr=1e-4"],
 }
 WHY = {
-    "default": "ours as shipped before this change",
+    "default": "ours (the defaults; the SMAX paper presets' Dec-ADQN before this ablation)",
     "two_pass": "one RAdam state applied twice per gradient step",
     "critic_init": "U orthogonal(0.001), observation bias 1.0",
     "greedy_history": "target U run on the greedy joint actions",
@@ -65,7 +71,7 @@ def run_variant(name: str, args, out: Path) -> dict:
             # One greedy test (their 512 episodes), at the end only: no test slows the training.
             f"train.test_interval={args.steps}",
             f"train.num_seeds={args.seeds}", f"train.seed={args.seed}", f"run.run_dir={run_dir}",
-            f"run.name={name}", *VARIANTS[name]]
+            f"run.name={name}", *OURS, *VARIANTS[name]]
     cmd = [sys.executable, "-m", "services.cli", "train", "--mode", "fused", "--config", f"smax/{args.map}"]
     for s in sets:
         cmd += ["--set", s]
