@@ -16,6 +16,17 @@ network:
   critic_state_embed: 256
   critic_action_embed: 256
   mixer_layers: 2
+# Dec-ADQN as the authors' code that made the paper's SMAX curves (adqn_rnn322.py): every one
+# of its choices at once (U near-constant at init, the greedy-history target, one RAdam state
+# applied twice, their loss scales). At their settings, SMAX 3m, 3 seeds, 300k env steps, the
+# training return is 0.51 with all of them against 0.22 with ours and 0.33-0.35 with either of
+# the two that matter most alone (docs/algorithms.md, "Why the authors' Dec-ADQN learned more";
+# benchmarks/authors_ablation.py). `--set algo.authors_code=false` plus the five keys of
+# decadqn_core.config.AUTHORS_CODE at their defaults gives ours.
+per_algo:
+  dec_adqn:
+    algo:
+      authors_code: true
 algo:
   name: dec_adqn
   mixer_embed_dim: 64
