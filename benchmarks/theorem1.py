@@ -134,6 +134,40 @@ def markdown(results: dict, args, command: str) -> str:
     return "\n".join(lines)
 
 
+def plot(results: dict, out: Path) -> Path | None:
+    """The residual (common cells' max, log scale) and the exact value against env steps,
+    the first two seeds of every Dec-ADQN problem."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    keys = [k for k in sorted(results) if results[k]["algo"] == "dec_adqn"]
+    if not keys:
+        return None
+    fig, axes = plt.subplots(2, len(keys), figsize=(3.2 * len(keys), 5.5), squeeze=False)
+    for j, key in enumerate(keys):
+        r = results[key]
+        for x in r["seeds"][:2]:
+            curve = [c for c in x["curve"] if c[1] is not None]
+            if not curve:
+                continue
+            steps = [c[0] for c in curve]
+            axes[0][j].semilogy(steps, [max(c[1], 1e-6) for c in curve], label=f"seed {x['seed']}")
+            axes[1][j].plot(steps, [c[2] for c in curve], label=f"seed {x['seed']}")
+        axes[0][j].axhline(0.01 * r["value_scale"], color="k", lw=0.8, ls="--")  # the tolerance
+        axes[1][j].axhline(r["optimum"], color="k", lw=0.8, ls="--")  # DAPI's best
+        axes[0][j].set_title(r["problem"], fontsize=9)
+        axes[1][j].set_xlabel("env steps", fontsize=8)
+    axes[0][0].set_ylabel("residual (common cells' max)")
+    axes[1][0].set_ylabel("exact value J(greedy)")
+    axes[0][0].legend(fontsize=7)
+    fig.tight_layout()
+    path = out / "residual.png"
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+    return path
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--problems", nargs="+", default=DEFAULT_PROBLEMS, help="NAME:HORIZON (a shipped problem "
@@ -144,13 +178,14 @@ def main(argv=None) -> int:
     ap.add_argument("--tol", type=float, default=0.01)
     ap.add_argument("--max-episodes", type=int, default=1_000_000)
     ap.add_argument("--out", type=Path, default=REPO / "docs" / "results" / "theorem1")
+    ap.add_argument("--report-only", action="store_true", help="rewrite README and plot from results.json")
     args = ap.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
     store = args.out / "results.json"
     results = json.loads(store.read_text()) if store.exists() else {}
     command = "python benchmarks/theorem1.py " + " ".join(argv if argv is not None else sys.argv[1:])
     started = time.perf_counter()
-    for problem in args.problems:
+    for problem in ([] if args.report_only else args.problems):
         for algo in args.algos:
             key = f"{problem}/{algo}"
             if key in results:
@@ -161,6 +196,10 @@ def main(argv=None) -> int:
             store.write_text(json.dumps(results))
             (args.out / "README.md").write_text(markdown(results, args, command))
     text = markdown(results, args, command)
+    if plot(results, args.out) is not None:
+        text += "\n![residual and value against env steps](residual.png)\n\nTop: the residual on the common " \
+                "cells (dashed: the tolerance); bottom: the exact value of the greedy policy (dashed: DAPI's best " \
+                "of 50 starts), the first two seeds of each problem.\n"
     (args.out / "README.md").write_text(text)
     print(text)
     print(f"this invocation: {time.perf_counter() - started:.0f} s")
