@@ -86,7 +86,10 @@ def test_ray_job_stop_checkpoints_every_role_of_a_held_cluster_run(tmp_path, sha
     # Ray reports a stopped job as STOPPED whatever its exit code: the CLI's last lines say it
     # left by the interrupted path (the one that exits 130, as after Ctrl-C).
     said_to_job = "".join(job_logs())
-    assert f"resume with: decadqn train --resume {run}" in said_to_job, said_to_job[-3000:]
+    # The hint is the command that works for a cluster run: a Ray job again.
+    hint = f"resume with: ray job submit --runtime-env deploy/ray/runtime_env.yaml -- decadqn train --resume {run}"
+    assert hint in said_to_job, said_to_job[-3000:]
+    assert "train at " in said_to_job and " env steps" in said_to_job  # the job's log shows the run's rows
     assert "interrupted: " in said_to_job and "Traceback" not in said_to_job, said_to_job[-3000:]
     summary = json.loads((run / "summary.json").read_text())
     assert summary["mode"] == "cluster"
