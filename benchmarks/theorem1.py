@@ -25,8 +25,9 @@ import time
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+# (The shipped example.dpomdp fails the strict reader: an action index out of range at line 199.)
 DEFAULT_PROBLEMS = ["climb:1", "penalty:1", "dectiger:2", "dectiger:3", "dectiger:4", "broadcastChannel:3",
-                    "recycling:3", "example:3"]
+                    "recycling:3"]
 GAMES = {"climb": [[11, -30, 0], [-30, 7, 6], [0, 0, 5]],
          "penalty": [[10, 0, -10], [0, 2, 0], [-10, 0, 10]]}
 
