@@ -110,7 +110,8 @@ def main(argv=None) -> int:
     if args.json:
         print(json.dumps(out))
         return 0
-    print(f"{out['run']}: {out['checkpoint']} ({out['env_steps']} env steps, {out['grad_steps']} gradient steps)")
+    steps = "" if out["env_steps"] is None else f"{out['env_steps']} env steps, "  # a learner's counts no env steps
+    print(f"{out['run']}: {out['checkpoint']} ({steps}{out['grad_steps']} gradient steps)")
     for name in ("greedy", "random"):
         r = out[name]
         line = (f"  {name:6s} return {r['return']:.3f} [95% CI {r['return_ci95'][0]:.3f}, {r['return_ci95'][1]:.3f}]")
