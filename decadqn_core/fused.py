@@ -310,7 +310,6 @@ class FusedTrainer:
             if t.test_interval > 0 and self._env_step(state) >= next_test:
                 test()
                 next_test += t.test_interval
-                self._next_test = next_test
             # The last chunk runs only what is left, so the run stops at total_timesteps (whole
             # log chunks overshot it: 48,000 env steps for 40,000); a program of its own,
             # compiled only when total_timesteps is not a multiple of log_interval.

@@ -46,17 +46,15 @@ def train(cfg: C.Config, run, *, run_label: str | None = None, progress: bool | 
         def on_chunk(state):
             steps = int(jax.device_get(state.env_step).reshape(-1)[0])
             if every and steps - saved_at[0] >= every:
-                trainer.final_state, saved_at[0] = state, steps
-                for i, r in enumerate(runs):
-                    save_final(trainer, i, r)
+                saved_at[0] = steps
+                save_learner_states(trainer, state, runs)
 
         with _stop_on_signals(trainer):
             out = trainer.train(runs if seeds > 1 else runs[0], progress=progress, on_chunk=on_chunk,
                                 on_row=hooks if seeds > 1 else hooks[0],
                                 on_stall=lambda _: [s.set_stalled() for s in live],
                                 on_beat=lambda t: [s.set_progress_time(t) for s in live], resume=resume)
-        for i, r in enumerate(runs):
-            save_final(trainer, i, r)
+        save_learner_states(trainer, trainer.final_state, runs)
         if not (out[0] if seeds > 1 else out)["summary"]["completed"]:
             for r in runs:
                 save_resume(trainer, r)
@@ -113,9 +111,9 @@ def save_resume(trainer, run: RunDir):
 
     from services.roles import checkpoint as ckpt
 
-    state, next_test = trainer.resume_point()
     if trainer.num_seeds > 1:
         return None  # vmapped seeds: their parameters are saved, not a resumable state (docs)
+    state, next_test = trainer.resume_point()
     counters = {"iteration": int(state.iteration), "env_steps": int(state.env_step),
                 "grad_steps": int(state.train.grad_steps), "next_test": int(next_test)}
     path = ckpt.save(run.path.joinpath(*RESUME_DIR), jax.device_get(state), state.key, counters,
@@ -136,27 +134,31 @@ def _load_resume(trainer, run: RunDir):
     return state, counters["next_test"]
 
 
-def save_final(trainer, i: int, run: RunDir):
-    """Seed i's final learner state (online and target networks, U, the optimizer state, the
-    counters) in the run directory, in the learner checkpoint format that local and cluster
-    runs write (services/roles/checkpoint.py: checksummed, atomic): `decadqn eval` and
-    `decadqn render` read either. Returns the file."""
-    import jax
-
-    from services.roles import checkpoint as ckpt
-
-    state = trainer._seed(jax.device_get(trainer.final_state), i)
-    counters = {"grad_steps": int(state.train.grad_steps), "env_steps": int(state.env_step)}
-    path = ckpt.save(run.path / "checkpoints" / "learner", state.train, state.key, counters,
-                     (run.path / "config.yaml").read_text())
+def save_learner_states(trainer, state, runs: list[RunDir]) -> list:
+    """Each seed's learner state (online and target networks, U, the optimizer state, the
+    counters) of the fused `state` in its run directory, in the learner checkpoint format
+    that local and cluster runs write (services/roles/checkpoint.py: checksummed, atomic):
+    `decadqn eval` and `decadqn render` read either. Only the learner's part comes to the
+    host, once for all seeds (not the replay buffer). Returns the files."""
     import json
 
-    from decadqn_core.networks.param_table import counts_of
+    import jax
 
-    counts = counts_of(state.train.params, trainer.cfg, trainer.spec.name, trainer.spec.num_agents)
-    run.write_atomic("param_counts.json", json.dumps(counts, default=int))
-    print(f"parameters: {path}", flush=True)
-    return path
+    from decadqn_core.networks.param_table import counts_of
+    from services.roles import checkpoint as ckpt
+
+    train, key, env_step = jax.device_get((state.train, state.key, state.env_step))
+    paths = []
+    for i, run in enumerate(runs):
+        train_i, key_i, steps_i = trainer._seed((train, key, env_step), i)
+        counters = {"grad_steps": int(train_i.grad_steps), "env_steps": int(steps_i)}
+        path = ckpt.save(run.path / "checkpoints" / "learner", train_i, key_i, counters,
+                         (run.path / "config.yaml").read_text())
+        counts = counts_of(train_i.params, trainer.cfg, trainer.spec.name, trainer.spec.num_agents)
+        run.write_atomic("param_counts.json", json.dumps(counts, default=int))
+        print(f"parameters: {path}", flush=True)
+        paths.append(path)
+    return paths
 
 
 def _label(run_label, i: int, run: RunDir) -> str:
