@@ -61,6 +61,11 @@ def play(run_dir: Path, episodes: int, seed: int):
     return out, cfg
 
 
+def _save_gif(images, path: Path, fps: int) -> int:
+    images[0].save(path, save_all=True, append_images=images[1:], duration=int(1000 / fps), loop=0)
+    return len(images)
+
+
 def smax_gif(episodes, cfg, path: Path, fps: int = 6) -> int:
     import matplotlib
     matplotlib.use("Agg")
@@ -99,8 +104,7 @@ def smax_gif(episodes, cfg, path: Path, fps: int = 6) -> int:
             plt.close(fig)
             buf.seek(0)
             images.append(Image.open(buf).convert("P", palette=Image.ADAPTIVE))
-    images[0].save(path, save_all=True, append_images=images[1:], duration=int(1000 / fps), loop=0)
-    return len(images)
+    return _save_gif(images, path, fps)
 
 
 def overcooked_gif(episodes, cfg, path: Path, fps: int = 6) -> int:
@@ -144,8 +148,7 @@ def overcooked_gif(episodes, cfg, path: Path, fps: int = 6) -> int:
             ImageDraw.Draw(frame).text((2, 1), f"ep {e} step {t} return {total:g}{' (end)' if done else ''}",
                                        fill="black")
             images.append(frame.convert("P", palette=Image.ADAPTIVE))
-    images[0].save(path, save_all=True, append_images=images[1:], duration=int(1000 / fps), loop=0)
-    return len(images)
+    return _save_gif(images, path, fps)
 
 
 def trace(episodes, cfg) -> str:

@@ -63,8 +63,7 @@ class Checkpointer:
             self._make_dir(self.directory)
             with self._dir_lock():
                 self.epoch = self._read_epoch() + 1
-                write_atomic(self.directory / EPOCH_FILE, f"{self.epoch}\n", durable=True)
-                fsync_dir(self.directory)
+                write_atomic(self.directory / EPOCH_FILE, f"{self.epoch}\n", durable=True)  # syncs the dir too
             log.info("checkpoint directory %s: epoch %d taken", self.directory, self.epoch)
         # A crash mid-checkpoint leaves a temporary as large as the table; nobody else would remove it.
         if self.directory.is_dir():
