@@ -9,6 +9,7 @@ from importlib import metadata
 import json
 from pathlib import Path
 import platform
+import os
 import shlex
 import socket
 import subprocess
@@ -68,6 +69,7 @@ def collect(mode: str) -> dict:
         "python": platform.python_version(),
         "versions": {d: _version(d) for d in ("jax", "jaxlib", "flax", "optax", "jaxmarl", "ray")},
         "host": socket.gethostname(),
+        "pid": os.getpid(),  # which process trains it (a sweep's run: a Ray worker)
         "command": shlex.join(sys.argv),
         "cwd": str(Path.cwd()),
         "mode": mode,

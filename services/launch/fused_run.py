@@ -228,18 +228,28 @@ def run_fused(cfg: C.Config, resume_dir=None) -> int:
     return 0 if first.get("completed", True) else 130
 
 
-def train_into(cfg: C.Config, path, *, run_label: str | None = None, progress: bool | None = False):
+def has_resume_state(path) -> bool:
+    return any(RunDir(path).path.joinpath(*RESUME_DIR).glob("*"))
+
+
+def train_into(cfg: C.Config, path, *, run_label: str | None = None, progress: bool | None = False,
+               resume: bool = False):
     """Train into exactly `path` (the sweep's deterministic run directories): a stale
     curves file of an interrupted attempt is dropped first, so curves hold one attempt.
-    A vmapped run (train.num_seeds > 1) takes the list of its seeds' paths."""
+    A vmapped run (train.num_seeds > 1) takes the list of its seeds' paths. resume: a
+    single-seed run that was stopped and saved its resume state carries on from it, its
+    curve with it (without a resume state it starts again)."""
     from decadqn_core.fused import seed_config
 
     paths = list(path) if isinstance(path, (list, tuple)) else [path]
+    resume = resume and len(paths) == 1 and has_resume_state(paths[0])
     runs = []
     for i, p in enumerate(paths):
         run = RunDir(p)
-        for name in ("curves.jsonl", "summary.json", "stall.txt"):
+        for name in (() if resume else ("curves.jsonl",)) + ("summary.json", "stall.txt"):
             (run.path / name).unlink(missing_ok=True)
-        run.write_config(seed_config(cfg, i) if len(paths) > 1 else cfg)
+        if not resume:
+            run.write_config(seed_config(cfg, i) if len(paths) > 1 else cfg)
         runs.append(run)
-    return train(cfg, runs if len(runs) > 1 else runs[0], run_label=run_label, progress=progress)
+    return train(cfg, runs if len(runs) > 1 else runs[0], run_label=run_label, progress=progress,
+                 resume=runs[0].path if resume else None)

@@ -11,6 +11,13 @@ skipped. A run that fails is recorded (state failed, the end of its error) and t
 go on; SWEEP_DIR/sweep_summary.json lists every run's state and is rewritten as runs end.
 The exit status is 0 when every run finished, 1 when some failed, 2 for a bad sweep file.
 
+SIGTERM (`kill`, `ray job stop`, a scheduler's preemption) or Ctrl-C stops the sweep: no run
+is started after it, each run in flight is asked to stop as its own SIGTERM would ask it (a
+fused run after its chunk, saving its resume state; a local or cluster run checkpointing its
+roles), the summary records them `interrupted`, and the driver exits 143 (130 after Ctrl-C).
+A second signal, or a run that has not stopped within STOP_GRACE_S, ends them at once. The
+same command again carries each interrupted run on from where it stopped.
+
 With `pack_seeds: K` (or --pack-seeds K) a fused sweep trains up to K consecutive seeds of
 one environment and algorithm as one task, vmapped in one program (train.num_seeds); each
 seed still gets its own directory, files and entry, as if it had run alone.
@@ -27,6 +34,7 @@ import math
 import os
 from pathlib import Path
 import re
+import signal
 import sys
 import time
 import traceback
@@ -42,6 +50,12 @@ MODES = ("fused", "local", "cluster")
 SUMMARY = "sweep_summary.json"
 ERROR_FILE = "error.txt"
 ERROR_TAIL = 4000  # characters of a failed run's error kept in the summary
+# How long a signalled sweep waits for its runs in flight to save themselves before it ends
+# them: under `ray job stop`'s grace (deploy/ray/runtime_env.yaml gives 600 s).
+STOP_GRACE_S = 300.0
+INTERRUPTED_RC = 130  # `decadqn train` stopped by a signal, its state saved
+# A blocked ray.wait would hold a signal's handler until a run ends: the loop wakes this often.
+WAIT_TICK_S = 1.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -197,13 +211,18 @@ def _comparable(config: dict) -> dict:
 
 
 def existing_state(run: PlannedRun) -> str:
-    """finished (same config, summary written), changed (finished with another config),
-    failed (an error recorded), partial (started, no summary) or new."""
+    """finished (same config, summary of a completed run), interrupted (same config, stopped
+    before its end: carried on by the next attempt), changed (another config), failed (an
+    error recorded), partial (started, no summary) or new."""
     summary = run.path / "summary.json"
     if summary.exists():
         stored = run.path / "config.yaml"
         if stored.exists() and _comparable(yaml.safe_load(stored.read_text())) == _comparable(run.config):
-            return "finished"
+            try:
+                completed = json.loads(summary.read_text()).get("completed", True)
+            except (OSError, ValueError):
+                return "partial"
+            return "finished" if completed else "interrupted"
         return "changed"
     if (run.path / ERROR_FILE).exists():
         return "failed"
@@ -261,11 +280,12 @@ def execute(job: dict) -> list[dict]:
                 summaries = train_into(C.replace(cfg, train={"num_seeds": len(paths)}), paths,
                                        run_label=job["labels"])
             else:
-                summaries = [train_into(cfg, paths[0], run_label=job["labels"][0])]
+                summaries = [train_into(cfg, paths[0], run_label=job["labels"][0], resume=job.get("resume", False))]
         else:
             summaries = [_train_distributed(cfg, paths[0], job)]
         for result, summary in zip(results, summaries):
-            result.update(state="finished", summary=summary)
+            # A run asked to stop (the sweep's signal) returns its summary, not completed.
+            result.update(state="finished" if summary.get("completed", True) else "interrupted", summary=summary)
     except Exception:  # noqa: BLE001 -- any failure of a run is that run's result, not the sweep's
         error = traceback.format_exc()[-ERROR_TAIL:]
         for result, path in zip(results, paths):
@@ -315,9 +335,22 @@ def _train_distributed(cfg: C.Config, path: Path, job: dict) -> dict:
         env.pop("RAY_ADDRESS", None)  # local mode starts a Ray instance of its own
     log = path / "train.log"
     with log.open("a") as f:
-        rc = subprocess.run([sys.executable, "-m", "services.cli", "train", "--resume", str(path),
-                             "--mode", job["mode"], "--no-progress"], stdout=f, stderr=subprocess.STDOUT,
-                            env=env).returncode
+        child = subprocess.Popen([sys.executable, "-m", "services.cli", "train", "--resume", str(path),
+                                  "--mode", job["mode"], "--no-progress"], stdout=f, stderr=subprocess.STDOUT,
+                                 env=env)
+        try:
+            rc = child.wait()
+        except KeyboardInterrupt:
+            # The sweep's stop (ray.cancel interrupts this task): the run stops as its own
+            # SIGTERM asks it, checkpointing every role; a second interrupt ends it at once.
+            child.send_signal(signal.SIGTERM)
+            try:
+                rc = child.wait()
+            except KeyboardInterrupt:
+                child.kill()
+                raise
+    if rc == INTERRUPTED_RC and (path / "summary.json").exists():
+        return json.loads((path / "summary.json").read_text())
     if rc != 0 or not (path / "summary.json").exists():
         raise RuntimeError(f"decadqn train exited with {rc}; the end of {log}:\n{log.read_text()[-ERROR_TAIL:]}")
     return json.loads((path / "summary.json").read_text())
@@ -402,43 +435,116 @@ def run_sweep(sc: SweepConfig, runs: list[PlannedRun], address: str | None = Non
     limit = sc.concurrency or len(pending)
     in_flight: dict = {}
     finished = 0
-    while pending or in_flight:
-        while pending and len(in_flight) < limit:
-            group = pending.pop(0)
-            for r, entry in group:
-                # A new attempt: an earlier one's error must not mark this one failed on a shared disk.
-                (r.path / ERROR_FILE).unlink(missing_ok=True)
-                (r.path / "stall.txt").unlink(missing_ok=True)
-                _record(entry, state="running", skipped=False)
-            first = group[0][0]
-            job = {"keys": [r.key for r, _ in group], "paths": [str(r.path) for r, _ in group],
-                   "labels": [r.label for r, _ in group], "config": first.config, "mode": sc.mode,
-                   "num_cpus": res.num_cpus, "num_gpus": res.num_gpus, "jax_threads": sc.jax_threads,
-                   "compile_cache": sc.compile_cache, "ray_address": gcs}
-            name = first.key if len(group) == 1 else f"{first.key}+{len(group) - 1}"
-            ref = task.options(num_cpus=res.num_cpus, num_gpus=res.num_gpus, max_retries=sc.max_retries,
-                               retry_exceptions=False, name=f"decadqn-run:{name}").remote(job)
-            in_flight[ref] = group
+
+    def take(ref, group) -> None:
+        nonlocal finished
+        try:
+            results = ray.get(ref)
+        except ray.exceptions.TaskCancelledError:
+            # Ended at once (a second signal, or past the stop's grace): whatever it saved last
+            # is what the next attempt finds.
+            results = [{"key": r.key, "state": "interrupted", "wall_s": 0.0, "summary": None,
+                        "error": f"ended by the sweep's {stop.name()} before it saved", "files": {}}
+                       for r, _ in group]
+        except (ray.exceptions.RayError, OSError) as exc:
+            # The worker or its node died (after the retries): its runs failed, the sweep goes on.
+            results = [{"key": r.key, "state": "failed", "wall_s": 0.0, "summary": None,
+                        "error": (_stall_report(r.path) or f"{type(exc).__name__}: {exc}")[-ERROR_TAIL:],
+                        "files": {}} for r, _ in group]
+        for (r, entry), result in zip(group, results):
+            _adopt_files(r.path, result)
+            _record(entry, result)
+            finished += 1
+            tail = "" if result["state"] == "finished" else f": {(result['error'] or '').strip().splitlines()[-1:]}"
+            print(f"[{finished}/{len(todo)}] {result['state']} {r.key} in {result['wall_s']:.0f} s"
+                  f" (final test return {entry.get('final_test_return')}){tail}", flush=True)
+
+    with _SweepSignals() as stop:
+        while (pending and not stop.asked) or in_flight:
+            while pending and len(in_flight) < limit and not stop.asked:
+                group = pending.pop(0)
+                for r, entry in group:
+                    # A new attempt: an earlier one's error must not mark this one failed on a shared disk.
+                    (r.path / ERROR_FILE).unlink(missing_ok=True)
+                    (r.path / "stall.txt").unlink(missing_ok=True)
+                    _record(entry, state="running", skipped=False)
+                first = group[0][0]
+                job = {"keys": [r.key for r, _ in group], "paths": [str(r.path) for r, _ in group],
+                       "labels": [r.label for r, _ in group], "config": first.config, "mode": sc.mode,
+                       "num_cpus": res.num_cpus, "num_gpus": res.num_gpus, "jax_threads": sc.jax_threads,
+                       "compile_cache": sc.compile_cache, "ray_address": gcs,
+                       "resume": len(group) == 1 and group[0][1].get("previous") == "interrupted"}
+                name = first.key if len(group) == 1 else f"{first.key}+{len(group) - 1}"
+                ref = task.options(num_cpus=res.num_cpus, num_gpus=res.num_gpus, max_retries=sc.max_retries,
+                                   retry_exceptions=False, name=f"decadqn-run:{name}").remote(job)
+                in_flight[ref] = group
+            _write_summary(sc, entries, started, done=False)
+            if stop.asked and not stop.cancelled:
+                # Each run in flight stops as its own SIGTERM would stop it (ray.cancel
+                # interrupts the task's main thread: a fused run saves after its chunk).
+                print(f"decadqn sweep: {stop.name()}: asking the {len(in_flight)} run(s) in flight to stop and "
+                      f"save (at most {STOP_GRACE_S:.0f} s; again to end them at once); {len(pending)} not started",
+                      flush=True)
+                for ref in in_flight:
+                    ray.cancel(ref, force=False)
+                stop.cancelled = time.monotonic()
+            if stop.cancelled and (stop.count > 1 or time.monotonic() - stop.cancelled > STOP_GRACE_S) \
+                    and not stop.forced:
+                print(f"decadqn sweep: ending the {len(in_flight)} run(s) still in flight", flush=True)
+                for ref in in_flight:
+                    ray.cancel(ref, force=True)
+                stop.forced = True
+            ready, _ = ray.wait(list(in_flight), num_returns=1, timeout=WAIT_TICK_S)
+            for ref in ready:
+                take(ref, in_flight.pop(ref))
+            if ready:
+                _write_summary(sc, entries, started, done=not pending and not in_flight)
+    if stop.asked:
+        for _, entry in (item for group in pending for item in group):
+            _record(entry, state="pending")
         _write_summary(sc, entries, started, done=False)
-        ready, _ = ray.wait(list(in_flight), num_returns=1)
-        for ref in ready:
-            group = in_flight.pop(ref)
-            try:
-                results = ray.get(ref)
-            except (ray.exceptions.RayError, OSError) as exc:
-                # The worker or its node died (after the retries): its runs failed, the sweep goes on.
-                results = [{"key": r.key, "state": "failed", "wall_s": 0.0, "summary": None,
-                            "error": (_stall_report(r.path) or f"{type(exc).__name__}: {exc}")[-ERROR_TAIL:],
-                            "files": {}} for r, _ in group]
-            for (r, entry), result in zip(group, results):
-                _adopt_files(r.path, result)
-                _record(entry, result)
-                finished += 1
-                tail = "" if result["state"] == "finished" else f": {(result['error'] or '').strip().splitlines()[-1:]}"
-                print(f"[{finished}/{len(todo)}] {result['state']} {r.key} in {result['wall_s']:.0f} s"
-                      f" (final test return {entry.get('final_test_return')}){tail}", flush=True)
-        _write_summary(sc, entries, started, done=not pending and not in_flight)
+        raise SweepStopped(stop.name(), entries)
     return entries
+
+
+class SweepStopped(Exception):
+    def __init__(self, signal_name: str, entries: list[dict]):
+        super().__init__(signal_name)
+        self.signal_name, self.entries = signal_name, entries
+
+
+class _SweepSignals:
+    """SIGTERM and SIGINT recorded for the driver's loop (which acts on them within a tick);
+    each further one counts (a second ends the runs at once)."""
+
+    def __init__(self):
+        self.signals: list[int] = []
+        self.cancelled = 0.0
+        self.forced = False
+        self.saved: dict = {}
+
+    @property
+    def asked(self) -> bool:
+        return bool(self.signals)
+
+    @property
+    def count(self) -> int:
+        return len(self.signals)
+
+    def name(self) -> str:
+        return signal.Signals(self.signals[0]).name if self.signals else ""
+
+    def __enter__(self):
+        import threading
+
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                self.saved[sig] = signal.signal(sig, lambda signum, frame: self.signals.append(signum))
+        return self
+
+    def __exit__(self, *exc):
+        for sig, old in self.saved.items():
+            signal.signal(sig, old)
 
 
 def _stall_report(path: Path) -> str | None:
@@ -501,7 +607,15 @@ def main(argv: list[str] | None = None) -> int:
         for r in runs:
             print(f"{r.key:<40} {existing_state(r):<9} {r.path}")
         return 0
-    entries = run_sweep(sc, runs, address=args.address, local_cpus=args.local_cpus)
+    try:
+        entries = run_sweep(sc, runs, address=args.address, local_cpus=args.local_cpus)
+    except SweepStopped as stopped:
+        print(format_table(stopped.entries))
+        states = [e["state"] for e in stopped.entries]
+        print(f"decadqn sweep: stopped by {stopped.signal_name}: {states.count('interrupted')} run(s) interrupted, "
+              f"{states.count('pending')} not started, {states.count('finished')} finished; summary "
+              f"{Path(sc.out) / SUMMARY}; rerun the same command to carry on", file=sys.stderr, flush=True)
+        return 130 if stopped.signal_name == "SIGINT" else 143
     print(format_table(entries))
     print(f"summary: {Path(sc.out) / SUMMARY}")
     failed = [e for e in entries if e["state"] != "finished"]

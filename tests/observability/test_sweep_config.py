@@ -84,6 +84,8 @@ def test_run_states_decide_what_a_rerun_does(tmp_path):
     rd.write_config(C.from_dict(run.config))
     rd.log({"kind": "train", "env_steps": 64})
     assert S.existing_state(run) == "partial"
+    rd.write_summary({"env_steps": 1024, "completed": False, "interrupted": True})
+    assert S.existing_state(run) == "interrupted"  # stopped by a signal: carried on, not skipped
     rd.write_summary({"env_steps": 2048})
     assert S.existing_state(run) == "finished"
     # Where else the curves go changes nothing a run computes; nor does a config written

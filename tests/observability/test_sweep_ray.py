@@ -161,3 +161,72 @@ def test_a_cluster_mode_sweep_run_joins_the_jobs_cluster(tmp_path, ray_head):
     assert summary["mode"] == "cluster" and summary["completed"] and summary["env_steps"] >= 1024
     (entry,) = summary_of(out)["runs"]
     assert entry["state"] == "finished" and entry["env_steps"] == summary["env_steps"]
+
+
+def test_ray_job_stop_of_a_sweep_saves_its_running_run_and_the_rerun_carries_it_on(tmp_path, ray_head):
+    # `ray job stop` sends the sweep's driver SIGTERM. The run in flight is frozen (SIGSTOP of
+    # its worker) from before the stop until the driver has asked it to stop: the stop cannot
+    # come after the run's end, however fast or slow this machine is.
+    import psutil
+    from ray.job_submission import JobSubmissionClient
+    from run_waits import wait_for
+
+    total = 204800
+    sweep = tmp_path / "stopped.yaml"
+    sweep.write_text(yaml.safe_dump({
+        "name": "stopped", "algorithms": ["dec_adqn"], "seeds": [0, 1], "concurrency": 1,
+        "resources": {"num_cpus": 1}, "environments": {"climb": {"config": "smoke/matrix_climb"}},
+        "overrides": {"train.total_timesteps": total, "train.log_interval": 4096, "train.test_interval": 0},
+    }))
+    out = tmp_path / "stopped"
+    first = out / "climb" / "dec_adqn" / "seed0"
+    job_id = f"decadqn-sweep-stop-{time.time_ns() % 10**9}"
+    r = ray_head.submit("python", "-m", "services.cli", "sweep", str(sweep), "--out", str(out),
+                        options=("--no-wait", "--submission-id", job_id))
+    assert r.returncode == 0, r.stdout + r.stderr
+    client = JobSubmissionClient(ray_head.dashboard)
+    logs = lambda: client.get_job_logs(job_id)
+    status = lambda: str(client.get_job_status(job_id).value)
+    try:
+        wait_for(lambda: (first / "curves.jsonl").exists() and (first / "curves.jsonl").read_text().count("\n") >= 1,
+                 600, "the first run's first curve row", alive=lambda: status() in ("PENDING", "RUNNING"),
+                 tail=lambda: logs()[-4000:])
+        worker = psutil.Process(json.loads((first / "provenance.json").read_text())["pid"])
+        worker.suspend()
+        try:
+            stopping = subprocess.Popen([str(ROOT / ".venv" / "bin" / "ray"), "job", "stop", "--address",
+                                         ray_head.dashboard, job_id], env=ray_head.env, cwd=ROOT,
+                                        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+            wait_for(lambda: "asking the 1 run(s) in flight to stop" in logs(), 120,
+                     "the driver asking its run in flight to stop", tail=lambda: logs()[-4000:])
+        finally:
+            worker.resume()
+        said, _ = stopping.communicate(timeout=600)
+        assert stopping.returncode == 0, said
+    finally:
+        if status() in ("PENDING", "RUNNING"):
+            client.stop_job(job_id)
+    text = logs()
+    assert status() == "STOPPED", text[-4000:]
+    assert "stopped by SIGTERM: 1 run(s) interrupted, 1 not started, 0 finished" in text, text[-4000:]
+    assert "Traceback" not in text, text[-4000:]
+    runs = {e["key"]: e for e in summary_of(out)["runs"]}
+    assert runs["climb/dec_adqn/seed0"]["state"] == "interrupted" and runs["climb/dec_adqn/seed1"]["state"] == "pending"
+    assert not summary_of(out)["complete"]
+    saved = json.loads((first / "summary.json").read_text())
+    assert saved["interrupted"] and 0 < saved["env_steps"] < total, saved
+    assert list((first / "checkpoints" / "fused").glob("*"))  # its resume state
+    assert not worker.is_running() or "decadqn-run" not in " ".join(worker.cmdline())  # nothing left training
+
+    # The same command again: the interrupted run carries on from its saved state (its curve
+    # continues, no row twice), the one never started runs whole.
+    r = submit(ray_head, "python", "-m", "services.cli", "sweep", str(sweep), "--out", str(out))
+    assert r.returncode == 0, r.stdout[-4000:] + r.stderr[-4000:]
+    s = summary_of(out)
+    assert s["complete"] and s["counts"]["finished"] == 2, s
+    rows = [json.loads(line) for line in (first / "curves.jsonl").read_text().splitlines()]
+    train_steps = [row["env_steps"] for row in rows if row.get("kind") == "train"]
+    assert train_steps == sorted(set(train_steps)) and train_steps[-1] == total, train_steps
+    assert saved["env_steps"] in train_steps
+    assert json.loads((first / "summary.json").read_text())["completed"]
+    assert "resuming from" in r.stdout + r.stderr
