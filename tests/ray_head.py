@@ -66,6 +66,10 @@ class RayHead:
         self.env = {**os.environ, "RAY_AUTH_MODE": "token", "RAY_AUTH_TOKEN_PATH": str(token),
                     "PATH": f"{VENV_BIN}{os.pathsep}{os.environ.get('PATH', '')}"}
         self.env.pop("RAY_ADDRESS", None)
+        # The dashboard's forkserver leaves a pymp-* folder in TMPDIR when the head is stopped:
+        # in the head's own temp dir, which stop() removes.
+        (self.temp / "tmp").mkdir()
+        self.env["TMPDIR"] = str(self.temp / "tmp")
         self.env.update(env or {})
         # Ray's workers inherit the raylet's environment: the runs announce themselves here.
         self.sd_dir = self.temp / "prometheus_sd"

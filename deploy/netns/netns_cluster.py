@@ -149,6 +149,11 @@ class NetnsCluster:
         cpus = cpus or [2] * self.count
         resources = resources or [{}] * self.count
         env = self.auth_env(env)
+        # Ray's dashboard starts its modules through a multiprocessing forkserver whose
+        # /tmp/pymp-* folder outlives a killed node: in the working directory, `down` removes it.
+        tmp = self.workdir / "tmp"
+        tmp.mkdir(mode=0o700, exist_ok=True)
+        env["TMPDIR"] = str(tmp)
         self.env, self._ray, self._object_store_bytes = env, ray, object_store_bytes
         for i in range(self.count if hosts is None else hosts):
             self.join(i, cpus[i], resources[i])

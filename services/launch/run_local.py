@@ -61,6 +61,11 @@ def init_local_ray(tries: int = NODE_START_TRIES, address: str | None = "local",
     a `ray start` cluster of this machine if there is one, else starts a node.)"""
     import ray
 
+    if os.environ.get("RAY_AUTH_MODE", "").strip().lower() == "disabled":
+        log.warning("RAY_AUTH_MODE=disabled: the Ray instance this run starts listens beyond loopback (Ray 2.60 "
+                    "binds its GCS, raylet and agents to every interface or the machine's address, whatever the "
+                    "node address) and answers anyone who reaches this machine; leave Ray's token "
+                    "authentication on (docs/distributed.md, Security)")
     for attempt in range(1, tries + 1):
         before = _ray_children()
         try:
