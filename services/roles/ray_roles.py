@@ -16,7 +16,7 @@ import ray
 from decadqn_core import config as C
 from services import run_config as RC
 from services.roles.role_base import jax_env
-from services.rpc.addresses import REGISTRY_NAME, Registry, previous_port, registry, resolver
+from services.rpc.addresses import REGISTRY_NAME, Registry, node_address, previous_port, registry, resolver
 
 
 def node_host(mode: str, sc: RC.ServicesConfig) -> str:
@@ -74,12 +74,12 @@ class LoopRole:
         else:
             raise ValueError(f"unknown role {kind!r}")
         self.incarnation = incarnation
-        self.loop.log.info("%s start %d on node %s", name, incarnation, _node())
+        self.loop.log.info("%s start %d on node %s", name, incarnation, node_address())
         self.loop.start()
 
     def poll(self) -> dict:
         """Status plus what accumulated since the last poll (curve material)."""
-        return {"status": {**self.loop.status(), "incarnation": self.incarnation, "node": _node()},
+        return {"status": {**self.loop.status(), "incarnation": self.incarnation, "node": node_address()},
                 "data": self.loop.drain()}
 
     def call(self, method: str, *args):
@@ -106,12 +106,12 @@ class ReplayRole:
                                port=previous_port(namespace, "replay", host), token=token,
                                checkpoint_dir=os.path.join(run_dir, "checkpoints", "replay"), run_dir=run_dir,
                                metrics_name=os.path.basename(run_dir.rstrip("/")))
-        self.host.log.info("replay start %d on node %s", self.incarnation, _node())
+        self.host.log.info("replay start %d on node %s", self.incarnation, node_address())
         ray.get(reg.init_claims.remote(self.host.info()["inserts"]))
         ray.get(reg.set.remote("replay", self.host.address))
 
     def poll(self) -> dict:
-        return {"status": {**self.host.info(), "incarnation": self.incarnation, "error": None, "node": _node()},
+        return {"status": {**self.host.info(), "incarnation": self.incarnation, "error": None, "node": node_address()},
                 "data": None}
 
     def checkpoint(self) -> str | None:
@@ -137,11 +137,6 @@ def ask_registry(call, timeout: float):
             if time.monotonic() > deadline:
                 raise
             time.sleep(1.0)
-
-
-def _node() -> str:
-    """The address of the node this role runs on (where it was placed)."""
-    return ray.util.get_node_ip_address()
 
 
 def _align_replay(namespace: str, consumed: int) -> int | None:

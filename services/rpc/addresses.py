@@ -48,9 +48,7 @@ class Registry:
 
     def node(self) -> str:
         """The address of the node Ray placed this registry on."""
-        import ray
-
-        return ray.util.get_node_ip_address()
+        return node_address()
 
     def _save(self) -> None:
         if self._path:
@@ -173,3 +171,10 @@ def previous_port(namespace: str, role: str, host: str) -> int:
         return 0
     prev_host, _, port = address.rpartition(":")
     return int(port) if prev_host.strip("[]") == host else 0
+
+
+def node_address() -> str:
+    """The address of the node this process runs on (where Ray placed the actor)."""
+    import ray
+
+    return ray.util.get_node_ip_address()

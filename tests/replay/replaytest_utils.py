@@ -5,7 +5,6 @@ from __future__ import annotations
 import os
 from pathlib import Path
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -14,6 +13,7 @@ import zlib
 
 import grpc
 import numpy as np
+from ray_head import free_port  # noqa: F401 -- one free_port for the suite's helpers
 
 from services.replay.spec import TableSpec, overcooked_paper_spec, sequence_spec
 
@@ -21,12 +21,6 @@ PAPER = overcooked_paper_spec()
 # The same contract with small sizes, for tests where the bytes don't matter.
 SMALL = sequence_spec(seq_len=4, num_agents=2, obs_shape=(3,), state_shape=(5,), num_actions=6,
                       hidden=8, critic_hidden=16, obs_dtype="uint8", state_dtype="float32")
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 class ServerProcess:

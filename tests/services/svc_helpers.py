@@ -4,9 +4,10 @@ from __future__ import annotations
 import json
 import os
 from pathlib import Path
-import socket
 import subprocess
 import sys
+
+from ray_head import free_port  # noqa: F401 -- one free_port for the suite's helpers
 
 from decadqn_core import config as C
 from decadqn_core import presets
@@ -18,12 +19,6 @@ DECADQN = str(Path(sys.executable).with_name("decadqn"))
 
 def smoke_cfg(*overrides: str) -> C.Config:
     return C.load(presets.resolve(str(REPO / SMOKE)), list(overrides))
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def read_rows(run_dir: Path, kind: str) -> list[dict]:
