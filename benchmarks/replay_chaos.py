@@ -1,7 +1,7 @@
 """Replay chaos on real hosts: a replay server SIGKILLed, cut off and slowed while writers
 stream to it over a network, then every stored sequence checked against what was appended.
 
-    sudo .venv/bin/python benchmarks/replay_chaos.py    # 100k sequences; 45 kills + 10 partitions, 5 of them with a kill
+    sudo .venv/bin/python benchmarks/replay_chaos.py    # 100k sequences, 45 kills, 10 partitions (5 with a kill)
     sudo .venv/bin/python benchmarks/replay_chaos.py --sequences 3000 --kills 3 --partitions 1 --slow 1
 
 Two network-namespace hosts on a private bridge (deploy/netns/netns_cluster.py): the replay
@@ -312,7 +312,7 @@ def controller_main(args) -> dict:
             if writers.poll() is not None:
                 raise RuntimeError(f"the writers exited early: {(work / 'writers.log').read_text()[-3000:]}")
             time.sleep(0.5)
-        for i, event in enumerate(events):
+        for event in events:
             time.sleep(rng.uniform(args.gap_s[0], args.gap_s[1]))
             if event == "kill":
                 server.kill()
@@ -356,7 +356,7 @@ def controller_main(args) -> dict:
         except subprocess.TimeoutExpired:
             writers.kill()
             raise RuntimeError(f"the writers did not finish within {args.finish_s + 60:.0f} s of the stop; "
-                               f"status {read_status(work)}\n{(work / 'writers.log').read_text()[-3000:]}")
+                               f"status {read_status(work)}\n{(work / 'writers.log').read_text()[-3000:]}") from None
         note("writers finished")
         rc = server.stop()
         note(f"server stopped (exit {rc})")
@@ -381,7 +381,8 @@ def controller_main(args) -> dict:
             "reconnects": sum(w["reconnects"] for w in status),
             "kills": done["kill"] + done["partition_with_kill"], "kills_outside_partitions": done["kill"],
             "partitions": done["partition"], "partitions_with_kill": done["partition_with_kill"],
-            "rate": round(args.rate, 1), "partition_s": args.partition_s, "slow_periods": done["slow"], "slow_rate": args.slow_rate,
+            "rate": round(args.rate, 1), "partition_s": args.partition_s, "slow_periods": done["slow"],
+            "slow_rate": args.slow_rate,
             "server_starts": server.starts, "checkpoint": newest.name, "checkpoint_inserts": meta.get("inserts"),
             "wall_s": round(time.monotonic() - started, 1), "timeline": timeline,
         }
