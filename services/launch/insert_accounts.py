@@ -11,6 +11,7 @@ class InsertAccounts:
     def __init__(self):
         self.acked: dict[str, int] = {}
         self.resent: dict[str, int] = {}
+        self.said_lost: dict[str, int] = {}  # durable acks a later replay start no longer held (the writer's count)
 
     def note(self, status: Mapping) -> None:
         """An actor's status (services/roles/actor.py: writer_id, acked, resent)."""
@@ -19,6 +20,7 @@ class InsertAccounts:
             return
         self.acked[writer] = max(self.acked.get(writer, 0), int(status.get("acked", 0)))
         self.resent[writer] = max(self.resent.get(writer, 0), int(status.get("resent", 0)))
+        self.said_lost[writer] = max(self.said_lost.get(writer, 0), int(status.get("lost_durable", 0)))
 
     def summary(self, stored: Mapping[str, Mapping]) -> dict:
         """stored: replay's per-writer accounts (ReplayServer.writer_accounts of the run's
@@ -34,7 +36,9 @@ class InsertAccounts:
             heard = self.acked.get(w, 0)
             rows[w] = {"acknowledged": heard, "stored": kept, "lost": max(0, heard - kept),
                        "stored_unheard": max(0, kept - heard), "resent_requests": self.resent.get(w, 0),
-                       "gaps": int(stored.get(w, {}).get("gaps", 0))}
+                       "gaps": int(stored.get(w, {}).get("gaps", 0)),
+                       "lost_durable_said": self.said_lost.get(w, 0)}
         total = {k: sum(r[k] for r in rows.values())
-                 for k in ("acknowledged", "stored", "lost", "stored_unheard", "resent_requests", "gaps")}
+                 for k in ("acknowledged", "stored", "lost", "stored_unheard", "resent_requests", "gaps",
+                           "lost_durable_said")}
         return {**total, "writers": len(rows), "per_writer": rows}

@@ -175,6 +175,12 @@ class Checkpointer:
             log.info("table %s: restored %s: %d sequences, %d inserts, %d samples",
                      table.name, path, table.size, meta["inserts"], meta["samples"])
             return path
+        if not candidates and self.epoch is not None and self.epoch > 1:
+            # Earlier servers used this directory: if any said inserts were durable, they are
+            # gone (each writer that trimmed them says how many when it meets this server).
+            log.warning("table %s: no checkpoint in %s though %d earlier server start(s) used this directory: "
+                        "starting empty; durable inserts they acknowledged, if any, are lost",
+                        table.name, self._table_dir(table.name), self.epoch - 1)
         if candidates:
             raise CheckpointError(
                 f"table {table.name}: all {len(candidates)} checkpoints in {self._table_dir(table.name)} are "

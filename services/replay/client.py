@@ -19,6 +19,7 @@ from __future__ import annotations
 
 from collections import deque
 from collections.abc import Iterator, Mapping, Sequence
+import dataclasses
 from dataclasses import dataclass
 import logging
 import math
@@ -64,6 +65,11 @@ def _count(batch: Batch) -> int:
 def _ms(seconds: float | None) -> int:
     """A wait in seconds as the requests carry it: 0 = no limit of its own."""
     return 0 if seconds is None or math.isinf(seconds) else max(1, int(seconds * 1000))
+
+
+# Requests forgotten as durable whose sizes are kept, to count exactly what a server start
+# that lost its checkpoints lost (a run's writer sends one request per rollout).
+_FORGOTTEN_KEPT = 1 << 20
 
 
 class ReplayClient(grpc_common.ChannelClient):
@@ -214,6 +220,12 @@ class WriterState:
     acked_sequences: int
     duplicates: int
     resent_requests: int
+    # The highest number any server start said was in its checkpoints, and what the writer
+    # forgot as durable (number, sequences) since: a later start that holds less lost it.
+    durable_seen: int = 0
+    forgotten: deque = dataclasses.field(default_factory=lambda: deque(maxlen=_FORGOTTEN_KEPT))
+    lost_sequences: int = 0
+    lost_requests: int = 0
 
 
 class ReplayWriter:
@@ -270,6 +282,10 @@ class ReplayWriter:
         self.acked_sequences = state.acked_sequences
         self.duplicates = state.duplicates  # sequences of acks of resends the server had already stored
         self.resent_requests = state.resent_requests  # acknowledged requests sent again to a restarted server
+        self._durable_seen, self._forgotten = state.durable_seen, state.forgotten
+        # Acknowledged as durable by an earlier server start, not held by a later one (its
+        # checkpoint directory lost, or its newest checkpoint set aside as corrupt).
+        self.lost_sequences, self.lost_requests = state.lost_sequences, state.lost_requests
         self.checkpoint_error = ""  # the replay's, as its Info last said (a durability wait asks)
         self._queue: queue.Queue = queue.Queue()
         self._call = None
@@ -354,8 +370,33 @@ class ReplayWriter:
             self._cond.notify_all()
 
     def _trim(self, durable: int) -> None:
+        if not self.max_unconfirmed_bytes:
+            return
+        self._durable_seen = max(self._durable_seen, durable)
         while self._unconfirmed and self._unconfirmed[0].number <= durable:
-            self._unconfirmed_bytes -= self._unconfirmed.popleft().size
+            item = self._unconfirmed.popleft()
+            self._unconfirmed_bytes -= item.size
+            self._forgotten.append((item.number, item.count))
+
+    def _check_durable(self, server_durable: int) -> None:
+        """A new server start holds this writer's requests up to server_durable; an earlier
+        one said up to _durable_seen were in its checkpoints, and those were forgotten: any
+        between the two are gone for good. Said at once, and counted exactly."""
+        if not self.max_unconfirmed_bytes or server_durable >= self._durable_seen:
+            return
+        requests = sequences = 0
+        while self._forgotten and self._forgotten[-1][0] > server_durable:
+            requests += 1
+            sequences += self._forgotten.pop()[1]
+        kept_all = len(self._forgotten) < (self._forgotten.maxlen or 0)
+        self.lost_requests += requests
+        self.lost_sequences += sequences
+        log.error("replay writer %s: the replay (a new start) holds this writer's requests up to number %d, but an "
+                  "earlier start said numbers up to %d were in its checkpoints: %d requests (%s%d sequences) the "
+                  "writer no longer has are lost. Its checkpoint directory was lost or replaced, or its newest "
+                  "checkpoint was set aside as corrupt", self.writer_id, server_durable, self._durable_seen,
+                  requests, "" if kept_all else "at least ", sequences)
+        self._durable_seen = server_durable
 
     def flush(self, timeout: float | None = None) -> None:
         """Send buffered sequences and wait until everything sent is acknowledged."""
@@ -398,7 +439,8 @@ class ReplayWriter:
         self._thread.join(timeout=self.timeout)
         with self._cond:
             return WriterState(self._numbering, list(self._pending), list(self._unconfirmed), self._server_id,
-                               self.acked_sequences, self.duplicates, self.resent_requests)
+                               self.acked_sequences, self.duplicates, self.resent_requests, self._durable_seen,
+                               self._forgotten, self.lost_sequences, self.lost_requests)
 
     def __enter__(self) -> "ReplayWriter":
         return self
@@ -456,6 +498,7 @@ class ReplayWriter:
         with self._cond:
             if self._server_id and info.server_id != self._server_id:
                 durable = info.writer.durable_number
+                self._check_durable(durable)
                 again = [r for r in self._unconfirmed if r.number > durable]
                 log.info("replay writer %s: a new replay server; resending %d acknowledged requests%s its "
                          "checkpoint does not hold", self.writer_id, len(again),
@@ -479,10 +522,12 @@ class ReplayWriter:
             self.acked_sequences += item.count
             self.acked_keys.append((ack.first_key, ack.count))
         self.duplicates += ack.count if ack.duplicate else 0
+        self._trim(ack.durable_number)  # first: what it forgets is older than this request
         if self.max_unconfirmed_bytes and item.number > ack.durable_number:
             self._unconfirmed.append(item)
             self._unconfirmed_bytes += item.size
-        self._trim(ack.durable_number)
+        elif self.max_unconfirmed_bytes:
+            self._forgotten.append((item.number, item.count))  # durable as it was acknowledged
         self._cond.notify_all()
         return not ack.server_id or ack.server_id == self._server_id
 

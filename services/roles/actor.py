@@ -327,11 +327,13 @@ class ActorLoop(Worker):
         writer, handover = self._writer, self._handover
         if writer is not None:
             return {"writer_id": writer.writer_id, "acked": writer.acked_sequences,
-                    "resent": writer.resent_requests, "unconfirmed_bytes": writer.unconfirmed_bytes}
+                    "resent": writer.resent_requests, "unconfirmed_bytes": writer.unconfirmed_bytes,
+                    "lost_durable": writer.lost_sequences}
         if handover is not None:
             return {"writer_id": handover.numbering.writer_id, "acked": handover.acked_sequences,
                     "resent": handover.resent_requests,
-                    "unconfirmed_bytes": sum(r.size for r in handover.unconfirmed)}
+                    "unconfirmed_bytes": sum(r.size for r in handover.unconfirmed),
+                    "lost_durable": handover.lost_sequences}
         return dict(self._last_writer)
 
     def status(self) -> dict:

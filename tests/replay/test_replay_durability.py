@@ -237,6 +237,44 @@ def test_a_replay_killed_between_checkpoints_loses_no_acknowledged_insert(tmp_pa
         server.stop()
 
 
+@pytest.mark.subprocess
+def test_a_replay_that_lost_its_checkpoint_directory_is_named_by_the_writers_it_lost(tmp_path, caplog):
+    """5 inserts made durable (the writer forgets them), SIGKILL, the checkpoint directory
+    removed, a restart on the same port: the new server starts empty, and the writer says at
+    once that the 5 are lost (it cannot resend them), counted exactly; 2 undurable ones are
+    resent and stored."""
+    import shutil
+
+    spec = spec_file(tmp_path, SMALL)
+    server = ServerProcess(*_server_args(tmp_path, spec))
+    try:
+        client = ReplayClient(server.target, timeout=30, retries=30)
+        writer = client.writer(batch_sequences=1, max_unconfirmed_bytes=64 << 20)
+        for uid in range(1, 6):
+            writer.append(make_sequence(uid, SMALL))
+        writer.flush()
+        client.checkpoint()
+        for uid in (6, 7):
+            writer.append(make_sequence(uid, SMALL))
+        writer.flush()
+        # The acks of 6 and 7 said 1-5 are in a checkpoint: the writer keeps only 6 and 7.
+        assert [r.number for r in writer._unconfirmed] == [6, 7] and writer.lost_sequences == 0
+        port = server.port
+        assert server.stop(signal.SIGKILL) == -signal.SIGKILL
+        shutil.rmtree(tmp_path / "ckpt")
+        server = ServerProcess(*_server_args(tmp_path, spec), port=port)
+        with caplog.at_level("ERROR", logger="services.replay.client"):
+            writer.append(make_sequence(8, SMALL))
+            writer.close(timeout=120)
+        assert writer.lost_sequences == 5 and writer.lost_requests == 5
+        assert writer.resent_requests == 2
+        said = caplog.text
+        assert "holds this writer's requests up to number 0" in said and "5 requests (5 sequences)" in said, said
+        assert _stored_uids(server.target, 3) == [6, 7, 8]
+    finally:
+        server.stop()
+
+
 def test_a_writer_holding_undurable_inserts_waits_for_a_checkpoint(serve, tmp_path, monkeypatch):
     """The resend buffer is bounded: beyond it append waits until a checkpoint holds what
     it keeps, or times out saying so."""

@@ -22,7 +22,14 @@ def test_heard_and_not_stored_is_lost_and_each_writer_counts_once():
                  {"writer_id": "w2", "acked": 6})
     s = a.summary({"w1": {"sequences": 7, "gaps": 1}, "w2": {"sequences": 6}, "w3": {"sequences": 5}})
     assert s["per_writer"]["w1"] == {"acknowledged": 10, "stored": 7, "lost": 3, "stored_unheard": 0,
-                                     "resent_requests": 2, "gaps": 1}
+                                     "resent_requests": 2, "gaps": 1, "lost_durable_said": 0}
     assert s["per_writer"]["w3"]["stored_unheard"] == 5  # a writer the driver never heard from
     assert (s["acknowledged"], s["stored"], s["lost"], s["stored_unheard"], s["writers"]) == (16, 18, 3, 5, 3)
     assert s["acknowledged"] + s["stored_unheard"] == s["stored"] + s["lost"]
+
+
+def test_what_a_writer_said_a_replay_lost_is_kept_beside_the_stored_count():
+    # A replay restarted without its checkpoints: the writer counted 5 durable inserts gone.
+    a = accounts({"writer_id": "w", "acked": 8, "lost_durable": 5}, {"writer_id": "w", "acked": 8})
+    s = a.summary({"w": {"sequences": 3}})
+    assert (s["lost"], s["lost_durable_said"]) == (5, 5)
