@@ -303,6 +303,7 @@ def _meta(state: dict) -> dict:
         "stats": {"inserted_bytes": stats.inserted_bytes, "sampled_bytes": stats.sampled_bytes},
         "rng": state["rng"],
         "writers": state["writers"],  # idempotency keys: a resend after a restore is still a duplicate
+        "fenced_writers": state.get("fenced_writers", []),  # a restore keeps earlier incarnations out
     }
 
 

@@ -106,11 +106,15 @@ class ReplayClient(grpc_common.ChannelClient):
 
     # -- unary ---------------------------------------------------------------------
     def info(self, table: str | None = None, timeout: float | None = None,
-             writer_id: str = "", writer_prefix: str = "", retry: bool = True) -> replay_pb2.TableInfo:
+             writer_id: str = "", writer_prefix: str = "", retry: bool = True,
+             fence_writer_prefixes: Sequence[str] = ()) -> replay_pb2.TableInfo:
         """Size, counters, spec and rate-limiter state of one table (and of one writer's
         requests, given its id; of the sequences stored from writers whose id starts with
-        writer_prefix). retry=False: one attempt (a caller with a backoff of its own)."""
-        request = replay_pb2.InfoRequest(table=table or self.table, writer_id=writer_id, writer_prefix=writer_prefix)
+        writer_prefix). fence_writer_prefixes: writers whose id starts with any of them store
+        nothing from now on (counted after the fence). retry=False: one attempt (a caller
+        with a backoff of its own)."""
+        request = replay_pb2.InfoRequest(table=table or self.table, writer_id=writer_id, writer_prefix=writer_prefix,
+                                         fence_writer_prefixes=list(fence_writer_prefixes))
         call = lambda: self._stub.Info(request, timeout=timeout or self.timeout)
         return (self._retry(call) if retry else call()).tables[0]
 

@@ -20,7 +20,7 @@ from services.replay.messages import DEFAULT_TABLE, SERVICE_NAME, InsertMessage,
 from services.replay.metrics import ReplayMetrics
 from services.replay.rate_limiter import RateLimiter
 from services.replay.spec import TableSpec
-from services.replay.table import Cancelled, SpecMismatch, Table, WaitTimeout
+from services.replay.table import Cancelled, SpecMismatch, Table, WaitTimeout, WriterFenced
 from services.replay.validation import Rejection, validate_insert
 from services.rpc import grpc_common
 
@@ -228,6 +228,8 @@ class ReplayServicer:
         except (WaitTimeout, Cancelled) as err:
             self._wait_failed(context, table, err)
             return None
+        except WriterFenced as err:
+            self._reject(context, Rejection(grpc.StatusCode.FAILED_PRECONDITION, "writer_fenced", str(err)))
         m, name = self._s.metrics, table.name
         durable = table.durable_number(request.writer_id, self._s.persistent) if request.writer_id else 0
         if duplicate:
@@ -308,7 +310,8 @@ class ReplayServicer:
     def Info(self, request: replay_pb2.InfoRequest, context) -> replay_pb2.InfoResponse:
         self._check_parsed(request, context)
         tables = [self._table(request.table, context)] if request.table else list(self._s.tables.values())
-        return replay_pb2.InfoResponse(tables=[self._s.info(t, request.writer_id, request.writer_prefix)
+        return replay_pb2.InfoResponse(tables=[self._s.info(t, request.writer_id, request.writer_prefix,
+                                                            list(request.fence_writer_prefixes))
                                                for t in tables])
 
     def Checkpoint(self, request: replay_pb2.CheckpointRequest, context) -> replay_pb2.CheckpointResponse:
@@ -485,14 +488,15 @@ class ReplayServer:
         could not keep them until a checkpoint that only a request or the stop makes)."""
         return self.checkpointer is not None and self.config.checkpoint_interval_s > 0
 
-    def info(self, table: Table, writer_id: str = "", writer_prefix: str = "") -> replay_pb2.TableInfo:
+    def info(self, table: Table, writer_id: str = "", writer_prefix: str = "",
+             fence: list[str] | None = None) -> replay_pb2.TableInfo:
         info = table_info(table.info())
         info.server_id = self.server_id
         info.durable_inserts, info.last_checkpoint_unix = self._durable_at.get(table.name, (0, 0.0))
         info.checkpoint_error = self.checkpoint_errors.get(table.name, "")
         info.checkpoint_failures = self.checkpoint_failures.get(table.name, 0)
-        if writer_prefix:
-            info.prefix_sequences = table.prefix_sequences(writer_prefix)
+        if writer_prefix or fence:
+            info.prefix_sequences = table.prefix_sequences(writer_prefix, fence or ())
         account = table.writer_account(writer_id) if writer_id else None
         if writer_id:
             info.writer.writer_id = writer_id

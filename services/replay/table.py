@@ -39,6 +39,10 @@ class SpecMismatch(ValueError):
     pass
 
 
+class WriterFenced(Exception):
+    """A writer of an actor incarnation whose claims were given back (Info fence_writer_prefixes)."""
+
+
 @dataclass
 class Stats:
     inserted_bytes: int = 0
@@ -289,6 +293,8 @@ class Table:
         # (tests wait on it instead of sleeping and hoping the call has got there).
         self.waiting = {"insert": 0, "sample": 0}
         self.writers = WriterLog()
+        # Writer id prefixes that may store nothing more (an actor role's earlier incarnations).
+        self.fenced_writers: set[str] = set()
         # Per writer, the floor of its numbers in the newest checkpoint on disk: what a
         # writer may stop keeping for a resend (services/replay/client.py).
         self.durable: dict[str, int] = {}
@@ -364,11 +370,13 @@ class Table:
         with self._cond:
             if self.spec is None:
                 raise SpecMismatch(f"table {self.name} has no spec yet")
+            self._check_fence(idempotency)
             earlier = self.writers.seen(idempotency)
             if earlier is not None:
                 return earlier, self.size, 0.0, True
             waited = self._wait("insert", lambda: not self._frozen and self.limiter.can_insert(count, self.size),
                                 deadline, is_active)
+            self._check_fence(idempotency)  # fenced while it waited: its claims went back meanwhile
             earlier = self.writers.seen(idempotency)
             if earlier is not None:
                 return earlier, self.size, waited, True
@@ -467,6 +475,7 @@ class Table:
             state = self._describe()
             state["rng"] = self._rng.bit_generator.state
             state["writers"] = self.writers.to_json()
+            state["fenced_writers"] = sorted(self.fenced_writers)
             self._snap, self._cow = (self.first_key, self.size), {}
         first = state["first_key"]
 
@@ -500,6 +509,7 @@ class Table:
             state = self._describe()
             state["rng"] = self._rng.bit_generator.state
             state["writers"] = self.writers.to_json()
+            state["fenced_writers"] = sorted(self.fenced_writers)
             start = self.first_key % self.max_size
             head = min(self.size, self.max_size - start)
             views = {name: [buf[start:start + head], buf[:self.size - head]] for name, buf in self._buffers.items()}
@@ -543,6 +553,7 @@ class Table:
             if "rng" in state:
                 self._rng.bit_generator.state = state["rng"]
             self.writers = WriterLog.from_json(state.get("writers", {}))
+            self.fenced_writers = set(state.get("fenced_writers", ()))
             self.durable = {w: a.floor for w, a in self.writers.accounts().items()}
             self._cond.notify_all()
 
@@ -572,9 +583,17 @@ class Table:
         with self._cond:
             return {w: self._counts(a) for w, a in self.writers.accounts().items()}
 
-    def prefix_sequences(self, prefix: str) -> int:
+    def prefix_sequences(self, prefix: str, fence: Iterable[str] = ()) -> int:
+        """Sequences stored from writers whose id starts with prefix; fence first (under the
+        same lock): writers starting with any of those store nothing after this count."""
         with self._cond:
+            self.fenced_writers.update(p for p in fence if p)
             return sum(a.sequences for w, a in self.writers.accounts().items() if w.startswith(prefix))
+
+    def _check_fence(self, key: tuple[str, int] | None) -> None:
+        if key and key[0] and self.fenced_writers and any(key[0].startswith(p) for p in self.fenced_writers):
+            raise WriterFenced(f"table {self.name}: writer {key[0]} is fenced: its role restarted and gave back "
+                               "what it had not stored, which the new incarnation runs again")
 
     def durable_number(self, writer: str, persistent: bool) -> int:
         """The writer's numbers up to this one need no resend: in a checkpoint on disk, or,

@@ -114,7 +114,7 @@ class ActorLoop(Worker):
         # checkpoint) is stored exactly once.
         writer = client.writer(max_in_flight_bytes=2 * request_bytes + 4096, timeout=_INSERT_WAIT_S,
                                spec=self.table_spec, max_unconfirmed_bytes=self.sc.replay_resend_bytes,
-                               resume=self._handover, id_prefix=self.writer_prefix)
+                               resume=self._handover, id_prefix=self._incarnation_prefix(self.incarnation))
         self._writer, self._handover = writer, None
 
     def _first_connect(self) -> None:
@@ -157,7 +157,11 @@ class ActorLoop(Worker):
         params, self.param_version = jax.device_put(answer.params), answer.version
         self._first_connect()
         if self._give_back is not None and self.writer_prefix and self.incarnation > 1:
-            stored = int(self._client.info(writer_prefix=self.writer_prefix).prefix_sequences)
+            # Counted after fencing the earlier incarnations' writers: one alive behind a
+            # partition cannot store what is given back here and run again.
+            earlier = [self._incarnation_prefix(i) for i in range(1, self.incarnation)]
+            stored = int(self._client.info(writer_prefix=self.writer_prefix,
+                                           fence_writer_prefixes=earlier).prefix_sequences)
             returned = self._give_back(stored)
             if returned:
                 self.log.info("gave back %d sequences claimed by an earlier incarnation and never stored "
@@ -286,6 +290,10 @@ class ActorLoop(Worker):
         if self._client is not None:
             self._client.close()
         self._client = self._writer = None
+
+    def _incarnation_prefix(self, incarnation: int) -> str:
+        """Writer ids of one incarnation of this role ("" without a role prefix)."""
+        return f"{self.writer_prefix}{incarnation}." if self.writer_prefix else ""
 
     def _note_writer(self, writer_id: str, acked: int) -> None:
         self.lost = max(0, self.inserted - acked)

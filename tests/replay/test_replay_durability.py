@@ -275,6 +275,50 @@ def test_a_replay_that_lost_its_checkpoint_directory_is_named_by_the_writers_it_
         server.stop()
 
 
+@pytest.mark.subprocess
+def test_a_fenced_incarnations_writer_stores_nothing_more_even_after_a_restart(tmp_path):
+    """An actor role's first incarnation (writer ids "s.actor0.1.") stored 3; its second counts
+    what the role holds while fencing the first: from then on the first one's requests, a
+    new one or one waiting in the rate limiter, and a resend to a restarted replay, are all
+    refused (FAILED_PRECONDITION), so what the second runs again is stored once."""
+    import grpc
+
+    spec = spec_file(tmp_path, SMALL)
+    server = ServerProcess(*_server_args(tmp_path, spec))
+    try:
+        client = ReplayClient(server.target, timeout=30, retries=30)
+        old = client.writer(batch_sequences=1, id_prefix="s.actor0.1.")
+        for uid in (1, 2, 3):
+            old.append(make_sequence(uid, SMALL))
+        old.flush()
+        other = client.writer(batch_sequences=1, id_prefix="s.actor1.1.")  # another role: not fenced
+        other.append(make_sequence(50, SMALL))
+        other.flush()
+        counted = client.info(writer_prefix="s.actor0.", fence_writer_prefixes=["s.actor0.1."]).prefix_sequences
+        assert counted == 3
+        old.append(make_sequence(4, SMALL))  # the zombie's next request
+        with pytest.raises(grpc.RpcError) as err:
+            old.close(timeout=30)
+        assert err.value.code() == grpc.StatusCode.FAILED_PRECONDITION and "fenced" in err.value.details()
+        new = client.writer(batch_sequences=1, id_prefix="s.actor0.2.")
+        for uid in (5, 6):
+            new.append(make_sequence(uid, SMALL))
+        other.append(make_sequence(51, SMALL))
+        new.close(timeout=30)
+        other.close(timeout=30)
+        assert client.info(writer_prefix="s.actor0.").prefix_sequences == 5
+        client.checkpoint()
+        server = _crash_and_restart(tmp_path, server, spec)
+        # The fence is in the checkpoint: a resend from the first incarnation is refused still.
+        resend = make_insert_request(batch_of([4], SMALL), "replay", None, 5.0, (old.writer_id, 4))
+        with pytest.raises(grpc.RpcError) as err:
+            _send_raw(server.target, [resend])
+        assert err.value.code() == grpc.StatusCode.FAILED_PRECONDITION
+        assert sorted(_stored_uids(server.target, 7)) == [1, 2, 3, 5, 6, 50, 51]
+    finally:
+        server.stop()
+
+
 def test_a_writer_holding_undurable_inserts_waits_for_a_checkpoint(serve, tmp_path, monkeypatch):
     """The resend buffer is bounded: beyond it append waits until a checkpoint holds what
     it keeps, or times out saying so."""
@@ -376,3 +420,31 @@ def _try_start(srv: ReplayServer):
         return srv.start()
     except (RuntimeError, OSError):
         return None
+
+
+def test_a_request_of_a_writer_fenced_while_it_waited_in_the_rate_limiter_is_not_stored():
+    # The request was admitted past the first check, then waited; the fence came meanwhile.
+    import time
+
+    from services.replay.rate_limiter import RateLimiter
+    from services.replay.table import Table, WriterFenced
+
+    table = Table("t", 100, RateLimiter(min_size=1, samples_per_insert=1.0, error_buffer=1.0), spec=SMALL, seed=0)
+    table.insert(batch_of(range(2), SMALL), 2, idempotency=("s.actor0.1.a", 1))  # the next insert waits
+    result = {}
+
+    def blocked():
+        try:
+            table.insert(batch_of([2], SMALL), 1, deadline=time.monotonic() + 120, idempotency=("s.actor0.1.a", 2))
+            result["stored"] = True
+        except WriterFenced as err:
+            result["fenced"] = str(err)
+
+    t = threading.Thread(target=blocked)
+    t.start()
+    wait_for(lambda: table.waiting["insert"] == 1, 120, what="the insert waiting in the rate limiter")
+    assert table.prefix_sequences("s.actor0.", fence=["s.actor0.1."]) == 2
+    table.sample(1)  # room again: the waiting insert wakes
+    t.join(120)
+    assert not t.is_alive() and "fenced" in result and "stored" not in result, result
+    assert table.size == 2 and table.prefix_sequences("s.actor0.") == 2

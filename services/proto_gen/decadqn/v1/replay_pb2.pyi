@@ -184,14 +184,16 @@ class WriterInfo(_message.Message):
     def __init__(self, writer_id: _Optional[str] = ..., requests: _Optional[int] = ..., sequences: _Optional[int] = ..., highest: _Optional[int] = ..., floor: _Optional[int] = ..., durable_number: _Optional[int] = ..., gaps: _Optional[int] = ...) -> None: ...
 
 class InfoRequest(_message.Message):
-    __slots__ = ("table", "writer_id", "writer_prefix")
+    __slots__ = ("table", "writer_id", "writer_prefix", "fence_writer_prefixes")
     TABLE_FIELD_NUMBER: _ClassVar[int]
     WRITER_ID_FIELD_NUMBER: _ClassVar[int]
     WRITER_PREFIX_FIELD_NUMBER: _ClassVar[int]
+    FENCE_WRITER_PREFIXES_FIELD_NUMBER: _ClassVar[int]
     table: str
     writer_id: str
     writer_prefix: str
-    def __init__(self, table: _Optional[str] = ..., writer_id: _Optional[str] = ..., writer_prefix: _Optional[str] = ...) -> None: ...
+    fence_writer_prefixes: _containers.RepeatedScalarFieldContainer[str]
+    def __init__(self, table: _Optional[str] = ..., writer_id: _Optional[str] = ..., writer_prefix: _Optional[str] = ..., fence_writer_prefixes: _Optional[_Iterable[str]] = ...) -> None: ...
 
 class InfoResponse(_message.Message):
     __slots__ = ("tables",)
