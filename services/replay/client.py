@@ -157,15 +157,17 @@ class ReplayClient(grpc_common.ChannelClient):
 
     def sample(self, batch_size: int, *, num_batches: int | None = None, prefetch: int = 2,
                table: str | None = None, timeout: float | None = None, with_keys: bool = False,
-               reopen: bool = True) -> "SampleIterator":
+               reopen: bool = True, expect_server_id: str = "") -> "SampleIterator":
         """Iterate over batches (dicts of read-only [B, ...] arrays) fetched ahead by a
         background thread. num_batches None: until close(). timeout: how long one batch may
         wait for the rate limiter (default: the client's timeout; math.inf: forever, e.g. a
         learner waiting for min_size). with_keys adds "_key" [B] int64 (field names cannot
         start with "_"). reopen False: an UNAVAILABLE stream is raised, not reopened, for a
-        caller that must meet every new server itself (a restarted replay's rate limiter)."""
+        caller that must meet every new server itself (a restarted replay's rate limiter);
+        expect_server_id: the server start it met (Info's server_id): another one answers
+        ABORTED, raised by next()."""
         return SampleIterator(self, table or self.table, batch_size, num_batches, prefetch,
-                              timeout or self.timeout, with_keys, reopen)
+                              timeout or self.timeout, with_keys, reopen, expect_server_id)
 
     def sample_batch(self, batch_size: int, *, table: str | None = None, timeout: float | None = None,
                      with_keys: bool = False) -> Batch:
@@ -597,12 +599,13 @@ class SampleIterator:
     stream on UNAVAILABLE; any other error is raised by next()."""
 
     def __init__(self, client: ReplayClient, table: str, batch_size: int, num_batches: int | None,
-                 prefetch: int, timeout: float, with_keys: bool, reopen: bool = True):
+                 prefetch: int, timeout: float, with_keys: bool, reopen: bool = True, expect_server_id: str = ""):
         if batch_size < 1 or prefetch < 1:
             raise ValueError("batch_size and prefetch must be >= 1")
         self._client, self.table, self.batch_size = client, table, batch_size
         self._remaining = num_batches
         self.timeout, self._with_keys, self._reopen = timeout, with_keys, reopen
+        self._expect_server_id = expect_server_id
         self._queue: queue.Queue = queue.Queue(maxsize=prefetch)
         self._closed = threading.Event()
         self._call = None
@@ -666,7 +669,8 @@ class SampleIterator:
                 self._put(_END)
                 return
             request = replay_pb2.SampleRequest(table=self.table, batch_size=self.batch_size,
-                                               num_batches=self._remaining or 0, timeout_ms=_ms(self.timeout))
+                                               num_batches=self._remaining or 0, timeout_ms=_ms(self.timeout),
+                                               expect_server_id=self._expect_server_id)
             try:
                 self._call = self._client._sample(request)
                 if self._closed.is_set():

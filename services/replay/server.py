@@ -270,6 +270,10 @@ class ReplayServicer:
 
     def Sample(self, request: replay_pb2.SampleRequest, context):
         self._check_parsed(request, context)
+        if request.expect_server_id and request.expect_server_id != self._s.server_id:
+            self._reject(context, Rejection(grpc.StatusCode.ABORTED, "another_server",
+                                            f"this replay started as {self._s.server_id}, not the "
+                                            f"{request.expect_server_id} the caller met: ask Info again"))
         table = self._table(request.table, context)
         size = request.batch_size
         limit = self._s.config.max_batch_size

@@ -192,8 +192,10 @@ class BatchStream:
                 # end the run after reconnect_timeout_s of normal waiting.
                 # reopen=False: a stream the iterator reopened by itself could reach a restarted
                 # replay unseen, its rate limiter never set to what this learner has taken.
+                # expect_server_id: a replay restarted between that Info and this Sample answers
+                # ABORTED, and the stream meets it before taking anything from it.
                 self._iterator = client.sample(self.batch_size, prefetch=self.prefetch, timeout=math.inf,
-                                               reopen=False)
+                                               reopen=False, expect_server_id=self._server_id or "")
                 for batch in self._iterator:
                     down_since = None
                     self.received += 1
@@ -210,7 +212,7 @@ class BatchStream:
                     return
                 code = err.code() if isinstance(err, grpc.RpcError) else None
                 if code is not None and not grpc_common.is_retryable(err) and code not in (
-                        grpc.StatusCode.CANCELLED, grpc.StatusCode.DEADLINE_EXCEEDED):
+                        grpc.StatusCode.CANCELLED, grpc.StatusCode.DEADLINE_EXCEEDED, grpc.StatusCode.ABORTED):
                     self._put(err)
                     return
                 if code == grpc.StatusCode.DEADLINE_EXCEEDED and "rate limiter" in (err.details() or ""):

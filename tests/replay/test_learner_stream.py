@@ -89,3 +89,55 @@ def test_a_replay_restarted_on_the_same_address_gets_the_learners_sample_count(t
         for srv in (old, new):
             if srv is not None:
                 srv.stop(grace=0, checkpoint=False)
+
+
+def test_a_replay_restarted_between_the_learners_info_and_its_sample_is_met_before_it_is_sampled(tmp_path):
+    # The window forced: the stream's Info reaches the old server, then the old one crashes
+    # and a restored one takes the port before the Sample call. The Sample names the start
+    # it met (expect_server_id): the new one answers ABORTED and the stream meets it first.
+    old = _server(0, str(tmp_path))
+    port = old.start()
+    target = f"127.0.0.1:{port}"
+    ReplayClient(target).insert(batch_of(list(range(INSERTS)), SMALL))
+    old.checkpoint_all()
+    now = {"server": old}
+    calls: list[tuple[int, int]] = []
+    swap = {"armed": False, "done": False}
+
+    def on_new_server(taken: int) -> int:
+        calls.append((taken, stream.received))
+        return next(iter(now["server"].tables.values())).align_samples(taken)
+
+    class Stream(BatchStream):
+        def _meet(self, client):
+            super()._meet(client)
+            if swap["armed"] and not swap["done"]:
+                swap["done"] = True
+                now["server"].stop(grace=0, checkpoint=False)
+                new = _server(port, str(tmp_path))
+                _until(lambda: _started(new), 60, f"port {port} free again")
+                now["server"] = new
+
+    stream = Stream(lambda: target, None, batch_size=BATCH, group=1, prefetch=1, depth=1,
+                    reconnect_timeout_s=60, connect_timeout_s=10, log=logging.getLogger("test"),
+                    on_new_server=on_new_server)
+    try:
+        got = 0
+        for _ in range(2):
+            assert stream.get(timeout=30) is not None, "no batch from the first server"
+            got += 1
+        swap["armed"] = True
+        stream._iterator.close()  # the stream reconnects: Info (old server), swap, Sample
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            if stream.get(timeout=3) is not None:
+                got += 1
+            elif calls:
+                break
+        assert swap["done"], "the stream did not reconnect"
+        assert len(calls) == 1, f"the stream met the replay restarted in its Info-Sample window {len(calls)} times"
+        assert stream.received == got == INSERTS // BATCH, (stream.received, got, calls)
+        assert next(iter(now["server"].tables.values())).limiter.samples == INSERTS
+    finally:
+        stream.close()
+        now["server"].stop(grace=0, checkpoint=False)

@@ -67,16 +67,18 @@ class InsertResponse(_message.Message):
     def __init__(self, first_key: _Optional[int] = ..., count: _Optional[int] = ..., table_size: _Optional[int] = ..., duplicate: _Optional[bool] = ..., durable_number: _Optional[int] = ..., server_id: _Optional[str] = ...) -> None: ...
 
 class SampleRequest(_message.Message):
-    __slots__ = ("table", "batch_size", "num_batches", "timeout_ms")
+    __slots__ = ("table", "batch_size", "num_batches", "timeout_ms", "expect_server_id")
     TABLE_FIELD_NUMBER: _ClassVar[int]
     BATCH_SIZE_FIELD_NUMBER: _ClassVar[int]
     NUM_BATCHES_FIELD_NUMBER: _ClassVar[int]
     TIMEOUT_MS_FIELD_NUMBER: _ClassVar[int]
+    EXPECT_SERVER_ID_FIELD_NUMBER: _ClassVar[int]
     table: str
     batch_size: int
     num_batches: int
     timeout_ms: int
-    def __init__(self, table: _Optional[str] = ..., batch_size: _Optional[int] = ..., num_batches: _Optional[int] = ..., timeout_ms: _Optional[int] = ...) -> None: ...
+    expect_server_id: str
+    def __init__(self, table: _Optional[str] = ..., batch_size: _Optional[int] = ..., num_batches: _Optional[int] = ..., timeout_ms: _Optional[int] = ..., expect_server_id: _Optional[str] = ...) -> None: ...
 
 class SampleResponse(_message.Message):
     __slots__ = ("fields", "keys", "table_size")
