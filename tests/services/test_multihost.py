@@ -466,7 +466,9 @@ def test_a_run_survives_losing_its_services_host_and_an_actor_host_with_inserts_
            f"{summary['replay']['inserts']} of {RC.total_inserts(cfg)}, grad_steps {summary['grad_steps']} of "
            f"{RC.target_grad_steps(cfg)}, role_starts {summary['role_starts']}")
     assert summary["completed"] and summary["failure"] is None, summary
-    assert ins["lost"] == 0 and ins["acknowledged"] == ins["stored"] and ins["gaps"] == 0, ins
+    # The actor host may die between an ack and the driver's next poll (1 s): what it stored
+    # then is counted apart (stored_unheard), never as lost; every count exact.
+    assert ins["lost"] == 0 and ins["acknowledged"] + ins["stored_unheard"] == ins["stored"] and ins["gaps"] == 0, ins
     assert ins["resent_requests"] >= 1, ins  # the writers did resend what the lost replay had not checkpointed
     assert summary["env_steps"] == TOTAL
     assert summary["replay"]["inserts"] == RC.total_inserts(cfg) == TOTAL // SEQ_PER_ROLLOUT, summary["replay"]
