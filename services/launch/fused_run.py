@@ -5,6 +5,9 @@ fused run exports the same metrics and announces itself to Prometheus the same w
 """
 from __future__ import annotations
 
+import json
+from pathlib import Path
+
 from decadqn_core import config as C
 from decadqn_core.curves import RunDir
 
@@ -36,6 +39,8 @@ def train(cfg: C.Config, run, *, run_label: str | None = None, progress: bool | 
             served_all.append(served)
             hooks.append(_exporting(served))
             r.begin(cfg_i, "fused")
+            if seeds > 1:
+                write_group(r, runs, i)
         live = [s for s in served_all if s is not None]
         trainer = FusedTrainer(cfg)
         if resume is not None:
@@ -56,8 +61,7 @@ def train(cfg: C.Config, run, *, run_label: str | None = None, progress: bool | 
                                 on_beat=lambda t: [s.set_progress_time(t) for s in live], resume=resume)
         save_learner_states(trainer, trainer.final_state, runs)
         if not (out[0] if seeds > 1 else out)["summary"]["completed"]:
-            for r in runs:
-                save_resume(trainer, r)
+            save_resume(trainer, runs[0])
     finally:
         for served in served_all:
             if served is not None:
@@ -109,17 +113,39 @@ def save_resume(trainer, run: RunDir):
     env step, in the learner checkpoint format (checksummed, atomic)."""
     import jax
 
+    from decadqn_core.fused import first_seed
     from services.roles import checkpoint as ckpt
 
-    if trainer.num_seeds > 1:
-        return None  # vmapped seeds: their parameters are saved, not a resumable state (docs)
     state, next_test = trainer.resume_point()
-    counters = {"iteration": int(state.iteration), "env_steps": int(state.env_step),
-                "grad_steps": int(state.train.grad_steps), "next_test": int(next_test)}
+    # Vmapped seeds share one schedule: their counters are equal, and the whole state (every
+    # seed's) goes into the first seed's directory, which the group file names.
+    counters = {"iteration": int(first_seed(state.iteration)), "env_steps": int(first_seed(state.env_step)),
+                "grad_steps": int(first_seed(state.train.grad_steps)), "next_test": int(next_test),
+                "num_seeds": trainer.num_seeds}
     path = ckpt.save(run.path.joinpath(*RESUME_DIR), jax.device_get(state), state.key, counters,
                      (run.path / "config.yaml").read_text(), keep=1)
     print(f"resume state: {path}", flush=True)
     return path
+
+
+GROUP_FILE = "vmapped_seeds.json"
+
+
+def write_group(run: RunDir, runs: list[RunDir], index: int) -> None:
+    """In each seed's directory of a vmapped run: every seed's directory, in order, and its
+    own place, so that `--resume` of any of them finds the group (the resume state is in the
+    first)."""
+    from decadqn_files.atomic import write_atomic
+
+    write_atomic(run.path / GROUP_FILE, json.dumps({"dirs": [str(r.path.resolve()) for r in runs], "index": index}))
+
+
+def read_group(path) -> list:
+    """The seed directories of the vmapped run `path` belongs to ([path] for a single run)."""
+    f = RunDir(path).path / GROUP_FILE
+    if not f.exists():
+        return [RunDir(path).path]
+    return [Path(d) for d in json.loads(f.read_text())["dirs"]]
 
 
 def _load_resume(trainer, run: RunDir):
@@ -184,7 +210,7 @@ def _exporting(served):
     return on_row
 
 
-def run_fused(cfg: C.Config, resume_dir=None) -> int:
+def run_fused(cfg: C.Config, resume_dir=None, overrides: list[str] | None = None) -> int:
     """What `decadqn train --mode fused` does: a new run directory (one per seed of a vmapped
     run), training, a short report; resume_dir: carry on a stopped one."""
     import sys
@@ -200,11 +226,15 @@ def run_fused(cfg: C.Config, resume_dir=None) -> int:
         return 2
     seeds = cfg.train.num_seeds
     if resume_dir is not None:
-        if seeds > 1:
-            print("decadqn train: --resume: a vmapped fused run (train.num_seeds > 1) saves each seed's parameters, "
-                  "not a resumable state; rerun it, or run the seeds as separate runs", file=sys.stderr)
-            return 2
-        runs = [RunDir(resume_dir)]
+        # Any seed's directory of a vmapped run resumes the whole group, from the first's state.
+        group = read_group(resume_dir)
+        if len(group) > 1:
+            # The first seed's config is the group's (seed_config: train.seed + i, alone).
+            first = C.load(group[0] / "config.yaml", overrides or [])
+            cfg = C.replace(first, train={"num_seeds": len(group)}, run={"progress_bar": cfg.run.progress_bar})
+            seeds = len(group)
+        runs = [RunDir(d) for d in group]
+        resume_dir = runs[0].path
     else:
         runs = [RunDir.create(seed_config(cfg, i) if seeds > 1 else cfg, "fused") for i in range(seeds)]
     for run in runs:
@@ -223,7 +253,8 @@ def run_fused(cfg: C.Config, resume_dir=None) -> int:
         print(f"curve: {run.curves}")
         print(f"summary: {run.path / 'summary.json'}")
         if not s.get("completed", True):
-            print(f"interrupted: resume with: decadqn train --resume {run.path}")
+            print(f"interrupted: resume with: decadqn train --resume {runs[0].path}"
+                  + (f" (all {seeds} vmapped seeds)" if seeds > 1 else ""))
     first = summaries[0] if seeds > 1 else summaries
     return 0 if first.get("completed", True) else 130
 
@@ -237,12 +268,15 @@ def train_into(cfg: C.Config, path, *, run_label: str | None = None, progress: b
     """Train into exactly `path` (the sweep's deterministic run directories): a stale
     curves file of an interrupted attempt is dropped first, so curves hold one attempt.
     A vmapped run (train.num_seeds > 1) takes the list of its seeds' paths. resume: a
-    single-seed run that was stopped and saved its resume state carries on from it, its
-    curve with it (without a resume state it starts again)."""
+    run that was stopped and saved its resume state carries on from it, its curve with it
+    (a vmapped one: all its seeds, from the state in the first's directory; without a resume
+    state it starts again)."""
     from decadqn_core.fused import seed_config
 
     paths = list(path) if isinstance(path, (list, tuple)) else [path]
-    resume = resume and len(paths) == 1 and has_resume_state(paths[0])
+    # A packed task's seeds resume together when the state its first one saved is theirs.
+    resume = (resume and has_resume_state(paths[0])
+              and [Path(p).resolve() for p in read_group(paths[0])] == [Path(p).resolve() for p in paths])
     runs = []
     for i, p in enumerate(paths):
         run = RunDir(p)

@@ -278,7 +278,7 @@ def execute(job: dict) -> list[dict]:
 
             if len(paths) > 1:
                 summaries = train_into(C.replace(cfg, train={"num_seeds": len(paths)}), paths,
-                                       run_label=job["labels"])
+                                       run_label=job["labels"], resume=job.get("resume", False))
             else:
                 summaries = [train_into(cfg, paths[0], run_label=job["labels"][0], resume=job.get("resume", False))]
         else:
@@ -473,7 +473,7 @@ def run_sweep(sc: SweepConfig, runs: list[PlannedRun], address: str | None = Non
                        "labels": [r.label for r, _ in group], "config": first.config, "mode": sc.mode,
                        "num_cpus": res.num_cpus, "num_gpus": res.num_gpus, "jax_threads": sc.jax_threads,
                        "compile_cache": sc.compile_cache, "ray_address": gcs,
-                       "resume": len(group) == 1 and group[0][1].get("previous") == "interrupted"}
+                       "resume": all(entry.get("previous") == "interrupted" for _, entry in group)}
                 name = first.key if len(group) == 1 else f"{first.key}+{len(group) - 1}"
                 ref = task.options(num_cpus=res.num_cpus, num_gpus=res.num_gpus, max_retries=sc.max_retries,
                                    retry_exceptions=False, name=f"decadqn-run:{name}").remote(job)

@@ -66,9 +66,11 @@ def main(argv: list[str]) -> int:
             try:
                 mode = args.mode or read_run_file(run_dir)["mode"]
             except C.ConfigError:
-                if not (run_dir / "checkpoints" / "fused").is_dir():
+                from services.launch.fused_run import GROUP_FILE
+
+                if not ((run_dir / "checkpoints" / "fused").is_dir() or (run_dir / GROUP_FILE).exists()):
                     raise
-                mode = "fused"  # a stopped fused run: its resume state, no distributed run file
+                mode = "fused"  # a stopped fused run (or a seed of a vmapped one): no distributed run file
             cfg = C.load(run_dir / "config.yaml", args.overrides)
         else:
             run_dir = None
@@ -95,7 +97,7 @@ def main(argv: list[str]) -> int:
             return _fail("--hold-at-env-steps holds the actors of a local or cluster run; fused mode has none")
         from services.launch.fused_run import run_fused
 
-        return run_fused(cfg, run_dir)
+        return run_fused(cfg, run_dir, args.overrides)
     return run_distributed(cfg, mode, run_dir, args.hold_at_env_steps)
 
 

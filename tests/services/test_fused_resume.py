@@ -129,3 +129,56 @@ def test_ctrl_c_of_a_fused_run_saves_it_and_train_resume_finishes_it(tmp_path):
     assert json.loads((run_dir / "summary.json").read_text())["env_steps"] == 204800
     kinds = [(r["kind"], r["env_steps"]) for r in rows(run_dir)]
     assert len(kinds) == len(set(kinds))  # no row twice: the resumed session carried on, not over
+
+
+@pytest.mark.slow  # two vmapped training runs
+@pytest.mark.subprocess  # the CLI resumes them
+def test_a_stopped_vmapped_run_resumed_from_any_seeds_directory_equals_an_unbroken_one(tmp_path, monkeypatch):
+    # Two vmapped seeds: the stop saves the whole state in the first seed's directory, and
+    # `decadqn train --resume` of the *second* seed's directory carries both on.
+    from decadqn_core.fused import FusedTrainer, seed_config
+
+    cfg = C.load(CONFIG_DIR / "smoke" / "matrix_climb.yaml", [*OVERRIDES, "train.num_seeds=2"])
+
+    def dirs(name):
+        out = []
+        for i in range(2):
+            r = RunDir(tmp_path / name / f"s{i}")
+            r.write_config(seed_config(cfg, i))
+            out.append(r)
+        return out
+
+    whole = dirs("whole")
+    fused_run.train(cfg, whole)
+    broken = dirs("broken")
+    real_train = FusedTrainer.train
+    chunks = []
+
+    def stop_after_three(self, *a, on_chunk=None, **k):
+        def stopping(state):
+            if on_chunk is not None:
+                on_chunk(state)
+            chunks.append(1)
+            if len(chunks) == 3:
+                self.request_stop()
+        return real_train(self, *a, on_chunk=stopping, **k)
+
+    monkeypatch.setattr(FusedTrainer, "train", stop_after_three)
+    first = fused_run.train(cfg, broken)
+    monkeypatch.setattr(FusedTrainer, "train", real_train)
+    assert all(s["interrupted"] and s["env_steps"] == 3 * 512 for s in first)
+    assert ckpt.list_checkpoints(broken[0].path / "checkpoints" / "fused")
+    assert fused_run.read_group(broken[1].path) == [r.path.resolve() for r in broken]
+    env = dict(os.environ, JAX_PLATFORMS="cpu", PYTHONPATH=str(REPO))
+    done = subprocess.run([sys.executable, "-m", "services.cli", "train", "--resume", str(broken[1].path),
+                           "--no-progress"], capture_output=True, text=True, env=env, cwd=REPO, timeout=600)
+    assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
+    assert "resuming from" in done.stdout
+    for b, w in zip(broken, whole):
+        assert json.loads((b.path / "summary.json").read_text())["completed"]
+        same_rows(rows(b.path), rows(w.path))
+    template = FusedTrainer(seed_config(cfg, 0)).learner.init(jax.random.PRNGKey(0))
+    for b, w in zip(broken, whole):
+        a = ckpt.load_latest(w.path / "checkpoints" / "learner", template)[0]
+        c = ckpt.load_latest(b.path / "checkpoints" / "learner", template)[0]
+        assert ckpt.digest(a.params) == ckpt.digest(c.params)
