@@ -78,6 +78,7 @@ class FusedState:
 
 class FusedTrainer:
     def __init__(self, cfg: Config):
+        self._stop_requested = False  # request_stop(): after the chunk in flight
         self.cfg = cfg
         self.env = make_env(cfg.env)
         self.spec = self.env.spec
@@ -305,7 +306,8 @@ class FusedTrainer:
         done_iters = int(first_seed(state.iteration))
         last_row_time, last_row_steps = t_start, self._env_step(state)
         start_steps = last_row_steps
-        self._stop_requested = stopped = False
+        # Not reset here: a stop asked for while the init program compiled still holds.
+        stopped = False
         while done_iters < self.total_iterations:
             if t.test_interval > 0 and self._env_step(state) >= next_test:
                 test()
@@ -340,6 +342,7 @@ class FusedTrainer:
             if self._stop_requested and done_iters < self.total_iterations:
                 stopped = True
                 break
+        self._stop_requested = False  # answered; a trainer may train again
         if t.test_interval > 0 and not stopped:
             test()
         if bar is not None:

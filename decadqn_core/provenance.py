@@ -7,9 +7,9 @@ from __future__ import annotations
 
 from importlib import metadata
 import json
+import os
 from pathlib import Path
 import platform
-import os
 import shlex
 import socket
 import subprocess

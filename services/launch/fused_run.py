@@ -31,6 +31,9 @@ def train(cfg: C.Config, run, *, run_label: str | None = None, progress: bool | 
     if len(runs) != seeds:
         raise ValueError(f"train.num_seeds={seeds} needs {seeds} run directories, got {len(runs)}")
     served_all, hooks = [], []
+    # From here to the last save: a signal before training starts stops it after its first
+    # chunk (with a resume state), never unsaved (a sweep's stop can come at any moment).
+    guard = _stop_on_signals(None).__enter__()
     try:
         for i, r in enumerate(runs):
             cfg_i = seed_config(cfg, i) if seeds > 1 else cfg
@@ -43,8 +46,9 @@ def train(cfg: C.Config, run, *, run_label: str | None = None, progress: bool | 
                 write_group(r, runs, i)
         live = [s for s in served_all if s is not None]
         trainer = FusedTrainer(cfg)
+        guard.attach(trainer)
         if resume is not None:
-            resume = _load_resume(trainer, runs[0])
+            resume = _load_resume(trainer, runs)
         every = cfg.train.save_interval
         saved_at = [0]
 
@@ -54,15 +58,15 @@ def train(cfg: C.Config, run, *, run_label: str | None = None, progress: bool | 
                 saved_at[0] = steps
                 save_learner_states(trainer, state, runs)
 
-        with _stop_on_signals(trainer):
-            out = trainer.train(runs if seeds > 1 else runs[0], progress=progress, on_chunk=on_chunk,
-                                on_row=hooks if seeds > 1 else hooks[0],
-                                on_stall=lambda _: [s.set_stalled() for s in live],
-                                on_beat=lambda t: [s.set_progress_time(t) for s in live], resume=resume)
+        out = trainer.train(runs if seeds > 1 else runs[0], progress=progress, on_chunk=on_chunk,
+                            on_row=hooks if seeds > 1 else hooks[0],
+                            on_stall=lambda _: [s.set_stalled() for s in live],
+                            on_beat=lambda t: [s.set_progress_time(t) for s in live], resume=resume)
         save_learner_states(trainer, trainer.final_state, runs)
         if not (out[0] if seeds > 1 else out)["summary"]["completed"]:
             save_resume(trainer, runs[0])
     finally:
+        guard.__exit__()
         for served in served_all:
             if served is not None:
                 served.close()
@@ -76,10 +80,17 @@ RESUME_DIR = ("checkpoints", "fused")
 
 class _stop_on_signals:
     """Ctrl-C or SIGTERM asks the trainer to stop after its chunk (a state caught mid-chunk
-    is gone: the chunk donates it); a second one stops at once."""
+    is gone: the chunk donates it); a second one stops at once. One that comes before the
+    trainer exists is kept for it (attach)."""
 
     def __init__(self, trainer):
         self.trainer = trainer
+        self.asked = False
+
+    def attach(self, trainer) -> None:
+        self.trainer = trainer
+        if self.asked:
+            trainer.request_stop()
 
     def __enter__(self):
         import signal
@@ -90,11 +101,13 @@ class _stop_on_signals:
             return self  # a sweep task in a worker thread: its process owns the signals
 
         def handler(signum, frame):
-            if getattr(self.trainer, "_stop_requested", False):
+            if self.asked and (self.trainer is None or getattr(self.trainer, "_stop_requested", False)):
                 raise KeyboardInterrupt
+            self.asked = True
             print(f"\n{signal.Signals(signum).name}: stopping after this chunk to save the run "
                   "(again to stop at once)", flush=True)
-            self.trainer.request_stop()
+            if self.trainer is not None:
+                self.trainer.request_stop()
 
         for sig in (signal.SIGINT, signal.SIGTERM):
             self.saved[sig] = signal.signal(sig, handler)
@@ -148,16 +161,49 @@ def read_group(path) -> list:
     return [Path(d) for d in json.loads(f.read_text())["dirs"]]
 
 
-def _load_resume(trainer, run: RunDir):
+def _load_resume(trainer, runs: list[RunDir]):
     from services.roles import checkpoint as ckpt
 
+    run = runs[0]
     found = ckpt.load_latest(run.path.joinpath(*RESUME_DIR), trainer.init())
     if found is None:
         raise FileNotFoundError(f"{run.path}: no resume state in {'/'.join(RESUME_DIR)}/ (a fused run saves one "
                                 "when it is stopped before its end)")
     state, _, counters, _, path = found
     print(f"resuming from {path} ({counters['env_steps']} env steps)", flush=True)
+    for r in runs:
+        _cut_curve(r, counters["env_steps"], counters["next_test"])
     return state, counters["next_test"]
+
+
+def _cut_curve(run: RunDir, env_steps: int, next_test: int) -> None:
+    """Rows logged after the resume state was taken (a crash between the two) would be
+    logged again: kept are the train rows up to its env steps and the tests before its next."""
+    from decadqn_files.atomic import write_atomic
+
+    if not run.curves.exists():
+        return
+    lines = run.curves.read_text().splitlines()
+    keep = []
+    for line in lines:
+        try:
+            row = json.loads(line)
+        except ValueError:
+            continue  # a row cut short by the crash
+        steps = int(row.get("env_steps", 0))
+        if (row.get("kind") == "test" and steps >= next_test) or (row.get("kind") != "test" and steps > env_steps):
+            continue
+        keep.append(line)
+    if len(keep) != len(lines):
+        write_atomic(run.curves, "".join(x + "\n" for x in keep))
+
+
+def clear_resume_state(path) -> None:
+    """A run that starts again from nothing: an older attempt's resume state must not be
+    taken for its own later (its curve would go on from another trajectory)."""
+    import shutil
+
+    shutil.rmtree(RunDir(path).path.joinpath(*RESUME_DIR), ignore_errors=True)
 
 
 def save_learner_states(trainer, state, runs: list[RunDir]) -> list:
@@ -260,7 +306,9 @@ def run_fused(cfg: C.Config, resume_dir=None, overrides: list[str] | None = None
 
 
 def has_resume_state(path) -> bool:
-    return any(RunDir(path).path.joinpath(*RESUME_DIR).glob("*"))
+    from services.roles import checkpoint as ckpt
+
+    return bool(ckpt.list_checkpoints(RunDir(path).path.joinpath(*RESUME_DIR)))
 
 
 def train_into(cfg: C.Config, path, *, run_label: str | None = None, progress: bool | None = False,
@@ -283,6 +331,7 @@ def train_into(cfg: C.Config, path, *, run_label: str | None = None, progress: b
         for name in (() if resume else ("curves.jsonl",)) + ("summary.json", "stall.txt"):
             (run.path / name).unlink(missing_ok=True)
         if not resume:
+            clear_resume_state(run.path)
             run.write_config(seed_config(cfg, i) if len(paths) > 1 else cfg)
         runs.append(run)
     return train(cfg, runs if len(runs) > 1 else runs[0], run_label=run_label, progress=progress,

@@ -226,6 +226,12 @@ def existing_state(run: PlannedRun) -> str:
         return "changed"
     if (run.path / ERROR_FILE).exists():
         return "failed"
+    from services.launch.fused_run import has_resume_state
+
+    stored = run.path / "config.yaml"
+    if (has_resume_state(run.path) and stored.exists()
+            and _comparable(yaml.safe_load(stored.read_text())) == _comparable(run.config)):
+        return "interrupted"  # a resumed attempt that ended before its summary: its state is still there
     if (run.path / "curves.jsonl").exists():
         return "partial"
     return "new"
@@ -337,7 +343,7 @@ def _train_distributed(cfg: C.Config, path: Path, job: dict) -> dict:
     with log.open("a") as f:
         child = subprocess.Popen([sys.executable, "-m", "services.cli", "train", "--resume", str(path),
                                   "--mode", job["mode"], "--no-progress"], stdout=f, stderr=subprocess.STDOUT,
-                                 env=env)
+                                 env=env, preexec_fn=_stop_with_parent)
         try:
             rc = child.wait()
         except KeyboardInterrupt:
@@ -354,6 +360,18 @@ def _train_distributed(cfg: C.Config, path: Path, job: dict) -> dict:
     if rc != 0 or not (path / "summary.json").exists():
         raise RuntimeError(f"decadqn train exited with {rc}; the end of {log}:\n{log.read_text()[-ERROR_TAIL:]}")
     return json.loads((path / "summary.json").read_text())
+
+
+def _stop_with_parent() -> None:
+    """In the child before exec: SIGTERM when this task's worker dies (ray.cancel(force=True)
+    kills it without a word), so the run checkpoints and stops instead of training on, with
+    its Ray, as an orphan. Linux's PR_SET_PDEATHSIG; elsewhere nothing."""
+    try:
+        import ctypes
+
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG = 1
+    except (OSError, AttributeError):
+        pass
 
 
 # -- the driver -------------------------------------------------------------------------------
@@ -442,8 +460,9 @@ def run_sweep(sc: SweepConfig, runs: list[PlannedRun], address: str | None = Non
             results = ray.get(ref)
         except ray.exceptions.TaskCancelledError:
             # Ended at once (a second signal, or past the stop's grace): whatever it saved last
-            # is what the next attempt finds.
-            results = [{"key": r.key, "state": "interrupted", "wall_s": 0.0, "summary": None,
+            # is what the next attempt finds; a task cancelled before it started is pending.
+            results = [{"key": r.key, "state": "interrupted" if (r.path / "curves.jsonl").exists() else "pending",
+                        "wall_s": 0.0, "summary": None,
                         "error": f"ended by the sweep's {stop.name()} before it saved", "files": {}}
                        for r, _ in group]
         except (ray.exceptions.RayError, OSError) as exc:

@@ -67,9 +67,49 @@ def _ms(seconds: float | None) -> int:
     return 0 if seconds is None or math.isinf(seconds) else max(1, int(seconds * 1000))
 
 
-# Requests forgotten as durable whose sizes are kept, to count exactly what a server start
-# that lost its checkpoints lost (a run's writer sends one request per rollout).
-_FORGOTTEN_KEPT = 1 << 20
+# Runs of requests forgotten as durable (an actor's requests are one size: a run is one
+# entry), to count exactly what a server start that lost its checkpoints lost.
+_FORGOTTEN_KEPT = 4096
+
+
+class Forgotten:
+    """(first number, last number, sequences each) runs of the requests a writer dropped as
+    durable, in increasing number order; at most `keep` runs (the oldest go first, and a
+    count reaching past them says "at least")."""
+
+    def __init__(self, keep: int = _FORGOTTEN_KEPT):
+        self.runs: deque[list[int]] = deque()
+        self.keep, self.dropped = keep, False
+
+    def add(self, number: int, count: int) -> None:
+        last = self.runs[-1] if self.runs else None
+        if last is not None and last[1] + 1 == number and last[2] == count:
+            last[1] = number
+            return
+        self.runs.append([number, number, count])
+        if len(self.runs) > self.keep:
+            self.runs.popleft()
+            self.dropped = True
+
+    def take_above(self, number: int) -> tuple[int, int, bool]:
+        """Remove every request numbered above `number`: (requests, sequences, exact)."""
+        requests = sequences = 0
+        while self.runs and self.runs[-1][1] > number:
+            first, last, count = self.runs[-1]
+            lo = max(first, number + 1)
+            requests += last - lo + 1
+            sequences += (last - lo + 1) * count
+            if lo == first:
+                self.runs.pop()
+            else:
+                self.runs[-1][1] = number
+        exact = not (self.dropped and (not self.runs or self.runs[0][0] > number + 1))
+        return requests, sequences, exact
+
+    def copy(self) -> "Forgotten":
+        out = Forgotten(self.keep)
+        out.runs, out.dropped = deque([list(r) for r in self.runs]), self.dropped
+        return out
 
 
 class ReplayClient(grpc_common.ChannelClient):
@@ -229,7 +269,7 @@ class WriterState:
     # The highest number any server start said was in its checkpoints, and what the writer
     # forgot as durable (number, sequences) since: a later start that holds less lost it.
     durable_seen: int = 0
-    forgotten: deque = dataclasses.field(default_factory=lambda: deque(maxlen=_FORGOTTEN_KEPT))
+    forgotten: "Forgotten" = dataclasses.field(default_factory=lambda: Forgotten())
     lost_sequences: int = 0
     lost_requests: int = 0
 
@@ -288,7 +328,7 @@ class ReplayWriter:
         self.acked_sequences = state.acked_sequences
         self.duplicates = state.duplicates  # sequences of acks of resends the server had already stored
         self.resent_requests = state.resent_requests  # acknowledged requests sent again to a restarted server
-        self._durable_seen, self._forgotten = state.durable_seen, state.forgotten
+        self._durable_seen, self._forgotten = state.durable_seen, state.forgotten.copy()
         # Acknowledged as durable by an earlier server start, not held by a later one (its
         # checkpoint directory lost, or its newest checkpoint set aside as corrupt).
         self.lost_sequences, self.lost_requests = state.lost_sequences, state.lost_requests
@@ -382,7 +422,7 @@ class ReplayWriter:
         while self._unconfirmed and self._unconfirmed[0].number <= durable:
             item = self._unconfirmed.popleft()
             self._unconfirmed_bytes -= item.size
-            self._forgotten.append((item.number, item.count))
+            self._forgotten.add(item.number, item.count)
 
     def _check_durable(self, server_durable: int) -> None:
         """A new server start holds this writer's requests up to server_durable; an earlier
@@ -390,11 +430,7 @@ class ReplayWriter:
         between the two are gone for good. Said at once, and counted exactly."""
         if not self.max_unconfirmed_bytes or server_durable >= self._durable_seen:
             return
-        requests = sequences = 0
-        while self._forgotten and self._forgotten[-1][0] > server_durable:
-            requests += 1
-            sequences += self._forgotten.pop()[1]
-        kept_all = len(self._forgotten) < (self._forgotten.maxlen or 0)
+        requests, sequences, kept_all = self._forgotten.take_above(server_durable)
         self.lost_requests += requests
         self.lost_sequences += sequences
         log.error("replay writer %s: the replay (a new start) holds this writer's requests up to number %d, but an "
@@ -446,7 +482,7 @@ class ReplayWriter:
         with self._cond:
             return WriterState(self._numbering, list(self._pending), list(self._unconfirmed), self._server_id,
                                self.acked_sequences, self.duplicates, self.resent_requests, self._durable_seen,
-                               self._forgotten, self.lost_sequences, self.lost_requests)
+                               self._forgotten.copy(), self.lost_sequences, self.lost_requests)
 
     def __enter__(self) -> "ReplayWriter":
         return self
@@ -505,6 +541,12 @@ class ReplayWriter:
             if self._server_id and info.server_id != self._server_id:
                 durable = info.writer.durable_number
                 self._check_durable(durable)
+                if self.max_unconfirmed_bytes:
+                    # What the new start holds already is forgotten as durable, as an ack would.
+                    for r in self._unconfirmed:
+                        if r.number <= durable:
+                            self._forgotten.add(r.number, r.count)
+                    self._durable_seen = max(self._durable_seen, durable)
                 again = [r for r in self._unconfirmed if r.number > durable]
                 log.info("replay writer %s: a new replay server; resending %d acknowledged requests%s its "
                          "checkpoint does not hold", self.writer_id, len(again),
@@ -533,7 +575,7 @@ class ReplayWriter:
             self._unconfirmed.append(item)
             self._unconfirmed_bytes += item.size
         elif self.max_unconfirmed_bytes:
-            self._forgotten.append((item.number, item.count))  # durable as it was acknowledged
+            self._forgotten.add(item.number, item.count)  # durable as it was acknowledged
         self._cond.notify_all()
         return not ack.server_id or ack.server_id == self._server_id
 

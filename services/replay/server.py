@@ -314,9 +314,20 @@ class ReplayServicer:
     def Info(self, request: replay_pb2.InfoRequest, context) -> replay_pb2.InfoResponse:
         self._check_parsed(request, context)
         tables = [self._table(request.table, context)] if request.table else list(self._s.tables.values())
-        return replay_pb2.InfoResponse(tables=[self._s.info(t, request.writer_id, request.writer_prefix,
-                                                            list(request.fence_writer_prefixes))
-                                               for t in tables])
+        fence = [f for f in request.fence_writer_prefixes if f]
+        new = {t.name: bool(set(fence) - t.fenced_writers) for t in tables}
+        answer = replay_pb2.InfoResponse(tables=[self._s.info(t, request.writer_id, request.writer_prefix, fence)
+                                                 for t in tables])
+        for t in tables:
+            if new[t.name] and self._s.persistent:
+                # Durable before the caller acts on it: a replay restarted from an older
+                # checkpoint would let the fenced incarnation store what is being run again.
+                try:
+                    self._s.checkpoint_table(t)
+                except Exception as err:  # noqa: BLE001 - said to the caller, who retries
+                    context.abort(grpc.StatusCode.UNAVAILABLE, f"table {t.name}: the fence is set but not yet "
+                                  f"durable (checkpoint failed: {err}); ask again")
+        return answer
 
     def Checkpoint(self, request: replay_pb2.CheckpointRequest, context) -> replay_pb2.CheckpointResponse:
         self._check_parsed(request, context)
@@ -405,8 +416,8 @@ class ReplayServer:
                 self.checkpointer.restore_latest(table)
                 if tc.spec is None and table.spec is not None:  # the checkpoint's spec allocated the ring
                     self._admit(table.max_size * table.spec.sequence_nbytes, f"table {tc.name}", ValueError)
-        self._saved_at: dict[str, tuple[int, int]] = {
-            name: (t.limiter.inserts, t.limiter.samples) for name, t in self.tables.items()}
+        self._saved_at: dict[str, tuple[int, int, int]] = {
+            name: (t.limiter.inserts, t.limiter.samples, len(t.fenced_writers)) for name, t in self.tables.items()}
         # Per table: inserts in the newest checkpoint on disk and its time (a restored one counts).
         self._durable_at: dict[str, tuple[int, float]] = {
             name: (t.limiter.inserts, os.path.getmtime(t.stats.last_checkpoint_path))
@@ -531,7 +542,7 @@ class ReplayServer:
         self.checkpoint_errors[table.name] = ""
         table.mark_durable(meta["writers"])
         self._durable_at[table.name] = (meta["inserts"], meta["created_unix"])
-        self._saved_at[table.name] = (meta["inserts"], meta["samples"])
+        self._saved_at[table.name] = (meta["inserts"], meta["samples"], len(meta.get("fenced_writers", ())))
         table.stats.checkpoints += 1
         table.stats.last_checkpoint_path = str(path)
         self.metrics.checkpoints.labels(table.name).inc()
@@ -557,7 +568,8 @@ class ReplayServer:
         for name, table in self.tables.items():
             if table.spec is None:
                 continue
-            if only_changed and self._saved_at.get(name) == (table.limiter.inserts, table.limiter.samples):
+            if only_changed and self._saved_at.get(name) == (table.limiter.inserts, table.limiter.samples,
+                                                             len(table.fenced_writers)):
                 continue
             try:
                 self.checkpoint_table(table)

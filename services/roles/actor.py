@@ -33,7 +33,7 @@ from services.replay.client import ReplayClient
 from services.roles.role_base import Worker, role_logger
 from services.roles.specs import table_spec
 from services.rpc import grpc_common
-from services.rpc.addresses import HELD
+from services.rpc.addresses import HELD, STALE
 
 # Rate-limiter waits are part of normal operation (the learner sets the pace), so an insert
 # may wait this long before the actor treats the replay service as stuck.
@@ -187,6 +187,12 @@ class ActorLoop(Worker):
                         self.stopping.wait(0.2)
                         before = self._claim(t.num_envs)
                     if before == HELD:  # stopped while held: nothing was claimed
+                        break
+                    if before == STALE:
+                        self.log.error("incarnation %d of actor%d: the role has started again since (this one was "
+                                       "cut off): its claims were given back, its writers fenced; stopping",
+                                       self.incarnation, self.index)
+                        self.state = "stale"
                         break
                     self.state = "acting"
                     if before is None:

@@ -59,7 +59,7 @@ class LoopRole:
             total = RC.total_inserts(cfg)
             self.loop = ActorLoop(cfg, index, replay_resolve=replay, params_resolve=params, token=token,
                                   incarnation=incarnation, run_dir=run_dir,
-                                  claim=lambda n: ask_registry(lambda: reg.claim.remote(n, total, name),
+                                  claim=lambda n: ask_registry(lambda: reg.claim.remote(n, total, name, incarnation),
                                                        sc.reconnect_timeout_s),
                                   give_back=lambda stored: ask_registry(lambda: reg.give_back.remote(name, stored),
                                                                 sc.reconnect_timeout_s),

@@ -18,6 +18,9 @@ from decadqn_files.atomic import write_atomic
 REGISTRY_NAME = "decadqn-registry"
 # claim()'s answer while the run is held (hold()): not spent, ask again later.
 HELD = -1
+# claim()'s answer to an incarnation of a role that has started again since (one alive
+# behind a partition): its claims were given back and its writers fenced; it must stop.
+STALE = -2
 
 
 class Registry:
@@ -64,12 +67,16 @@ class Registry:
             self._claimed = inserted
             self._save()
 
-    def claim(self, n: int, limit: int, role: str | None = None) -> int | None:
+    def claim(self, n: int, limit: int, role: str | None = None, incarnation: int | None = None) -> int | None:
         """Reserve n sequences; returns how many were claimed before (the global step the
         rollout starts at, in sequences), or None when the run's budget is spent. role: the
-        actor claiming, so that give_back can return what its lost incarnation never stored."""
+        actor claiming, so that give_back can return what its lost incarnation never stored;
+        incarnation: its start number, STALE when the role has started again since (a claim
+        of that one could never be stored, nor given back)."""
         if self._claimed is None:
             raise RuntimeError("claims before replay registered its contents")
+        if role is not None and incarnation is not None and incarnation < self._starts.get(role, 0):
+            return STALE
         if self._claimed + n > limit:
             return None
         if self._hold is not None and self._claimed + n > self._hold:

@@ -307,14 +307,16 @@ def test_a_fenced_incarnations_writer_stores_nothing_more_even_after_a_restart(t
         new.close(timeout=30)
         other.close(timeout=30)
         assert client.info(writer_prefix="s.actor0.").prefix_sequences == 5
-        client.checkpoint()
+        # No checkpoint asked for: the Info that set the fence made it durable before answering.
         server = _crash_and_restart(tmp_path, server, spec)
         # The fence is in the checkpoint: a resend from the first incarnation is refused still.
         resend = make_insert_request(batch_of([4], SMALL), "replay", None, 5.0, (old.writer_id, 4))
         with pytest.raises(grpc.RpcError) as err:
             _send_raw(server.target, [resend])
         assert err.value.code() == grpc.StatusCode.FAILED_PRECONDITION
-        assert sorted(_stored_uids(server.target, 7)) == [1, 2, 3, 5, 6, 50, 51]
+        # What the checkpoint of the fence held: the first incarnation's 3 and the other role's
+        # first; what came after it (5, 6, 51) was acknowledged in memory only (no resend here).
+        assert sorted(_stored_uids(server.target, 4)) == [1, 2, 3, 50]
     finally:
         server.stop()
 
@@ -448,3 +450,19 @@ def test_a_request_of_a_writer_fenced_while_it_waited_in_the_rate_limiter_is_not
     t.join(120)
     assert not t.is_alive() and "fenced" in result and "stored" not in result, result
     assert table.size == 2 and table.prefix_sequences("s.actor0.") == 2
+
+
+def test_what_a_writer_forgot_as_durable_is_kept_as_runs_and_counted_exactly_above_a_number():
+    from services.replay.client import Forgotten
+
+    f = Forgotten(keep=3)
+    for n in range(1, 6):
+        f.add(n, 16)  # one run: an actor's requests are one size
+    f.add(6, 8)
+    assert [list(r) for r in f.runs] == [[1, 5, 16], [6, 6, 8]]
+    assert f.take_above(3) == (3, 16 + 16 + 8, True) and [list(r) for r in f.runs] == [[1, 3, 16]]
+    for n, c in ((4, 1), (5, 2), (6, 3)):  # three more runs: the oldest is dropped
+        f.add(n, c)
+    assert f.dropped and [r[0] for r in f.runs] == [4, 5, 6]
+    assert f.take_above(4) == (2, 5, True)  # above what was dropped: still exact
+    assert f.take_above(0) == (1, 1, False)  # reaches into the dropped run: "at least"

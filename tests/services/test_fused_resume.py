@@ -182,3 +182,66 @@ def test_a_stopped_vmapped_run_resumed_from_any_seeds_directory_equals_an_unbrok
         a = ckpt.load_latest(w.path / "checkpoints" / "learner", template)[0]
         c = ckpt.load_latest(b.path / "checkpoints" / "learner", template)[0]
         assert ckpt.digest(a.params) == ckpt.digest(c.params)
+
+
+@pytest.mark.slow  # training runs
+@pytest.mark.parametrize("when", ["building the trainer", "compiling the init program"])
+def test_a_stop_asked_before_training_starts_stops_after_the_first_chunk_with_its_state(tmp_path, monkeypatch, when):
+    # A sweep's stop (ray.cancel interrupts the task's main thread) can come at any moment:
+    # before the trainer exists, or while its init program compiles (the flag was reset after).
+    from decadqn_core.fused import FusedTrainer
+
+    cfg = C.load(CONFIG_DIR / "smoke" / "matrix_climb.yaml", OVERRIDES)
+    run = RunDir(tmp_path / "run")
+    run.write_config(cfg)
+    name = "__init__" if when == "building the trainer" else "init"
+    real = getattr(FusedTrainer, name)
+
+    def interrupted(self, *a, **k):
+        os.kill(os.getpid(), signal.SIGINT)  # handled at once, on this (the main) thread
+        return real(self, *a, **k)
+
+    monkeypatch.setattr(FusedTrainer, name, interrupted)
+    summary = fused_run.train(cfg, run)
+    assert summary["interrupted"] and summary["env_steps"] == 512, summary
+    assert fused_run.has_resume_state(run.path)
+
+
+@pytest.mark.slow  # training runs
+def test_a_run_started_again_drops_an_older_attempts_resume_state_and_a_resume_cuts_rows_logged_after_it(
+        tmp_path, monkeypatch, capsys):
+    from decadqn_core.fused import FusedTrainer
+
+    cfg = C.load(CONFIG_DIR / "smoke" / "matrix_climb.yaml", OVERRIDES)
+    path = tmp_path / "run"
+    real_train = FusedTrainer.train
+
+    def stop_after(n):
+        def train(self, *a, on_chunk=None, **k):
+            seen = []
+
+            def stopping(state):
+                if on_chunk is not None:
+                    on_chunk(state)
+                seen.append(1)
+                if len(seen) == n:
+                    self.request_stop()
+            return real_train(self, *a, on_chunk=stopping, **k)
+        return train
+
+    monkeypatch.setattr(FusedTrainer, "train", stop_after(5))
+    fused_run.train_into(cfg, path)  # an attempt stopped at 5 chunks: its state at 2560 env steps
+    monkeypatch.setattr(FusedTrainer, "train", stop_after(2))
+    fused_run.train_into(cfg, path)  # started again from nothing (not resumed), stopped at 2 chunks
+    states = ckpt.list_checkpoints(path / "checkpoints" / "fused")
+    assert len(states) == 1 and json.loads((path / "summary.json").read_text())["env_steps"] == 1024
+    # Rows logged after the state was taken (a crash between the row and the save) are cut on resume.
+    with (path / "curves.jsonl").open("a") as f:
+        f.write(json.dumps({"kind": "train", "env_steps": 1536, "grad_steps": 1}) + "\n")
+    monkeypatch.setattr(FusedTrainer, "train", real_train)
+    capsys.readouterr()
+    summary = fused_run.train_into(cfg, path, resume=True)
+    assert "(1024 env steps)" in capsys.readouterr().out  # this attempt's state, not the older one's
+    assert summary["completed"] and summary["env_steps"] == 4096
+    steps = [r["env_steps"] for r in rows(path) if r["kind"] == "train"]
+    assert steps == list(range(512, 4097, 512)), steps

@@ -12,7 +12,7 @@ import pytest
 import ray
 
 from services.launch.driver import Poller, RestartWatch, RoleFailed
-from services.rpc.addresses import Registry
+from services.rpc.addresses import STALE, Registry
 
 # Ray's workers cannot import this test module: ship its classes by value.
 ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
@@ -189,6 +189,12 @@ def test_a_restarted_actor_gives_back_what_it_claimed_and_replay_never_stored(tm
     # actor0 is lost: replay holds 16 of the 32 it claimed; the other 16 are run again.
     assert reg.give_back("actor0", 16) == 16 and reg.claimed() == 48
     assert reg.claim(16, 64, "actor0") == 48 and reg.claim(16, 64, "actor1") is None
+    # actor0's first incarnation, alive behind a partition, claims after its role started
+    # again: refused (its claims went back, its writers are fenced), nothing is reserved.
+    assert reg.started("actor0") == 1 and reg.started("actor0") == 2
+    assert reg.claim(16, 80, "actor0", incarnation=1) == STALE and reg.claimed() == 64
+    assert reg.claim(16, 80, "actor0", incarnation=2) == 64
+    assert reg.give_back("actor0", 32) == 16  # back to the state the next lines start from
     again = Registry(state)  # a registry that Ray restarted reads the per-role claims back
     assert again.give_back("actor0", 32) == 0 and again.claimed() == 64
     assert again.writer_prefix("actor0") == reg.writer_prefix("actor0") != reg.writer_prefix("actor1")
