@@ -233,15 +233,20 @@ class Server:
         f.flush()
         self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=f, text=True, cwd=REPO,
                                      env={**os.environ, "PYTHONPATH": str(REPO)})
-        deadline = time.monotonic() + timeout
-        for line in self.proc.stdout:
-            f.write(line)
-            if line.startswith("replay: "):
-                break
-            if time.monotonic() > deadline:
-                raise RuntimeError(f"the replay server did not start within {timeout:.0f} s; see {self.log}")
-        else:
-            raise RuntimeError(f"the replay server exited ({self.proc.wait()}) before serving; see {self.log}")
+        # A server that says nothing must not hold the benchmark: killed at the deadline,
+        # which ends the read below.
+        timer = threading.Timer(timeout, self.proc.kill)
+        timer.start()
+        try:
+            for line in self.proc.stdout:
+                f.write(line)
+                if line.startswith("replay: "):
+                    break
+            else:
+                raise RuntimeError(f"the replay server exited ({self.proc.wait()}) before serving (or did not start "
+                                   f"within {timeout:.0f} s); see {self.log}")
+        finally:
+            timer.cancel()
         threading.Thread(target=lambda out=self.proc.stdout, f=f: [f.write(x) for x in out], daemon=True).start()
         self.starts += 1
 
@@ -361,8 +366,10 @@ def controller_main(args) -> dict:
         rc = server.stop()
         note(f"server stopped (exit {rc})")
         status = read_status(work)["writers"]
-        table = ckpt.Checkpointer(work / "ckpt")
-        newest = table.list("replay")[-1]
+        saved = ckpt.Checkpointer(work / "ckpt").list("replay")
+        if not saved:
+            raise RuntimeError(f"the server's clean stop left no checkpoint; see {server.log}")
+        newest = saved[-1]
         meta, _, arrays = ckpt.load(newest)
         uids, corrupt = check_rows(arrays)
         stride = 1 << 24

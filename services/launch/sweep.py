@@ -362,6 +362,33 @@ def _train_distributed(cfg: C.Config, path: Path, job: dict) -> dict:
     return json.loads((path / "summary.json").read_text())
 
 
+def _private_tmpdir_for_ray(start) -> None:
+    """start() (a local Ray instance) with TMPDIR a directory of this process's own, removed
+    at exit: Ray's dashboard starts its modules through a multiprocessing forkserver whose
+    /tmp/pymp-* folder a stopped dashboard leaves behind. This process's TMPDIR is restored."""
+    import atexit
+    import shutil
+    import tempfile
+
+    tmp = tempfile.mkdtemp(prefix="decadqn-ray-tmp-")
+    before = os.environ.get("TMPDIR")
+    os.environ["TMPDIR"] = tmp
+    try:
+        start()
+    finally:
+        if before is None:
+            os.environ.pop("TMPDIR", None)
+        else:
+            os.environ["TMPDIR"] = before
+    import ray
+
+    def clean() -> None:
+        ray.shutdown()
+        shutil.rmtree(tmp, ignore_errors=True)
+
+    atexit.register(clean)
+
+
 def _stop_with_parent() -> None:
     """In the child before exec: SIGTERM when this task's worker dies (ray.cancel(force=True)
     kills it without a word), so the run checkpoints and stops instead of training on, with
@@ -444,7 +471,10 @@ def run_sweep(sc: SweepConfig, runs: list[PlannedRun], address: str | None = Non
         # machine can miss: started again, as a local run's is (services/launch/run_local.py).
         from services.launch.run_local import init_local_ray
 
-        init_local_ray(**kwargs)
+        if kwargs["address"] is None and not os.environ.get("RAY_ADDRESS"):
+            _private_tmpdir_for_ray(lambda: init_local_ray(**kwargs))
+        else:
+            init_local_ray(**kwargs)
     print(f"ray: {ray.cluster_resources()}", flush=True)
     gcs = ray.get_runtime_context().gcs_address
     task = ray.remote(max_calls=1)(execute)  # a fresh worker per run: JAX state and GPU memory go with it
