@@ -112,6 +112,9 @@ def run_ours(side: str, smax_map: str, args, workdir: Path) -> dict:
     run_dir = workdir / "runs"
     sets = [*THEIR_SETTINGS, f"network.hidden={args.hidden}", f"train.total_timesteps={args.steps}",
             f"train.num_seeds={args.seeds}", f"train.seed={args.seed}", f"train.test_interval={interval}",
+            # Tests run at chunk starts: chunks of the test interval put them at its multiples,
+            # the env steps the authors' tests are at (a chunk of the default log_interval did not).
+            f"train.log_interval={interval}",
             f"run.run_dir={run_dir}", f"run.name={side}", *SIDES[side]]
     cmd = [sys.executable, "-m", "services.cli", "train", "--mode", "fused", "--config", f"smax/{smax_map}"]
     for s in sets:
