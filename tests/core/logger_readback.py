@@ -35,9 +35,17 @@ def wandb_offline_runs(root: Path, timeout: float = 30.0) -> list[dict]:
 def _wandb_run(path: Path, timeout: float) -> dict:
     # run.finish() returns before wandb-core (another process) has written the log's last
     # records (seen here: up to 50 ms later); the exit record is the last one.
+    # A scan can also meet a record wandb-core is still writing (its checksum fails, seen once
+    # in a fresh-clone run): that too is "not finished yet", read again.
     deadline = time.monotonic() + timeout
     while True:
-        run = _scan(path)
+        try:
+            run = _scan(path)
+        except AssertionError as err:  # wandb's datastore asserts on a partial record
+            if time.monotonic() > deadline:
+                raise AssertionError(f"{path}: still a partial record after {timeout:.0f} s: {err}") from err
+            time.sleep(0.05)
+            continue
         if run["exited"] or time.monotonic() > deadline:
             return run
         time.sleep(0.05)
