@@ -28,6 +28,7 @@ from decadqn_core.progress import bar as progress_bar
 from decadqn_core.rollout import final_test_summary
 from services import run_config as RC
 from services.launch.insert_accounts import InsertAccounts
+from services.launch.stop_signals import StopSignalHandler
 from services.roles import ray_roles
 
 log = logging.getLogger("decadqn.driver")
@@ -598,7 +599,7 @@ def job_stop_grace(environ) -> int | None:
         return 0  # Ray's supervisor fails on it, and the stop is a SIGKILL at best
 
 
-class _StopSignals:
+class _StopSignals(StopSignalHandler):
     """Ctrl-C (SIGINT) and SIGTERM (`kill`, `ray job stop`, a scheduler's preemption) stop
     the run gracefully: every role checkpoints, the summary is written.
 
@@ -613,7 +614,6 @@ class _StopSignals:
         self.received: int | None = None
         self.deferred = False
         self.lingering: threading.Event | None = None
-        self._previous: dict = {}
 
     def _handler(self, signum, frame):
         if self.lingering is not None:
@@ -634,15 +634,6 @@ class _StopSignals:
     def name(self) -> str:
         return {signal.SIGTERM: "SIGTERM"}.get(self.received, "interrupted (Ctrl-C)")
 
-    def __enter__(self) -> "_StopSignals":
-        if threading.current_thread() is threading.main_thread():  # signal handlers live there only
-            for sig in (signal.SIGINT, signal.SIGTERM):
-                self._previous[sig] = signal.signal(sig, self._handler)
-        return self
-
-    def __exit__(self, *exc) -> None:
-        for sig, previous in self._previous.items():
-            signal.signal(sig, previous)
 
 
 def row_line(row: dict) -> str:

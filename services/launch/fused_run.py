@@ -10,6 +10,7 @@ from pathlib import Path
 
 from decadqn_core import config as C
 from decadqn_core.curves import RunDir
+from services.launch.stop_signals import StopSignalHandler
 
 
 def train(cfg: C.Config, run, *, run_label: str | None = None, progress: bool | None = None, resume=None):
@@ -78,7 +79,7 @@ def train(cfg: C.Config, run, *, run_label: str | None = None, progress: bool | 
 RESUME_DIR = ("checkpoints", "fused")
 
 
-class _stop_on_signals:
+class _stop_on_signals(StopSignalHandler):
     """Ctrl-C or SIGTERM asks the trainer to stop after its chunk (a state caught mid-chunk
     is gone: the chunk donates it); a second one stops at once. One that comes before the
     trainer exists is kept for it (attach)."""
@@ -92,32 +93,16 @@ class _stop_on_signals:
         if self.asked:
             trainer.request_stop()
 
-    def __enter__(self):
-        import signal
-        import threading
-
-        self.saved = {}
-        if threading.current_thread() is not threading.main_thread():
-            return self  # a sweep task in a worker thread: its process owns the signals
-
-        def handler(signum, frame):
-            if self.asked and (self.trainer is None or getattr(self.trainer, "_stop_requested", False)):
-                raise KeyboardInterrupt
-            self.asked = True
-            print(f"\n{signal.Signals(signum).name}: stopping after this chunk to save the run "
-                  "(again to stop at once)", flush=True)
-            if self.trainer is not None:
-                self.trainer.request_stop()
-
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            self.saved[sig] = signal.signal(sig, handler)
-        return self
-
-    def __exit__(self, *exc):
+    def _handler(self, signum, frame) -> None:
         import signal
 
-        for sig, old in self.saved.items():
-            signal.signal(sig, old)
+        if self.asked and (self.trainer is None or getattr(self.trainer, "_stop_requested", False)):
+            raise KeyboardInterrupt
+        self.asked = True
+        print(f"\n{signal.Signals(signum).name}: stopping after this chunk to save the run "
+              "(again to stop at once)", flush=True)
+        if self.trainer is not None:
+            self.trainer.request_stop()
 
 
 def save_resume(trainer, run: RunDir):

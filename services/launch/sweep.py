@@ -45,6 +45,7 @@ import yaml
 from decadqn_core import config as C
 from decadqn_files.atomic import write_atomic
 from decadqn_files.private import compile_cache_min_secs, resolve_compile_cache
+from services.launch.stop_signals import StopSignalHandler
 
 MODES = ("fused", "local", "cluster")
 SUMMARY = "sweep_summary.json"
@@ -562,7 +563,7 @@ class SweepStopped(Exception):
         self.signal_name, self.entries = signal_name, entries
 
 
-class _SweepSignals:
+class _SweepSignals(StopSignalHandler):
     """SIGTERM and SIGINT recorded for the driver's loop (which acts on them within a tick);
     each further one counts (a second ends the runs at once)."""
 
@@ -570,7 +571,9 @@ class _SweepSignals:
         self.signals: list[int] = []
         self.cancelled = 0.0
         self.forced = False
-        self.saved: dict = {}
+
+    def _handler(self, signum, frame) -> None:
+        self.signals.append(signum)
 
     @property
     def asked(self) -> bool:
@@ -583,17 +586,6 @@ class _SweepSignals:
     def name(self) -> str:
         return signal.Signals(self.signals[0]).name if self.signals else ""
 
-    def __enter__(self):
-        import threading
-
-        if threading.current_thread() is threading.main_thread():
-            for sig in (signal.SIGINT, signal.SIGTERM):
-                self.saved[sig] = signal.signal(sig, lambda signum, frame: self.signals.append(signum))
-        return self
-
-    def __exit__(self, *exc):
-        for sig, old in self.saved.items():
-            signal.signal(sig, old)
 
 
 def _stall_report(path: Path) -> str | None:

@@ -43,6 +43,18 @@ def _started(srv: ReplayServer):
         return None
 
 
+def _take_until_met(stream, calls: list, got: int, limit_s: float = 60) -> int:
+    """Take every batch that comes until the stream has met a new server and nothing more
+    comes (or limit_s); returns `got` plus what was taken."""
+    deadline = time.monotonic() + limit_s
+    while time.monotonic() < deadline:
+        if stream.get(timeout=3) is not None:
+            got += 1
+        elif calls:
+            break
+    return got
+
+
 def test_a_replay_restarted_on_the_same_address_gets_the_learners_sample_count(tmp_path):
     old = _server(0, str(tmp_path))
     port = old.start()
@@ -73,12 +85,7 @@ def test_a_replay_restarted_on_the_same_address_gets_the_learners_sample_count(t
         # The learner goes on taking what comes: every batch the run's inserts allow, each
         # once, those the old server gave and the rest from the new one. Unaligned, the new
         # one would give all 4 again.
-        deadline = time.monotonic() + 60
-        while time.monotonic() < deadline:
-            if stream.get(timeout=3) is not None:
-                got += 1
-            elif calls:
-                break
+        got = _take_until_met(stream, calls, got)
         assert len(calls) == 1, f"the stream met the restarted replay {len(calls)} times"
         taken, received = calls[0]
         assert taken == received * BATCH and 2 <= received <= INSERTS // BATCH, calls
@@ -128,12 +135,7 @@ def test_a_replay_restarted_between_the_learners_info_and_its_sample_is_met_befo
             got += 1
         swap["armed"] = True
         stream._iterator.close()  # the stream reconnects: Info (old server), swap, Sample
-        deadline = time.monotonic() + 60
-        while time.monotonic() < deadline:
-            if stream.get(timeout=3) is not None:
-                got += 1
-            elif calls:
-                break
+        got = _take_until_met(stream, calls, got)
         assert swap["done"], "the stream did not reconnect"
         assert len(calls) == 1, f"the stream met the replay restarted in its Info-Sample window {len(calls)} times"
         assert stream.received == got == INSERTS // BATCH, (stream.received, got, calls)

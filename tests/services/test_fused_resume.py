@@ -36,6 +36,25 @@ def same_rows(got, want):
                 np.testing.assert_allclose(g[k], w[k], rtol=1e-5, atol=1e-6, err_msg=f"{k} at {w['env_steps']}")
 
 
+def stopping_after(chunks: int):
+    """FusedTrainer.train that asks for the stop a Ctrl-C asks for after its `chunks`-th chunk."""
+    from decadqn_core.fused import FusedTrainer
+
+    real_train = FusedTrainer.train
+
+    def train(self, *a, on_chunk=None, **k):
+        seen = []
+
+        def stopping(state):
+            if on_chunk is not None:
+                on_chunk(state)
+            seen.append(1)
+            if len(seen) == chunks:
+                self.request_stop()
+        return real_train(self, *a, on_chunk=stopping, **k)
+    return train
+
+
 @pytest.mark.slow  # two training runs
 def test_a_stopped_and_resumed_fused_run_equals_an_unbroken_one(tmp_path, monkeypatch):
     cfg = C.load(CONFIG_DIR / "smoke" / "matrix_climb.yaml", OVERRIDES)
@@ -46,19 +65,8 @@ def test_a_stopped_and_resumed_fused_run_equals_an_unbroken_one(tmp_path, monkey
     broken = RunDir(tmp_path / "broken")
     broken.write_config(cfg)
     from decadqn_core.fused import FusedTrainer
-    chunks = []
     real_train = FusedTrainer.train
-
-    def stop_after_three(self, *a, on_chunk=None, **k):  # the stop a Ctrl-C asks for, after the third chunk
-        def stopping(state):
-            if on_chunk is not None:
-                on_chunk(state)
-            chunks.append(1)
-            if len(chunks) == 3:
-                self.request_stop()
-        return real_train(self, *a, on_chunk=stopping, **k)
-
-    monkeypatch.setattr(FusedTrainer, "train", stop_after_three)
+    monkeypatch.setattr(FusedTrainer, "train", stopping_after(3))
     first = fused_run.train(cfg, broken)
     monkeypatch.setattr(FusedTrainer, "train", real_train)
     assert first["interrupted"] and not first["completed"] and first["env_steps"] == 3 * 512
@@ -152,18 +160,7 @@ def test_a_stopped_vmapped_run_resumed_from_any_seeds_directory_equals_an_unbrok
     fused_run.train(cfg, whole)
     broken = dirs("broken")
     real_train = FusedTrainer.train
-    chunks = []
-
-    def stop_after_three(self, *a, on_chunk=None, **k):
-        def stopping(state):
-            if on_chunk is not None:
-                on_chunk(state)
-            chunks.append(1)
-            if len(chunks) == 3:
-                self.request_stop()
-        return real_train(self, *a, on_chunk=stopping, **k)
-
-    monkeypatch.setattr(FusedTrainer, "train", stop_after_three)
+    monkeypatch.setattr(FusedTrainer, "train", stopping_after(3))
     first = fused_run.train(cfg, broken)
     monkeypatch.setattr(FusedTrainer, "train", real_train)
     assert all(s["interrupted"] and s["env_steps"] == 3 * 512 for s in first)
@@ -215,23 +212,9 @@ def test_a_run_started_again_drops_an_older_attempts_resume_state_and_a_resume_c
     cfg = C.load(CONFIG_DIR / "smoke" / "matrix_climb.yaml", OVERRIDES)
     path = tmp_path / "run"
     real_train = FusedTrainer.train
-
-    def stop_after(n):
-        def train(self, *a, on_chunk=None, **k):
-            seen = []
-
-            def stopping(state):
-                if on_chunk is not None:
-                    on_chunk(state)
-                seen.append(1)
-                if len(seen) == n:
-                    self.request_stop()
-            return real_train(self, *a, on_chunk=stopping, **k)
-        return train
-
-    monkeypatch.setattr(FusedTrainer, "train", stop_after(5))
+    monkeypatch.setattr(FusedTrainer, "train", stopping_after(5))
     fused_run.train_into(cfg, path)  # an attempt stopped at 5 chunks: its state at 2560 env steps
-    monkeypatch.setattr(FusedTrainer, "train", stop_after(2))
+    monkeypatch.setattr(FusedTrainer, "train", stopping_after(2))
     fused_run.train_into(cfg, path)  # started again from nothing (not resumed), stopped at 2 chunks
     states = ckpt.list_checkpoints(path / "checkpoints" / "fused")
     assert len(states) == 1 and json.loads((path / "summary.json").read_text())["env_steps"] == 1024
