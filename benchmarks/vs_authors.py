@@ -41,7 +41,11 @@ THEIR_SETTINGS = ["train.num_envs=12", "train.num_steps=128", "train.buffer_size
                   "train.learning_starts=49152", "train.num_epochs=8", "train.lr=5e-5", "train.optimizer=radam",
                   "train.max_grad_norm=10", "network.share_agent_params=true", "network.agent_id=true",
                   "train.test_episodes=512", "run.progress_bar=false"]
-SIDES = {"ours": [], "authors_code": ["algo.authors_code=true"]}
+SIDES = {"ours": [], "authors_code": ["algo.authors_code=true"],
+         # The two loss-side semantics of their script that authors_code left out (config.py):
+         "authors_code_done_reset": ["algo.authors_code=true", "algo.recurrent_reset=done"],
+         "authors_code_time_terminal": ["algo.authors_code=true", "algo.time_limit=terminal"],
+         "authors_code_both": ["algo.authors_code=true", "algo.recurrent_reset=done", "algo.time_limit=terminal"]}
 
 # Runs the authors' script as __main__ with wandb's two calls recorded to a JSON-lines file.
 RECORDER = """

@@ -109,6 +109,15 @@ class AlgoConfig:
     # with the agents' zeroed, then the agents' with U's zeroed), each pass clipped on its own
     # (adqn_rnn322.py): the zeroed half moves on its stale momentum, the step count advances twice.
     authors_optimizer: bool = False
+    # Every algorithm's loss: what resets the GRUs over a stored sequence. "first": the step
+    # that starts an episode, as acting does; "done": the step that ends one (adqn_rnn322.py
+    # feeds a step's `dones` to the agents' and U's ScannedRNN in training while its rollout
+    # resets on the previous step's: off by one against acting).
+    recurrent_reset: Literal["first", "done"] = "first"
+    # Every algorithm's loss: a step that ends by the time limit alone. "masked": no TD target
+    # (its successor in the sequence is the next episode's reset observation); "terminal":
+    # target r, as if the episode had ended there (JaxMARL's and the authors' `dones`).
+    time_limit: Literal["masked", "terminal"] = "masked"
     # QPLEX: PyTorch-default initialisation (the QPLEX reference) or orthogonal(1) everywhere
     # (the authors' qplex_rnn2.py), and the target mixer's max_i Q_i from the target network
     # (the reference) or the online one (qplex_rnn2.py).

@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import optax
 
 from decadqn_core import algos
-from decadqn_core.algos.common import Model, time_major
+from decadqn_core.algos.common import Model, loss_view, time_major
 from decadqn_core.config import Config
 from decadqn_core.envs.base import EnvSpec
 from decadqn_core.networks.agent import AgentNetwork, AgentQ
@@ -68,7 +68,7 @@ class Learner:
 
     def update(self, state: TrainState, batch: dict, key) -> tuple[TrainState, dict]:
         del key  # no stochastic part yet; kept so that every mode passes one
-        tm = time_major(batch)
+        tm = loss_view(self.model.cfg, time_major(batch))
         loss_fn = lambda p: self.algorithm.loss(self.model, p, state.target, tm)
         (loss, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
         if self.two_pass:

@@ -46,6 +46,23 @@ def time_major(batch: dict) -> dict:
     return {k: (jnp.swapaxes(v, 0, 1) if k in TIME_FIELDS else v) for k, v in batch.items()}
 
 
+def loss_view(cfg: Config, tm: dict) -> dict:
+    """The time-major batch as the loss reads it under algo.recurrent_reset and
+    algo.time_limit (config.py): "done" moves each GRU reset from an episode's first step to
+    its last (a step's `first` becomes its own end of episode); "terminal" makes a time limit
+    end the episode for the Bellman target. The defaults return tm itself."""
+    a = cfg.algo
+    if a.recurrent_reset == "first" and a.time_limit == "masked":
+        return tm
+    tm = dict(tm)
+    done = tm["terminated"] | tm["truncated"]
+    if a.recurrent_reset == "done":
+        tm["first"] = done
+    if a.time_limit == "terminal":
+        tm["terminated"] = done
+    return tm
+
+
 def window(tm: dict, burn_in: int) -> dict:
     """The part of the time fields after burn-in (the steps that carry a loss)."""
     return {k: (v[burn_in:] if k in TIME_FIELDS else v) for k, v in tm.items()}

@@ -186,3 +186,60 @@ def test_authors_code_set_for_one_algorithm_in_per_algo_turns_every_choice_on():
         True, True, "authors", "mean")
     other = C.from_dict({**data, "algo": {"name": "vdn"}})
     assert not other.algo.authors_code and other.network.critic_init == "ours"
+
+
+def _episodes_batch(learner, spec, seed):
+    """Episodes of 3 steps inside 6-step sequences; the second one of row 0 ends by the time
+    limit, not by a decision."""
+    batch = dict(batch_for(learner, spec, seed=seed))
+    first = np.zeros((8, 6), bool)
+    first[:, ::3] = True
+    term = np.zeros((8, 6), bool)
+    term[:, 2] = True
+    trunc = np.zeros((8, 6), bool)
+    term[0, 2], trunc[0, 2] = False, True
+    batch.update(first=jnp.asarray(first), terminated=jnp.asarray(term), truncated=jnp.asarray(trunc))
+    return batch
+
+
+def test_done_resets_run_the_gru_from_zero_at_an_episodes_last_step_as_the_authors_training_does():
+    cfg = cfg_of(recurrent_reset="done")
+    learner, spec = learner_for(cfg)
+    state = learner.init(jax.random.PRNGKey(0))
+    tm = CM.loss_view(cfg, CM.time_major(_episodes_batch(learner, spec, seed=7)))
+    assert np.array_equal(np.asarray(tm["first"])[:, 0], [False, False, True, False, False, False])
+    model, params = learner.model, state.params["agent"]
+    q = CM.agent_q(model, params, tm)
+    # At the last step (t=2) the carry is zero and only that observation is seen; at t=3, the
+    # next episode's first step, the carry is what t=2 left (acting would start from zero).
+    zero = jnp.zeros_like(tm["h0_agents"])
+    h2, q2 = model.agent.apply(params, zero, tm["obs"][2:3], jnp.ones((1, 8), bool))
+    np.testing.assert_allclose(q[2], q2[0], rtol=1e-5, atol=1e-6)
+    _, q3 = model.agent.apply(params, h2, tm["obs"][3:4], jnp.zeros((1, 8), bool))
+    np.testing.assert_allclose(q[3], q3[0], rtol=1e-5, atol=1e-6)
+    ours = CM.agent_q(model, params, CM.time_major(_episodes_batch(learner, spec, seed=7)))
+    assert float(jnp.max(jnp.abs(ours[3] - q[3]))) > 1e-3  # ours resets at t=3 instead
+    np.testing.assert_allclose(ours[:2], q[:2], rtol=1e-6)  # before any end, the same
+
+
+@pytest.mark.parametrize("algo", ["dec_adqn", "vdn"])
+def test_a_time_limit_as_terminal_adds_that_step_with_target_r(algo):
+    base = cfg_of(algo)
+    terminal = cfg_of(algo, time_limit="terminal")
+    learner, spec = learner_for(base)
+    batch = _episodes_batch(learner, spec, seed=8)
+    tm = CM.time_major(batch)
+    w0, w1 = CM.window(CM.loss_view(base, tm), 0), CM.window(CM.loss_view(terminal, tm), 0)
+    m0, m1 = np.asarray(CM.td_mask(w0)), np.asarray(CM.td_mask(w1))
+    assert m0[2, 0] == 0 and m1[2, 0] == 1 and (m1.sum() - m0.sum()) == 1
+    y = np.asarray(CM.bellman_target(w1, jnp.full((6, 8), 100.0), 0.9))
+    assert y[2, 0] == pytest.approx(float(batch["reward"][0, 2]))  # no bootstrap from the reset observation
+    assert y[1, 0] == pytest.approx(float(batch["reward"][0, 1]) + 90.0)
+    # Through the one update: the TD steps counted there grow by that step.
+    state = learner.init(jax.random.PRNGKey(0))
+    _, metrics0 = learner.update(state, batch, jax.random.PRNGKey(1))
+    lt, _ = learner_for(terminal)
+    _, metrics1 = lt.update(state, batch, jax.random.PRNGKey(1))
+    if "td_steps" in metrics0:
+        assert float(metrics1["td_steps"]) == float(metrics0["td_steps"]) + 1
+    assert float(metrics1["loss"]) != float(metrics0["loss"])
