@@ -56,14 +56,28 @@ class GreedyTables:
 
         def run(p):
             _, q = agent.apply(p, agent.initial_state((seq.shape[1],)), obs, first)
-            return greedy(q, avail)  # (h, B, N)
+            return greedy(q, avail), q  # (h, B, N), (h, B, N, A)
 
         self._run = jax.jit(run)
 
+    def _per_history(self, x, i: int, t: int):
+        o = self.model.n_observations[i]
+        return x[t, np.arange(o ** t) * o ** (self.horizon - 1 - t), i]
+
     def __call__(self, params) -> list[list[np.ndarray]]:
-        acts, h = np.asarray(self._run(params)), self.horizon
-        return [[acts[t, np.arange(o ** t) * o ** (h - 1 - t), i].astype(np.int64) for t in range(h)]
-                for i, o in enumerate(self.model.n_observations)]
+        acts = np.asarray(self._run(params)[0])
+        return [[self._per_history(acts, i, t).astype(np.int64) for t in range(self.horizon)]
+                for i in range(self.model.n_agents)]
+
+    def with_q(self, params) -> tuple[list[list[np.ndarray]], list[list[np.ndarray]]]:
+        """(the greedy tables, q[i][t]: (O_i^t, A_i) agent i's Q-values after each depth-t
+        observation history) from one pass: what the fixed-point residual reads."""
+        acts, q = (np.asarray(x) for x in self._run(params))
+        greedy_tables = [[self._per_history(acts, i, t).astype(np.int64) for t in range(self.horizon)]
+                         for i in range(self.model.n_agents)]
+        q_tables = [[self._per_history(q, i, t)[:, :a].astype(np.float64) for t in range(self.horizon)]
+                    for i, a in enumerate(self.model.n_actions)]
+        return greedy_tables, q_tables
 
     def policy(self, params) -> JointPolicy:
         return JointPolicy.from_observation_tables(self.model, self(params))

@@ -240,3 +240,55 @@ def greedy_gaps(model: DecPOMDP, policy: JointPolicy, eps: float, discount: floa
                 worst = max(worst, float((q.max(axis=1) - own)[seen].max()))
         out.append(worst)
     return tuple(out)
+
+
+def observation_projection(model: DecPOMDP, policy: JointPolicy, agent: int, eps: float,
+                           u_pi: list[np.ndarray] | None = None, discount: float | None = None):
+    """Q_i over agent i's *observation* histories, per depth (O_i^t, A_i), and the behaviour's
+    weight of each cell P_b(o_i) b_i(u_i | o_i): the fixed point of a Q_i that sees only its
+    observations (the neural agents: their GRU is fed observations, not their own actions).
+    Under a behaviour that acts on o_i alone (ε-greedy in an observation-history π), u_i is
+    independent of the AOH given o_i, so E_b[U^π | o_i, u_i] is the AOH projection (exact_q)
+    averaged over the AOHs with that observation part, weighted by P_b(τ_i). NaN where o_i
+    cannot occur."""
+    from .policy import observation_part
+
+    n = model.n_agents
+    a, o = model.n_actions[agent], model.n_observations[agent]
+    q_aoh = exact_q(model, policy, agent, eps, u_pi, discount)
+    joint = reach(model, policy, eps)
+    obs_of = observation_part(a, o, policy.horizon)
+    greedy = policy.observation_tables()[agent]
+    q_out, w_out = [], []
+    for t, (q, r) in enumerate(zip(q_aoh, joint)):
+        mass = r.sum(axis=tuple(k for k in range(n + 1) if k != agent))  # P_b(τ_i), own actions ε-greedy
+        m_obs = np.bincount(obs_of[t], weights=mass, minlength=o ** t)
+        num = np.stack([np.bincount(obs_of[t], weights=mass * np.nan_to_num(q[:, u]), minlength=o ** t)
+                        for u in range(a)], 1)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            q_out.append(np.where(m_obs[:, None] > 0, num / m_obs[:, None], np.nan))
+        own = np.full((o ** t, a), eps / a)
+        own[np.arange(o ** t), np.asarray(greedy[t])] += 1.0 - eps
+        w_out.append(m_obs[:, None] * own)
+    return q_out, w_out
+
+
+def observation_residual(model: DecPOMDP, policy: JointPolicy, q_tables, eps: float,
+                         discount: float | None = None, min_weight: float = MIN_WEIGHT) -> Residual:
+    """Learned Q_i over observation histories (q_tables[i][t]: (O_i^t, A_i)) against
+    observation_projection: max over the reached cells, reach-weighted mean, max over the
+    common ones (weight >= min_weight). U is not read (u_* = 0): what Theorem 1's conclusion
+    rests on is Q_i = Proj_i U^π, against the exact U^π, whatever the learned U is."""
+    u_pi = exact_u(model, policy, discount)
+    errs, ws = [], []
+    for i in range(model.n_agents):
+        exact, weight = observation_projection(model, policy, i, eps, u_pi, discount)
+        for learned, q, w in zip(q_tables[i], exact, weight):
+            seen = (w > 0) & np.isfinite(q)
+            errs.append(np.abs(np.asarray(learned, float) - q)[seen])
+            ws.append(w[seen])
+    e, w = np.concatenate(errs), np.concatenate(ws)
+    common = e[w >= min_weight]
+    return Residual(0.0, 0.0, float(e.max()) if e.size else 0.0,
+                    float((e * w).sum() / w.sum()) if w.sum() > 0 else 0.0, 0.0,
+                    float(common.max()) if common.size else 0.0, min_weight)

@@ -93,3 +93,85 @@ def test_a_fixed_point_at_a_high_epsilon_floor_need_not_be_pbp():
     _, run = climb_run(0.2, 3)
     assert run.converged and run.value == 5.0 and not run.pbp
     assert max(run.gains) == pytest.approx(1.0)
+
+
+def _observation_policy(model, horizon, rng):
+    tables = [[rng.integers(0, a, o ** t) for t in range(horizon)]
+              for a, o in zip(model.n_actions, model.n_observations)]
+    return JointPolicy.from_observation_tables(model, tables), tables
+
+
+def _sample_u_pi_by_observation_history(model, tables, horizon, eps, agent, n, rng):
+    """Monte Carlo, independent of fixed_point.py: act ε-greedy on observation histories; at
+    each step, from the true state, take the behaviour's joint action, then follow π to the
+    end (a counterfactual rollout): one unbiased sample of U^π(τ, s, u). Returns per depth the
+    samples' (observation history of `agent`, its action, return)."""
+    N, S, JO = model.n_agents, model.n_states, model.n_joint_observations
+    R = model.expected_rewards  # (JA, S)
+    P = model.dynamics.reshape(model.n_joint_actions, S, S * JO)
+    O = model.n_observations
+
+    def draw(ja, s):
+        cdf = np.cumsum(P[ja, s], axis=-1)
+        k = (rng.random(len(s))[:, None] > cdf).sum(-1).clip(max=S * JO - 1)
+        s2, jo = np.divmod(k, JO)
+        return s2, np.stack([np.asarray([model.observation_components(j)[i] for j in jo]) for i in range(N)], 1)
+
+    def joint(acts):
+        return sum(model.action_strides[i] * acts[:, i] for i in range(N))
+
+    s = rng.choice(S, size=n, p=model.initial)
+    hist = np.zeros((n, N), np.int64)
+    out = []
+    for t in range(horizon):
+        greedy = np.stack([np.asarray(tables[i][t])[hist[:, i]] for i in range(N)], 1)
+        rand = np.stack([rng.integers(0, model.n_actions[i], n) for i in range(N)], 1)
+        u = np.where(rng.random((n, N)) < eps, rand, greedy)
+        ja = joint(u)
+        g, s_c, h_c, ja_c = R[ja, s].copy(), s, hist, ja
+        for k in range(t + 1, horizon):
+            s_c, obs = draw(ja_c, s_c)
+            h_c = h_c * np.asarray(O) + obs
+            ja_c = joint(np.stack([np.asarray(tables[i][k])[h_c[:, i]] for i in range(N)], 1))
+            g = g + R[ja_c, s_c]
+        out.append((hist[:, agent].copy(), u[:, agent].copy(), g))
+        s, obs = draw(ja, s)
+        hist = hist * np.asarray(O) + obs
+    return out
+
+
+def test_the_observation_projection_agrees_with_monte_carlo_and_with_the_aoh_projection_at_eps_0(tiger):
+    from decadqn_core.tabular.fixed_point import observation_projection, observation_residual
+
+    rng = np.random.default_rng(3)
+    horizon, eps = 3, 0.3
+    pi, tables = _observation_policy(tiger, horizon, rng)
+    for agent in (0, 1):
+        q, w = observation_projection(tiger, pi, agent, eps)
+        samples = _sample_u_pi_by_observation_history(tiger, tables, horizon, eps, agent, 60_000, rng)
+        checked = 0
+        for t, (hist, act, g) in enumerate(samples):
+            assert w[t].sum() == pytest.approx(1.0)  # the behaviour's distribution over the cells
+            for k in range(q[t].shape[0]):
+                for u in range(q[t].shape[1]):
+                    sel = (hist == k) & (act == u)
+                    if sel.sum() < 400:
+                        continue
+                    se = g[sel].std() / np.sqrt(sel.sum())
+                    assert abs(g[sel].mean() - q[t][k, u]) < 5 * se + 1e-6, (agent, t, k, u)
+                    assert sel.mean() == pytest.approx(w[t][k, u], abs=5 * np.sqrt(w[t][k, u] / len(g)))
+                    checked += 1
+        assert checked >= 10
+    # At ε = 0 one AOH carries each observation history: the AOH projection there.
+    q0, _ = observation_projection(tiger, pi, 0, 0.0)
+    aoh = exact_q(tiger, pi, 0, 0.0)
+    histories, _ = pi.on_policy(0)
+    for t in range(horizon):
+        np.testing.assert_allclose(q0[t], aoh[t][histories[t]], atol=1e-9)
+    # The residual of the exact tables is 0; a perturbed common cell shows.
+    exact = [observation_projection(tiger, pi, i, eps)[0] for i in range(2)]
+    learned = [[np.nan_to_num(x).copy() for x in per] for per in exact]
+    assert observation_residual(tiger, pi, learned, eps).q_common < 1e-9
+    learned[1][1][0, 2] += 0.7
+    res = observation_residual(tiger, pi, learned, eps)
+    assert res.q_common == pytest.approx(0.7) and res.q_max == pytest.approx(0.7)
