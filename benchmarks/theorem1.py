@@ -28,6 +28,7 @@ sys.path.insert(0, str(REPO))
 # (The shipped example.dpomdp fails the strict reader: an action index out of range at line 199.)
 DEFAULT_PROBLEMS = ["climb:1", "penalty:1", "dectiger:2", "dectiger:3", "dectiger:4", "broadcastChannel:3",
                     "recycling:3"]
+KEEP = "## What it says about Theorem 1"
 GAMES = {"climb": [[11, -30, 0], [-30, 7, 6], [0, 0, 5]],
          "penalty": [[10, 0, -10], [0, 2, 0], [-10, 0, 10]]}
 
@@ -87,8 +88,147 @@ def one(problem: str, algo: str, seeds: int, args) -> dict:
             "projection_gap_at_floor": gap, "seeds": rows}
 
 
+# The neural rows: the fused trainer on the `dpomdp` env from the smoke preset, every seed of a
+# (problem, algorithm) vmapped in one program, read after every log chunk (rollouts of two
+# episodes in each of NEURAL_ENVS envs).
+NEURAL = ("dec_adqn", "iql", "vdn", "qmix", "qplex")
+NEURAL_ENVS = 16
+NEURAL_CHUNK_ROLLOUTS = 24
+
+
+def neural_config(problem: str, horizon: int, algo: str, seeds: int, args, discount: float, reward_scale: float):
+    from decadqn_core import config as C
+    from decadqn_core.presets import CONFIG_DIR
+
+    chunk = NEURAL_CHUNK_ROLLOUTS * NEURAL_ENVS * 2 * horizon
+    return C.load(CONFIG_DIR / "smoke" / "dpomdp_dectiger.yaml", [
+        f"env.problem={problem}", f"env.horizon={horizon}", f"train.num_steps={2 * horizon}", f"algo.name={algo}",
+        "run.progress_bar=false", f"train.num_envs={NEURAL_ENVS}", f"train.log_interval={chunk}",
+        f"train.total_timesteps={args.neural_cap_chunks * chunk}", "train.test_interval=0",
+        f"train.eps_finish={args.eps_floor}", f"train.eps_decay={args.neural_eps_chunks / args.neural_cap_chunks}",
+        "train.lr_linear_decay=true", f"train.gamma={discount}", f"train.num_seeds={seeds}",
+        # Rewards in units of the problem's largest: unscaled (Dec-Tiger's +-100), the agents'
+        # GRUs saturated and their Q stopped depending on the observations at all.
+        f"env.reward_scale={1.0 / reward_scale}"])
+
+
+def neural_one(problem: str, algo: str, seeds: int, args) -> dict:
+    """Every seed vmapped; after each chunk each seed's Q_i are read over every observation
+    history and its greedy policy evaluated exactly. Converged, first time it holds: ε at its
+    floor, one greedy policy over the last `stable` snapshots, and (Dec-ADQN) the exact
+    residual of the Q_i against the projection of U^π onto observation histories under the
+    ε-greedy behaviour (fixed_point.observation_residual) at most tol x the value scale on the
+    common cells; for the others, which have no such fixed point, the Q_i's largest change
+    between snapshots on those cells under the same tolerance. The run stops once every seed
+    has converged, or at the cap; a seed is judged at its convergence snapshot."""
+    import jax
+    import numpy as np
+
+    from decadqn_core.envs.dpomdp_eval import GreedyTables
+    from decadqn_core.fused import FusedTrainer
+    from decadqn_core.tabular.dapi import certify, value_scale
+    from decadqn_core.tabular.evaluation import joint_value, resolve_discount
+    from decadqn_core.tabular.fixed_point import greedy_gaps, observation_projection, observation_residual
+    from decadqn_core.tabular.policy import JointPolicy
+
+    name, horizon = problem.split(":")
+    horizon = int(horizon)
+    model = load(name)
+    best = optimum(model, horizon)
+    discount = resolve_discount(model, None)
+    scale = value_scale(model, horizon, discount)
+    cfg = neural_config(name, horizon, algo, seeds, args, discount, model.reward_scale)
+    trainer = FusedTrainer(cfg)
+    tables = GreedyTables(trainer.agent, model, horizon)
+    floor_at = args.neural_eps_chunks * cfg.train.log_interval
+    tol = args.tol * scale
+    track = [{"policies": [], "q": None, "curve": [], "done": None} for _ in range(seeds)]
+    t0 = time.perf_counter()
+
+    def on_chunk(state):
+        env_step, grad_steps = (int(np.asarray(x).reshape(-1)[0]) for x in
+                                jax.device_get((state.env_step, state.train.grad_steps)))
+        params = state.train.params["agent"]
+        for i, tr in enumerate(track):
+            greedy, q = tables.with_q(jax.tree_util.tree_map(lambda x, i=i: x[i], params) if seeds > 1 else params)
+            q = [[x * model.reward_scale for x in per] for per in q]  # back in the problem's units
+            policy = JointPolicy.from_observation_tables(model, greedy)
+            res = observation_residual(model, policy, q, args.eps_floor, discount)
+            change = None
+            if tr["q"] is not None:
+                weights = [observation_projection(model, policy, j, args.eps_floor, None, discount)[1]
+                           for j in range(model.n_agents)]
+                change = max(float(np.abs(a - b)[w >= 1e-3].max(initial=0.0))
+                             for qa, qb, ws in zip(q, tr["q"], weights) for a, b, w in zip(qa, qb, ws))
+            tr["q"] = q
+            tr["policies"].append(greedy)
+            value = joint_value(model, policy, discount)
+            measure = res.q_common if algo == "dec_adqn" else change
+            tr["curve"].append([env_step, measure, value])
+            stable = len(tr["policies"]) >= args.stable and all(
+                all(np.array_equal(a, b) for pa, pb in zip(p, greedy) for a, b in zip(pa, pb))
+                for p in tr["policies"][-args.stable:])
+            if tr["done"] is None and env_step >= floor_at and stable and measure is not None and measure <= tol:
+                cert = certify(model, policy, discount)
+                tr["done"] = {"env_steps": env_step, "updates": grad_steps, "value": value, "pbp": cert.certified,
+                              "gains": [float(g) for g in cert.gaps], "residual": res.q_common,
+                              "residual_mean": res.q_mean,
+                              "eps_greedy_gaps": list(greedy_gaps(model, policy, args.eps_floor, discount))}
+            tr["last"] = (env_step, grad_steps, policy, value, res)
+        if all(tr["done"] is not None for tr in track):
+            trainer.request_stop()
+
+    trainer.train(run=[None] * seeds, progress=False, on_row=[None] * seeds, on_chunk=on_chunk)
+    wall = time.perf_counter() - t0
+    rows = []
+    for seed, tr in enumerate(track):
+        d = tr["done"]
+        if d is None:  # the cap: reported as such, judged at its last snapshot for the record only
+            env_step, grad_steps, policy, value, res = tr["last"]
+            cert = certify(model, policy, discount)
+            d = {"env_steps": env_step, "updates": grad_steps, "value": value, "pbp": cert.certified,
+                 "gains": [float(g) for g in cert.gaps], "residual": res.q_common, "residual_mean": res.q_mean,
+                 "eps_greedy_gaps": list(greedy_gaps(model, policy, args.eps_floor, discount))}
+        rows.append({"seed": seed, "converged": tr["done"] is not None, "pbp": d["pbp"], "value": d["value"],
+                     "eps_greedy": max(d["eps_greedy_gaps"]) <= 2 * tol + 1e-9,
+                     "eps_greedy_gaps": d["eps_greedy_gaps"],
+                     "optimal": abs(d["value"] - best) <= 1e-3 * max(1.0, abs(best)), "gains": d["gains"],
+                     "episodes": d["env_steps"] // horizon, "env_steps": d["env_steps"], "updates": d["updates"],
+                     "residual": d["residual"], "curve": tr["curve"], "wall_s": round(wall / seeds, 1)})
+        print(f"  {problem} neural {algo} seed {seed}: {'converged' if tr['done'] else 'cap'} at {d['env_steps']} "
+              f"env steps, value {d['value']:.3f}, {'PBP' if d['pbp'] else 'not PBP: gains ' + str(d['gains'])}",
+              flush=True)
+    return {"problem": problem, "algo": f"neural_{algo}", "optimum": best, "value_scale": scale,
+            "projection_gap_at_floor": None, "seeds": rows, "wall_s": round(wall, 1),
+            "settings": {"cap_env_steps": cfg.train.total_timesteps, "eps_floor_at": floor_at, "lr": cfg.train.lr,
+                         "hidden": cfg.network.hidden, "seeds_vmapped": seeds}}
+
+
 def _greedy_cell(algo: str, conv: list) -> str:
-    return "-" if algo != "dec_adqn" else f"{sum(bool(x['eps_greedy']) for x in conv)}/{len(conv)}"
+    if algo == "iql":
+        return "-"
+    return f"{sum(bool(x['eps_greedy']) for x in conv)}/{len(conv)}"
+
+
+def _neural_paragraph(results: dict, args) -> list[str]:
+    neural = [r for r in results.values() if r["algo"].startswith("neural_")]
+    if not neural:
+        return []
+    st = neural[0]["settings"]
+    return [f"Neural rows (`neural_*`): the fused trainer on the `dpomdp` env from `configs/smoke/dpomdp_dectiger.yaml` "
+            f"(hidden {st['hidden']}, {NEURAL_ENVS} envs, rollouts of two episodes, Adam at lr {st['lr']} decaying "
+            f"linearly to 0 at the cap, gamma the problem file's, rewards divided by the problem's largest |R(s, a)| "
+            f"and the Q_i read back in its units), {st['seeds_vmapped']} seeds vmapped in one program; "
+            f"epsilon from 1 to {args.eps_floor} over the first {st['eps_floor_at']} env steps, then stays; after "
+            f"every log chunk each seed's Q_i are read over every observation history. Converged, the first time it "
+            f"holds: epsilon at its floor, one greedy policy over the last {args.stable} snapshots, and for Dec-ADQN "
+            f"the exact residual of its Q_i against the projection of U^pi onto observation histories under that "
+            f"behaviour (fixed_point.observation_residual; the agents see observations, not their own actions) at "
+            f"most {args.tol} x the value scale on every cell reached with probability >= 1e-3; for IQL, VDN, QMIX "
+            f"and QPLEX, which have no such fixed point, the Q_i's largest change between snapshots on those cells "
+            f"under the same tolerance. The run stops when every seed has converged; a seed is judged at the "
+            f"snapshot where it converged. Cap: {st['cap_env_steps']} env steps (the cap's seeds are judged at "
+            f"their last snapshot, marked ~, never counted as results).", ""]
 
 
 def markdown(results: dict, args, command: str) -> str:
@@ -107,6 +247,7 @@ def markdown(results: dict, args, command: str) -> str:
              "largest difference between that projection and the theorem's (under pi) for the first seed's "
              "policy. A converged seed that is greedy at the floor but not PBP is the floor's doing, not a "
              "counterexample to Theorem 1, whose projection is under pi itself.", "",
+             *_neural_paragraph(results, args),
              "| problem | algorithm | seeds | converged | PBP among converged | greedy at the floor | optimal | "
              "env steps to converge (median) | values | gap |", "|---|---|---|---|---|---|---|---|---|---|"]
     counter = []
@@ -142,7 +283,7 @@ def plot(results: dict, out: Path) -> Path | None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    keys = [k for k in sorted(results) if results[k]["algo"] == "dec_adqn"]
+    keys = [k for k in sorted(results) if results[k]["algo"] in ("dec_adqn", "neural_dec_adqn")]
     if not keys:
         return None
     fig, axes = plt.subplots(2, len(keys), figsize=(3.2 * len(keys), 5.5), squeeze=False)
@@ -157,7 +298,7 @@ def plot(results: dict, out: Path) -> Path | None:
             axes[1][j].plot(steps, [c[2] for c in curve], label=f"seed {x['seed']}")
         axes[0][j].axhline(0.01 * r["value_scale"], color="k", lw=0.8, ls="--")  # the tolerance
         axes[1][j].axhline(r["optimum"], color="k", lw=0.8, ls="--")  # DAPI's best
-        axes[0][j].set_title(r["problem"], fontsize=9)
+        axes[0][j].set_title(f"{r['problem']} {r['algo']}", fontsize=8)
         axes[1][j].set_xlabel("env steps", fontsize=8)
     axes[0][0].set_ylabel("residual (common cells' max)")
     axes[1][0].set_ylabel("exact value J(greedy)")
@@ -169,11 +310,25 @@ def plot(results: dict, out: Path) -> Path | None:
     return path
 
 
+def write_readme(out: Path, text: str) -> None:
+    """README.md, keeping its hand-written reading of the numbers (KEEP to the end)."""
+    readme = out / "README.md"
+    old = readme.read_text() if readme.exists() else ""
+    if KEEP in old:
+        text += "\n" + old[old.index(KEEP):]
+    readme.write_text(text)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--problems", nargs="+", default=DEFAULT_PROBLEMS, help="NAME:HORIZON (a shipped problem "
                     "or climb/penalty)")
-    ap.add_argument("--algos", nargs="+", default=["dec_adqn", "iql"], choices=["dec_adqn", "iql"])
+    ap.add_argument("--algos", nargs="+", default=["dec_adqn", "iql"],
+                    choices=["dec_adqn", "iql", *(f"neural_{a}" for a in NEURAL)],
+                    help="tabular dec_adqn/iql, or neural_<algo>: the fused trainer on the dpomdp env")
+    ap.add_argument("--stable", type=int, default=5, help="neural: snapshots with one greedy policy")
+    ap.add_argument("--neural-cap-chunks", type=int, default=150, help="neural: the cap, in log chunks")
+    ap.add_argument("--neural-eps-chunks", type=int, default=30, help="neural: chunks until eps is at its floor")
     ap.add_argument("--seeds", type=int, default=5)
     ap.add_argument("--eps-floor", type=float, default=0.1)
     ap.add_argument("--tol", type=float, default=0.01)
@@ -193,15 +348,19 @@ def main(argv=None) -> int:
                 print(f"{key}: kept from {store}")
                 continue
             print(f"{key}: running", flush=True)
-            results[key] = one(problem, algo, args.seeds, args)
+            if algo.startswith("neural_") and problem.split(":")[0] in GAMES:
+                print(f"{key}: skipped (a matrix game has no dpomdp file for the neural env)")
+                continue
+            run = neural_one if algo.startswith("neural_") else one
+            results[key] = run(problem, algo.removeprefix("neural_"), args.seeds, args)
             store.write_text(json.dumps(results))
-            (args.out / "README.md").write_text(markdown(results, args, command))
+            write_readme(args.out, markdown(results, args, command))
     text = markdown(results, args, command)
     if plot(results, args.out) is not None:
         text += "\n![residual and value against env steps](residual.png)\n\nTop: the residual on the common " \
                 "cells (dashed: the tolerance); bottom: the exact value of the greedy policy (dashed: DAPI's best " \
                 "of 50 starts), the first two seeds of each problem.\n"
-    (args.out / "README.md").write_text(text)
+    write_readme(args.out, text)
     print(text)
     print(f"this invocation: {time.perf_counter() - started:.0f} s")
     return 0

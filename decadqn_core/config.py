@@ -41,6 +41,7 @@ class EnvConfig:
     rew_shaping_horizon: float = 2.5e6
     # SMAX
     map: str = "3m"
+    # SMAX and dpomdp: the team reward is multiplied by this (SMAX's x10 is SMAC's scale).
     reward_scale: float = 1.0
     # Appendix D ablations of the SMACv2 maps.
     fix_unit_types: bool = False

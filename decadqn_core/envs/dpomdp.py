@@ -93,7 +93,10 @@ def make(cfg: EnvConfig) -> EnvAdapter:
     initial_cdf = jnp.asarray(sampling_cdf(model.initial))  # (S,)
     trans_cdf = jnp.asarray(sampling_cdf(model.transitions))  # (JA, S, S')
     obs_cdf = jnp.asarray(sampling_cdf(model.observations))  # (JA, S', JO)
-    rewards = jnp.asarray(model.rewards, jnp.float32)  # (JA, S, S', JO)
+    # env.reward_scale: a problem's rewards in units a tanh-bounded GRU can fit (Dec-Tiger's
+    # are +-100: unscaled, the agents' GRUs saturated and their Q stopped depending on the
+    # observations, docs/results/theorem1). Exact values stay in the problem's own units.
+    rewards = jnp.asarray(model.rewards, jnp.float32) * jnp.float32(cfg.reward_scale)  # (JA, S, S', JO)
     obs_parts = jnp.asarray([model.observation_components(o) for o in range(model.n_joint_observations)],
                             jnp.int32)  # (JO, N)
     strides = jnp.asarray(model.action_strides, jnp.int32)

@@ -92,6 +92,17 @@ def test_jax_episodes_average_to_the_exact_value(problem, horizon, which):
     assert np.array_equal(np.asarray(terminated), np.asarray(first)) and not np.asarray(truncated).any()
 
 
+def test_reward_scale_multiplies_every_reward_and_nothing_else():
+    cfg = dpomdp_cfg("dectiger", 3)
+    scaled = C.replace(cfg, env={"reward_scale": 0.01})
+    model = load_model("dectiger")
+    tables = JointPolicy.random(model, 3, np.random.default_rng(5)).observation_tables()
+    (r1, f1), (r2, f2) = (table_returns(make_env(c.env), model, tables, jax.random.PRNGKey(2), episodes=64)
+                          for c in (cfg, scaled))
+    np.testing.assert_allclose(np.asarray(r2), 0.01 * np.asarray(r1), rtol=1e-5)
+    assert np.abs(np.asarray(r1)).max() > 1 and all(np.array_equal(a, b) for a, b in zip(f1, f2))
+
+
 def test_spec_obs_and_state_encodings():
     cfg = C.from_dict({"env": {"name": "dpomdp", "problem": "broadcastChannel", "horizon": 2, "state_time": True}})
     env = make_env(cfg.env)
