@@ -141,7 +141,7 @@ def neural_one(problem: str, algo: str, seeds: int, args) -> dict:
     trainer = FusedTrainer(cfg)
     tables = GreedyTables(trainer.agent, model, horizon)
     floor_at = args.neural_eps_chunks * cfg.train.log_interval
-    tol = args.tol * scale
+    tol = args.neural_tol * scale
     track = [{"policies": [], "q": None, "curve": [], "done": None} for _ in range(seeds)]
     t0 = time.perf_counter()
 
@@ -190,7 +190,7 @@ def neural_one(problem: str, algo: str, seeds: int, args) -> dict:
                  "gains": [float(g) for g in cert.gaps], "residual": res.q_common, "residual_mean": res.q_mean,
                  "eps_greedy_gaps": list(greedy_gaps(model, policy, args.eps_floor, discount))}
         rows.append({"seed": seed, "converged": tr["done"] is not None, "pbp": d["pbp"], "value": d["value"],
-                     "eps_greedy": max(d["eps_greedy_gaps"]) <= 2 * tol + 1e-9,
+                     "eps_greedy": max(d["eps_greedy_gaps"]) <= 2 * tol + 1e-9, "tol": tol,
                      "eps_greedy_gaps": d["eps_greedy_gaps"],
                      "optimal": abs(d["value"] - best) <= 1e-3 * max(1.0, abs(best)), "gains": d["gains"],
                      "episodes": d["env_steps"] // horizon, "env_steps": d["env_steps"], "updates": d["updates"],
@@ -198,7 +198,7 @@ def neural_one(problem: str, algo: str, seeds: int, args) -> dict:
         print(f"  {problem} neural {algo} seed {seed}: {'converged' if tr['done'] else 'cap'} at {d['env_steps']} "
               f"env steps, value {d['value']:.3f}, {'PBP' if d['pbp'] else 'not PBP: gains ' + str(d['gains'])}",
               flush=True)
-    return {"problem": problem, "algo": f"neural_{algo}", "optimum": best, "value_scale": scale,
+    return {"problem": problem, "algo": f"neural_{algo}", "optimum": best, "value_scale": scale, "tol": args.neural_tol,
             "projection_gap_at_floor": None, "seeds": rows, "wall_s": round(wall, 1),
             "settings": {"cap_env_steps": cfg.train.total_timesteps, "eps_floor_at": floor_at, "lr": cfg.train.lr,
                          "hidden": cfg.network.hidden, "seeds_vmapped": seeds}}
@@ -224,7 +224,7 @@ def _neural_paragraph(results: dict, args) -> list[str]:
             f"holds: epsilon at its floor, one greedy policy over the last {args.stable} snapshots, and for Dec-ADQN "
             f"the exact residual of its Q_i against the projection of U^pi onto observation histories under that "
             f"behaviour (fixed_point.observation_residual; the agents see observations, not their own actions) at "
-            f"most {args.tol} x the value scale on every cell reached with probability >= 1e-3; for IQL, VDN, QMIX "
+            f"most {args.neural_tol} x the value scale on every cell reached with probability >= 1e-3; for IQL, VDN, QMIX "
             f"and QPLEX, which have no such fixed point, the Q_i's largest change between snapshots on those cells "
             f"under the same tolerance. The run stops when every seed has converged; a seed is judged at the "
             f"snapshot where it converged. Cap: {st['cap_env_steps']} env steps (the cap's seeds are judged at "
@@ -296,7 +296,7 @@ def plot(results: dict, out: Path) -> Path | None:
             steps = [c[0] for c in curve]
             axes[0][j].semilogy(steps, [max(c[1], 1e-6) for c in curve], label=f"seed {x['seed']}")
             axes[1][j].plot(steps, [c[2] for c in curve], label=f"seed {x['seed']}")
-        axes[0][j].axhline(0.01 * r["value_scale"], color="k", lw=0.8, ls="--")  # the tolerance
+        axes[0][j].axhline(r.get("tol", 0.01) * r["value_scale"], color="k", lw=0.8, ls="--")  # the tolerance
         axes[1][j].axhline(r["optimum"], color="k", lw=0.8, ls="--")  # DAPI's best
         axes[0][j].set_title(f"{r['problem']} {r['algo']}", fontsize=8)
         axes[1][j].set_xlabel("env steps", fontsize=8)
@@ -327,6 +327,9 @@ def main(argv=None) -> int:
                     choices=["dec_adqn", "iql", *(f"neural_{a}" for a in NEURAL)],
                     help="tabular dec_adqn/iql, or neural_<algo>: the fused trainer on the dpomdp env")
     ap.add_argument("--stable", type=int, default=5, help="neural: snapshots with one greedy policy")
+    ap.add_argument("--neural-tol", type=float, default=0.05,
+                    help="neural: the residual's tolerance, of the value scale (the tabular rows' is --tol): SGD "
+                         "on a rarely taken action's high-variance target keeps its Q a few units off")
     ap.add_argument("--neural-cap-chunks", type=int, default=150, help="neural: the cap, in log chunks")
     ap.add_argument("--neural-eps-chunks", type=int, default=30, help="neural: chunks until eps is at its floor")
     ap.add_argument("--seeds", type=int, default=5)
