@@ -343,6 +343,15 @@ def main(argv=None) -> int:
     store = args.out / "results.json"
     results = json.loads(store.read_text()) if store.exists() else {}
     command = "python benchmarks/theorem1.py " + " ".join(argv if argv is not None else sys.argv[1:])
+    # Every invocation that ran something is named in the README: a resumed table is the work of several.
+    log = args.out / "commands.json"
+    commands = json.loads(log.read_text()) if log.exists() else [
+        "python benchmarks/theorem1.py --problems climb:1 penalty:1 dectiger:2 dectiger:3 broadcastChannel:3 "
+        "recycling:3 example:2 --seeds 5"]  # the tabular rows' run, before this file was kept
+    if not args.report_only and command not in commands:
+        commands.append(command)
+        log.write_text(json.dumps(commands, indent=1))
+    command = "`, then `".join(commands)
     started = time.perf_counter()
     for problem in ([] if args.report_only else args.problems):
         for algo in args.algos:

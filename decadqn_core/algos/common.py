@@ -16,7 +16,8 @@ from decadqn_core.config import Config
 from decadqn_core.envs.base import EnvSpec
 from decadqn_core.networks.agent import AgentNetwork
 
-TIME_FIELDS = ("obs", "state", "action", "avail", "reward", "terminated", "truncated", "first", "valid")
+TIME_FIELDS = ("obs", "state", "action", "avail", "reward", "terminated", "truncated", "first", "valid",
+               "agent_first")
 NEG_INF = -1e9
 
 
@@ -58,6 +59,12 @@ def loss_view(cfg: Config, tm: dict) -> dict:
     done = tm["terminated"] | tm["truncated"]
     if a.recurrent_reset == "done":
         tm["first"] = done
+        # Each agent's own `dones` too: in SMAX an ally is done once dead (its only action
+        # left is stop), and the authors' agents reset on that every step from its death on.
+        # Generically: an agent with one available action at the next step of its episode.
+        no_choice = jnp.sum(tm["avail"], -1) == 1  # [T, B, N]
+        after = jnp.concatenate([no_choice[1:], no_choice[-1:]], 0)
+        tm["agent_first"] = done[..., None] | after
     if a.time_limit == "terminal":
         tm["terminated"] = done
     return tm
@@ -81,14 +88,20 @@ def masked_mean(x, mask):
     return jnp.sum(x * mask) / jnp.maximum(jnp.sum(mask), 1.0)
 
 
+def agent_resets(tm: dict) -> jax.Array:
+    """What resets the agents' GRUs: [T, B], or [T, B, N] per agent (loss_view's "done")."""
+    return tm.get("agent_first", tm["first"])
+
+
 def agent_q(model: Model, agent_params, tm: dict) -> jax.Array:
     """Q-values [T', B, N, A] over the post-burn-in window; burn-in steps only warm the carry."""
     b = model.burn_in
     h = tm["h0_agents"]
+    resets = agent_resets(tm)
     if b > 0:
-        h, _ = model.agent.apply(agent_params, h, tm["obs"][:b], tm["first"][:b])
+        h, _ = model.agent.apply(agent_params, h, tm["obs"][:b], resets[:b])
         h = jax.lax.stop_gradient(h)
-    _, q = model.agent.apply(agent_params, h, tm["obs"][b:], tm["first"][b:])
+    _, q = model.agent.apply(agent_params, h, tm["obs"][b:], resets[b:])
     return q
 
 

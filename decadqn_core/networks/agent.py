@@ -80,14 +80,16 @@ class AgentNetwork:
         return jnp.zeros((*batch_shape, self.num_agents, self.hidden), jnp.float32)
 
     def apply(self, params, h0, obs, first):
-        """h0 [B, N, H], obs [T, B, N, *obs], first [T, B] -> (h_T [B, N, H], q [T, B, N, A])."""
+        """h0 [B, N, H], obs [T, B, N, *obs], first [T, B] (or [T, B, N]: each agent's own
+        resets) -> (h_T [B, N, H], q [T, B, N, A])."""
         obs = self.with_id(obs)
+        per_agent = first.ndim == 3
         if self.shared:
             # One parameter set: the agents are just more batch rows.
-            T, B = first.shape
+            T, B = first.shape[:2]
             N = self.num_agents
             obs_b = obs.reshape((T, B * N, *obs.shape[3:]))
-            first_b = jnp.repeat(first, N, axis=1)
+            first_b = first.reshape((T, B * N)) if per_agent else jnp.repeat(first, N, axis=1)
             h, q = self.module.apply(params, h0.reshape((B * N, -1)), obs_b, first_b)
             return h.reshape((B, N, -1)), q.reshape((T, B, N, -1))
         # Independent parameters: one call per agent, unrolled. vmapping over stacked
@@ -95,7 +97,7 @@ class AgentNetwork:
         # (and differentiates) several times slower.
         outs = [
             self.module.apply(jax.tree_util.tree_map(lambda x: x[i], params),  # noqa: B023 - used at once
-                              h0[..., i, :], obs[:, :, i], first)
+                              h0[..., i, :], obs[:, :, i], first[..., i] if per_agent else first)
             for i in range(self.num_agents)
         ]
         return jnp.stack([o[0] for o in outs], -2), jnp.stack([o[1] for o in outs], 2)

@@ -243,3 +243,25 @@ def test_a_time_limit_as_terminal_adds_that_step_with_target_r(algo):
     if "td_steps" in metrics0:
         assert float(metrics1["td_steps"]) == float(metrics0["td_steps"]) + 1
     assert float(metrics1["loss"]) != float(metrics0["loss"])
+
+
+def test_done_resets_an_agent_left_without_a_choice_at_every_step_from_its_death_on():
+    # SMAX's dead ally keeps one action (stop); the authors' agents reset on their own dones.
+    cfg = cfg_of(recurrent_reset="done")
+    learner, spec = learner_for(cfg)
+    batch = _episodes_batch(learner, spec, seed=9)
+    avail = np.ones((8, 6, spec.num_agents, spec.num_actions), bool)
+    avail[0, 1:3, 1, 1:] = False  # agent 1 of row 0 dies in step 0; its episode ends at step 2
+    batch["avail"] = jnp.asarray(avail)
+    tm = CM.loss_view(cfg, CM.time_major(batch))
+    resets = np.asarray(CM.agent_resets(tm))[:, 0]  # [T, N] for row 0
+    assert np.array_equal(resets[:, 0], [False, False, True, False, False, False])  # the episode ends at 2
+    assert np.array_equal(resets[:, 1], [True, True, True, False, False, False])  # dead after steps 0 and 1
+    state = learner.init(jax.random.PRNGKey(0))
+    q = CM.agent_q(learner.model, state.params["agent"], tm)
+    # Agent 1 at step 1 sees only that step's observation from a zero carry.
+    zero = jnp.zeros((1, spec.num_agents, cfg.network.hidden))
+    _, q1 = learner.model.agent.apply(state.params["agent"], zero, tm["obs"][1:2, :1], jnp.ones((1, 1), bool))
+    np.testing.assert_allclose(q[1, 0, 1], q1[0, 0, 1], rtol=1e-5, atol=1e-6)
+    assert np.array_equal(np.asarray(CM.agent_resets(CM.loss_view(cfg_of(), CM.time_major(batch)))),
+                          np.asarray(batch["first"]).T)  # ours: the episode's first steps only
