@@ -128,7 +128,7 @@ def neural_one(problem: str, algo: str, seeds: int, args) -> dict:
     from decadqn_core.fused import FusedTrainer
     from decadqn_core.tabular.dapi import certify, value_scale
     from decadqn_core.tabular.evaluation import joint_value, resolve_discount
-    from decadqn_core.tabular.fixed_point import greedy_gaps, observation_projection, observation_residual
+    from decadqn_core.tabular.fixed_point import observation_greedy_gaps, observation_projection, observation_residual
     from decadqn_core.tabular.policy import JointPolicy
 
     name, horizon = problem.split(":")
@@ -173,7 +173,8 @@ def neural_one(problem: str, algo: str, seeds: int, args) -> dict:
                 tr["done"] = {"env_steps": env_step, "updates": grad_steps, "value": value, "pbp": cert.certified,
                               "gains": [float(g) for g in cert.gaps], "residual": res.q_common,
                               "residual_mean": res.q_mean,
-                              "eps_greedy_gaps": list(greedy_gaps(model, policy, args.eps_floor, discount))}
+                              "eps_greedy_gaps": list(observation_greedy_gaps(model, policy, args.eps_floor, discount)),
+                              "policy": [[np.asarray(x).tolist() for x in per] for per in policy.observation_tables()]}
             tr["last"] = (env_step, grad_steps, policy, value, res)
         if all(tr["done"] is not None for tr in track):
             trainer.request_stop()
@@ -188,13 +189,15 @@ def neural_one(problem: str, algo: str, seeds: int, args) -> dict:
             cert = certify(model, policy, discount)
             d = {"env_steps": env_step, "updates": grad_steps, "value": value, "pbp": cert.certified,
                  "gains": [float(g) for g in cert.gaps], "residual": res.q_common, "residual_mean": res.q_mean,
-                 "eps_greedy_gaps": list(greedy_gaps(model, policy, args.eps_floor, discount))}
+                 "eps_greedy_gaps": list(observation_greedy_gaps(model, policy, args.eps_floor, discount)),
+                              "policy": [[np.asarray(x).tolist() for x in per] for per in policy.observation_tables()]}
         rows.append({"seed": seed, "converged": tr["done"] is not None, "pbp": d["pbp"], "value": d["value"],
                      "eps_greedy": max(d["eps_greedy_gaps"]) <= 2 * tol + 1e-9, "tol": tol,
                      "eps_greedy_gaps": d["eps_greedy_gaps"],
                      "optimal": abs(d["value"] - best) <= 1e-3 * max(1.0, abs(best)), "gains": d["gains"],
                      "episodes": d["env_steps"] // horizon, "env_steps": d["env_steps"], "updates": d["updates"],
-                     "residual": d["residual"], "curve": tr["curve"], "wall_s": round(wall / seeds, 1)})
+                     "residual": d["residual"], "curve": tr["curve"], "wall_s": round(wall / seeds, 1),
+                     "policy": d["policy"]})
         print(f"  {problem} neural {algo} seed {seed}: {'converged' if tr['done'] else 'cap'} at {d['env_steps']} "
               f"env steps, value {d['value']:.3f}, {'PBP' if d['pbp'] else 'not PBP: gains ' + str(d['gains'])}",
               flush=True)

@@ -292,3 +292,25 @@ def observation_residual(model: DecPOMDP, policy: JointPolicy, q_tables, eps: fl
     return Residual(0.0, 0.0, float(e.max()) if e.size else 0.0,
                     float((e * w).sum() / w.sum()) if w.sum() > 0 else 0.0, 0.0,
                     float(common.max()) if common.size else 0.0, min_weight)
+
+
+def observation_greedy_gaps(model: DecPOMDP, policy: JointPolicy, eps: float, discount: float | None = None,
+                            min_weight: float = MIN_WEIGHT) -> tuple[float, ...]:
+    """greedy_gaps for agents that act on observation histories: per agent, the largest
+    max_u Q_i(o_i, u) - Q_i(o_i, π_i(o_i)) over the observation histories the behaviour
+    reaches with probability >= min_weight, Q_i the observation projection under it. (The
+    AOH gaps of greedy_gaps would also judge histories that differ only in the agent's own
+    exploratory actions, which a policy on observations cannot tell apart.)"""
+    u_pi = exact_u(model, policy, discount)
+    out = []
+    for i in range(model.n_agents):
+        q, w = observation_projection(model, policy, i, eps, u_pi, discount)
+        acts = policy.observation_tables()[i]
+        worst = 0.0
+        for t, (qt, wt) in enumerate(zip(q, w)):
+            seen = (wt.sum(axis=1) >= min_weight) & np.isfinite(qt).all(axis=1)
+            if seen.any():
+                own = qt[np.arange(len(qt)), np.asarray(acts[t])]
+                worst = max(worst, float((qt.max(axis=1) - own)[seen].max()))
+        out.append(worst)
+    return tuple(out)

@@ -175,3 +175,15 @@ def test_the_observation_projection_agrees_with_monte_carlo_and_with_the_aoh_pro
     learned[1][1][0, 2] += 0.7
     res = observation_residual(tiger, pi, learned, eps)
     assert res.q_common == pytest.approx(0.7) and res.q_max == pytest.approx(0.7)
+
+
+def test_observation_greedy_gaps_are_zero_at_dapis_fixed_points_and_not_for_a_random_policy(tiger):
+    from decadqn_core.tabular.fixed_point import observation_greedy_gaps
+
+    rng = np.random.default_rng(4)
+    for seed in range(3):
+        run = run_dapi(tiger, 3, rng=np.random.default_rng(seed))
+        pi = JointPolicy.from_observation_tables(tiger, run.policy.observation_tables())
+        assert max(observation_greedy_gaps(tiger, pi, 0.0)) < 1e-9, seed
+    pi, _ = _observation_policy(tiger, 3, rng)
+    assert max(observation_greedy_gaps(tiger, pi, 0.1)) > 1.0
