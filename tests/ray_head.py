@@ -30,6 +30,7 @@ SHARED_HEAD_FILES = frozenset({
     "tests/services/test_faults.py",
     "tests/services/test_role_restarts.py",
     "tests/services/test_sigterm.py",
+    "tests/services/test_unpolled_acks.py",
     "tests/observability/test_sweep_ray.py",
 })
 SHARED_HEAD_SCOPE = "shared-ray-head"
