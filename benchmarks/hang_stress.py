@@ -28,8 +28,8 @@ import sys
 from decadqn_core import config as C
 from decadqn_core.fused import FusedTrainer
 from decadqn_core.presets import CONFIG_DIR
-algo, shared, seeds = sys.argv[1], sys.argv[2], int(sys.argv[3])
-cfg = C.load(CONFIG_DIR / "smoke" / "smax_3m.yaml",
+algo, shared, seeds, preset = sys.argv[1], sys.argv[2], int(sys.argv[3]), sys.argv[4]
+cfg = C.load(CONFIG_DIR / "smoke" / preset,
              [f"algo.name={algo}", f"network.share_agent_params={shared}", f"network.agent_id={shared}",
               f"train.num_seeds={seeds}", "network.hidden=64", "train.test_interval=0", "train.watchdog_s=0",
               "run.progress_bar=false"])
@@ -49,12 +49,12 @@ def stacks(pid: int) -> str:
         return f"(no stacks: {exc})"
 
 
-def one(algo: str, shared: bool, seeds: int, timeout: float, logdir: Path) -> tuple[str, float]:
+def one(algo: str, shared: bool, seeds: int, timeout: float, logdir: Path, preset: str) -> tuple[str, float]:
     env = dict(os.environ, JAX_PLATFORMS="cpu", PYTHONPATH=str(REPO))
     log = logdir / f"{algo}-{'shared' if shared else 'indep'}-{seeds}.log"
     t0 = time.perf_counter()
     with open(log, "w") as f:
-        proc = subprocess.Popen([sys.executable, "-c", CHILD, algo, str(shared).lower(), str(seeds)],
+        proc = subprocess.Popen([sys.executable, "-c", CHILD, algo, str(shared).lower(), str(seeds), preset],
                                 stdout=f, stderr=subprocess.STDOUT, env=env, cwd=REPO)
         try:
             rc = proc.wait(timeout=timeout)
@@ -77,20 +77,25 @@ def main(argv=None) -> int:
     ap.add_argument("--timeout", type=float, default=300)
     ap.add_argument("--algos", nargs="+", default=list(ALGOS), choices=ALGOS)
     ap.add_argument("--out", type=Path, help="also write the table here (markdown)")
+    ap.add_argument("--preset", default="smax_3m.yaml", help="a configs/smoke preset (dpomdp_dectiger.yaml: the "
+                    "same initialisers and vmapped programs, compiled in seconds rather than a minute)")
     args = ap.parse_args(argv)
     logdir = Path(tempfile.mkdtemp(prefix="hang_stress_"))
     cases = list(itertools.product(args.algos, (True, False), (1, 3)))
     counts: dict = {}
     for rep in range(args.repeats):
         for algo, shared, seeds in cases:
-            outcome, wall = one(algo, shared, seeds, args.timeout, logdir)
+            outcome, wall = one(algo, shared, seeds, args.timeout, logdir, args.preset)
             counts.setdefault((algo, shared, seeds), []).append((outcome, wall))
             print(f"repeat {rep + 1}: {algo:8s} {'shared' if shared else 'indep ':6s} seeds={seeds}: {outcome} "
                   f"in {wall:.0f} s", flush=True)
     runs = sum(len(v) for v in counts.values())
     hangs = sum(o == "hang" for v in counts.values() for o, _ in v)
     fails = sum(o == "fail" for v in counts.values() for o, _ in v)
-    lines = [f"{runs} processes ({len(cases)} cases x {args.repeats} repeats, timeout {args.timeout:.0f} s): "
+    lines = [f"`python benchmarks/hang_stress.py {' '.join(argv if argv is not None else sys.argv[1:])}` "
+             f"(preset configs/smoke/{args.preset}, hidden 64, XLA's CPU pool as this machine has it: "
+             f"{os.cpu_count()} cores):", "",
+             f"{runs} processes ({len(cases)} cases x {args.repeats} repeats, timeout {args.timeout:.0f} s): "
              f"{hangs} hangs, {fails} failures", "", "| algorithm | agents | seeds | outcomes | wall (s) |",
              "|---|---|---|---|---|"]
     for (algo, shared, seeds), v in counts.items():
