@@ -222,7 +222,8 @@ def _neural_paragraph(results: dict, args) -> list[str]:
             f"(hidden {st['hidden']}, {NEURAL_ENVS} envs, rollouts of two episodes, Adam at lr {st['lr']} decaying "
             f"linearly to 0 at the cap, gamma the problem file's, rewards divided by the problem's largest |R(s, a)| "
             f"and the Q_i read back in its units), {st['seeds_vmapped']} seeds vmapped in one program; "
-            f"epsilon from 1 to {args.eps_floor} over the first {st['eps_floor_at']} env steps, then stays; after "
+            f"epsilon from 1 to {args.eps_floor} over the first {args.neural_eps_chunks} log chunks ({NEURAL_CHUNK_ROLLOUTS} "
+            f"rollouts each: {st['eps_floor_at']} env steps at {neural[0]['problem']}), then stays; after "
             f"every log chunk each seed's Q_i are read over every observation history. Converged, the first time it "
             f"holds: epsilon at its floor, one greedy policy over the last {args.stable} snapshots, and for Dec-ADQN "
             f"the exact residual of its Q_i against the projection of U^pi onto observation histories under that "
@@ -230,7 +231,8 @@ def _neural_paragraph(results: dict, args) -> list[str]:
             f"most {args.neural_tol} x the value scale on every cell reached with probability >= 1e-3; for IQL, VDN, QMIX "
             f"and QPLEX, which have no such fixed point, the Q_i's largest change between snapshots on those cells "
             f"under the same tolerance. The run stops when every seed has converged; a seed is judged at the "
-            f"snapshot where it converged. Cap: {st['cap_env_steps']} env steps (the cap's seeds are judged at "
+            f"snapshot where it converged. Cap: {args.neural_cap_chunks} chunks ({st['cap_env_steps']} env steps at "
+            f"{neural[0]['problem']}; the cap's seeds are judged at "
             f"their last snapshot, marked ~, never counted as results).", ""]
 
 
@@ -268,9 +270,10 @@ def markdown(results: dict, args, command: str) -> str:
                      f"{vals} | {'-' if gap is None else f'{gap:.3g}'} |")
         for x in conv:
             if not x["pbp"]:
-                why = ("" if r["algo"] != "dec_adqn" else
+                why = ("" if r["algo"] not in ("dec_adqn", "neural_dec_adqn") else
                        f"; greedy in the floor's projection to within {max(x['eps_greedy_gaps']):.3g} (<= twice the "
-                       "tolerance: the floor's and the tolerance's doing)" if x["eps_greedy"] else
+                       f"tolerance, {2 * r.get('tol', 0.01) * r['value_scale']:.3g}: the floor's and the tolerance's "
+                       "doing)" if x["eps_greedy"] else
                        "; NOT greedy in the floor's projection beyond twice the tolerance: a counterexample")
                 counter.append(f"* {r['problem']} {r['algo']} seed {x['seed']}: value {x['value']:.3f}, "
                                f"best-response gains {[round(g, 3) for g in x['gains']]}{why}")
