@@ -179,23 +179,38 @@ def report(results: dict, args, command: str) -> str:
         _, rets = at_common_steps(results, smax_map, args.sides, "test_return")
         if not steps:
             continue
-        lines += [f"## {smax_map}", "", "| side | wall | final win rate IQM [95% CI] | final return IQM [95% CI] | "
+        lines += [f"## {smax_map}", "", "Each side's last test (theirs at 291,840 env steps for 300k: their tests "
+                  "fall on multiples of the test interval in updates).", "",
+                  "| side | wall | final win rate IQM [95% CI] | final return IQM [95% CI] | "
                   "per seed (win) |", "|---|---|---|---|---|"]
-        final_w = {s: np.asarray([row[-1] for row in v], float) for s, v in wins.items()}
-        final_r = {s: np.asarray([row[-1] for row in v], float) for s, v in rets.items()}
+        present = [x for x in args.sides if f"{x}:{smax_map}" in results]
+        final_w = {s: np.asarray([seed["test_win_rate"][-1] for seed in results[f"{s}:{smax_map}"]["seeds"]], float)
+                   for s in present}
+        final_r = {s: np.asarray([seed["test_return"][-1] for seed in results[f"{s}:{smax_map}"]["seeds"]], float)
+                   for s in present}
         iw, ir = per_task_iqm(final_w, 2000, 0), per_task_iqm(final_r, 2000, 1)
-        for s in wins:
+        for s in present:
             lines.append(f"| {s} | {results[f'{s}:{smax_map}']['wall_s'] / 60:.0f} min | {iw[s]['value']:.2f} "
                          f"[{iw[s]['ci'][0]:.2f}, {iw[s]['ci'][1]:.2f}] | {ir[s]['value']:.2f} "
                          f"[{ir[s]['ci'][0]:.2f}, {ir[s]['ci'][1]:.2f}] | "
                          f"{', '.join(f'{x:.2f}' for x in final_w[s])} |")
-        if "authors" in iw:
-            lo, hi = iw["authors"]["ci"]
-            for s in wins:
-                if s != "authors":
-                    inside = lo <= iw[s]["value"] <= hi
-                    lines.append(f"\n{s} at {steps[-1]} env steps: win-rate IQM {iw[s]['value']:.2f} is "
-                                 f"{'within' if inside else 'outside'} the authors' interval [{lo:.2f}, {hi:.2f}].")
+        # Each side against the authors at the last test step the two share (a side whose
+        # tests fell elsewhere, e.g. an older run's chunk boundaries, would drag every pair
+        # back to the few steps all sides share).
+        for s in [x for x in args.sides if x != "authors" and f"{x}:{smax_map}" in results]:
+            if f"authors:{smax_map}" not in results:
+                break
+            pair_steps, pair = at_common_steps(results, smax_map, ["authors", s], "test_win_rate")
+            if not pair_steps:
+                continue
+            last = {k: np.asarray([row[-1] for row in v], float) for k, v in pair.items()}
+            iq = per_task_iqm(last, 2000, 2)
+            lo, hi = iq["authors"]["ci"]
+            inside = lo <= iq[s]["value"] <= hi
+            lines.append(f"\n{s} at {pair_steps[-1]} env steps (the last test step it shares with the authors): "
+                         f"win-rate IQM {iq[s]['value']:.2f} [{iq[s]['ci'][0]:.2f}, {iq[s]['ci'][1]:.2f}] is "
+                         f"{'within' if inside else 'outside'} the authors' {iq['authors']['value']:.2f} "
+                         f"[{lo:.2f}, {hi:.2f}].")
         lines.append("")
         plots.append((smax_map, steps, wins, rets))
     if plots:

@@ -394,7 +394,8 @@ def from_dict(data: dict) -> Config:
 # What algo.authors_code sets: the authors' choices where ours differ (docs/algorithms.md).
 AUTHORS_CODE = {"network": {"critic_init": "authors"},
                 "algo": {"target_u_history": "greedy", "authors_optimizer": True, "loss_norm": "mean",
-                         "qplex_init": "authors", "qplex_target_max": "online"}}
+                         "qplex_init": "authors", "qplex_target_max": "online", "recurrent_reset": "done",
+                         "time_limit": "terminal"}}
 
 
 def _deep_merge(base: dict, over: dict) -> dict:

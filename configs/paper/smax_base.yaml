@@ -21,7 +21,8 @@ network:
 # applied twice, their loss scales). At their settings, SMAX 3m, 3 seeds, 300k env steps, the
 # training return is 0.51 with all of them against 0.22 with ours and 0.33-0.35 with either of
 # the two that matter most alone (docs/algorithms.md, "Why the authors' Dec-ADQN learned more";
-# benchmarks/authors_ablation.py). `--set algo.authors_code=false` plus the five keys of
+# benchmarks/authors_ablation.py), and their resets and time limit (benchmarks/authors_loss_check.py: with
+# them our update is theirs). `--set algo.authors_code=false` plus the keys of
 # decadqn_core.config.AUTHORS_CODE at their defaults gives ours.
 per_algo:
   dec_adqn:

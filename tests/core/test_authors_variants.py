@@ -35,11 +35,13 @@ def batch_for(learner, spec, seed=0, T=6, B=8):
 def test_one_switch_sets_every_variant_and_an_explicit_key_still_wins():
     cfg = cfg_of(authors_code=True)
     assert (cfg.network.critic_init, cfg.algo.target_u_history, cfg.algo.authors_optimizer, cfg.algo.qplex_init,
-            cfg.algo.qplex_target_max, cfg.algo.loss_norm) == ("authors", "greedy", True, "authors", "online", "mean")
+            cfg.algo.qplex_target_max, cfg.algo.loss_norm, cfg.algo.recurrent_reset, cfg.algo.time_limit) == (
+        "authors", "greedy", True, "authors", "online", "mean", "done", "terminal")
     assert cfg_of(authors_code=True, target_u_history="taken").algo.target_u_history == "taken"
     plain = cfg_of()
     assert (plain.network.critic_init, plain.algo.target_u_history, plain.algo.authors_optimizer,
-            plain.algo.qplex_init, plain.algo.qplex_target_max) == ("ours", "taken", False, "reference", "target")
+            plain.algo.qplex_init, plain.algo.qplex_target_max, plain.algo.recurrent_reset, plain.algo.time_limit) == (
+        "ours", "taken", False, "reference", "target", "first", "masked")
     with pytest.raises(C.ConfigError, match="algo.authors_optimizer"):
         cfg_of(authors_optimizer=True, joint_optimizer=True)
 
