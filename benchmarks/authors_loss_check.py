@@ -78,7 +78,6 @@ def real_batch(cfg, learner, key, B, T):
 
 def agent_dead(batch, stop_action: int = 4):
     """[B, T, N] whether each ally has only `stop` (SMAX action 4) available: a dead unit."""
-    import jax.numpy as jnp
     avail = batch["avail"]
     return (avail.sum(-1) == 1) & avail[..., stop_action]
 
@@ -87,8 +86,8 @@ def copy_params(theirs_agent, theirs_mixer, n_obs: int):
     """Their trees in our names (the id rows of their U's observation kernel dropped: they are
     zeroed in theirs before use)."""
     a = theirs_agent["params"]
-    agent = {"params": {"obs_embedder": {"dense": a["Dense_0"]}, "rnn": {"gru": {"cell": a["ScannedRNN_0"]["GRUCell_0"]}},
-                        "q_head": a["Dense_1"]}}
+    agent = {"params": {"obs_embedder": {"dense": a["Dense_0"]},
+                        "rnn": {"gru": {"cell": a["ScannedRNN_0"]["GRUCell_0"]}}, "q_head": a["Dense_1"]}}
     m = theirs_mixer["params"]
     obs = {"kernel": m["Dense_0"]["kernel"][:n_obs], "bias": m["Dense_0"]["bias"]}
     critic = {"params": {"obs_embedder": {"dense": obs}, "state_embedder": {"dense": m["Dense_1"]},

@@ -218,22 +218,23 @@ def _neural_paragraph(results: dict, args) -> list[str]:
     if not neural:
         return []
     st = neural[0]["settings"]
-    return [f"Neural rows (`neural_*`): the fused trainer on the `dpomdp` env from `configs/smoke/dpomdp_dectiger.yaml` "
-            f"(hidden {st['hidden']}, {NEURAL_ENVS} envs, rollouts of two episodes, Adam at lr {st['lr']} decaying "
-            f"linearly to 0 at the cap, gamma the problem file's, rewards divided by the problem's largest |R(s, a)| "
-            f"and the Q_i read back in its units), {st['seeds_vmapped']} seeds vmapped in one program; "
-            f"epsilon from 1 to {args.eps_floor} over the first {args.neural_eps_chunks} log chunks ({NEURAL_CHUNK_ROLLOUTS} "
-            f"rollouts each: {st['eps_floor_at']} env steps at {neural[0]['problem']}), then stays; after "
-            f"every log chunk each seed's Q_i are read over every observation history. Converged, the first time it "
-            f"holds: epsilon at its floor, one greedy policy over the last {args.stable} snapshots, and for Dec-ADQN "
-            f"the exact residual of its Q_i against the projection of U^pi onto observation histories under that "
-            f"behaviour (fixed_point.observation_residual; the agents see observations, not their own actions) at "
-            f"most {args.neural_tol} x the value scale on every cell reached with probability >= 1e-3; for IQL, VDN, QMIX "
-            f"and QPLEX, which have no such fixed point, the Q_i's largest change between snapshots on those cells "
-            f"under the same tolerance. The run stops when every seed has converged; a seed is judged at the "
-            f"snapshot where it converged. Cap: {args.neural_cap_chunks} chunks ({st['cap_env_steps']} env steps at "
-            f"{neural[0]['problem']}; the cap's seeds are judged at "
-            f"their last snapshot, marked ~, never counted as results).", ""]
+    return [" ".join([
+        "Neural rows (`neural_*`): the fused trainer on the `dpomdp` env from `configs/smoke/dpomdp_dectiger.yaml`",
+        f"(hidden {st['hidden']}, {NEURAL_ENVS} envs, rollouts of two episodes, Adam at lr {st['lr']} decaying",
+        "linearly to 0 at the cap, gamma the problem file's, rewards divided by the problem's largest |R(s, a)|",
+        f"and the Q_i read back in its units), {st['seeds_vmapped']} seeds vmapped in one program;",
+        f"epsilon from 1 to {args.eps_floor} over the first {args.neural_eps_chunks} log chunks",
+        f"({NEURAL_CHUNK_ROLLOUTS} rollouts each: {st['eps_floor_at']} env steps at {neural[0]['problem']}),",
+        "then stays; after every log chunk each seed's Q_i are read over every observation history.",
+        "Converged, the first time it holds: epsilon at its floor, one greedy policy over the last",
+        f"{args.stable} snapshots, and for Dec-ADQN the exact residual of its Q_i against the projection of",
+        "U^pi onto observation histories under that behaviour (fixed_point.observation_residual; the agents see",
+        f"observations, not their own actions) at most {args.neural_tol} x the value scale on every cell reached",
+        "with probability >= 1e-3; for IQL, VDN, QMIX and QPLEX, which have no such fixed point, the Q_i's largest",
+        "change between snapshots on those cells under the same tolerance. The run stops when every seed has",
+        f"converged; a seed is judged at the snapshot where it converged. Cap: {args.neural_cap_chunks} chunks",
+        f"({st['cap_env_steps']} env steps at {neural[0]['problem']}; the cap's seeds are judged at their last",
+        "snapshot, marked ~, never counted as results)."]), ""]
 
 
 def markdown(results: dict, args, command: str) -> str:

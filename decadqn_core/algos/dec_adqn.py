@@ -99,7 +99,8 @@ def loss(model, params, target, tm):
     u, _ = critic_values(model, params["critic"], tm, None)
     if algo.target_u_history == "greedy":
         src = params["agent"] if algo.greedy_from == "online" else target["agent"]
-        q_all = q_src if model.burn_in == 0 else model.agent.apply(src, tm["h0_agents"], tm["obs"], C.agent_resets(tm))[1]
+        q_all = q_src if model.burn_in == 0 else \
+            model.agent.apply(src, tm["h0_agents"], tm["obs"], C.agent_resets(tm))[1]
         pi_all = jax.lax.stop_gradient(C.greedy(q_all, tm["avail"]))
         u_next = greedy_history_values(model, target["critic"], tm, pi_all)
     else:
