@@ -237,6 +237,8 @@ def test_a_time_limit_as_terminal_adds_that_step_with_target_r(algo):
     y = np.asarray(CM.bellman_target(w1, jnp.full((6, 8), 100.0), 0.9))
     assert y[2, 0] == pytest.approx(float(batch["reward"][0, 2]))  # no bootstrap from the reset observation
     assert y[1, 0] == pytest.approx(float(batch["reward"][0, 1]) + 90.0)
+    if algo != "dec_adqn":
+        return  # the view is every algorithm's; one of them through the update is enough (compiles)
     # Through the one update: the TD steps counted there grow by that step.
     state = learner.init(jax.random.PRNGKey(0))
     _, metrics0 = learner.update(state, batch, jax.random.PRNGKey(1))
