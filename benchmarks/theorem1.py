@@ -29,6 +29,7 @@ sys.path.insert(0, str(REPO))
 DEFAULT_PROBLEMS = ["climb:1", "penalty:1", "dectiger:2", "dectiger:3", "dectiger:4", "broadcastChannel:3",
                     "recycling:3"]
 KEEP = "## What it says about Theorem 1"
+DEFAULT_OUT = REPO / "docs" / "results" / "theorem1"
 GAMES = {"climb": [[11, -30, 0], [-30, 7, 6], [0, 0, 5]],
          "penalty": [[10, 0, -10], [0, 2, 0], [-10, 0, 10]]}
 
@@ -128,7 +129,12 @@ def neural_one(problem: str, algo: str, seeds: int, args) -> dict:
     from decadqn_core.fused import FusedTrainer
     from decadqn_core.tabular.dapi import certify, value_scale
     from decadqn_core.tabular.evaluation import joint_value, resolve_discount
-    from decadqn_core.tabular.fixed_point import observation_greedy_gaps, observation_projection, observation_residual
+    from decadqn_core.tabular.fixed_point import (
+        exact_u,
+        observation_greedy_gaps,
+        observation_projection,
+        observation_residual,
+    )
     from decadqn_core.tabular.policy import JointPolicy
 
     name, horizon = problem.split(":")
@@ -145,6 +151,14 @@ def neural_one(problem: str, algo: str, seeds: int, args) -> dict:
     track = [{"policies": [], "q": None, "curve": [], "done": None} for _ in range(seeds)]
     t0 = time.perf_counter()
 
+    def judge(env_step, grad_steps, policy, value, res) -> dict:
+        """A seed's record at one snapshot: its PBP certificate and its greedy gaps at the floor."""
+        cert = certify(model, policy, discount)
+        return {"env_steps": env_step, "updates": grad_steps, "value": value, "pbp": cert.certified,
+                "gains": [float(g) for g in cert.gaps], "residual": res.q_common, "residual_mean": res.q_mean,
+                "eps_greedy_gaps": list(observation_greedy_gaps(model, policy, args.eps_floor, discount)),
+                "policy": [[np.asarray(x).tolist() for x in per] for per in policy.observation_tables()]}
+
     def on_chunk(state):
         env_step, grad_steps = (int(np.asarray(x).reshape(-1)[0]) for x in
                                 jax.device_get((state.env_step, state.train.grad_steps)))
@@ -153,13 +167,14 @@ def neural_one(problem: str, algo: str, seeds: int, args) -> dict:
             greedy, q = tables.with_q(jax.tree_util.tree_map(lambda x, i=i: x[i], params) if seeds > 1 else params)
             q = [[x * model.reward_scale for x in per] for per in q]  # back in the problem's units
             policy = JointPolicy.from_observation_tables(model, greedy)
-            res = observation_residual(model, policy, q, args.eps_floor, discount)
+            u_pi = exact_u(model, policy, discount)
+            projections = [observation_projection(model, policy, j, args.eps_floor, u_pi, discount)
+                           for j in range(model.n_agents)]
+            res = observation_residual(model, policy, q, args.eps_floor, discount, projections=projections)
             change = None
             if tr["q"] is not None:
-                weights = [observation_projection(model, policy, j, args.eps_floor, None, discount)[1]
-                           for j in range(model.n_agents)]
                 change = max(float(np.abs(a - b)[w >= 1e-3].max(initial=0.0))
-                             for qa, qb, ws in zip(q, tr["q"], weights) for a, b, w in zip(qa, qb, ws))
+                             for qa, qb, (_, ws) in zip(q, tr["q"], projections) for a, b, w in zip(qa, qb, ws))
             tr["q"] = q
             tr["policies"].append(greedy)
             value = joint_value(model, policy, discount)
@@ -169,12 +184,7 @@ def neural_one(problem: str, algo: str, seeds: int, args) -> dict:
                 all(np.array_equal(a, b) for pa, pb in zip(p, greedy) for a, b in zip(pa, pb))
                 for p in tr["policies"][-args.stable:])
             if tr["done"] is None and env_step >= floor_at and stable and measure is not None and measure <= tol:
-                cert = certify(model, policy, discount)
-                tr["done"] = {"env_steps": env_step, "updates": grad_steps, "value": value, "pbp": cert.certified,
-                              "gains": [float(g) for g in cert.gaps], "residual": res.q_common,
-                              "residual_mean": res.q_mean,
-                              "eps_greedy_gaps": list(observation_greedy_gaps(model, policy, args.eps_floor, discount)),
-                              "policy": [[np.asarray(x).tolist() for x in per] for per in policy.observation_tables()]}
+                tr["done"] = judge(env_step, grad_steps, policy, value, res)
             tr["last"] = (env_step, grad_steps, policy, value, res)
         if all(tr["done"] is not None for tr in track):
             trainer.request_stop()
@@ -185,12 +195,7 @@ def neural_one(problem: str, algo: str, seeds: int, args) -> dict:
     for seed, tr in enumerate(track):
         d = tr["done"]
         if d is None:  # the cap: reported as such, judged at its last snapshot for the record only
-            env_step, grad_steps, policy, value, res = tr["last"]
-            cert = certify(model, policy, discount)
-            d = {"env_steps": env_step, "updates": grad_steps, "value": value, "pbp": cert.certified,
-                 "gains": [float(g) for g in cert.gaps], "residual": res.q_common, "residual_mean": res.q_mean,
-                 "eps_greedy_gaps": list(observation_greedy_gaps(model, policy, args.eps_floor, discount)),
-                              "policy": [[np.asarray(x).tolist() for x in per] for per in policy.observation_tables()]}
+            d = judge(*tr["last"])
         rows.append({"seed": seed, "converged": tr["done"] is not None, "pbp": d["pbp"], "value": d["value"],
                      "eps_greedy": max(d["eps_greedy_gaps"]) <= 2 * tol + 1e-9, "tol": tol,
                      "eps_greedy_gaps": d["eps_greedy_gaps"],
@@ -343,7 +348,7 @@ def main(argv=None) -> int:
     ap.add_argument("--eps-floor", type=float, default=0.1)
     ap.add_argument("--tol", type=float, default=0.01)
     ap.add_argument("--max-episodes", type=int, default=1_000_000)
-    ap.add_argument("--out", type=Path, default=REPO / "docs" / "results" / "theorem1")
+    ap.add_argument("--out", type=Path, default=DEFAULT_OUT)
     ap.add_argument("--report-only", action="store_true", help="rewrite README and plot from results.json")
     args = ap.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
@@ -352,9 +357,10 @@ def main(argv=None) -> int:
     command = "python benchmarks/theorem1.py " + " ".join(argv if argv is not None else sys.argv[1:])
     # Every invocation that ran something is named in the README: a resumed table is the work of several.
     log = args.out / "commands.json"
-    commands = json.loads(log.read_text()) if log.exists() else [
-        "python benchmarks/theorem1.py --problems climb:1 penalty:1 dectiger:2 dectiger:3 broadcastChannel:3 "
-        "recycling:3 example:2 --seeds 5"]  # the tabular rows' run, before this file was kept
+    # docs/results/theorem1's tabular rows were run before this file was kept: their command.
+    before = ["python benchmarks/theorem1.py --problems climb:1 penalty:1 dectiger:2 dectiger:3 broadcastChannel:3 "
+              "recycling:3 example:2 --seeds 5"] if results and args.out.resolve() == DEFAULT_OUT else []
+    commands = json.loads(log.read_text()) if log.exists() else before
     if not args.report_only and command not in commands:
         commands.append(command)
         log.write_text(json.dumps(commands, indent=1))

@@ -65,9 +65,7 @@ class GreedyTables:
         return x[t, np.arange(o ** t) * o ** (self.horizon - 1 - t), i]
 
     def __call__(self, params) -> list[list[np.ndarray]]:
-        acts = np.asarray(self._run(params)[0])
-        return [[self._per_history(acts, i, t).astype(np.int64) for t in range(self.horizon)]
-                for i in range(self.model.n_agents)]
+        return self.with_q(params)[0]
 
     def with_q(self, params) -> tuple[list[list[np.ndarray]], list[list[np.ndarray]]]:
         """(the greedy tables, q[i][t]: (O_i^t, A_i) agent i's Q-values after each depth-t

@@ -274,15 +274,18 @@ def observation_projection(model: DecPOMDP, policy: JointPolicy, agent: int, eps
 
 
 def observation_residual(model: DecPOMDP, policy: JointPolicy, q_tables, eps: float,
-                         discount: float | None = None, min_weight: float = MIN_WEIGHT) -> Residual:
+                         discount: float | None = None, min_weight: float = MIN_WEIGHT,
+                         projections=None) -> Residual:
     """Learned Q_i over observation histories (q_tables[i][t]: (O_i^t, A_i)) against
     observation_projection: max over the reached cells, reach-weighted mean, max over the
     common ones (weight >= min_weight). U is not read (u_* = 0): what Theorem 1's conclusion
-    rests on is Q_i = Proj_i U^π, against the exact U^π, whatever the learned U is."""
-    u_pi = exact_u(model, policy, discount)
+    rests on is Q_i = Proj_i U^π, against the exact U^π, whatever the learned U is.
+    `projections`: every agent's observation_projection, when the caller has them already."""
+    if projections is None:
+        u_pi = exact_u(model, policy, discount)
+        projections = [observation_projection(model, policy, i, eps, u_pi, discount) for i in range(model.n_agents)]
     errs, ws = [], []
-    for i in range(model.n_agents):
-        exact, weight = observation_projection(model, policy, i, eps, u_pi, discount)
+    for i, (exact, weight) in enumerate(projections):
         for learned, q, w in zip(q_tables[i], exact, weight):
             seen = (w > 0) & np.isfinite(q)
             errs.append(np.abs(np.asarray(learned, float) - q)[seen])
