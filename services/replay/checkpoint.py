@@ -6,15 +6,14 @@ compressed), holding `meta.json` (format, spec, counters, rate limiter, sampler 
 opens it. It is written to a temporary name, fsynced, renamed over, and the directory
 fsynced, so a crash leaves either the previous checkpoint or the new one, never a torn one.
 
-Fencing: a server takes the directory's next epoch (`<dir>/EPOCH`) before it restores, and
-every checkpoint it makes renames its file into place and prunes older ones only while its
-epoch is still the directory's, both under one file lock (`<dir>/.lock`, fcntl). An older
-server that outlived a partition beside its replacement then can neither checkpoint nor
-delete the newer one's files, and its inserts never become durable (FencedError).
+Fencing (decadqn_files/fence.py): a server takes the directory's next epoch before it
+restores, and renames each checkpoint into place and prunes older ones only while that
+epoch is still the directory's. An older server that outlived a partition beside its
+replacement can neither checkpoint nor delete the newer one's files, and its inserts never
+become durable (FencedError).
 """
 from __future__ import annotations
 
-import fcntl
 import json
 import logging
 import os
@@ -26,7 +25,8 @@ import zipfile
 
 import numpy as np
 
-from decadqn_files.atomic import fsync_dir, open_exclusive, remove_stale_temporaries, temporary_name, write_atomic
+from decadqn_files import fence as fencing
+from decadqn_files.atomic import fsync_dir, open_exclusive, remove_stale_temporaries, temporary_name
 from services.replay.spec import TableSpec
 from services.replay.table import SpecMismatch, Table
 from services.replay.validation import Rejection, check_arrays, check_values
@@ -47,8 +47,7 @@ class FencedError(CheckpointError):
     """A newer server took the checkpoint directory's epoch: this one may not checkpoint."""
 
 
-EPOCH_FILE = "EPOCH"
-LOCK_FILE = ".lock"
+EPOCH_FILE, LOCK_FILE = fencing.EPOCH_FILE, fencing.LOCK_FILE
 
 
 class Checkpointer:
@@ -58,13 +57,9 @@ class Checkpointer:
         self.directory = Path(directory)
         self.keep = keep
         self._lock = threading.Lock()  # numbering and pruning, across tables and callers
-        self.epoch: int | None = None
+        self._fence = fencing.Fence(self.directory, "replay server", FencedError, CheckpointError)
         if fence:
-            self._make_dir(self.directory)
-            with self._dir_lock():
-                self.epoch = self._read_epoch() + 1
-                write_atomic(self.directory / EPOCH_FILE, f"{self.epoch}\n", durable=True)  # syncs the dir too
-            log.info("checkpoint directory %s: epoch %d taken", self.directory, self.epoch)
+            self._fence.take()
         # A crash mid-checkpoint leaves a temporary as large as the table; nobody else would remove it.
         if self.directory.is_dir():
             for d in self.directory.iterdir():
@@ -74,35 +69,22 @@ class Checkpointer:
     def _table_dir(self, table: str) -> Path:
         return self.directory / table
 
-    @staticmethod
-    def _make_dir(d: Path) -> None:
-        """mkdir whose entry survives a power cut: the parent is synced after it."""
-        if d.is_dir():
-            return
-        d.mkdir(parents=True, exist_ok=True)
-        fsync_dir(d.parent)
+    @property
+    def epoch(self) -> int | None:
+        return self._fence.epoch
+
+    _make_dir = staticmethod(fencing.make_dir)
 
     def _dir_lock(self):
-        return _FileLock(self.directory / LOCK_FILE)
+        return self._fence.lock()
 
     def _read_epoch(self) -> int:
-        try:
-            return int((self.directory / EPOCH_FILE).read_text().strip() or 0)
-        except FileNotFoundError:
-            return 0
-        except ValueError as err:
-            raise CheckpointError(f"{self.directory / EPOCH_FILE}: not an epoch number ({err})") from err
+        return self._fence.current()
 
     def check_fence(self) -> None:
         """Raise FencedError when a newer server took the directory (call under _dir_lock for
         a decision that holds while acting on it)."""
-        if self.epoch is None:
-            return
-        current = self._read_epoch()
-        if current != self.epoch:
-            raise FencedError(f"checkpoint directory {self.directory}: a newer replay server took epoch {current} "
-                              f"(this one holds {self.epoch}); this server may no longer checkpoint or acknowledge "
-                              "durability")
+        self._fence.check()
 
     def list(self, table: str) -> list[Path]:
         d = self._table_dir(table)
@@ -187,32 +169,6 @@ class Checkpointer:
                 "corrupt (set aside as *.corrupt); refusing to start with an empty table. Move the directory "
                 "away to start afresh.")
         return None
-
-
-class _FileLock:
-    """An exclusive fcntl lock on a file beside the checkpoints (POSIX record locks also hold
-    across hosts on NFS), for the fence's check-and-rename."""
-
-    def __init__(self, path: Path):
-        self.path = path
-
-    _in_process: dict[str, threading.Lock] = {}  # record locks do not exclude within one process
-    _guard = threading.Lock()
-
-    def __enter__(self):
-        with _FileLock._guard:
-            self._local = _FileLock._in_process.setdefault(str(self.path.resolve()), threading.Lock())
-        self._local.acquire()
-        self._f = open(self.path, "a+")
-        fcntl.lockf(self._f, fcntl.LOCK_EX)
-        return self
-
-    def __exit__(self, *exc) -> None:
-        try:
-            fcntl.lockf(self._f, fcntl.LOCK_UN)
-        finally:
-            self._f.close()
-            self._local.release()
 
 
 _CHUNK_BYTES = 4 << 20  # what a restore holds of a field at a time (twice, while zipfile joins it)

@@ -19,6 +19,7 @@ import jax
 import numpy as np
 
 from decadqn_files.atomic import write_atomic
+from decadqn_files.fence import Fence
 
 log = logging.getLogger(__name__)
 
@@ -76,7 +77,11 @@ def list_checkpoints(directory: str | os.PathLike) -> list[Path]:
 
 
 def save(directory: str | os.PathLike, train_state: Any, key: Any, counters: dict, config_yaml: str,
-         keep: int = 2) -> Path:
+         keep: int = 2, fence: Fence | None = None) -> Path:
+    """fence: the epoch this learner took on the directory (LearnerLoop). With one, the file
+    is renamed into place and older ones pruned only while that epoch is the directory's: a
+    learner that outlived a partition beside its replacement gets FencedError instead of
+    deleting the replacement's checkpoints or leaving a newer-numbered one of its own."""
     d = Path(directory)
     d.mkdir(parents=True, exist_ok=True)
     step = int(counters["grad_steps"])
@@ -87,10 +92,22 @@ def save(directory: str | os.PathLike, train_state: Any, key: Any, counters: dic
         "config": config_yaml,
     })
     payload = {"format": FORMAT, "version": VERSION, "sha256": _checksum(VERSION, body), "body": body}
-    final = write_atomic(d / f"ckpt-{step:010d}.msgpack", serialization.msgpack_serialize(payload), durable=True)
+    data = serialization.msgpack_serialize(payload)
+    if fence is None:
+        final = write_atomic(d / f"ckpt-{step:010d}.msgpack", data, durable=True)
+        _prune(d, keep)
+        return final
+    fence.check()  # early: a fenced learner serializes nothing to disk
+    with fence.lock():
+        fence.check()
+        final = write_atomic(d / f"ckpt-{step:010d}.msgpack", data, durable=True)
+        _prune(d, keep)
+    return final
+
+
+def _prune(d: Path, keep: int) -> None:
     for old in list_checkpoints(d)[:-keep]:
         old.unlink(missing_ok=True)
-    return final
 
 
 def load(path: str | os.PathLike, train_template: Any) -> tuple[Any, np.ndarray, dict, str]:

@@ -31,6 +31,7 @@ from decadqn_core import config as C
 from decadqn_core.envs import make_env
 from decadqn_core.fused import scans
 from decadqn_core.update import build
+from decadqn_files.fence import Fence, FencedError
 from services import run_config as RC
 from services.params.server import ParameterServer
 from services.replay.client import ReplayClient
@@ -113,9 +114,9 @@ class LearnerCore:
         return jax.device_get(self.state.params["agent"])
 
     # -- checkpoints ---------------------------------------------------------------
-    def save(self, directory, keep: int = 2) -> Path:
+    def save(self, directory, keep: int = 2, fence: Fence | None = None) -> Path:
         config_yaml = yaml.safe_dump(C.to_dict(self.cfg), sort_keys=False)
-        return ckpt.save(directory, self.state, self.key, self.counters, config_yaml, keep)
+        return ckpt.save(directory, self.state, self.key, self.counters, config_yaml, keep, fence)
 
     def restore(self, directory) -> Path | None:
         found = ckpt.load_latest(directory, jax.device_get(self.state))
@@ -275,6 +276,7 @@ class LearnerLoop(Worker):
         self.busy_s = 0.0
         self.last_checkpoint: str | None = None
         self.last_checkpoint_steps: int | None = None
+        self.fence: Fence | None = None
         self._metrics: list = []
         self._progress: list = []  # (unix time, grad_steps) after each group: for policy lag
         self._metrics_lock = threading.Lock()
@@ -288,6 +290,11 @@ class LearnerLoop(Worker):
         cfg, sc = self.cfg, self.sc
         self.state = "compiling"
         core = LearnerCore(cfg)
+        # Taken before the restore: from here on a predecessor still alive behind a
+        # partition (its host declared lost, this learner started elsewhere) can neither
+        # checkpoint nor prune ours, and fails on its next checkpoint.
+        self.fence = Fence(self.checkpoint_dir, "learner")
+        self.fence.take()
         path = core.restore(self.checkpoint_dir)
         if path is not None:
             self.restored_from = str(path)
@@ -377,6 +384,9 @@ class LearnerLoop(Worker):
             self.checkpoint()
             # Keep serving the final parameters (evaluator, late actors) until stopped.
             self.stopping.wait()
+        except FencedError as err:
+            self.log.error("stopping: %s", err)  # the replacement learner owns the run's state now
+            raise
         except BaseException:
             # The state between two updates is consistent: keep it for --resume.
             if self.core is not None and self.last_checkpoint_steps != self.core.grad_steps:
@@ -430,7 +440,7 @@ class LearnerLoop(Worker):
             self.metrics.inc_params_published()
 
     def checkpoint(self) -> str:
-        path = self.core.save(self.checkpoint_dir, self.sc.keep_checkpoints)
+        path = self.core.save(self.checkpoint_dir, self.sc.keep_checkpoints, self.fence)
         self.last_checkpoint, self.last_checkpoint_steps = str(path), self.core.grad_steps
         self.log.info("checkpoint %s", path)
         return self.last_checkpoint

@@ -15,6 +15,7 @@ import yaml
 from decadqn_core import config as C
 from decadqn_core import presets
 from decadqn_core.update import critic_hidden_size
+from decadqn_files.fence import Fence, FencedError
 from services.roles import checkpoint as ckpt
 from services.roles.learner import LearnerCore
 from services.roles.specs import table_spec
@@ -174,3 +175,28 @@ def test_only_corrupt_checkpoints_refuse_a_start_from_step_0(trained, tmp_path):
     path.write_bytes(b"garbage")
     with pytest.raises(ckpt.CheckpointError, match="all 1 learner checkpoints are corrupt"):
         LearnerCore(trained.cfg).restore(tmp_path)
+
+
+def test_a_learner_that_outlived_a_partition_can_neither_checkpoint_nor_prune_its_replacements(trained, tmp_path):
+    """The learner's host was declared lost behind a partition and its replacement started
+    elsewhere from the same (shared) checkpoint directory, while the old learner trained on
+    beside it. Unfenced, the old one's next checkpoint (more gradient steps, so the newest
+    by name) pruned the replacement's and a later restart restored the old one's state."""
+    old = Fence(tmp_path, "learner")
+    old.take()
+    first = trained.save(tmp_path, keep=1, fence=old)
+    new = Fence(tmp_path, "learner")
+    assert new.take() == old.epoch + 1
+    replacement = LearnerCore(trained.cfg)
+    assert replacement.restore(tmp_path) == first
+    trained.step(batches(trained, 7))  # the old learner goes on behind the partition
+    with pytest.raises(FencedError, match=f"newer learner took epoch {new.epoch}"):
+        trained.save(tmp_path, keep=1, fence=old)
+    assert ckpt.list_checkpoints(tmp_path) == [first]
+    replacement.step(batches(replacement, 8))
+    mine = replacement.save(tmp_path, keep=1, fence=new)
+    assert ckpt.list_checkpoints(tmp_path) == [mine] and not list(tmp_path.glob(".*.tmp-*"))
+    with pytest.raises(FencedError):
+        trained.save(tmp_path, keep=1, fence=old)
+    assert ckpt.list_checkpoints(tmp_path) == [mine]
+    assert LearnerCore(trained.cfg).restore(tmp_path) == mine
