@@ -27,7 +27,6 @@ import subprocess
 import sys
 import time
 
-from multihost_probe import ANSWER
 import pytest
 from svc_helpers import REPO, SMOKE, read_rows, run_dirs, train_env
 from tls_certs import make_ca_and_server
@@ -36,13 +35,13 @@ from decadqn_core import config as C
 from services import run_config as RC
 
 sys.path.insert(0, str(REPO / "deploy" / "netns"))
+import cluster_probe  # noqa: E402
 from netns_cluster import NetnsCluster, remove_stale_clusters  # noqa: E402
 
 pytestmark = [pytest.mark.slow, pytest.mark.netns, pytest.mark.ray, pytest.mark.timeout(2400)]
 
 BIN = Path(sys.executable).parent
 RAY, PYTHON = str(BIN / "ray"), sys.executable
-PROBE = str(Path(__file__).with_name("multihost_probe.py"))
 # Limits for what will happen: each wait returns as soon as it has; a loaded 2-core machine
 # running three Ray nodes may take many times longer than an idle one.
 CLUSTER_UP_S, CLI_S, HELD_S, RESCHEDULE_S, FINISH_S = 300, 180, 900, 600, 900
@@ -89,39 +88,8 @@ def _on(c: NetnsCluster, host: int, args: list[str], timeout: float = CLI_S, **k
     return c.run(host, args, timeout=timeout, env={**c.env, "PYTHONPATH": str(REPO)}, cwd=REPO, **kw)
 
 
-class Probe:
-    """One long-lived probe interpreter on a host of the cluster (multihost_probe.py serve):
-    a question a line, an answer a line, so that polling costs no new process."""
-
-    def __init__(self, c: NetnsCluster, host: int, log: Path):
-        self.host, self.log = host, log
-        self.proc = subprocess.Popen(c.exec(host, [PYTHON, PROBE, "serve"]), stdin=subprocess.PIPE,
-                                     stdout=subprocess.PIPE, stderr=log.open("w"), text=True,
-                                     env={**c.env, "PYTHONPATH": str(REPO)}, cwd=REPO)
-
-    def ask(self, *args: str) -> dict:
-        """The answer as it came, an {"error": ...} one included."""
-        self.proc.stdin.write(json.dumps(list(args)) + "\n")
-        self.proc.stdin.flush()
-        while True:
-            line = self.proc.stdout.readline()
-            assert line, f"probe on host {self.host} exited ({self.proc.poll()}):\n{self.log.read_text()[-3000:]}"
-            if line.startswith(ANSWER):  # anything else is Ray talking on the probe's stdout
-                return json.loads(line[len(ANSWER):])
-
-    def __call__(self, *args: str) -> dict:
-        answer = self.ask(*args)
-        assert "error" not in answer, f"probe {args} on host {self.host}: {answer['error']}"
-        return answer
-
-    def close(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.stdin.close()
-            try:
-                self.proc.wait(30)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(10)
+def Probe(c: NetnsCluster, host: int, log: Path) -> cluster_probe.Probe:
+    return cluster_probe.Probe(c, host, log, env={**c.env, "PYTHONPATH": str(REPO)}, cwd=REPO, python=PYTHON)
 
 
 def _check_held_run(c, certs, run: Path, namespace: str, head_probe: Probe, other_probe: Probe, job_logs) -> None:

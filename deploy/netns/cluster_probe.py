@@ -1,5 +1,7 @@
-"""Run on a host of the test's cluster (`ip netns exec`): what a second run's driver or
-any process on the cluster's network can see and do. Prints one JSON line.
+"""Run on a host of a netns cluster (`ip netns exec`): what a second run's driver or any
+process on the cluster's network can see and do. Prints one JSON line. Probe (below) keeps
+one such interpreter on a host for a whole test or benchmark (tests/services/test_multihost.py,
+benchmarks/cluster_chaos.py).
 
     registry GCS NAMESPACE        the run's registry: addresses, starts, claimed sequences
     release GCS NAMESPACE         release the run's hold
@@ -13,6 +15,9 @@ any process on the cluster's network can see and do. Prints one JSON line.
 from __future__ import annotations
 
 import json
+import os
+from pathlib import Path
+import subprocess
 import sys
 
 
@@ -81,6 +86,44 @@ def serve() -> None:
             answer = {"error": f"{type(err).__name__}: {err}"}
         # Ray's own messages may go to stdout too (a node lost): answers carry a mark.
         print(ANSWER + json.dumps(answer), flush=True)
+
+
+class Probe:
+    """One long-lived probe interpreter on a host of the cluster (`serve`): a question a
+    line, an answer a line, so that polling costs no new process."""
+
+    def __init__(self, cluster, host: int, log: Path, env: dict, cwd: str | os.PathLike,
+                 python: str = sys.executable):
+        self.host, self.log = host, log
+        self.proc = subprocess.Popen(cluster.exec(host, [python, __file__, "serve"]), stdin=subprocess.PIPE,
+                                     stdout=subprocess.PIPE, stderr=log.open("w"), text=True, env=env, cwd=cwd)
+
+    def ask(self, *args: str) -> dict:
+        """The answer as it came, an {"error": ...} one included."""
+        self.proc.stdin.write(json.dumps(list(args)) + "\n")
+        self.proc.stdin.flush()
+        while True:
+            line = self.proc.stdout.readline()
+            if not line:
+                raise RuntimeError(f"probe on host {self.host} exited ({self.proc.poll()}):\n"
+                                   f"{self.log.read_text()[-3000:]}")
+            if line.startswith(ANSWER):  # anything else is Ray talking on the probe's stdout
+                return json.loads(line[len(ANSWER):])
+
+    def __call__(self, *args: str) -> dict:
+        answer = self.ask(*args)
+        if "error" in answer:
+            raise RuntimeError(f"probe {args} on host {self.host}: {answer['error']}")
+        return answer
+
+    def close(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.stdin.close()
+            try:
+                self.proc.wait(30)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(10)
 
 
 if __name__ == "__main__":
