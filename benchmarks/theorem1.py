@@ -26,6 +26,11 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 # (The shipped example.dpomdp fails the strict reader: an action index out of range at line 199.)
+# What docs/results/theorem1 holds (--all): the tabular rows where the exact residual per
+# snapshot is affordable, the neural rows up to horizon 4.
+TABULAR_ALL = ["climb:1", "penalty:1", "dectiger:2", "dectiger:3", "broadcastChannel:3", "recycling:3"]
+NEURAL_ALL = ["dectiger:2", "dectiger:3", "dectiger:4", "recycling:3", "recycling:4", "broadcastChannel:3",
+              "broadcastChannel:4"]
 DEFAULT_PROBLEMS = ["climb:1", "penalty:1", "dectiger:2", "dectiger:3", "dectiger:4", "broadcastChannel:3",
                     "recycling:3"]
 KEEP = "## What it says about Theorem 1"
@@ -244,7 +249,9 @@ def _neural_paragraph(results: dict, args) -> list[str]:
 
 def markdown(results: dict, args, command: str) -> str:
     lines = ["# Theorem 1 as a test: converged Dec-ADQN seeds and PBP", "",
-             f"Made by `{command}` (benchmarks/theorem1.py: the claim and what refutes it are in its docstring).", "",
+             "One command makes the whole table: `python benchmarks/theorem1.py --all` (resumable: the rows "
+             f"already in results.json are kept and skipped). This one was made by `{command}` "
+             "(benchmarks/theorem1.py: the claim and what refutes it are in its docstring).", "",
              f"Tabular, sample-based learners (decadqn_core/tabular/sample_learner.py): epsilon decays from 1 to "
              f"{args.eps_floor} over 20k episodes, then stays; converged = the exact fixed-point residual (under "
              f"that behaviour) at most {args.tol} x the problem's value scale on every cell reached with "
@@ -350,6 +357,10 @@ def main(argv=None) -> int:
     ap.add_argument("--max-episodes", type=int, default=1_000_000)
     ap.add_argument("--out", type=Path, default=DEFAULT_OUT)
     ap.add_argument("--report-only", action="store_true", help="rewrite README and plot from results.json")
+    ap.add_argument("--all", action="store_true",
+                    help="the whole table of docs/results/theorem1: tabular dec_adqn and iql on "
+                         f"{' '.join(TABULAR_ALL)}, every neural algorithm on {' '.join(NEURAL_ALL)} (rows already in "
+                         "--out's results.json are kept, so a rerun finishes what is missing)")
     args = ap.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
     store = args.out / "results.json"
@@ -366,20 +377,22 @@ def main(argv=None) -> int:
         log.write_text(json.dumps(commands, indent=1))
     command = "`, then `".join(commands)
     started = time.perf_counter()
-    for problem in ([] if args.report_only else args.problems):
-        for algo in args.algos:
-            key = f"{problem}/{algo}"
-            if key in results:
-                print(f"{key}: kept from {store}")
-                continue
-            print(f"{key}: running", flush=True)
-            if algo.startswith("neural_") and problem.split(":")[0] in GAMES:
-                print(f"{key}: skipped (a matrix game has no dpomdp file for the neural env)")
-                continue
-            run = neural_one if algo.startswith("neural_") else one
-            results[key] = run(problem, algo.removeprefix("neural_"), args.seeds, args)
-            store.write_text(json.dumps(results))
-            write_readme(args.out, markdown(results, args, command))
+    plan = ([(p, a) for p in TABULAR_ALL for a in ("dec_adqn", "iql")]
+            + [(p, f"neural_{a}") for p in NEURAL_ALL for a in NEURAL]) if args.all else \
+        [(p, a) for p in args.problems for a in args.algos]
+    for problem, algo in ([] if args.report_only else plan):
+        key = f"{problem}/{algo}"
+        if key in results:
+            print(f"{key}: kept from {store}")
+            continue
+        print(f"{key}: running", flush=True)
+        if algo.startswith("neural_") and problem.split(":")[0] in GAMES:
+            print(f"{key}: skipped (a matrix game has no dpomdp file for the neural env)")
+            continue
+        run = neural_one if algo.startswith("neural_") else one
+        results[key] = run(problem, algo.removeprefix("neural_"), args.seeds, args)
+        store.write_text(json.dumps(results))
+        write_readme(args.out, markdown(results, args, command))
     text = markdown(results, args, command)
     if plot(results, args.out) is not None:
         text += "\n![residual and value against env steps](residual.png)\n\nTop: the residual on the common " \
