@@ -247,10 +247,19 @@ def _neural_paragraph(results: dict, args) -> list[str]:
         "snapshot, marked ~, never counted as results)."]), ""]
 
 
+def total_wall_s(results: dict) -> float:
+    """What the rows cost: a neural row's seeds share one program (its wall), a tabular row's
+    run one after another (their walls summed)."""
+    return sum(r["wall_s"] if r["algo"].startswith("neural_") else sum(s["wall_s"] for s in r["seeds"])
+               for r in results.values())
+
+
 def markdown(results: dict, args, command: str) -> str:
     lines = ["# Theorem 1 as a test: converged Dec-ADQN seeds and PBP", "",
              "One command makes the whole table: `python benchmarks/theorem1.py --all` (resumable: the rows "
-             f"already in results.json are kept and skipped). This one was made by `{command}` "
+             f"already in results.json are kept and skipped; the {len(results)} rows here took "
+             f"{total_wall_s(results) / 60:.0f} min in all on the 2-core CPU machine, some beside other work). "
+             f"This one was made by `{command}` "
              "(benchmarks/theorem1.py: the claim and what refutes it are in its docstring).", "",
              f"Tabular, sample-based learners (decadqn_core/tabular/sample_learner.py): epsilon decays from 1 to "
              f"{args.eps_floor} over 20k episodes, then stays; converged = the exact fixed-point residual (under "
