@@ -127,6 +127,17 @@ class AlgoConfig:
     # MSE for U, the agents' MSE averaged over agents: adqn_rnn322.py).
     loss_norm: Literal["half_sum", "mean"] = "half_sum"
     qplex_target_max: Literal["target", "online"] = "target"
+    # Every algorithm's Bellman target: what cuts the bootstrap of step t. "own_step": step
+    # t's own end of episode. "previous_step": whether step t *began* an episode, the
+    # authors' qplex_rnn2.py (its stored `dones` are the previous step's, and its target
+    # multiplies by 1 - dones[:-1]): an episode's last step bootstraps from the next
+    # episode's first state and each first step's bootstrap is cut, off by one.
+    done_mask: Literal["own_step", "previous_step"] = "own_step"
+    # QMIX, QPLEX: one optimizer state and one gradient clip over agents and mixer
+    # ("shared"), or each its own over the one joint loss ("own", qplex_rnn2.py's `tx` and
+    # `tx_mixer`). Adam's and RAdam's moments are per parameter, so the two differ in the
+    # clip: with "own" a large mixer gradient no longer shrinks the agents' step.
+    mixer_optimizer: Literal["shared", "own"] = "shared"
     # Baselines: select the next action with the online agent, evaluate it with the target.
     double_q: bool = True
     # QMIX
@@ -352,6 +363,9 @@ def validate(cfg: Config) -> Config:
         raise ConfigError(f"train.watchdog_s: must be >= 0 (0 disables the stall watchdog), got {t.watchdog_s}")
     if t.num_seeds < 1:
         raise ConfigError(f"train.num_seeds: must be >= 1, got {t.num_seeds}")
+    if a.mixer_optimizer == "own" and a.name not in ("qmix", "qplex"):
+        raise ConfigError(f"algo.mixer_optimizer: 'own' gives a mixer its own optimizer state and clip; {a.name} "
+                          "has no mixer (qmix, qplex)")
     if a.authors_optimizer and a.joint_optimizer:
         raise ConfigError("algo.authors_optimizer: one optimizer state applied twice, with joint_optimizer's one "
                           "pass over the summed loss: choose one")
@@ -387,7 +401,7 @@ def from_dict(data: dict) -> Config:
     # After the per_algo merge: a preset may turn the authors' code on for one algorithm.
     algo_section = data.get("algo")
     if isinstance(algo_section, dict) and algo_section.get("authors_code") is True:
-        data = _deep_merge(AUTHORS_CODE, data)
+        data = _deep_merge(authors_code(algo), data)
     return validate(build_typed(Config, data))
 
 
@@ -396,6 +410,14 @@ AUTHORS_CODE = {"network": {"critic_init": "authors"},
                 "algo": {"target_u_history": "greedy", "authors_optimizer": True, "loss_norm": "mean",
                          "qplex_init": "authors", "qplex_target_max": "online", "recurrent_reset": "done",
                          "time_limit": "terminal"}}
+# Their QPLEX script (qplex_rnn2.py) is not their Dec-ADQN one: its GRUs reset on the stored
+# previous-step dones, as acting does, and its target is cut by them (done_mask).
+AUTHORS_QPLEX = {"algo": {"recurrent_reset": "first", "done_mask": "previous_step", "mixer_optimizer": "own"}}
+
+
+def authors_code(algo: str) -> dict:
+    """What algo.authors_code sets for this algorithm (docs/algorithms.md)."""
+    return _deep_merge(AUTHORS_CODE, AUTHORS_QPLEX) if algo == "qplex" else AUTHORS_CODE
 
 
 def _deep_merge(base: dict, over: dict) -> dict:

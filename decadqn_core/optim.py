@@ -46,11 +46,17 @@ def clip_by_norm_per_agent(max_norm: float) -> optax.GradientTransformation:
     return optax.GradientTransformation(init_fn, update_fn)
 
 
-def make_optimizer(cfg: Config, separate: bool, shared_agents: bool) -> optax.GradientTransformation:
+def make_optimizer(cfg: Config, separate: bool, shared_agents: bool,
+                   per_agent_clip: bool = True) -> optax.GradientTransformation:
+    """separate: one chain for the agents and one for the critic or mixer (params' two
+    keys); per_agent_clip: with independent agents, each agent's slice clipped on its own
+    (Dec-ADQN's), else one clip over all agents (algo.mixer_optimizer: own, as the authors'
+    QPLEX clips its agent network)."""
     clip = cfg.train.max_grad_norm
     if not separate:
         return optax.chain(optax.clip_by_global_norm(clip), _base(cfg))
-    agent_clip = optax.clip_by_global_norm(clip) if shared_agents else clip_by_norm_per_agent(clip)
+    agent_clip = optax.clip_by_global_norm(clip) if shared_agents or not per_agent_clip \
+        else clip_by_norm_per_agent(clip)
     return optax.multi_transform(
         {"agent": optax.chain(agent_clip, _base(cfg)),
          "critic": optax.chain(optax.clip_by_global_norm(clip), _base(cfg))},

@@ -103,7 +103,8 @@ def build(cfg: Config, spec: EnvSpec) -> Learner:
     model = Model(agent=agent, critic=critic, cfg=cfg, spec=spec)
     two_pass = algorithm.separate_optimizers and cfg.algo.authors_optimizer
     separate = algorithm.separate_optimizers and not cfg.algo.joint_optimizer and not two_pass
-    optimizer = make_optimizer(cfg, separate, n.share_agent_params)
+    own_mixer = critic is not None and not algorithm.separate_optimizers and cfg.algo.mixer_optimizer == "own"
+    optimizer = make_optimizer(cfg, separate or own_mixer, n.share_agent_params, per_agent_clip=not own_mixer)
     return Learner(model, algorithm, optimizer, two_pass)
 
 

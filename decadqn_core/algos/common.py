@@ -48,14 +48,16 @@ def time_major(batch: dict) -> dict:
 
 
 def loss_view(cfg: Config, tm: dict) -> dict:
-    """The time-major batch as the loss reads it under algo.recurrent_reset and
-    algo.time_limit (config.py): "done" moves each GRU reset from an episode's first step to
-    its last (a step's `first` becomes its own end of episode); "terminal" makes a time limit
-    end the episode for the Bellman target. The defaults return tm itself."""
+    """The time-major batch as the loss reads it under algo.recurrent_reset, algo.time_limit
+    and algo.done_mask (config.py): "done" moves each GRU reset from an episode's first step
+    to its last (a step's `first` becomes its own end of episode); "terminal" makes a time
+    limit end the episode for the Bellman target; "previous_step" cuts step t's bootstrap
+    where step t began an episode. The defaults return tm itself."""
     a = cfg.algo
-    if a.recurrent_reset == "first" and a.time_limit == "masked":
+    if a.recurrent_reset == "first" and a.time_limit == "masked" and a.done_mask == "own_step":
         return tm
     tm = dict(tm)
+    tm_first = tm["first"]  # as stored, before a "done" reset moves it
     done = tm["terminated"] | tm["truncated"]
     if a.recurrent_reset == "done":
         tm["first"] = done
@@ -67,6 +69,10 @@ def loss_view(cfg: Config, tm: dict) -> dict:
         tm["agent_first"] = done[..., None] | after
     if a.time_limit == "terminal":
         tm["terminated"] = done
+    if a.done_mask == "previous_step":
+        # The stored `first` of step t is the previous step's done; nothing else is masked.
+        tm["terminated"] = tm_first
+        tm["truncated"] = jnp.zeros_like(tm["truncated"])
     return tm
 
 

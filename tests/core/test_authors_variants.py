@@ -269,3 +269,68 @@ def test_done_resets_an_agent_left_without_a_choice_at_every_step_from_its_death
     np.testing.assert_allclose(q[1, 0, 1], q1[0, 0, 1], rtol=1e-5, atol=1e-6)
     assert np.array_equal(np.asarray(CM.agent_resets(CM.loss_view(cfg_of(), CM.time_major(batch)))),
                           np.asarray(batch["first"]).T)  # ours: the episode's first steps only
+
+
+def test_the_authors_qplex_is_its_own_script_and_an_own_mixer_optimizer_needs_a_mixer():
+    """qplex_rnn2.py resets its GRUs on the stored previous-step dones (as acting does), cuts
+    its target with them, and gives the mixer its own RAdam and clip; adqn_rnn322.py does none
+    of the three."""
+    q = cfg_of("qplex", authors_code=True).algo
+    assert (q.recurrent_reset, q.done_mask, q.mixer_optimizer, q.time_limit, q.qplex_init) == (
+        "first", "previous_step", "own", "terminal", "authors")
+    d = cfg_of(authors_code=True).algo
+    assert (d.recurrent_reset, d.done_mask, d.mixer_optimizer) == ("done", "own_step", "shared")
+    with pytest.raises(C.ConfigError, match="algo.mixer_optimizer"):
+        cfg_of("vdn", mixer_optimizer="own")
+
+
+def test_previous_step_done_mask_bootstraps_across_an_episode_end_and_cuts_each_first_step():
+    """Hand-computed: an episode ends at step 2 (terminated), the next begins at step 3, and
+    step 4 ends by the time limit alone."""
+    T, B = 6, 1
+    first = np.zeros((T, B), bool)
+    first[[0, 3]] = True
+    term = np.zeros((T, B), bool)
+    term[2] = True
+    trunc = np.zeros((T, B), bool)
+    trunc[4] = True
+    tm = {"first": jnp.asarray(first), "terminated": jnp.asarray(term), "truncated": jnp.asarray(trunc),
+          "valid": jnp.ones((T, B), bool), "reward": jnp.arange(T, dtype=jnp.float32)[:, None] * 10.0,
+          "avail": jnp.ones((T, B, 2, 3), bool)}
+    v = jnp.arange(T, dtype=jnp.float32)[:, None] + 100.0  # V_t = 100 + t
+    g = 0.5
+
+    def target_and_mask(**algo):
+        w = CM.loss_view(cfg_of("qplex", **algo), tm)
+        return np.asarray(CM.bellman_target(w, v, g))[:, 0], np.asarray(CM.td_mask(w))[:, 0]
+
+    y, mask = target_and_mask()
+    np.testing.assert_allclose(y, [0 + g * 101, 10 + g * 102, 20, 30 + g * 104, 40 + g * 105])
+    np.testing.assert_array_equal(mask, [1, 1, 1, 1, 0])  # the time limit's step has no target
+    y, mask = target_and_mask(done_mask="previous_step")
+    np.testing.assert_allclose(y, [0, 10 + g * 102, 20 + g * 103, 30, 40 + g * 105])
+    np.testing.assert_array_equal(mask, [1, 1, 1, 1, 1])  # theirs masks nothing
+
+
+def test_an_own_mixer_optimizer_clips_the_agents_and_the_mixer_each_on_its_own():
+    """RAdam's first step is momentum SGD (no adaptive term yet), so the clip shows in it: one
+    clip over both lets a large mixer gradient shrink the agents' step; its own does not."""
+    updates = {}
+    for mode in ("shared", "own"):
+        learner, _ = learner_for(cfg_of("qplex", mixer_optimizer=mode))
+        params = learner.init(jax.random.PRNGKey(0)).params
+        grads = {"agent": jax.tree_util.tree_map(lambda x: jnp.full_like(x, 1e-3), params["agent"]),
+                 "critic": jax.tree_util.tree_map(lambda x: jnp.full_like(x, 1.0), params["critic"])}
+        u, _ = learner.optimizer.update(grads, learner.optimizer.init(params), params)
+        updates[mode] = (u, grads)
+    lr, clip = 1e-2, learner.model.cfg.train.max_grad_norm
+    u, grads = updates["own"]
+    assert float(optax.global_norm(grads["agent"])) < clip < float(optax.global_norm(grads["critic"]))
+    for a, g in zip(jax.tree_util.tree_leaves(u["agent"]), jax.tree_util.tree_leaves(grads["agent"])):
+        np.testing.assert_allclose(a, -lr * g, rtol=1e-5)  # the agents' norm is under the clip
+    assert float(optax.global_norm(u["critic"])) == pytest.approx(lr * clip, rel=1e-4)
+    u, grads = updates["shared"]
+    scale = clip / float(optax.global_norm(grads))
+    for a, g in zip(jax.tree_util.tree_leaves(u["agent"]), jax.tree_util.tree_leaves(grads["agent"])):
+        np.testing.assert_allclose(a, -lr * scale * g, rtol=1e-4)
+    assert scale < 0.5
