@@ -2,7 +2,7 @@
 is docs/results/cluster_chaos): four network-namespace hosts with Ray's token auth, a
 cluster run under TLS submitted with `ray job submit`, held on a leash while the services
 host is cut off (packets dropped, longer than the gRPC keepalive and Ray's health check),
-a host's link blips, and an actor host is killed; the run then completes with exact
+an actor host is killed, and a host's link blips; the run then completes with exact
 accounts. test_multihost.py loses hosts at chosen worst moments; this one cuts them off.
 """
 from __future__ import annotations
@@ -17,11 +17,11 @@ from svc_helpers import REPO, train_env
 
 pytestmark = [pytest.mark.slow, pytest.mark.netns, pytest.mark.ray, pytest.mark.timeout(2400)]
 
-EVENTS = "partition_services,blip,kill_actor"
+EVENTS = "partition_services,kill_actor,blip"  # the kill before the blip: nothing moves its actor first
 
 
 @pytest.mark.subprocess
-def test_a_cluster_run_rides_out_a_partition_a_blip_and_a_lost_host_with_exact_accounts(tmp_path, report):
+def test_a_cluster_run_rides_out_a_partition_a_lost_host_and_a_blip_with_exact_accounts(tmp_path, report):
     if os.geteuid() != 0:
         pytest.skip("needs root for ip netns")
     out = tmp_path / "out"
@@ -42,7 +42,7 @@ def test_a_cluster_run_rides_out_a_partition_a_blip_and_a_lost_host_with_exact_a
            f"replay inserts {result['replay_inserts']} of {result['total_inserts']}, grad steps "
            f"{result['grad_steps']} of {result['target_grad_steps']}; role starts {result['role_starts']}")
     assert all(result["checks"].values()), result["checks"]
-    partition, blip, kill = result["events"]
+    partition, kill, blip = result["events"]
     assert {"learner", "replay"} <= set(partition["roles_on_host"]), partition
     if partition["node_lost"]:  # Ray ended the cut-off node: its roles came back elsewhere
         assert {"learner", "replay"} <= set(partition["restarted"]), partition
