@@ -65,7 +65,6 @@ from netns_cluster import NetnsCluster, make_tls, remove_stale_clusters  # noqa:
 BIN = Path(sys.executable).parent
 RAY, DECADQN = str(BIN / "ray"), str(BIN / "decadqn")
 PRESET = "configs/smoke/overcooked_v2_cramped_room.yaml"
-SEQ_LEN = 16  # env steps of a sequence, as the registry counts claims
 KINDS = ("kill_services", "kill_actor", "partition_services", "partition_actor", "blip", "slow")
 
 
@@ -100,6 +99,13 @@ class Chaos:
         self.resources = (head + [{"decadqn_services": 1}] * args.services_hosts
                           + [{"decadqn_actors": 1}] * args.actor_hosts)
         self.c = NetnsCluster(f"dqc{os.getpid() % 10000}", len(self.resources), workdir=self.work / "netns")
+        from decadqn_core import config as C
+        from decadqn_core import presets
+        from services import run_config as RC
+
+        # The registry counts claims in sequences: one env's rollout of num_steps env steps.
+        cfg = C.load(presets.resolve(args.config), [f"train.total_timesteps={args.total}"])
+        self.seq_env_steps, self.total_inserts = cfg.train.num_steps, RC.total_inserts(cfg)
         self.job: str | None = None
         self.run: Path | None = None
         self.head_probe: Probe | None = None
@@ -177,7 +183,7 @@ class Chaos:
         return None if "error" in reg else reg
 
     def budget(self) -> int:
-        return self.args.total // SEQ_LEN - 2 * self.args.lead
+        return self.total_inserts - 2 * self.args.lead
 
     def leash(self, reg: dict) -> None:
         """Let the actors claim at most --lead sequences past what they claimed, and, for a
@@ -301,7 +307,8 @@ class Chaos:
             sets = _sets(a, self.runs, self.certs)
             submit = [RAY, "job", "submit", "--address", c.dashboard, "--working-dir", ".", "--no-wait", "--",
                       "decadqn", "train", "--mode", "cluster", "--config", a.config, "--no-progress",
-                      "--hold-at-env-steps", str(a.lead * SEQ_LEN), "--set", f"services.num_actors={a.actors}",
+                      "--hold-at-env-steps", str(a.lead * self.seq_env_steps),
+                      "--set", f"services.num_actors={a.actors}",
                       *[x for s in sets for x in ("--set", s)]]
             r = self.on(0, submit)
             if r.returncode != 0:

@@ -26,7 +26,10 @@ def test_a_cluster_run_rides_out_a_partition_a_lost_host_and_a_blip_with_exact_a
         pytest.skip("needs root for ip netns")
     out = tmp_path / "out"
     cmd = [sys.executable, str(REPO / "benchmarks" / "cluster_chaos.py"), "--events", EVENTS, "--head-actors",
-           "--actor-hosts", "1", "--services-hosts", "2", "--total", "24576", "--gap-s", "5", "10",
+           "--actor-hosts", "1", "--services-hosts", "2", "--gap-s", "3", "6",
+           # Dec-Tiger's tiny networks: what is tested is the cluster's, and every role restart
+           # compiles in seconds instead of a minute.
+           "--config", "configs/smoke/dpomdp_dectiger.yaml", "--total", "19200",
            "--work", f"/tmp/dqct{os.getpid()}", "--out", str(out)]  # short: Ray's socket paths
     r = subprocess.run(cmd, cwd=REPO, env=train_env(tmp_path), capture_output=True, text=True, timeout=2300)
     said = r.stdout[-6000:] + r.stderr[-6000:]
