@@ -141,7 +141,8 @@ def report(request):
 # no worker is left running one of them after the other is done.
 SLOWEST_FIRST = [
     "services/test_local_e2e.py", "services/test_faults.py", "services/test_multihost.py",
-    "observability/test_sweep_ray.py", "core/test_all_algorithms.py", "core/test_fused_learning.py",
+    "services/test_cluster_chaos.py", "observability/test_sweep_ray.py", "replay/test_replay_chaos.py",
+    "core/test_all_algorithms.py", "core/test_fused_learning.py",
     "services/test_learner_equivalence.py", "test_wheel.py", "services/test_cluster_mode.py",
 ]
 
