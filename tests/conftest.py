@@ -147,6 +147,12 @@ SLOWEST_FIRST = [
 ]
 
 
+# Each of these starts a cluster of Ray nodes in network namespaces and a cluster run on it:
+# one worker runs them one after another. Side by side (ci11, ci12) every Ray test of both
+# workers ran up to 1.8x slower (docs/testing.md).
+NETNS_CLUSTER_FILES = frozenset({"tests/services/test_multihost.py", "tests/services/test_cluster_chaos.py"})
+
+
 def _rank(item) -> int:
     path = item.nodeid.split("::")[0]
     return next((i for i, p in enumerate(SLOWEST_FIRST) if path.endswith(p)), len(SLOWEST_FIRST))
@@ -173,6 +179,8 @@ def pytest_xdist_make_scheduler(config, log):
     class SharedHeadScheduling(LoadFileScheduling):
         def _split_scope(self, nodeid: str) -> str:
             scope = super()._split_scope(nodeid)
+            if scope in NETNS_CLUSTER_FILES:
+                return "netns-clusters"
             return SHARED_HEAD_SCOPE if scope in SHARED_HEAD_FILES else scope
 
     return SharedHeadScheduling(config, log)

@@ -26,7 +26,7 @@ def test_a_cluster_run_rides_out_a_partition_a_lost_host_and_a_blip_with_exact_a
         pytest.skip("needs root for ip netns")
     out = tmp_path / "out"
     cmd = [sys.executable, str(REPO / "benchmarks" / "cluster_chaos.py"), "--events", EVENTS, "--head-actors",
-           "--actor-hosts", "1", "--services-hosts", "2", "--gap-s", "3", "6",
+           "--actor-hosts", "1", "--services-hosts", "2", "--gap-s", "2", "3",
            # Dec-Tiger's tiny networks: what is tested is the cluster's, and every role restart
            # compiles in seconds instead of a minute.
            "--config", "configs/smoke/dpomdp_dectiger.yaml", "--total", "19200",
