@@ -107,8 +107,10 @@ class ParameterServer:
                                  options=grpc_common.server_options(self.max_message_bytes),
                                  maximum_concurrent_rpcs=self.workers)
         handler = grpc.method_handlers_generic_handler(SERVICE_NAME, {
+            # Looked up per call, so that a test can hold the handler of a started server.
             "GetParameters": grpc.unary_unary_rpc_method_handler(
-                self._get, request_deserializer=params_pb2.GetParametersRequest.FromString,
+                lambda request, context: self._get(request, context),
+                request_deserializer=params_pb2.GetParametersRequest.FromString,
                 response_serializer=_identity),
         })
         self._grpc.add_generic_rpc_handlers((handler,))

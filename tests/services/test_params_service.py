@@ -131,10 +131,11 @@ def test_refuses_to_bind_beyond_loopback_without_a_token():
 
 def test_variable_client_fetches_in_the_background_one_at_a_time(server):
     server.publish(tree(1.0), 1, num_agents=2, shared=False)
-    release = threading.Event()
+    release, entered = threading.Event(), threading.Event()
     original = server._get
 
     def slow_get(request, context):
+        entered.set()
         release.wait(WAIT_S)  # held until the test releases it (bounded only in case it fails)
         return original(request, context)
 
@@ -143,6 +144,10 @@ def test_variable_client_fetches_in_the_background_one_at_a_time(server):
     vc = VariableClient(lambda: f"127.0.0.1:{server.port}", token="secret", timeout=WAIT_S + CALL_S)
     try:
         assert vc.request() is True
+        # In flight for certain only once the server holds it: on a loaded machine (ci13) the
+        # first fetch failed before it got there and a second one rightly started.
+        wait_for(lambda: entered.is_set() or (not vc._in_flight and vc.request() and False),
+                 "the fetch to reach the server", lambda: f"client errors {vc.errors}")
         assert vc.request() is False, "a second fetch must not start while one is in flight"
         assert vc.take() is None, "take() must not wait for the fetch"
         release.set()
