@@ -60,6 +60,7 @@ sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "deploy" / "netns"))
 
 from cluster_probe import Probe  # noqa: E402
+from cluster_probe import job_status as cluster_job_status  # noqa: E402
 from netns_cluster import NetnsCluster, make_tls, remove_stale_clusters  # noqa: E402
 
 BIN = Path(sys.executable).parent
@@ -150,13 +151,7 @@ class Chaos:
 
     def job_status(self) -> str:
         r = self.on(0, [RAY, "job", "status", "--address", self.c.dashboard, self.job])
-        said = r.stdout + r.stderr
-        for pattern, status in ((r"Job '[^']+' succeeded", "SUCCEEDED"), (r"Job '[^']+' failed", "FAILED"),
-                                (r"Job '[^']+' was stopped", "STOPPED")):
-            if re.search(pattern, said):
-                return status
-        m = re.search(r"Status for job '[^']+': (?:JobStatus\.)?(\w+)", said)
-        return m[1] if m else "?"
+        return cluster_job_status(r.stdout + r.stderr)
 
     def check_job(self) -> None:
         """Every 15th poll: a job that died without a word fails the benchmark at once."""
@@ -376,7 +371,6 @@ class Chaos:
         return result
 
     def accounts(self, status: str) -> dict:
-        sys.path.insert(0, str(REPO))
         from decadqn_core import config as C
         from services import run_config as RC
 

@@ -88,6 +88,18 @@ def serve() -> None:
         print(ANSWER + json.dumps(answer), flush=True)
 
 
+def job_status(said: str) -> str:
+    """The state `ray job status` printed (SUCCEEDED, FAILED, STOPPED, RUNNING, ...; ? if none)."""
+    import re
+
+    for pattern, status in ((r"Job '[^']+' succeeded", "SUCCEEDED"), (r"Job '[^']+' failed", "FAILED"),
+                            (r"Job '[^']+' was stopped", "STOPPED")):
+        if re.search(pattern, said):
+            return status
+    m = re.search(r"Status for job '[^']+': (?:JobStatus\.)?(\w+)", said)
+    return m[1] if m else "?"
+
+
 class Probe:
     """One long-lived probe interpreter on a host of the cluster (`serve`): a question a
     line, an answer a line, so that polling costs no new process."""

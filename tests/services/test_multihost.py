@@ -277,13 +277,7 @@ def test_a_run_survives_losing_its_services_host_and_an_actor_host_with_inserts_
 
     def job_status() -> str:
         out = _on(c, 0, [RAY, "job", "status", "--address", c.dashboard, job])
-        said = out.stdout + out.stderr
-        for pattern, status in ((r"Job '[^']+' succeeded", "SUCCEEDED"), (r"Job '[^']+' failed", "FAILED"),
-                                (r"Job '[^']+' was stopped", "STOPPED")):
-            if re.search(pattern, said):
-                return status
-        m = re.search(r"Status for job '[^']+': (?:JobStatus\.)?(\w+)", said)
-        return m[1] if m else "?"
+        return cluster_probe.job_status(out.stdout + out.stderr)
 
     def run_dir() -> Path | None:
         found = run_dirs(runs) if runs.exists() else []
