@@ -19,43 +19,26 @@ import math
 import jax
 import jax.numpy as jnp
 
-# Columns orthonormalised together: the projections onto earlier blocks are matmuls, and
-# only the few columns inside a block go one at a time.
-_BLOCK = 32
 
-
-def _orthonormalise_block(v):
-    """Gram-Schmidt of the columns of v [m, b] among themselves, each projection done twice
-    (once loses orthogonality in float32)."""
-    idx = jnp.arange(v.shape[1])
+def orthonormal_columns(a):
+    """Q of the QR decomposition of a [m, n] (m >= n) with a positive diagonal in R, by
+    classical Gram-Schmidt with every projection done twice (CGS2: "twice is enough", where
+    one pass left 64 x 64 kernels orthogonal to only 2e-4 in float32). Plain XLA ops, and one
+    loop over the columns: the compile time of a run's init program is mostly these loops
+    (SMAX 3m Dec-ADQN at full optimisation: 10.4 s with a block version of four or more
+    loops per matrix, 4.1 s with one), and it is paid by every process that starts a run."""
+    m, n = a.shape
+    if m < n:
+        raise ValueError(f"orthonormal_columns: needs rows >= columns, got {a.shape}")
+    idx = jnp.arange(n)
 
     def column(j, q):
-        x = v[:, j]
+        x = a[:, j]
         for _ in range(2):
             x = x - q @ ((q.T @ x) * (idx < j))
         return q.at[:, j].set(x / jnp.linalg.norm(x))
 
-    return jax.lax.fori_loop(0, v.shape[1], column, jnp.zeros_like(v))
-
-
-def orthonormal_columns(a):
-    """Q of the QR decomposition of a [m, n] (m >= n) with a positive diagonal in R, by block
-    classical Gram-Schmidt run twice per block (BCGS2: project out the earlier blocks, then
-    orthonormalise within the block; again): the second round removes what the first lost
-    to rounding, where one round left 64 x 64 kernels orthogonal to only 2e-4. Plain XLA ops."""
-    m, n = a.shape
-    if m < n:
-        raise ValueError(f"orthonormal_columns: needs rows >= columns, got {a.shape}")
-    blocks = []
-    for start in range(0, n, _BLOCK):
-        v = a[:, start:start + _BLOCK]
-        q = jnp.concatenate(blocks, 1) if blocks else None
-        for _ in range(2):
-            if q is not None:
-                v = v - q @ (q.T @ v)
-            v = _orthonormalise_block(v)
-        blocks.append(v)
-    return jnp.concatenate(blocks, 1)
+    return jax.lax.fori_loop(0, n, column, jnp.zeros_like(a))
 
 
 def orthogonal(scale: float = 1.0, column_axis: int = -1):

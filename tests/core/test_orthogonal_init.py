@@ -16,7 +16,7 @@ from decadqn_core.presets import CONFIG_DIR
                                           ((2, 3, 8), -1), ((8, 3, 2), 0), ((448, 448), -1)])
 def test_orthogonal_has_orthonormal_rows_or_columns_like_flax(shape, axis):
     ref = np.asarray(nn.initializers.orthogonal(2.0, axis)(jax.random.PRNGKey(0), shape))
-    for seed in range(6):  # one pass of block Gram-Schmidt left some 64 x 64 draws orthogonal to 2e-4 only
+    for seed in range(6):  # one pass of Gram-Schmidt left some 64 x 64 draws orthogonal to 2e-4 only
         w = np.asarray(orthogonal(2.0, axis)(jax.random.PRNGKey(seed), shape), np.float64)
         assert w.shape == ref.shape == shape
         m = np.moveaxis(w, axis, -1).reshape(-1, shape[axis]) / 2.0
