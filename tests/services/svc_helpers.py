@@ -14,11 +14,19 @@ from decadqn_core import presets
 
 REPO = Path(__file__).resolve().parents[2]
 SMOKE = "configs/smoke/overcooked_v2_cramped_room.yaml"
+# For tests of the distributed system rather than of an environment: Dec-Tiger's tiny networks
+# compile in seconds, so each role a test kills is back in seconds (on cramped_room's CNNs a
+# restart compiled for a minute on 2 cores).
+SMALL = "configs/smoke/dpomdp_dectiger.yaml"
 DECADQN = str(Path(sys.executable).with_name("decadqn"))
 
 
 def smoke_cfg(*overrides: str) -> C.Config:
     return C.load(presets.resolve(str(REPO / SMOKE)), list(overrides))
+
+
+def small_cfg(*overrides: str) -> C.Config:
+    return C.load(presets.resolve(str(REPO / SMALL)), list(overrides))
 
 
 def read_rows(run_dir: Path, kind: str) -> list[dict]:

@@ -16,7 +16,7 @@ import time
 import uuid
 
 import pytest
-from svc_helpers import REPO, SMOKE, free_port, read_rows, run_dirs, train_env
+from svc_helpers import REPO, SMALL, free_port, read_rows, run_dirs, train_env
 
 from decadqn_core import config as C
 from services import run_config as RC
@@ -98,9 +98,9 @@ def test_ray_job_submit_runs_a_smoke_run(head, tmp_path):
     runs = tmp_path / "runs"
     # Ray names the node by the machine's address even with --node-ip-address=127.0.0.1:
     # keep the run's services on loopback (anything else needs TLS, test_multihost.py).
-    sets = ["train.total_timesteps=5120", "train.test_interval=2560", f"run.run_dir={runs}", "services.host=127.0.0.1"]
+    sets = ["train.total_timesteps=5760", "train.test_interval=2880", f"run.run_dir={runs}", "services.host=127.0.0.1"]
     cmd = [RAY, "job", "submit", "--address", head["address"], "--working-dir", ".", "--",
-           "decadqn", "train", "--mode", "cluster", "--config", SMOKE, *[a for s in sets for a in ("--set", s)],
+           "decadqn", "train", "--mode", "cluster", "--config", SMALL, *[a for s in sets for a in ("--set", s)],
            "--no-progress"]
     try:
         r = subprocess.run(cmd, cwd=REPO, env=head["env"], capture_output=True, text=True, timeout=RUN_S)

@@ -1,5 +1,6 @@
-"""Faults in a real local run (Ray in this process, gRPC on 127.0.0.1, jaxmarl
-OvercookedV2), each a SIGKILL of the role's process:
+"""Faults in a real local run (Ray in this process, gRPC on 127.0.0.1, Dec-Tiger: what is
+tested is the system's, and its tiny networks let a killed role compile and come back in
+seconds), each a SIGKILL of the role's process:
 
 * an actor killed mid-rollout is restarted by Ray and acts again; no partial sequence
   reaches replay (every insert holds whole rollouts; every stored sequence is complete);
@@ -24,7 +25,7 @@ import pytest
 import ray
 from run_waits import log_tail
 from run_waits import wait_for as svc_wait_for
-from svc_helpers import smoke_cfg
+from svc_helpers import small_cfg
 
 from decadqn_core.curves import RunDir
 from services import run_config as RC
@@ -72,7 +73,7 @@ def ray_local(shared_ray_head):
 
 
 def test_actor_learner_and_replay_crashes(tmp_path, ray_local):
-    cfg = smoke_cfg("train.total_timesteps=30720", "train.test_interval=0", f"run.run_dir={tmp_path / 'runs'}",
+    cfg = small_cfg("train.total_timesteps=30720", "train.test_interval=0", f"run.run_dir={tmp_path / 'runs'}",
                     "run.progress_bar=false", "services.learner_checkpoint_interval_s=3",
                     "services.replay_checkpoint_interval_s=3", "services.reconnect_timeout_s=240")
     t = cfg.train

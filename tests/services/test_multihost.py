@@ -28,7 +28,7 @@ import sys
 import time
 
 import pytest
-from svc_helpers import REPO, SMOKE, read_rows, run_dirs, train_env
+from svc_helpers import REPO, SMALL, read_rows, run_dirs, train_env
 from tls_certs import make_ca_and_server
 
 from decadqn_core import config as C
@@ -243,7 +243,7 @@ def test_job_submit_without_the_ray_token_is_refused(cluster):
 def test_cluster_mode_beyond_loopback_refuses_plaintext(cluster, tmp_path):
     """Before TLS settings existed, the run's token and trajectories crossed the bridge in clear."""
     c = cluster["cluster"]
-    r = c.run(0, [str(BIN / "decadqn"), "train", "--mode", "cluster", "--config", SMOKE, "--no-progress",
+    r = c.run(0, [str(BIN / "decadqn"), "train", "--mode", "cluster", "--config", SMALL, "--no-progress",
                   "--set", f"run.run_dir={tmp_path / 'runs'}"], timeout=CLI_S, cwd=REPO,
               env={**c.env, "RAY_ADDRESS": c.gcs})
     assert r.returncode == 2, r.stdout[-2000:] + r.stderr[-2000:]
@@ -254,7 +254,9 @@ def test_cluster_mode_beyond_loopback_refuses_plaintext(cluster, tmp_path):
 def test_a_run_survives_losing_its_services_host_and_an_actor_host_with_inserts_in_flight(cluster, tmp_path, report):
     c, certs = cluster["cluster"], cluster["certs"]
     runs = tmp_path / "runs"
-    sets = [f"train.total_timesteps={TOTAL}", "train.test_interval=0", f"run.run_dir={runs}",
+    # Dec-Tiger (SMALL): the cluster is what is tested, and its roles restart in seconds. Its
+    # rollouts as cramped_room's, 16 envs x 16 steps, for the counts above.
+    sets = [f"train.total_timesteps={TOTAL}", "train.num_steps=16", "train.test_interval=0", f"run.run_dir={runs}",
             f"services.tls_cert={certs['cert']}", f"services.tls_key={certs['key']}",
             f"services.tls_ca={certs['ca']}", "services.placement.strategy=SPREAD",
             "services.placement.learner_with_replay=true", "services.placement.services_resource=decadqn_services",
@@ -264,7 +266,7 @@ def test_a_run_survives_losing_its_services_host_and_an_actor_host_with_inserts_
             "services.learner_checkpoint_interval_s=5", f"services.replay_checkpoint_interval_s={REPLAY_CKPT_S}",
             "services.reconnect_timeout_s=600"]
     submit = [RAY, "job", "submit", "--address", c.dashboard, "--working-dir", ".", "--no-wait", "--",
-              "decadqn", "train", "--mode", "cluster", "--config", SMOKE, "--no-progress",
+              "decadqn", "train", "--mode", "cluster", "--config", SMALL, "--no-progress",
               "--hold-at-env-steps", str(HOLD), *[a for s in sets for a in ("--set", s)]]
     r = _on(c, 0, submit)
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
