@@ -6,6 +6,8 @@ STAMP := $(VENV)/.installed
 # pytest-xdist workers: most of the suite's time is XLA compiling, one core per program, so
 # two workers keep both cores of a small machine busy (docs/testing.md, "Where the time goes").
 TEST_WORKERS ?= 2
+# How many of the slowest tests the session lists at its end (0: every one); e.g. `make test DURATIONS=0`.
+DURATIONS ?= 25
 
 .PHONY: demo test check lint install lock clean bench-deps
 
@@ -24,7 +26,7 @@ demo: $(STAMP)
 
 test: $(STAMP) check-prometheus
 	$(BIN)/ruff check .
-	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadfile --no-loadscope-reorder --durations=25 tests
+	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadfile --no-loadscope-reorder --durations=$(DURATIONS) tests
 
 # The edit-test loop (a few minutes): lint, then every test that needs no Ray, no other
 # process of the project, no Prometheus, no network namespaces and no learning run, i.e.

@@ -2,7 +2,8 @@
 slowed on a seeded random schedule while the run trains with TLS; then its accounts.
 
     sudo .venv/bin/python benchmarks/cluster_chaos.py --duration 600 --out docs/results/cluster_chaos
-    sudo .venv/bin/python benchmarks/cluster_chaos.py --events partition_services,blip,kill_actor  # CI's
+    sudo .venv/bin/python benchmarks/cluster_chaos.py --events partition_services,blip --actors 1 --actor-hosts 0 \
+        --head-actors --partition-s 35  # CI's form (tests/services/test_cluster_chaos.py)
 
 Hosts are network namespaces on a private bridge (deploy/netns/netns_cluster.py), each its
 own Ray node, with Ray's token authentication on: h0 the head (GCS, the job's driver and

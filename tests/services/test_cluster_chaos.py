@@ -1,9 +1,9 @@
 """The cluster chaos run, short (benchmarks/cluster_chaos.py; its 10-minute randomized form
-is docs/results/cluster_chaos): four network-namespace hosts with Ray's token auth, a
+is docs/results/cluster_chaos): three network-namespace hosts with Ray's token auth, a
 cluster run under TLS submitted with `ray job submit`, held on a leash while the services
-host is cut off (packets dropped, longer than the gRPC keepalive and Ray's health check),
-an actor host is killed, and a host's link blips; the run then completes with exact
-accounts. test_multihost.py loses hosts at chosen worst moments; this one cuts them off.
+host is cut off (packets dropped for 35 s, longer than the gRPC keepalive's 30 s) and then a
+host's link blips; the run then completes with exact accounts. test_multihost.py loses
+hosts (the services host, an actor host) at chosen worst moments; this one cuts them off.
 """
 from __future__ import annotations
 
@@ -17,16 +17,19 @@ from svc_helpers import REPO, train_env
 
 pytestmark = [pytest.mark.slow, pytest.mark.netns, pytest.mark.ray, pytest.mark.timeout(2400)]
 
-EVENTS = "partition_services,kill_actor,blip"  # the kill before the blip: nothing moves its actor first
+EVENTS = "partition_services,blip"
 
 
 @pytest.mark.subprocess
-def test_a_cluster_run_rides_out_a_partition_a_lost_host_and_a_blip_with_exact_accounts(tmp_path, report):
+def test_a_cluster_run_rides_out_a_partition_and_a_blip_with_exact_accounts(tmp_path, report):
     if os.geteuid() != 0:
         pytest.skip("needs root for ip netns")
     out = tmp_path / "out"
     cmd = [sys.executable, str(REPO / "benchmarks" / "cluster_chaos.py"), "--events", EVENTS, "--head-actors",
-           "--actor-hosts", "1", "--services-hosts", "2", "--gap-s", "2", "3",
+           # One actor, on the head: a lost actor host is test_multihost's. Two services hosts, so
+           # that the services come back on the other when Ray ends the cut-off node.
+           "--actors", "1", "--actor-hosts", "0", "--services-hosts", "2", "--partition-s", "35",
+           "--gap-s", "2", "3",
            # Dec-Tiger's tiny networks: what is tested is the cluster's, and every role restart
            # compiles in seconds instead of a minute.
            "--config", "configs/smoke/dpomdp_dectiger.yaml", "--total", "19200",
@@ -45,10 +48,10 @@ def test_a_cluster_run_rides_out_a_partition_a_lost_host_and_a_blip_with_exact_a
            f"replay inserts {result['replay_inserts']} of {result['total_inserts']}, grad steps "
            f"{result['grad_steps']} of {result['target_grad_steps']}; role starts {result['role_starts']}")
     assert all(result["checks"].values()), result["checks"]
-    partition, kill, blip = result["events"]
+    partition, blip = result["events"]
     assert {"learner", "replay"} <= set(partition["roles_on_host"]), partition
     if partition["node_lost"]:  # Ray ended the cut-off node: its roles came back elsewhere
         assert {"learner", "replay"} <= set(partition["restarted"]), partition
-    assert "skipped" not in kill and kill["roles_on_host"] and set(kill["roles_on_host"]) <= set(kill["restarted"])
+    assert "skipped" not in blip, blip
     assert result["role_starts"]["learner"] >= 1 + partition["node_lost"]
     assert result["left_behind"] == [], result["left_behind"]
