@@ -6,9 +6,6 @@ STAMP := $(VENV)/.installed
 # pytest-xdist workers: most of the suite's time is XLA compiling, one core per program, so
 # two workers keep both cores of a small machine busy (docs/testing.md, "Where the time goes").
 TEST_WORKERS ?= 2
-# The whole suite has a third: its network and cluster tests spend minutes waiting out
-# partitions and restarts with a core idle (the replay chaos test: 107 s, 7 CPU-seconds).
-SUITE_WORKERS ?= 3
 # How many of the slowest tests the session lists at its end (0: every one); e.g. `make test DURATIONS=0`.
 DURATIONS ?= 25
 
@@ -29,7 +26,7 @@ demo: $(STAMP)
 
 test: $(STAMP) check-prometheus
 	$(BIN)/ruff check .
-	$(BIN)/python -m pytest -q -n $(SUITE_WORKERS) --dist loadfile --no-loadscope-reorder --durations=$(DURATIONS) tests
+	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadfile --no-loadscope-reorder --durations=$(DURATIONS) tests
 
 # The edit-test loop (a few minutes): lint, then every test that needs no Ray, no other
 # process of the project, no Prometheus, no network namespaces and no learning run, i.e.
