@@ -153,9 +153,15 @@ SLOWEST_FIRST = [
 NETNS_CLUSTER_FILES = frozenset({"tests/services/test_multihost.py", "tests/services/test_cluster_chaos.py"})
 
 
+def _file_rank(path: str) -> int:
+    return next((i for i, p in enumerate(SLOWEST_FIRST) if path.endswith(p)), len(SLOWEST_FIRST))
+
+
 def _rank(item) -> int:
     path = item.nodeid.split("::")[0]
-    return next((i for i, p in enumerate(SLOWEST_FIRST) if path.endswith(p)), len(SLOWEST_FIRST))
+    if path in SHARED_HEAD_FILES:  # together, so that the head can stop after the last of them
+        return min(_file_rank(p) for p in SHARED_HEAD_FILES)
+    return _file_rank(path)
 
 
 def pytest_collection_modifyitems(config, items):
@@ -196,8 +202,25 @@ def shared_ray_head():
     head = RayHead(num_cpus=2, token=Path(os.environ["RAY_AUTH_TOKEN_PATH"]),
                    env={"DECADQN_SUITE_TEST_FILE": str(current)})
     head.current_test = current
+    _SHARED_HEAD["head"] = head
     yield head
     head.stop()
+
+
+_SHARED_HEAD: dict = {}  # the session's shared head once started, for the hook below
+
+
+@pytest.hookimpl(wrapper=True)
+def pytest_runtest_teardown(item, nextitem):
+    """The shared head stops once the last of its files' tests is done, not at the end of
+    the session: idle, its dashboard and agents took ~5 CPU-seconds a minute from the tests
+    still running. (xdist holds a worker's last test back until it knows what comes next.)"""
+    result = yield
+    head = _SHARED_HEAD.get("head")
+    in_scope = lambda it: it is not None and it.nodeid.split("::")[0] in SHARED_HEAD_FILES
+    if head is not None and in_scope(item) and not in_scope(nextitem):
+        head.stop()
+    return result
 
 
 @pytest.fixture(autouse=True)
@@ -205,7 +228,11 @@ def _shared_head_counts_for_the_test(request):
     """The shared head's workers outlive each test: what they cost goes on the test that is
     running now (tests/suite_cost/suite_cost_hooks.py reads the file)."""
     if "shared_ray_head" in request.fixturenames:
-        request.getfixturevalue("shared_ray_head").current_test.write_text(request.node.nodeid)
+        head = request.getfixturevalue("shared_ray_head")
+        if head.proc.poll() is not None:
+            pytest.fail("the shared Ray head was stopped after the last test of SHARED_HEAD_FILES, and this one "
+                        "asks for it: its tests must run one after another (tests/conftest.py, _rank)")
+        head.current_test.write_text(request.node.nodeid)
     yield
 
 
