@@ -13,7 +13,7 @@ import subprocess
 import sys
 
 import pytest
-from svc_helpers import REPO, train_env
+from svc_helpers import REPO, SMALL, train_env
 
 pytestmark = [pytest.mark.slow, pytest.mark.netns, pytest.mark.ray, pytest.mark.timeout(2400)]
 
@@ -30,9 +30,7 @@ def test_a_cluster_run_rides_out_a_partition_and_a_blip_with_exact_accounts(tmp_
            # that the services come back on the other when Ray ends the cut-off node.
            "--actors", "1", "--actor-hosts", "0", "--services-hosts", "2", "--partition-s", "35",
            "--gap-s", "2", "3",
-           # Dec-Tiger's tiny networks: what is tested is the cluster's, and every role restart
-           # compiles in seconds instead of a minute.
-           "--config", "configs/smoke/dpomdp_dectiger.yaml", "--total", "19200",
+           "--config", SMALL, "--total", "19200",  # what is tested is the cluster's (svc_helpers)
            "--work", f"/tmp/dqct{os.getpid()}", "--out", str(out)]  # short: Ray's socket paths
     r = subprocess.run(cmd, cwd=REPO, env=train_env(tmp_path), capture_output=True, text=True, timeout=2300)
     said = r.stdout[-6000:] + r.stderr[-6000:]
