@@ -94,14 +94,14 @@ def cost(compiled) -> tuple[float, float]:
     return float(analysis.get("flops", 0.0)), float(analysis.get("bytes accessed", 0.0))
 
 
-def programs(algo: str, smax_map: str, hidden: int, reps: int) -> list[dict]:
+def programs(algo: str, smax_map: str, hidden: int, reps: int, overrides=()) -> list[dict]:
     import jax
 
     from decadqn_core import config as C
     from decadqn_core.fused import FusedTrainer
 
     cfg = C.load(REPO / "configs" / "paper" / f"smax_{smax_map}.yaml",
-                 [f"algo.name={algo}", f"network.hidden={hidden}", *THEIR_SETTINGS])
+                 [f"algo.name={algo}", f"network.hidden={hidden}", *THEIR_SETTINGS, *overrides])
     trainer = FusedTrainer(cfg)
     state = trainer.init()
     # A buffer holding data to sample: collect until one batch fits.
@@ -129,11 +129,13 @@ def main(argv=None) -> int:
     ap.add_argument("--hidden", type=int, default=64)
     ap.add_argument("--reps", type=int, default=10)
     ap.add_argument("--out", type=Path, default=None)
+    ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
+                    help="config overrides on top of the authors' settings, e.g. network.gru_products=per_step")
     args = ap.parse_args(argv)
     import jax
 
     peak = matmul_peak()
-    rows = [r for a in args.algos for r in programs(a, args.map, args.hidden, args.reps)]
+    rows = [r for a in args.algos for r in programs(a, args.map, args.hidden, args.reps, args.set)]
     peak_after = matmul_peak()
     lines = [f"Machine: {jax.devices()[0].device_kind} ({jax.default_backend()}), dense float32 matmul peak "
              f"{peak / 1e9:.1f} GFLOP/s before and {peak_after / 1e9:.1f} after the programs (2048^3, median).", "",

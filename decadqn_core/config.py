@@ -86,6 +86,13 @@ class NetworkConfig:
     # observation embedding's bias 1.0, GRU flax defaults: U starts almost constant).
     critic_init: Literal["ours", "authors"] = "ours"
     critic_init_scale: float = 0.001  # MIXER_INIT_SCALE of the authors' ql_rnn_smax.yaml
+    # How the gradient of every GRU over a sequence computes its products (the same function
+    # either way, up to float summation order): "per_step", autodiff of the loop, which builds
+    # each weight gradient from one thin product per step; "hoisted", the weight and input
+    # gradients as single products over all steps (layers.hoisted_gru); "auto" hoists where
+    # the batch rows are at most the GRU's input width, where that measured faster
+    # (docs/benchmarks.md).
+    gru_products: Literal["auto", "hoisted", "per_step"] = "auto"
 
 
 @dataclasses.dataclass(frozen=True)

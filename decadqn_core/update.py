@@ -96,7 +96,7 @@ def build(cfg: Config, spec: EnvSpec) -> Learner:
     algorithm = algos.get(cfg.algo.name)
     n = cfg.network
     agent = AgentNetwork(
-        AgentQ(spec.obs_kind, n.hidden, n.conv_channels, spec.num_actions),
+        AgentQ(spec.obs_kind, n.hidden, n.conv_channels, spec.num_actions, n.gru_products),
         spec.num_agents, shared=n.share_agent_params, agent_id=n.agent_id,
     )
     critic = algorithm.build_critic(spec, cfg) if algorithm.build_critic else None

@@ -26,7 +26,7 @@ def build_critic(spec, cfg):
         width=n.critic_width or gru_input, state_width=state_width, action_width=action_width,
         num_agents=N, num_actions=spec.num_actions, action_into_rnn=n.action_into_rnn,
         action_relu=n.action_embed_relu, mixer_layers=n.mixer_layers, mixer_hidden=n.mixer_hidden or 64 * (N + 1),
-        init_style=n.critic_init, init_scale=n.critic_init_scale,
+        init_style=n.critic_init, init_scale=n.critic_init_scale, gru_products=n.gru_products,
     )
 
 

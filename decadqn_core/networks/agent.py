@@ -22,12 +22,13 @@ class AgentQ(nn.Module):
     hidden: int
     conv_channels: int
     num_actions: int
+    gru_products: str = "auto"
 
     @nn.compact
     def __call__(self, h0, obs, first):
         """h0 [B, H], obs [T, B, *obs], first [T, B] -> (h_T [B, H], q [T, B, A])."""
         e = embedder(self.obs_kind, self.hidden, self.conv_channels, "obs_embedder")(obs)
-        h, out = ResetGRU(self.hidden, name="rnn")(h0, e, first)
+        h, out = ResetGRU(self.hidden, self.gru_products, name="rnn")(h0, e, first)
         q = nn.Dense(self.num_actions, kernel_init=orthogonal(1.0), name="q_head")(out)
         return h, q
 

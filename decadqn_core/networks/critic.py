@@ -41,6 +41,7 @@ class CriticU(nn.Module):
     # (adqn_rnn322.py); "ours": orthogonal(1) embedders, flax defaults for the rest.
     init_style: str = "ours"
     init_scale: float = 0.001
+    gru_products: str = "auto"
 
     def _dense_init(self, bias: float = 0.0) -> tuple | None:
         if self.init_style != "authors":
@@ -74,12 +75,12 @@ class CriticU(nn.Module):
         s = embedder(self.state_kind, self.state_width, self.conv_channels, "state_embedder", init)(state)
         if self.action_into_rnn:
             x_alt = None if a_alt is None else jnp.concatenate([e, a_alt], -1)
-            h, ys = ResetGRU(self.width, name="rnn")(h0, jnp.concatenate([e, a], -1), first, x_alt)
+            h, ys = ResetGRU(self.width, self.gru_products, name="rnn")(h0, jnp.concatenate([e, a], -1), first, x_alt)
             y, y_alt = ys if x_alt is not None else (ys, None)
             z = jnp.concatenate([y, s], -1)
             z_alt = None if y_alt is None else jnp.concatenate([y_alt, s], -1)
         else:
-            h, y = ResetGRU(self.width, name="rnn")(h0, e, first)
+            h, y = ResetGRU(self.width, self.gru_products, name="rnn")(h0, e, first)
             z = jnp.concatenate([y, s, a], -1)
             z_alt = None if a_alt is None else jnp.concatenate([y, s, a_alt], -1)
         mixer = _Mixer(self.mixer_layers, self.mixer_hidden, init, name="mixer")

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 from collections.abc import Callable
+import math
 
 import flax.linen as nn
 import jax
@@ -108,14 +109,91 @@ def _gates(gi, gh, b_hn, h):
     return (1.0 - z) * n + z * h
 
 
+def _scan(h0, xs, firsts, k_i, b_i, k_h, b_hn, keep: bool):
+    """The per-step GRU loop; with `keep`, also what its derivative needs at every step."""
+
+    def step(h, inp):
+        x, first = inp
+        h = jnp.where(first[..., None], jnp.zeros_like(h), h)
+        i_r, i_z, i_n = jnp.split(x @ k_i + b_i, 3, -1)
+        h_r, h_z, h_n = jnp.split(h @ k_h, 3, -1)
+        r = nn.sigmoid(i_r + h_r)
+        z = nn.sigmoid(i_z + h_z)
+        hn = h_n + b_hn
+        n = jnp.tanh(i_n + r * hn)
+        h_next = (1.0 - z) * n + z * h
+        return h_next, ((h_next, h, r, z, n, hn) if keep else h_next)
+
+    return jax.lax.scan(step, h0, (xs, firsts))
+
+
+@jax.custom_vjp
+def hoisted_gru(h0, xs, firsts, k_i, b_i, k_h, b_hn):
+    """ResetGRU's loop over [T, B, F] whose gradient takes every product that does not depend
+    on the recurrence out of the loop: the four weight gradients and the input gradient are
+    single products over all T*B rows, where autodiff of the loop accumulates each weight
+    gradient from T products [F, B] x [B, 3H], too thin to run well when B is small. Only
+    the hidden product's transpose stays in the backward loop. The forward is the per-step
+    loop (on this repository's 2-core machine its two products run side by side; one input
+    product over all steps before it was not faster). The same function and gradient as
+    autodiff of the loop, up to float summation order."""
+    return _scan(h0, xs, firsts, k_i, b_i, k_h, b_hn, keep=False)
+
+
+def _hoisted_fwd(h0, xs, firsts, k_i, b_i, k_h, b_hn):
+    h_last, (ys, *saved) = _scan(h0, xs, firsts, k_i, b_i, k_h, b_hn, keep=True)
+    return (h_last, ys), (xs, firsts, k_i, k_h, *saved)
+
+
+def _hoisted_bwd(res, cts):
+    xs, firsts, k_i, k_h, h_in, r, z, n, hn = res
+    d_last, d_ys = cts
+    k_h_t = k_h.T
+
+    def step(dh, inp):
+        dy, first, h, r, z, n, hn = inp
+        d = dy + dh
+        da_n = d * (1.0 - z) * (1.0 - n * n)
+        d_ar = da_n * hn * r * (1.0 - r)
+        d_az = d * (h - n) * z * (1.0 - z)
+        d_hn = da_n * r
+        dh_prev = d * z + jnp.concatenate([d_ar, d_az, d_hn], -1) @ k_h_t
+        dh_prev = jnp.where(first[..., None], jnp.zeros_like(dh_prev), dh_prev)
+        return dh_prev, (d_ar, d_az, da_n, d_hn)
+
+    dh0, (d_ar, d_az, da_n, d_hn) = jax.lax.scan(step, d_last, (d_ys, firsts, h_in, r, z, n, hn), reverse=True)
+    F, H = xs.shape[-1], h_in.shape[-1]
+    x_rows, h_rows = xs.reshape(-1, F), h_in.reshape(-1, H)
+    d_in = [g.reshape(-1, H) for g in (d_ar, d_az, da_n)]
+    d_hid = [d_in[0], d_in[1], d_hn.reshape(-1, H)]
+    d_xs = sum(g @ k.T for g, k in zip((d_ar, d_az, da_n), jnp.split(k_i, 3, -1)))
+    d_k_i = jnp.concatenate([x_rows.T @ g for g in d_in], 1)
+    d_k_h = jnp.concatenate([h_rows.T @ g for g in d_hid], 1)
+    return dh0, d_xs, None, d_k_i, jnp.concatenate([g.sum(0) for g in d_in]), d_k_h, d_hid[2].sum(0)
+
+
+hoisted_gru.defvjp(_hoisted_fwd, _hoisted_bwd)
+
+
+def hoists(rows: int, in_features: int, mode: str) -> bool:
+    """Whether ResetGRU's gradient is `hoisted_gru`'s (`network.gru_products`). "auto": where
+    the batch rows are at most the input's width, which is where that measured faster on this
+    repository's 2-core CPU machine, T=128 (forward and backward, docs/benchmarks.md): 1.27x
+    at B=32, F=H=448 (the authors' SMAX U), 1.3x at B=32, F=H=64; even at B=96, F=H=64 (our
+    shared agents); 0.81x at B=384, F=H=64."""
+    if mode == "auto":
+        return rows <= in_features
+    return mode == "hoisted"
+
+
 class ResetGRU(nn.Module):
     """`nn.GRUCell` over a time-major sequence [T, B, F] whose carry resets on `first` [T, B].
 
     The same function and parameters as scanning the cell, arranged for XLA's CPU backend:
     each step does two products, [B, F] x [F, 3H] and [B, H] x [H, 3H], where the cell does
     six small ones. (Measured on this repository's 2-core machine, B=96, H=64: forward 12 ms
-    against 14, gradient 30 ms against 36; taking the input products out of the loop as one
-    [T*B, F] product was slower, 35 ms, and so was unrolling.)
+    against 14, gradient 30 ms against 36.) Where `hoists` says so, its gradient takes the
+    weight and input products out of the loop (`hoisted_gru`).
 
     With `xs_alt`, the cell is also applied to an alternative input from the same carry, so
     that a critic can be evaluated at a counterfactual current action without disturbing the
@@ -123,10 +201,14 @@ class ResetGRU(nn.Module):
     """
 
     features: int
+    products: str = "auto"  # network.gru_products: auto | hoisted | per_step
 
     @nn.compact
     def __call__(self, h0, xs, firsts, xs_alt=None):
         k_i, b_i, k_h, b_hn = _GRUParams(xs.shape[-1], self.features, name="gru")()
+        rows = math.prod(xs.shape[1:-1])
+        if xs_alt is None and hoists(rows, xs.shape[-1], self.products):
+            return hoisted_gru(h0, xs, firsts, k_i, b_i, k_h, b_hn)
 
         def step(h, inp):
             x, x_alt, first = inp

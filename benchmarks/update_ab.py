@@ -1,0 +1,77 @@
+"""Side-by-side timing of one fused gradient step (and rollout) under config variants (issue 31).
+
+    .venv/bin/python benchmarks/update_ab.py --algo dec_adqn --variants network.gru_products=per_step \
+        network.gru_products=auto [--reps 15]
+
+Each variant is one FusedTrainer at the authors' SMAX settings (roofline.THEIR_SETTINGS, the
+same batch and state), compiled once; the timed calls are interleaved round-robin, so that a
+noisy machine slows every variant alike, and the ratio of medians is to the first variant. A
+variant is a space-free list of KEY=VALUE overrides joined by commas.
+"""
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+import statistics
+import sys
+import time
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(REPO / "benchmarks"))
+
+from roofline import THEIR_SETTINGS  # noqa: E402
+
+
+def build(algo: str, smax_map: str, hidden: int, overrides: list[str]):
+    import jax
+
+    from decadqn_core import config as C
+    from decadqn_core.fused import FusedTrainer
+
+    cfg = C.load(REPO / "configs" / "paper" / f"smax_{smax_map}.yaml",
+                 [f"algo.name={algo}", f"network.hidden={hidden}", *THEIR_SETTINGS, *overrides])
+    trainer = FusedTrainer(cfg)
+    state = trainer.init()
+    collect = jax.jit(trainer._collect)
+    key = None
+    while key is None or int(state.buffer.size) < cfg.train.batch_size:
+        state, _, key = collect(state)
+    learn = jax.jit(trainer._learn_step)
+    return {"gradient step": (learn.lower(state.train, state.buffer, key).compile(), (state.train, state.buffer, key)),
+            "rollout": (collect.lower(state).compile(), (state,))}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--algo", default="dec_adqn")
+    ap.add_argument("--map", default="3m")
+    ap.add_argument("--hidden", type=int, default=64)
+    ap.add_argument("--reps", type=int, default=15)
+    ap.add_argument("--variants", nargs="+", required=True)
+    args = ap.parse_args(argv)
+    import jax
+
+    built = [build(args.algo, args.map, args.hidden, [o for o in v.split(",") if o]) for v in args.variants]
+    times = {(i, p): [] for i in range(len(built)) for p in built[0]}
+    for fn, a in (x for b in built for x in b.values()):
+        jax.block_until_ready(fn(*a))
+    for _ in range(args.reps):
+        for i, b in enumerate(built):
+            for p, (fn, a) in b.items():
+                t0 = time.perf_counter()
+                jax.block_until_ready(fn(*a))
+                times[(i, p)].append(time.perf_counter() - t0)
+    print(f"{args.algo}, SMAX {args.map}, hidden {args.hidden}, the authors' settings; median of {args.reps} "
+          "interleaved calls; ratio: the first variant's time over this one's")
+    print("| variant | program | ms | speed-up |")
+    print("|---|---|---|---|")
+    for i, v in enumerate(args.variants):
+        for p in built[0]:
+            med = statistics.median(times[(i, p)])
+            print(f"| {v} | {p} | {med * 1e3:.1f} | {statistics.median(times[(0, p)]) / med:.2f}x |")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
