@@ -90,7 +90,7 @@ class NetworkConfig:
     # either way, up to float summation order): "per_step", autodiff of the loop, which builds
     # each weight gradient from one thin product per step; "hoisted", the weight and input
     # gradients as single products over all steps (layers.hoisted_gru); "auto" hoists where
-    # the batch rows are at most the GRU's input width, where that measured faster
+    # the batch rows are at most twice the GRU's input width, where that measured faster
     # (docs/benchmarks.md).
     gru_products: Literal["auto", "hoisted", "per_step"] = "auto"
 

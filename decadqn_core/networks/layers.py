@@ -177,12 +177,12 @@ hoisted_gru.defvjp(_hoisted_fwd, _hoisted_bwd)
 
 def hoists(rows: int, in_features: int, mode: str) -> bool:
     """Whether ResetGRU's gradient is `hoisted_gru`'s (`network.gru_products`). "auto": where
-    the batch rows are at most the input's width, which is where that measured faster on this
-    repository's 2-core CPU machine, T=128 (forward and backward, docs/benchmarks.md): 1.27x
-    at B=32, F=H=448 (the authors' SMAX U), 1.3x at B=32, F=H=64; even at B=96, F=H=64 (our
-    shared agents); 0.81x at B=384, F=H=64."""
+    the batch rows are at most twice the input's width, which is where that measured faster on
+    this repository's 2-core CPU machine, T=128 (`benchmarks/gru_gradient.py`, docs/benchmarks.md):
+    1.41x at B=32, F=H=448 (the authors' SMAX U), 1.42x at B=96, F=H=64 (shared agents on SMAX
+    3m), 2.5x at B=12, F=H=128; 0.92x at B=384, F=H=64."""
     if mode == "auto":
-        return rows <= in_features
+        return rows <= 2 * in_features
     return mode == "hoisted"
 
 

@@ -95,7 +95,8 @@ def test_vmapped_over_seeds_the_hoisted_gradient_is_each_seeds_own():
 def test_the_rule_and_the_option():
     assert hoists(32, 448, "auto")  # the authors' SMAX U: 32 sequences, 448 wide
     assert hoists(32, 64, "auto")
-    assert not hoists(96, 64, "auto")  # shared agents on SMAX 3m: 32 x 3 rows
+    assert hoists(96, 64, "auto")  # shared agents on SMAX 3m: 32 x 3 rows
+    assert not hoists(384, 64, "auto")
     assert hoists(384, 64, "hoisted") and not hoists(4, 448, "per_step")
     with pytest.raises(C.ConfigError, match="network.gru_products"):
         cfg_of(network={"gru_products": "fast"})
@@ -110,15 +111,15 @@ def _hoisted_calls(fn, *args) -> int:
     ("auto", True, "taken", 1), ("auto", True, "greedy", 2), ("auto", False, "taken", 3),
     ("hoisted", True, "greedy", 3)])
 def test_a_dec_adqn_update_is_the_same_with_either_gradient(products, shared, history, calls):
-    # The climbing game's networks at B=8, hidden 8. calls: the hoisted GRUs of the loss. Shared
-    # agents' GRU has 8 x 2 agents' rows against an input of 8 (auto: per step); independent
-    # agents run one GRU each with 8 rows (auto: hoisted); U's has 8 rows against an input of
+    # The climbing game's networks at B=12, hidden 8. calls: the hoisted GRUs of the loss. Shared
+    # agents' GRU has 12 x 2 agents' rows against an input of 8 (auto: per step); independent
+    # agents run one GRU each with 12 rows (auto: hoisted); U's has 12 rows against an input of
     # 32 (auto: hoisted), the online U's and, on the greedy history, the target's (on the
     # taken one the target U also evaluates the greedy action from each step's carry: per step).
     network = {"gru_products": products, "share_agent_params": shared}
     learner, spec = learner_for(cfg_of(network=network, target_u_history=history))
     ref_learner, _ = learner_for(cfg_of(network=dict(network, gru_products="per_step"), target_u_history=history))
-    batch = random_batch(spec, 8, 6, jax.random.PRNGKey(3), critic_hidden_size(learner), 8, first_every=4)
+    batch = random_batch(spec, 12, 6, jax.random.PRNGKey(3), critic_hidden_size(learner), 8, first_every=4)
     state = learner.init(jax.random.PRNGKey(0))
     m = learner.model
     tm = CM.loss_view(m.cfg, CM.time_major(batch))
