@@ -8,9 +8,10 @@ of 128 steps, shared agents with ids): XLA's cost analysis of the two compiled p
 fused iteration is made of, one gradient step (FusedTrainer._learn_step: a sampled batch and
 the update) and one rollout (FusedTrainer._collect), i.e. their FLOPs and bytes accessed; the
 measured wall time of each (median of --reps calls after a warm-up); the achieved FLOP/s; and
-this machine's dense float32 matmul peak measured in the same run (a 2048^3 jitted matmul):
-the utilisation per program. Timings are of a warm, already compiled program with nothing
-else of this project running; the FLOP and byte counts are exact properties of the programs.
+this machine's dense float32 matmul peak (a 2048^3 jitted matmul), one call right after each
+of the program's: the utilisation per program is the median over those pairs. Timings are of
+a warm, already compiled program with nothing else of this project running; the FLOP and byte
+counts are exact properties of the programs.
 """
 from __future__ import annotations
 
@@ -40,14 +41,39 @@ def timed(fn, reps: int) -> float:
     return statistics.median(times)
 
 
-def matmul_peak(n: int = 2048, reps: int = 5) -> float:
+def peak_matmul(n: int = 2048):
+    """(call, FLOPs) of a jitted n^3 float32 matmul: this machine's dense matmul peak."""
     import jax
     import jax.numpy as jnp
 
     a = jax.random.normal(jax.random.PRNGKey(0), (n, n), jnp.float32)
     b = jax.random.normal(jax.random.PRNGKey(1), (n, n), jnp.float32)
     f = jax.jit(lambda x, y: x @ y)
-    return 2 * n ** 3 / timed(lambda: f(a, b), reps)
+    return (lambda: f(a, b)), 2.0 * n ** 3
+
+
+def matmul_peak(n: int = 2048, reps: int = 5) -> float:
+    call, flops = peak_matmul(n)
+    return flops / timed(call, reps)
+
+
+def timed_beside_peak(fn, reps: int) -> tuple[float, float, list[float]]:
+    """(median time of fn, median peak FLOP/s, t_peak / t_fn per pair): each call of fn is followed by one of the
+    peak matmul, and each pair's FLOP rate ratio is one utilisation sample, so that a machine
+    whose speed drifts (these shared VMs: 170-340 GFLOP/s within minutes) divides like by like."""
+    import jax
+
+    peak, peak_flops = peak_matmul()
+    jax.block_until_ready(fn())
+    jax.block_until_ready(peak())
+    times, peaks = [], []
+    for _ in range(reps):
+        for call, out in ((fn, times), (peak, peaks)):
+            t0 = time.perf_counter()
+            jax.block_until_ready(call())
+            out.append(time.perf_counter() - t0)
+    return statistics.median(times), statistics.median([peak_flops / tp for tp in peaks]), \
+        [tp / t for t, tp in zip(times, peaks)]
 
 
 def matmul_flops(fn, *args) -> float:
@@ -87,6 +113,10 @@ def _subjaxprs(eqn):
                 yield x
 
 
+def peak_matmul_flops(n: int = 2048) -> float:
+    return 2.0 * n ** 3
+
+
 def cost(compiled) -> tuple[float, float]:
     analysis = compiled.cost_analysis()
     if isinstance(analysis, (list, tuple)):
@@ -116,9 +146,11 @@ def programs(algo: str, smax_map: str, hidden: int, reps: int, overrides=()) -> 
         compiled = fn.lower(*args).compile()
         xla_flops, nbytes = cost(compiled)
         flops = matmul_flops(fn, *args)
-        seconds = timed(lambda fn=compiled, args=args: fn(*args), reps)
+        seconds, peak, ratios = timed_beside_peak(lambda fn=compiled, args=args: fn(*args), reps)
+        # ratios: t_peak / t_program per pair; times the FLOP ratio it is the utilisation.
+        util = statistics.median([r * flops / peak_matmul_flops() for r in ratios])
         out.append({"algo": algo, "program": name, "flops": flops, "xla_flops": xla_flops, "bytes": nbytes,
-                    "seconds": seconds})
+                    "seconds": seconds, "peak": peak, "utilisation": util})
     return out
 
 
@@ -144,14 +176,16 @@ def main(argv=None) -> int:
              "GFLOP: the matmul and convolution FLOPs of the program's jaxpr, scan bodies times their "
              "length (what the matmul peak bounds); XLA GFLOP and MB: XLA's cost analysis, which counts a loop "
              "body once (so a 128-step GRU as one step).", "",
-             "| algorithm | program | GFLOP | XLA GFLOP | XLA MB accessed | time (ms) | GFLOP/s | of peak |",
-             "|---|---|---|---|---|---|---|---|"]
-    best = max(peak, peak_after)
+             "of peak: the median over calls of the program's FLOP rate over the peak matmul's, each "
+             "program call paired with a peak call right after it (peak GFLOP/s: the median of those).", "",
+             "| algorithm | program | GFLOP | XLA GFLOP | XLA MB accessed | time (ms) | GFLOP/s | peak GFLOP/s "
+             "| of peak |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         rate = r["flops"] / r["seconds"]
         lines.append(f"| {r['algo']} | {r['program']} | {r['flops'] / 1e9:.3f} | {r['xla_flops'] / 1e9:.3f} | "
-                     f"{r['bytes'] / 1e6:.1f} | {r['seconds'] * 1e3:.1f} | {rate / 1e9:.2f} | "
-                     f"{100 * rate / best:.1f}% |")
+                     f"{r['bytes'] / 1e6:.1f} | {r['seconds'] * 1e3:.1f} | {rate / 1e9:.2f} | {r['peak'] / 1e9:.0f} | "
+                     f"{100 * r['utilisation']:.1f}% |")
     text = "\n".join(lines)
     print(text)
     if args.out:
