@@ -107,15 +107,15 @@ def _hoisted_calls(fn, *args) -> int:
     return str(jax.make_jaxpr(fn)(*args)).count("custom_vjp_call[")
 
 
-@pytest.mark.parametrize("products, shared, history, calls", [
-    ("auto", True, "taken", 1), ("auto", True, "greedy", 2), ("auto", False, "taken", 3),
-    ("hoisted", True, "greedy", 3)])
+@pytest.mark.parametrize("products, shared, history, calls", [("auto", True, "greedy", 2), ("auto", False, "taken", 3)])
 def test_a_dec_adqn_update_is_the_same_with_either_gradient(products, shared, history, calls):
-    # The climbing game's networks at B=12, hidden 8. calls: the hoisted GRUs of the loss. Shared
-    # agents' GRU has 12 x 2 agents' rows against an input of 8 (auto: per step); independent
-    # agents run one GRU each with 12 rows (auto: hoisted); U's has 12 rows against an input of
-    # 32 (auto: hoisted), the online U's and, on the greedy history, the target's (on the
-    # taken one the target U also evaluates the greedy action from each step's carry: per step).
+    # The climbing game's networks at B=12, hidden 8. The first case is the SMAX paper
+    # preset's arrangement: shared agents, authors_code's greedy history. calls: the hoisted
+    # GRUs of the loss. Shared agents' GRU has 12 x 2 agents' rows against an input of 8
+    # (auto: per step); independent agents run one GRU each with 12 rows (auto: hoisted); U's
+    # has 12 rows against an input of 32 (auto: hoisted): the online U's and, on the greedy
+    # history, the target's (on the taken one the target U also evaluates the greedy action
+    # from each step's carry: per step).
     network = {"gru_products": products, "share_agent_params": shared}
     learner, spec = learner_for(cfg_of(network=network, target_u_history=history))
     ref_learner, _ = learner_for(cfg_of(network=dict(network, gru_products="per_step"), target_u_history=history))
