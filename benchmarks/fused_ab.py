@@ -23,18 +23,16 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "benchmarks"))
 
-from roofline import THEIR_SETTINGS  # noqa: E402
+from roofline import their_config  # noqa: E402
 
 
 def build(algo: str, smax_map: str, hidden: int, overrides: list[str], chunk: int):
     import jax
 
-    from decadqn_core import config as C
     from decadqn_core.fused import FusedTrainer
 
-    cfg = C.load(REPO / "configs" / "paper" / f"smax_{smax_map}.yaml",
-                 [f"algo.name={algo}", f"network.hidden={hidden}", *THEIR_SETTINGS,
-                  "train.learning_starts=1536", "train.total_timesteps=10000000", *overrides])
+    cfg = their_config(algo, smax_map, hidden,
+                       ["train.learning_starts=1536", "train.total_timesteps=10000000", *overrides])
     trainer = FusedTrainer(cfg)
     state = trainer.init()
     run = trainer.make_chunk(chunk)

@@ -124,25 +124,35 @@ def cost(compiled) -> tuple[float, float]:
     return float(analysis.get("flops", 0.0)), float(analysis.get("bytes accessed", 0.0))
 
 
-def programs(algo: str, smax_map: str, hidden: int, reps: int, overrides=()) -> list[dict]:
+def their_config(algo: str, smax_map: str, hidden: int, overrides=()):
+    """The SMAX paper preset at the authors' settings (THEIR_SETTINGS), then `overrides`."""
+    from decadqn_core import config as C
+
+    return C.load(REPO / "configs" / "paper" / f"smax_{smax_map}.yaml",
+                  [f"algo.name={algo}", f"network.hidden={hidden}", *THEIR_SETTINGS, *overrides])
+
+
+def fused_programs(algo: str, smax_map: str, hidden: int, overrides=()) -> dict:
+    """{"gradient step": (jitted FusedTrainer._learn_step, its args), "rollout": (jitted
+    _collect, its args)}, on a buffer that holds a batch to sample."""
     import jax
 
-    from decadqn_core import config as C
     from decadqn_core.fused import FusedTrainer
 
-    cfg = C.load(REPO / "configs" / "paper" / f"smax_{smax_map}.yaml",
-                 [f"algo.name={algo}", f"network.hidden={hidden}", *THEIR_SETTINGS, *overrides])
+    cfg = their_config(algo, smax_map, hidden, overrides)
     trainer = FusedTrainer(cfg)
     state = trainer.init()
-    # A buffer holding data to sample: collect until one batch fits.
     collect = jax.jit(trainer._collect)
     key = None
     while key is None or int(state.buffer.size) < cfg.train.batch_size:
         state, _, key = collect(state)
-    learn = jax.jit(trainer._learn_step)
+    return {"gradient step": (jax.jit(trainer._learn_step), (state.train, state.buffer, key)),
+            "rollout": (collect, (state,))}
+
+
+def programs(algo: str, smax_map: str, hidden: int, reps: int, overrides=()) -> list[dict]:
     out = []
-    for name, fn, args in (("gradient step", learn, (state.train, state.buffer, key)),
-                           ("rollout", collect, (state,))):
+    for name, (fn, args) in fused_programs(algo, smax_map, hidden, overrides).items():
         compiled = fn.lower(*args).compile()
         xla_flops, nbytes = cost(compiled)
         flops = matmul_flops(fn, *args)

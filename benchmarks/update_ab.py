@@ -3,7 +3,7 @@
     .venv/bin/python benchmarks/update_ab.py --algo dec_adqn --variants network.gru_products=per_step \
         network.gru_products=auto [--reps 15]
 
-Each variant is one FusedTrainer at the authors' SMAX settings (roofline.THEIR_SETTINGS, the
+Each variant is one FusedTrainer at the authors' SMAX settings (roofline.fused_programs: the
 same batch and state), compiled once; the timed calls are interleaved round-robin, so that a
 noisy machine slows every variant alike, and the ratio of medians is to the first variant. A
 variant is a space-free list of KEY=VALUE overrides joined by commas.
@@ -20,26 +20,12 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "benchmarks"))
 
-from roofline import THEIR_SETTINGS  # noqa: E402
+from roofline import fused_programs  # noqa: E402
 
 
 def build(algo: str, smax_map: str, hidden: int, overrides: list[str]):
-    import jax
-
-    from decadqn_core import config as C
-    from decadqn_core.fused import FusedTrainer
-
-    cfg = C.load(REPO / "configs" / "paper" / f"smax_{smax_map}.yaml",
-                 [f"algo.name={algo}", f"network.hidden={hidden}", *THEIR_SETTINGS, *overrides])
-    trainer = FusedTrainer(cfg)
-    state = trainer.init()
-    collect = jax.jit(trainer._collect)
-    key = None
-    while key is None or int(state.buffer.size) < cfg.train.batch_size:
-        state, _, key = collect(state)
-    learn = jax.jit(trainer._learn_step)
-    return {"gradient step": (learn.lower(state.train, state.buffer, key).compile(), (state.train, state.buffer, key)),
-            "rollout": (collect.lower(state).compile(), (state,))}
+    return {name: (fn.lower(*args).compile(), args)
+            for name, (fn, args) in fused_programs(algo, smax_map, hidden, overrides).items()}
 
 
 def main(argv=None) -> int:

@@ -99,14 +99,20 @@ class _GRUParams(nn.Module):
         return _GRUCellParams(self.in_features, self.features, name="cell")()
 
 
-def _gates(gi, gh, b_hn, h):
-    """nn.GRUCell's update from the input part gi and the hidden part gh of the three gates."""
+def _gate_parts(gi, gh, b_hn, h):
+    """nn.GRUCell's update from the input part gi and the hidden part gh of the three gates,
+    with what its derivative needs: (h_next, r, z, n, h_n + b_hn)."""
     i_r, i_z, i_n = jnp.split(gi, 3, -1)
     h_r, h_z, h_n = jnp.split(gh, 3, -1)
     r = nn.sigmoid(i_r + h_r)
     z = nn.sigmoid(i_z + h_z)
-    n = jnp.tanh(i_n + r * (h_n + b_hn))
-    return (1.0 - z) * n + z * h
+    hn = h_n + b_hn
+    n = jnp.tanh(i_n + r * hn)
+    return (1.0 - z) * n + z * h, r, z, n, hn
+
+
+def _gates(gi, gh, b_hn, h):
+    return _gate_parts(gi, gh, b_hn, h)[0]
 
 
 def _scan(h0, xs, firsts, k_i, b_i, k_h, b_hn, keep: bool):
@@ -115,13 +121,7 @@ def _scan(h0, xs, firsts, k_i, b_i, k_h, b_hn, keep: bool):
     def step(h, inp):
         x, first = inp
         h = jnp.where(first[..., None], jnp.zeros_like(h), h)
-        i_r, i_z, i_n = jnp.split(x @ k_i + b_i, 3, -1)
-        h_r, h_z, h_n = jnp.split(h @ k_h, 3, -1)
-        r = nn.sigmoid(i_r + h_r)
-        z = nn.sigmoid(i_z + h_z)
-        hn = h_n + b_hn
-        n = jnp.tanh(i_n + r * hn)
-        h_next = (1.0 - z) * n + z * h
+        h_next, r, z, n, hn = _gate_parts(x @ k_i + b_i, h @ k_h, b_hn, h)
         return h_next, ((h_next, h, r, z, n, hn) if keep else h_next)
 
     return jax.lax.scan(step, h0, (xs, firsts))
