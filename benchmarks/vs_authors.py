@@ -18,7 +18,8 @@ ours with algo.authors_code=true.
 
 The claim: our default's greedy win rate at the last common test is within the 95% interval
 of the authors' (IQM over seeds, stratified bootstrap); refuted when it falls outside.
-Resumable: each finished (side, map) is kept in OUT/results.json and skipped on a rerun.
+Resumable: each finished process (a seed of theirs; ours' vmapped seeds, or one with --per-seed)
+is kept in OUT/results.json at once and skipped on a rerun.
 """
 from __future__ import annotations
 
@@ -79,43 +80,41 @@ def test_every_updates(steps: int, fraction: float) -> int:
     return max(1, int((steps // STEPS_PER_ROLLOUT) * fraction))
 
 
-def run_authors(script: Path, smax_map: str, args, workdir: Path) -> dict:
-    """One process per seed (NUM_SEEDS=1, SEED=seed+k): with NUM_SEEDS > 1 their script's
+def run_authors(script: Path, smax_map: str, args, workdir: Path, k: int) -> dict:
+    """Seed args.seed + k in its own process (NUM_SEEDS=1): with NUM_SEEDS > 1 their script's
     vmapped init runs flax's orthogonal initializer as a batched LAPACK QR, which on this
     2-core machine sat at 0% CPU in its first jitted call (50 min, killed) as ours did before
     decadqn_core/networks/init.py. Their SEED=k is our train.seed=k: both seed a PRNGKey."""
-    wall, seeds = 0.0, []
     every = test_every_updates(args.steps, args.test_fraction)
-    for k in range(args.seeds):
-        log = workdir / f"authors_metrics{k}.jsonl"
-        log.unlink(missing_ok=True)
-        cmd = [sys.executable, "-c", RECORDER, str(script), "+alg=ql_rnn_smax", f"alg.MAP_NAME={smax_map}",
-               f"alg.HIDDEN_SIZE={args.hidden}", f"alg.TOTAL_TIMESTEPS={args.steps}",
-               f"alg.TEST_INTERVAL={args.test_fraction}", "alg.TEST_DURING_TRAINING=True", "NUM_SEEDS=1",
-               f"SEED={args.seed + k}", "WANDB_MODE=offline", "WANDB_LOG_ALL_SEEDS=True", "SAVE_PATH=null",
-               f"hydra.run.dir={workdir / f'hydra{k}'}"]
-        env = dict(os.environ, JAX_PLATFORMS="cpu", VS_AUTHORS_LOG=str(log), WANDB_SILENT="true")
-        wall += _run(cmd, script.parent, env, workdir / f"authors{k}.log")
-        s = {"env_steps": [], "test_win_rate": [], "test_return": []}
-        for line in log.read_text().splitlines():
-            row = json.loads(line)
-            # Their callback also writes every key under rng<first word of the seed's key>/.
-            if row.get("update_steps") is None or int(row["update_steps"]) % every != 0:
-                continue
-            if "test_returned_won_episode" not in row:
-                continue
-            s["env_steps"].append(int(row["env_step"]))
-            s["test_win_rate"].append(row["test_returned_won_episode"])
-            s["test_return"].append(row["test_returned_episode_returns"])
-        seeds.append(s)
-    return {"wall_s": wall, "seeds": seeds}
+    log = workdir / f"authors_metrics{k}.jsonl"
+    log.unlink(missing_ok=True)
+    cmd = [sys.executable, "-c", RECORDER, str(script), "+alg=ql_rnn_smax", f"alg.MAP_NAME={smax_map}",
+           f"alg.HIDDEN_SIZE={args.hidden}", f"alg.TOTAL_TIMESTEPS={args.steps}",
+           f"alg.TEST_INTERVAL={args.test_fraction}", "alg.TEST_DURING_TRAINING=True", "NUM_SEEDS=1",
+           f"SEED={args.seed + k}", "WANDB_MODE=offline", "WANDB_LOG_ALL_SEEDS=True", "SAVE_PATH=null",
+           f"hydra.run.dir={workdir / f'hydra{k}'}"]
+    env = dict(os.environ, JAX_PLATFORMS="cpu", VS_AUTHORS_LOG=str(log), WANDB_SILENT="true")
+    wall = _run(cmd, script.parent, env, workdir / f"authors{k}.log")
+    s = {"seed": args.seed + k, "env_steps": [], "test_win_rate": [], "test_return": []}
+    for line in log.read_text().splitlines():
+        row = json.loads(line)
+        # Their callback also writes every key under rng<first word of the seed's key>/.
+        if row.get("update_steps") is None or int(row["update_steps"]) % every != 0:
+            continue
+        if "test_returned_won_episode" not in row:
+            continue
+        s["env_steps"].append(int(row["env_step"]))
+        s["test_win_rate"].append(row["test_returned_won_episode"])
+        s["test_return"].append(row["test_returned_episode_returns"])
+    return {"wall_s": wall, "seeds": [s]}
 
 
-def run_ours(side: str, smax_map: str, args, workdir: Path) -> dict:
+def run_ours(side: str, smax_map: str, args, workdir: Path, k: int, n: int) -> dict:
+    """Seeds args.seed + k .. + k + n - 1, vmapped in one process."""
     interval = test_every_updates(args.steps, args.test_fraction) * STEPS_PER_ROLLOUT
     run_dir = workdir / "runs"
     sets = [*THEIR_SETTINGS, f"network.hidden={args.hidden}", f"train.total_timesteps={args.steps}",
-            f"train.num_seeds={args.seeds}", f"train.seed={args.seed}", f"train.test_interval={interval}",
+            f"train.num_seeds={n}", f"train.seed={args.seed + k}", f"train.test_interval={interval}",
             # Tests run at chunk starts: chunks of the test interval put them at its multiples,
             # the env steps the authors' tests are at (a chunk of the default log_interval did not).
             f"train.log_interval={interval}",
@@ -126,12 +125,12 @@ def run_ours(side: str, smax_map: str, args, workdir: Path) -> dict:
     env = dict(os.environ, JAX_PLATFORMS="cpu", PYTHONPATH=str(REPO))
     wall = _run(cmd, REPO, env, workdir / f"{side}.log")
     seeds = []
-    for d in sorted(run_dir.iterdir()):
+    for i, d in enumerate(sorted(run_dir.iterdir())):
         rows = [json.loads(line) for line in (d / "curves.jsonl").read_text().splitlines()]
         tests = [r for r in rows if r.get("kind") == "test" and r["env_steps"] > 0]
         # Our env scales SMAX's reward (env.reward_scale, x10 here); their test env does not.
         scale = yaml.safe_load((d / "config.yaml").read_text())["env"]["reward_scale"]
-        seeds.append({"env_steps": [r["env_steps"] for r in tests],
+        seeds.append({"seed": args.seed + k + i, "env_steps": [r["env_steps"] for r in tests],
                       "test_win_rate": [r.get("test_win_rate") for r in tests],
                       "test_return": [r["test_return"] / scale for r in tests]})
     return {"wall_s": wall, "seeds": seeds}
@@ -171,7 +170,8 @@ def report(results: dict, args, command: str) -> str:
     lines = ["# Our Dec-ADQN beside the authors' script (SMAX, greedy tests at equal env steps)", "",
              f"Made by `{command}` on this repository's CPU machine (JAX_PLATFORMS=cpu); the claim and "
              "what refutes it: the script's docstring.", "",
-             f"Hidden {args.hidden}, {args.seeds} vmapped seeds from {args.seed} each side, their settings "
+             f"Hidden {args.hidden}, {args.seeds} seeds from {args.seed} each side "
+             f"({'one a process' if args.per_seed else 'theirs one a process, ours vmapped'}), their settings "
              "(ql_rnn_smax.yaml), 512 greedy test episodes each side at the same env steps.", ""]
     plots = []
     for smax_map in args.maps:
@@ -215,7 +215,10 @@ def report(results: dict, args, command: str) -> str:
         plots.append((smax_map, steps, wins, rets))
     if plots:
         lines += [f"![curves]({_plot(plots, args.out)})", ""]
-    missing = [f"{s}:{m}" for m in args.maps for s in args.sides if f"{s}:{m}" not in results]
+    missing = [f"{s}:{m}" + (f" ({len(results[f'{s}:{m}']['seeds'])} of {args.seeds} seeds)"
+                             if f"{s}:{m}" in results else "")
+               for m in args.maps for s in args.sides
+               if len(results.get(f"{s}:{m}", {"seeds": []})["seeds"]) < args.seeds]
     if missing:
         lines += [f"Not run yet: {', '.join(missing)} (rerun the same command: finished runs are kept).", ""]
     return "\n".join(lines)
@@ -255,6 +258,8 @@ def main(argv=None) -> int:
     ap.add_argument("--hidden", type=int, default=64)
     ap.add_argument("--test-fraction", type=float, default=0.05, help="their TEST_INTERVAL (fraction of updates)")
     ap.add_argument("--out", type=Path, default=REPO / "docs" / "results" / "vs_authors")
+    ap.add_argument("--per-seed", action="store_true",
+                    help="one seed per process on our side too, the sides taking turns seed by seed")
     args = ap.parse_args(argv)
     script = (args.authors / "adqn_rnn322.py" if args.authors.is_dir() else args.authors).resolve()
     if not script.exists():
@@ -263,19 +268,36 @@ def main(argv=None) -> int:
     store = args.out / "results.json"
     results = json.loads(store.read_text()) if store.exists() else {}
     command = "python benchmarks/vs_authors.py " + " ".join(argv if argv is not None else sys.argv[1:])
+    # The unit of work is one process: a seed of theirs, and ours' seeds vmapped (or, with
+    # --per-seed, one seed of ours too, the sides taking turns seed by seed, so that a run cut
+    # short still holds matched seeds). Each finished unit is stored at once.
+    order = ([(k, side) for k in range(args.seeds) for side in args.sides] if args.per_seed
+             else [(k, side) for side in args.sides for k in range(args.seeds)])
     for smax_map in args.maps:
-        for side in args.sides:
+        for k, side in order:
+            n = 1 if side == "authors" or args.per_seed else args.seeds
+            if n > 1 and k > 0:
+                continue
             key = f"{side}:{smax_map}"
-            if key in results:
-                print(f"{key}: kept from {store}")
+            entry = results.get(key)
+            if entry is not None and (entry["steps"], entry["hidden"]) != (args.steps, args.hidden):
+                raise SystemExit(f"{store}: {key} was run with --steps {entry['steps']} --hidden {entry['hidden']}; "
+                                 "give another --out for other settings")
+            if entry is not None and len(entry["seeds"]) >= k + n:
+                print(f"{key} seed {args.seed + k}: kept from {store}")
                 continue
             work = Path(tempfile.mkdtemp(prefix=f"vs_authors_{side}_{smax_map}_"))
-            print(f"{key}: running ({work})", flush=True)
-            out = run_authors(script, smax_map, args, work) if side == "authors" else run_ours(side, smax_map,
-                                                                                             args, work)
-            results[key] = {**out, "steps": args.steps, "seeds_n": args.seeds, "hidden": args.hidden}
+            print(f"{key} seed {args.seed + k}{f'-{args.seed + k + n - 1}' if n > 1 else ''}: running ({work})",
+                  flush=True)
+            out = (run_authors(script, smax_map, args, work, k) if side == "authors"
+                   else run_ours(side, smax_map, args, work, k, n))
+            entry = entry or {"wall_s": 0.0, "seeds": [], "steps": args.steps, "seeds_n": args.seeds,
+                              "hidden": args.hidden}
+            entry["wall_s"] += out["wall_s"]
+            entry["seeds"] += out["seeds"]
+            results[key] = entry
             store.write_text(json.dumps(results, indent=1))
-            print(f"{key}: done in {out['wall_s']:.0f} s", flush=True)
+            print(f"{key}: seed done in {out['wall_s']:.0f} s", flush=True)
             (args.out / "README.md").write_text(report(results, args, command))
     text = report(results, args, command)
     (args.out / "README.md").write_text(text)
