@@ -239,11 +239,12 @@ def test_a_time_limit_as_terminal_adds_that_step_with_target_r(algo):
     assert y[1, 0] == pytest.approx(float(batch["reward"][0, 1]) + 90.0)
     if algo != "dec_adqn":
         return  # the view is every algorithm's; one of them through the update is enough (compiles)
-    # Through the one update: the TD steps counted there grow by that step.
+    # Through the one update: the TD steps counted there grow by that step. (Jitted: run
+    # eagerly, each of its ops is a compile of its own, about twice the time in all.)
     state = learner.init(jax.random.PRNGKey(0))
-    _, metrics0 = learner.update(state, batch, jax.random.PRNGKey(1))
+    _, metrics0 = jax.jit(learner.update)(state, batch, jax.random.PRNGKey(1))
     lt, _ = learner_for(terminal)
-    _, metrics1 = lt.update(state, batch, jax.random.PRNGKey(1))
+    _, metrics1 = jax.jit(lt.update)(state, batch, jax.random.PRNGKey(1))
     if "td_steps" in metrics0:
         assert float(metrics1["td_steps"]) == float(metrics0["td_steps"]) + 1
     assert float(metrics1["loss"]) != float(metrics0["loss"])
