@@ -246,6 +246,23 @@ def _plot(plots, out: Path) -> str:
     return "curves.png"
 
 
+def units(args) -> list[tuple[str, int, int]]:
+    """(side, first seed offset, seeds) of each process, in the order they run. The unit of
+    work is one process: a seed of theirs, and ours' seeds vmapped; with --per-seed one seed of
+    ours too, the sides taking turns seed by seed, so that a run cut short still holds matched
+    seeds. Each finished unit is stored at once."""
+    if args.per_seed:
+        return [(side, k, 1) for k in range(args.seeds) for side in args.sides]
+    return [(side, k, 1) if side == "authors" else (side, 0, args.seeds)
+            for side in args.sides for k in (range(args.seeds) if side == "authors" else (0,))]
+
+
+def stored_seeds(entry: dict) -> list[int]:
+    """The seed numbers an entry holds; an entry stored before seeds were numbered holds
+    seeds 0, 1, ... in order (those runs started at --seed 0)."""
+    return [s.get("seed", i) for i, s in enumerate(entry["seeds"])]
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--authors", type=Path, required=True, help="adqn_rnn322.py or the folder that holds it")
@@ -268,22 +285,14 @@ def main(argv=None) -> int:
     store = args.out / "results.json"
     results = json.loads(store.read_text()) if store.exists() else {}
     command = "python benchmarks/vs_authors.py " + " ".join(argv if argv is not None else sys.argv[1:])
-    # The unit of work is one process: a seed of theirs, and ours' seeds vmapped (or, with
-    # --per-seed, one seed of ours too, the sides taking turns seed by seed, so that a run cut
-    # short still holds matched seeds). Each finished unit is stored at once.
-    order = ([(k, side) for k in range(args.seeds) for side in args.sides] if args.per_seed
-             else [(k, side) for side in args.sides for k in range(args.seeds)])
     for smax_map in args.maps:
-        for k, side in order:
-            n = 1 if side == "authors" or args.per_seed else args.seeds
-            if n > 1 and k > 0:
-                continue
+        for side, k, n in units(args):
             key = f"{side}:{smax_map}"
             entry = results.get(key)
             if entry is not None and (entry["steps"], entry["hidden"]) != (args.steps, args.hidden):
                 raise SystemExit(f"{store}: {key} was run with --steps {entry['steps']} --hidden {entry['hidden']}; "
                                  "give another --out for other settings")
-            if entry is not None and len(entry["seeds"]) >= k + n:
+            if entry is not None and set(range(args.seed + k, args.seed + k + n)) <= set(stored_seeds(entry)):
                 print(f"{key} seed {args.seed + k}: kept from {store}")
                 continue
             work = Path(tempfile.mkdtemp(prefix=f"vs_authors_{side}_{smax_map}_"))
