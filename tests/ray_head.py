@@ -36,7 +36,40 @@ SHARED_HEAD_FILES = frozenset({
 SHARED_HEAD_SCOPE = "shared-ray-head"
 
 
+def _unassigned_ports() -> range:
+    """Ports the kernel never hands out on its own: below its ephemeral range (the ports an
+    outgoing connection or a bind to port 0 gets) and above Ray's worker ports (10002-19999
+    by default). A port from port 0 goes back to that pool when its server is killed, and
+    any connection on the machine can take it before a test restarts the server there (a
+    CI run lost a replay restart to EADDRINUSE so); one from here stays free."""
+    try:
+        low = int(Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split()[0])
+    except (OSError, ValueError, IndexError):
+        low = 32768
+    return range(20000, low) if low - 20000 >= 1000 else range(0)
+
+
+_handed_out: set[int] = set()
+
+
 def free_port() -> int:
+    """A port free now on 127.0.0.1 that no earlier call in this process gave; from
+    _unassigned_ports when the machine has such a range (picked at random, so that the
+    xdist workers seldom meet), else the kernel's."""
+    import random
+
+    ports = _unassigned_ports()
+    for _ in range(200 if ports else 0):
+        port = random.choice(ports)
+        if port in _handed_out:
+            continue
+        with socket.socket() as s:
+            try:
+                s.bind(("127.0.0.1", port))
+            except OSError:
+                continue
+        _handed_out.add(port)
+        return port
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]

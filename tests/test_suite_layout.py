@@ -1,6 +1,7 @@
 """Where the suite's tests run (tests/conftest.py): the files that share the session's Ray
 head are one unit of work for xdist, so one worker starts one head for all of them; and what
-a session leaves behind: none of its temporary directories."""
+a session leaves behind: none of its temporary directories; and the ports its servers
+restart on."""
 from __future__ import annotations
 
 import os
@@ -10,7 +11,7 @@ import sys
 import types
 
 import pytest
-from ray_head import SHARED_HEAD_FILES, SHARED_HEAD_SCOPE
+from ray_head import SHARED_HEAD_FILES, SHARED_HEAD_SCOPE, free_port
 
 TESTS = Path(__file__).resolve().parent
 
@@ -58,3 +59,15 @@ def test_a_session_removes_its_temporary_directories(tmp_path):
     assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
     assert "1 passed" in out.stdout and "suite cost" in out.stdout
     assert sorted(p.name for p in tmp.iterdir() if p.name.startswith("decadqn-")) == []
+
+
+def test_free_port_gives_ports_no_connection_or_port_0_bind_is_given():
+    """A server a test kills and restarts on its port must find it free: the kernel gives
+    ports of its ephemeral range to any connect() or bind to 0 on the machine, so one from
+    there can be taken in between (a CI run's replay restart failed with EADDRINUSE)."""
+    low, high = map(int, Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split())
+    if low - 20000 < 1000:
+        pytest.skip(f"this machine's ephemeral range {low}-{high} leaves no range below it")
+    ports = [free_port() for _ in range(50)]
+    assert all(20000 <= p < low for p in ports), ports
+    assert len(set(ports)) == len(ports)

@@ -8,7 +8,7 @@ from __future__ import annotations
 import logging
 import time
 
-from replaytest_utils import SMALL, batch_of
+from replaytest_utils import SMALL, batch_of, free_port
 
 from services.replay.client import ReplayClient
 from services.replay.server import ReplayServer, ServerConfig, TableConfig
@@ -56,7 +56,7 @@ def _take_until_met(stream, calls: list, got: int, limit_s: float = 60) -> int:
 
 
 def test_a_replay_restarted_on_the_same_address_gets_the_learners_sample_count(tmp_path):
-    old = _server(0, str(tmp_path))
+    old = _server(free_port(), str(tmp_path))  # restarted on it: a port no connection is given
     port = old.start()
     target = f"127.0.0.1:{port}"
     ReplayClient(target).insert(batch_of(list(range(INSERTS)), SMALL))
@@ -102,7 +102,7 @@ def test_a_replay_restarted_between_the_learners_info_and_its_sample_is_met_befo
     # The window forced: the stream's Info reaches the old server, then the old one crashes
     # and a restored one takes the port before the Sample call. The Sample names the start
     # it met (expect_server_id): the new one answers ABORTED and the stream meets it first.
-    old = _server(0, str(tmp_path))
+    old = _server(free_port(), str(tmp_path))  # restarted on it: a port no connection is given
     port = old.start()
     target = f"127.0.0.1:{port}"
     ReplayClient(target).insert(batch_of(list(range(INSERTS)), SMALL))

@@ -205,7 +205,7 @@ def test_a_replay_killed_between_checkpoints_loses_no_acknowledged_insert(tmp_pa
     lacks: 6 acknowledged, 6 stored, each once. Without (max_unconfirmed_bytes=0, the old
     writer) the 2 are lost, and counted: the server sees the gap."""
     spec = spec_file(tmp_path, SMALL)
-    server = ServerProcess(*_server_args(tmp_path, spec))
+    server = ServerProcess(*_server_args(tmp_path, spec), port=free_port())
     try:
         client = ReplayClient(server.target, timeout=30, retries=30)
         writer = client.writer(batch_sequences=1, max_unconfirmed_bytes=(64 << 20) if resend else 0)
@@ -246,7 +246,7 @@ def test_a_replay_that_lost_its_checkpoint_directory_is_named_by_the_writers_it_
     import shutil
 
     spec = spec_file(tmp_path, SMALL)
-    server = ServerProcess(*_server_args(tmp_path, spec))
+    server = ServerProcess(*_server_args(tmp_path, spec), port=free_port())
     try:
         client = ReplayClient(server.target, timeout=30, retries=30)
         writer = client.writer(batch_sequences=1, max_unconfirmed_bytes=64 << 20)
@@ -284,7 +284,7 @@ def test_a_fenced_incarnations_writer_stores_nothing_more_even_after_a_restart(t
     import grpc
 
     spec = spec_file(tmp_path, SMALL)
-    server = ServerProcess(*_server_args(tmp_path, spec))
+    server = ServerProcess(*_server_args(tmp_path, spec), port=free_port())
     try:
         client = ReplayClient(server.target, timeout=30, retries=30)
         old = client.writer(batch_sequences=1, id_prefix="s.actor0.1.")
@@ -404,7 +404,7 @@ def test_a_live_parameter_servers_port_is_not_shared():
 
 def test_restart_on_the_same_port_once_the_old_server_is_gone(serve, tmp_path):
     """What a crash restart does (the previous port, free again): it is taken, not a new one."""
-    old, target = serve(checkpoint_dir=str(tmp_path))
+    old, target = serve(checkpoint_dir=str(tmp_path), port=free_port())
     ReplayClient(target).insert(batch_of([1], SMALL))
     port = old.port
     old.stop(grace=1)
