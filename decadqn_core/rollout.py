@@ -31,8 +31,13 @@ RECORD_FIELDS = ("obs", "state", "avail", "first", "action", "reward", "terminat
 
 
 def init_carry(env: EnvAdapter, agent: AgentNetwork, key, num_envs: int) -> Carry:
-    # One program: run eagerly, the vmapped reset is an op, and an XLA compile, per array.
-    return jax.jit(lambda k: _init_carry(env, agent, k, num_envs))(key)
+    return init_carry_program(env, agent, num_envs)(key)
+
+
+def init_carry_program(env: EnvAdapter, agent: AgentNetwork, num_envs: int):
+    """key -> Carry, jitted. One program: run eagerly, the vmapped reset is an op, and an XLA
+    compile, per array."""
+    return jax.jit(lambda k: _init_carry(env, agent, k, num_envs))
 
 
 def _init_carry(env: EnvAdapter, agent: AgentNetwork, key, num_envs: int) -> Carry:

@@ -25,11 +25,12 @@ from decadqn_core import config as C
 from decadqn_core import sequences as S
 from decadqn_core.acting import epsilon
 from decadqn_core.envs import make_env
-from decadqn_core.rollout import episode_summary, init_carry, make_rollout
+from decadqn_core.rollout import episode_summary, init_carry_program, make_rollout
 from decadqn_core.update import build, critic_hidden_size
 from services import run_config as RC
 from services.params.client import VariableClient
 from services.replay.client import ReplayClient
+from services.roles.compile_once import first_call
 from services.roles.role_base import Worker, role_logger
 from services.roles.specs import table_spec
 from services.rpc import grpc_common
@@ -93,7 +94,8 @@ class ActorLoop(Worker):
         # trajectories of its previous life.
         key = jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(t.seed), 1000 + self.index), self.incarnation)
         key, k_env = jax.random.split(key)
-        carry = init_carry(env, agent, k_env, t.num_envs)
+        # The actors of a run build the same programs: one compiles, the others load it (compile_once).
+        carry = first_call(init_carry_program(env, agent, t.num_envs), k_env, what="the env reset")
         tail = S.init_tail(env.spec, cfg.network.hidden, t.num_envs, t.burn_in, t.reset_every_rollout)
         copy = lambda tree: jax.tree_util.tree_map(lambda x: jax.numpy.array(x, copy=True), tree)
         self.table_spec = table_spec(cfg, env.spec, critic_hidden)
@@ -207,7 +209,12 @@ class ActorLoop(Worker):
                 if fresh is not None:
                     params, self.param_version = jax.device_put(fresh.params), fresh.version
                 key, k = jax.random.split(key)
-                carry, tail, seqs, summary, eps = act(params, carry, tail, env_step, k, self.param_version)
+                args = (params, carry, tail, env_step, k, self.param_version)
+                if self.rollouts == 0:
+                    carry, tail, seqs, summary, eps = first_call(act, *args, what="act", beat=self._watchdog.beat,
+                                                                 wait_s=t.watchdog_s or 600.0)
+                else:
+                    carry, tail, seqs, summary, eps = act(*args)
                 batch = {name: np.asarray(v) for name, v in jax.device_get(seqs).items()}
                 self._insert(batch)
                 self.rollouts += 1

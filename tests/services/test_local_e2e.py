@@ -294,8 +294,14 @@ def test_resume_finishes_with_the_exact_updates_and_continuous_curves(local_run)
     # The curve ends at the learner's final count: its last updates make a row even when no
     # rollout came after them (the driver dropped those); the rows with episodes carry returns.
     assert train[-1]["grad_steps"] == final["grad_steps"] and "loss" in train[-1], train[-1]
-    with_episodes = [r for r in train if "train_return" in r]
-    assert all(k in with_episodes[-1] for k in ("loss", "train_return", "policy_lag_mean", "learner_wait_frac"))
+    # A row has the learner's metrics when it made updates since the row before. Which row is
+    # the last with episodes is the run's timing: a resumed run's actors can take their last
+    # claims before the restored learner's first update (seen: the 29696 and 37888 rows of a
+    # resume from 40 updates), so every such row is checked, not the last.
+    both = [r for prev, r in zip(train, train[1:]) if r["grad_steps"] > prev["grad_steps"] and "train_return" in r]
+    assert both, [(r["env_steps"], r["grad_steps"], sorted(r)) for r in train]
+    for r in both:
+        assert all(k in r for k in ("loss", "train_return", "policy_lag_mean", "learner_wait_frac")), r
     tests = read_rows(run, "test")
     assert [t["env_steps"] for t in tests] == sorted(t["env_steps"] for t in tests)
     assert tests[0]["env_steps"] == 0 and tests[-1]["env_steps"] == cfg.train.total_timesteps
