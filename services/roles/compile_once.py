@@ -29,9 +29,11 @@ log = logging.getLogger(__name__)
 LOCK_SUFFIX = ".compiling-lock"  # not the cache's own "-cache"/"-atime" files
 
 
-def cache_dir() -> str | None:
-    """This process's persistent compile cache (JAX_COMPILATION_CACHE_DIR), or None."""
-    return jax.config.jax_compilation_cache_dir or None
+def cache_dir(path: str | None = None) -> str | None:
+    """This process's persistent compile cache (JAX_COMPILATION_CACHE_DIR), or `path`, when it
+    is a local directory (a lock file can be taken there), else None."""
+    path = jax.config.jax_compilation_cache_dir if path is None else path
+    return path if path and "://" not in path else None
 
 
 def lock_path(fn, *args) -> str | None:
@@ -50,8 +52,13 @@ def first_call(fn, *args, what: str = "a program", wait_s: float = 600.0,
     path = lock_path(fn, *args)
     if path is None:
         return fn(*args)
-    os.makedirs(os.path.dirname(path), exist_ok=True)
-    with open(path, "a") as lock:
+    try:
+        os.makedirs(os.path.dirname(path), exist_ok=True)
+        lock = open(path, "a")
+    except OSError as err:  # a cache this process may read but not write: nothing to share through it
+        log.info("compile of %s: no lock file (%s); compiling it here", what, err)
+        return fn(*args)
+    with lock:
         held = _acquire(lock, path, what, wait_s, beat)
         try:
             return fn(*args)

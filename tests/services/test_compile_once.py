@@ -124,3 +124,13 @@ def test_without_a_persistent_cache_there_is_no_lock(monkeypatch):
     fn = jax.jit(lambda x: x + 1)
     assert compile_once.lock_path(fn, 1.0) is None
     assert float(compile_once.first_call(fn, 1.0)) == 2.0
+
+
+def test_a_cache_it_cannot_write_or_a_remote_one_takes_no_lock(monkeypatch, tmp_path):
+    fn = jax.jit(lambda x: x * 2)
+    monkeypatch.setattr(compile_once, "cache_dir", lambda: str(tmp_path / "file" / "below"))
+    (tmp_path / "file").write_text("")  # a file where the directory would be: no lock can be made
+    assert float(compile_once.first_call(fn, 2.0)) == 4.0
+    monkeypatch.undo()
+    assert compile_once.cache_dir("gs://bucket/cache") is None and compile_once.cache_dir("") is None
+    assert compile_once.cache_dir("/var/cache/jax") == "/var/cache/jax"
