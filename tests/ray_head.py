@@ -54,13 +54,18 @@ _handed_out: set[int] = set()
 
 def free_port() -> int:
     """A port free now on 127.0.0.1 that no earlier call in this process gave; from
-    _unassigned_ports when the machine has such a range (picked at random, so that the
-    xdist workers seldom meet), else the kernel's."""
+    _unassigned_ports when the machine has such a range, else the kernel's. Each xdist worker
+    draws from its own share of the range (every n-th port), so two workers never hand out
+    the same one; at random within it (not the `random` that tests seed)."""
     import random
 
     ports = _unassigned_ports()
+    worker, workers = os.environ.get("PYTEST_XDIST_WORKER", "gw0"), os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1")
+    if ports and worker.startswith("gw") and worker[2:].isdigit() and workers.isdigit() and int(workers) > 1:
+        ports = ports[int(worker[2:]) % int(workers)::int(workers)]
+    draw = random.SystemRandom()
     for _ in range(200 if ports else 0):
-        port = random.choice(ports)
+        port = draw.choice(ports)
         if port in _handed_out:
             continue
         with socket.socket() as s:
@@ -109,7 +114,7 @@ class RayHead:
         self.sd_dir = self.temp / "prometheus_sd"
         self.sd_dir.mkdir()
         self.env["DECADQN_PROM_SD_DIR"] = str(self.sd_dir)
-        ports: list[int] = []  # distinct: free_port() may hand out the same one twice
+        ports: list[int] = []  # distinct (free_port's own promise; kept for the kernel's fallback)
         while len(ports) < 7:
             port = free_port()
             if port not in ports:

@@ -71,3 +71,13 @@ def test_free_port_gives_ports_no_connection_or_port_0_bind_is_given():
     ports = [free_port() for _ in range(50)]
     assert all(20000 <= p < low for p in ports), ports
     assert len(set(ports)) == len(ports)
+
+
+def test_two_xdist_workers_draw_free_ports_from_shares_that_do_not_meet(monkeypatch):
+    low = int(Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split()[0])
+    if low - 20000 < 1000:
+        pytest.skip("no range below the ephemeral one")
+    monkeypatch.setenv("PYTEST_XDIST_WORKER_COUNT", "3")
+    for index in range(3):
+        monkeypatch.setenv("PYTEST_XDIST_WORKER", f"gw{index}")
+        assert {(free_port() - 20000) % 3 for _ in range(20)} == {index}

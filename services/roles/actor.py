@@ -95,7 +95,8 @@ class ActorLoop(Worker):
         key = jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(t.seed), 1000 + self.index), self.incarnation)
         key, k_env = jax.random.split(key)
         # The actors of a run build the same programs: one compiles, the others load it (compile_once).
-        carry = first_call(init_carry_program(env, agent, t.num_envs), k_env, what="the env reset")
+        carry = first_call(init_carry_program(env, agent, t.num_envs), k_env, what="the env reset",
+                           stopping=self.stopping.is_set)
         tail = S.init_tail(env.spec, cfg.network.hidden, t.num_envs, t.burn_in, t.reset_every_rollout)
         copy = lambda tree: jax.tree_util.tree_map(lambda x: jax.numpy.array(x, copy=True), tree)
         self.table_spec = table_spec(cfg, env.spec, critic_hidden)
@@ -212,7 +213,7 @@ class ActorLoop(Worker):
                 args = (params, carry, tail, env_step, k, self.param_version)
                 if self.rollouts == 0:
                     carry, tail, seqs, summary, eps = first_call(act, *args, what="act", beat=self._watchdog.beat,
-                                                                 wait_s=t.watchdog_s or 600.0)
+                                                                 stopping=self.stopping.is_set)
                 else:
                     carry, tail, seqs, summary, eps = act(*args)
                 batch = {name: np.asarray(v) for name, v in jax.device_get(seqs).items()}

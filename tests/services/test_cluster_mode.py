@@ -44,7 +44,7 @@ def head(tmp_path_factory):
     env = train_env(tmp_path)
     env["PATH"] = f"{Path(RAY).parent}{os.pathsep}{env.get('PATH', '')}"  # `decadqn` for the job's entrypoint
     temp_dir = f"/tmp/rdq-{uuid.uuid4().hex[:8]}"  # short: Ray puts unix sockets under it
-    # Nine distinct ports: free_port() may hand out the same one twice, which ray start refuses.
+    # Nine distinct ports, which ray start needs: free_port() can repeat one where it falls back to the kernel.
     free: list[int] = []
     while len(free) < 9:
         port = free_port()

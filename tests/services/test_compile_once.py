@@ -86,7 +86,7 @@ def test_two_processes_building_one_program_compile_it_once(tmp_path):
                 p.stdin.write("go\n")
                 p.stdin.flush()
             deadline = time.monotonic() + 120
-            waiting = lambda: all(any("another process of this host is compiling it" in l for l in log) for log in logs)
+            waiting = lambda: all(any("another process is compiling it" in l for l in log) for log in logs)
             while not waiting():
                 assert time.monotonic() < deadline, "both children never said they wait: " + repr(logs)
                 time.sleep(0.05)
@@ -116,7 +116,25 @@ def test_a_holder_that_never_lets_go_does_not_hang_the_waiter(caplog):
         waited = time.monotonic() - t0
     assert float(got) == 63.0 and 1.0 <= waited < 30, waited
     assert "waited 1 s for another process's compile" in caplog.text, caplog.text
-    assert beats and set(beats) == {"waiting for another process's compile of the stuck program"}
+    assert beats[-1] == "compiling the stuck program"  # the watchdog's word once the wait is over
+    assert beats[:-1] and set(beats[:-1]) == {"waiting for another process's compile of the stuck program"}
+
+
+def test_a_stop_asked_while_waiting_ends_the_wait(caplog):
+    fn = jax.jit(lambda x: (x - 1.0).sum())
+    x = jnp.arange(4.0)
+    path = compile_once.lock_path(fn, x)
+    if path is None:
+        pytest.skip("no persistent compile cache in this session")
+    asked = threading.Event()
+    threading.Timer(0.5, asked.set).start()
+    with open(path, "a") as held, caplog.at_level(logging.INFO, logger=compile_once.__name__):
+        fcntl.flock(held, fcntl.LOCK_EX)
+        t0 = time.monotonic()
+        got = compile_once.first_call(fn, x, what="p", wait_s=600.0, stopping=asked.is_set)
+        waited = time.monotonic() - t0
+    assert float(got) == 2.0 and 0.5 <= waited < 30, waited
+    assert "asked to stop while waiting" in caplog.text, caplog.text
 
 
 def test_without_a_persistent_cache_there_is_no_lock(monkeypatch):
@@ -134,3 +152,12 @@ def test_a_cache_it_cannot_write_or_a_remote_one_takes_no_lock(monkeypatch, tmp_
     monkeypatch.undo()
     assert compile_once.cache_dir("gs://bucket/cache") is None and compile_once.cache_dir("") is None
     assert compile_once.cache_dir("/var/cache/jax") == "/var/cache/jax"
+
+
+def test_a_disabled_cache_takes_no_lock():
+    was = jax.config.jax_enable_compilation_cache
+    jax.config.update("jax_enable_compilation_cache", False)
+    try:
+        assert compile_once.cache_dir() is None
+    finally:
+        jax.config.update("jax_enable_compilation_cache", was)

@@ -302,6 +302,7 @@ def test_resume_finishes_with_the_exact_updates_and_continuous_curves(local_run)
     assert both, [(r["env_steps"], r["grad_steps"], sorted(r)) for r in train]
     for r in both:
         assert all(k in r for k in ("loss", "train_return", "policy_lag_mean", "learner_wait_frac")), r
+        assert math.isfinite(r["loss"]) and math.isfinite(r["train_return"]), r
     tests = read_rows(run, "test")
     assert [t["env_steps"] for t in tests] == sorted(t["env_steps"] for t in tests)
     assert tests[0]["env_steps"] == 0 and tests[-1]["env_steps"] == cfg.train.total_timesteps
