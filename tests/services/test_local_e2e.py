@@ -298,7 +298,11 @@ def test_resume_finishes_with_the_exact_updates_and_continuous_curves(local_run)
     # the last with episodes is the run's timing: a resumed run's actors can take their last
     # claims before the restored learner's first update (seen: the 29696 and 37888 rows of a
     # resume from 40 updates), so every such row is checked, not the last.
-    both = [r for prev, r in zip(train, train[1:]) if r["grad_steps"] > prev["grad_steps"] and "train_return" in r]
+    # Pairs within one session: the resumed session's first row starts at the restored count,
+    # more than the first session's last row without an update of its own (ci25: 23552 at 18).
+    same_session = lambda a, b: (a["env_steps"] <= first["env_steps"]) == (b["env_steps"] <= first["env_steps"])
+    both = [r for prev, r in zip(train, train[1:])
+            if r["grad_steps"] > prev["grad_steps"] and "train_return" in r and same_session(prev, r)]
     assert both, [(r["env_steps"], r["grad_steps"], sorted(r)) for r in train]
     for r in both:
         assert all(k in r for k in ("loss", "train_return", "policy_lag_mean", "learner_wait_frac")), r
