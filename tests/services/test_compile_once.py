@@ -102,18 +102,23 @@ def test_two_processes_building_one_program_compile_it_once(tmp_path):
     assert all(any(" s of waiting" in l for l in log) for log in logs), logs
 
 
-def test_a_holder_that_never_lets_go_does_not_hang_the_waiter(caplog):
-    fn = jax.jit(lambda x: (x * 3.0).sum())
-    x = jnp.arange(7.0)
+def _first_call_while_held(caplog, fn, x, **kw):
+    """first_call(fn, x, **kw) while this test holds the program's lock: (value, seconds it took)."""
     path = compile_once.lock_path(fn, x)
     if path is None:
         pytest.skip("no persistent compile cache in this session")
-    beats: list[str] = []
     with open(path, "a") as held, caplog.at_level(logging.INFO, logger=compile_once.__name__):
         fcntl.flock(held, fcntl.LOCK_EX)
         t0 = time.monotonic()
-        got = compile_once.first_call(fn, x, what="the stuck program", wait_s=1.0, beat=beats.append)
-        waited = time.monotonic() - t0
+        got = compile_once.first_call(fn, x, **kw)
+        return got, time.monotonic() - t0
+
+
+def test_a_holder_that_never_lets_go_does_not_hang_the_waiter(caplog):
+    fn = jax.jit(lambda x: (x * 3.0).sum())
+    x = jnp.arange(7.0)
+    beats: list[str] = []
+    got, waited = _first_call_while_held(caplog, fn, x, what="the stuck program", wait_s=1.0, beat=beats.append)
     assert float(got) == 63.0 and 1.0 <= waited < 30, waited
     assert "waited 1 s for another process's compile" in caplog.text, caplog.text
     assert beats[-1] == "compiling the stuck program"  # the watchdog's word once the wait is over
@@ -123,16 +128,9 @@ def test_a_holder_that_never_lets_go_does_not_hang_the_waiter(caplog):
 def test_a_stop_asked_while_waiting_ends_the_wait(caplog):
     fn = jax.jit(lambda x: (x - 1.0).sum())
     x = jnp.arange(4.0)
-    path = compile_once.lock_path(fn, x)
-    if path is None:
-        pytest.skip("no persistent compile cache in this session")
     asked = threading.Event()
     threading.Timer(0.5, asked.set).start()
-    with open(path, "a") as held, caplog.at_level(logging.INFO, logger=compile_once.__name__):
-        fcntl.flock(held, fcntl.LOCK_EX)
-        t0 = time.monotonic()
-        got = compile_once.first_call(fn, x, what="p", wait_s=600.0, stopping=asked.is_set)
-        waited = time.monotonic() - t0
+    got, waited = _first_call_while_held(caplog, fn, x, what="p", wait_s=600.0, stopping=asked.is_set)
     assert float(got) == 2.0 and 0.5 <= waited < 30, waited
     assert "asked to stop while waiting" in caplog.text, caplog.text
 
