@@ -94,6 +94,8 @@ class FusedTrainer:
                                                          self.num_seeds)
         self.steps_per_iteration = t.num_envs * t.num_steps
         self.total_iterations = num_updates(cfg)
+        # Iterations per log chunk: the loop program's capacity (make_chunk).
+        self.chunk_iters = max(1, min(t.log_interval // self.steps_per_iteration, self.total_iterations))
         # Compiled once per trainer and shared by every chunk size.
         self._collect_jit = jax.jit(self._per_seed(self._collect), donate_argnums=0)
         self._learn_step_jit = jax.jit(self._per_seed(self._learn_step), donate_argnums=0)
@@ -189,19 +191,31 @@ class FusedTrainer:
     def make_chunk(self, n: int):
         """A function running n iterations, their metrics stacked on a leading axis.
 
-        As one lax.scan where `scans()`. Otherwise the host drives them: XLA's CPU backend
-        runs convolution gradients nested in a loop or conditional about ten times slower than
-        at top level (measured here: two updates 2.1 s inside lax.scan, 0.2 s outside), so there
-        the rollout and each update are separate jitted calls, the same update the
-        distributed learner calls. Without convolutions (SMAX, matrix games) the scan is
-        faster on CPU too (SMAX 3m VDN: 3.4k against 2.8k env steps/s, docs/benchmarks.md).
+        As one program where `scans()`: a loop whose trip count is an argument, compiled once
+        for up to `chunk_iters` iterations (n, if more), so that a run's last, shorter chunk
+        runs in the program of the others. As a `lax.scan` of length n it was a program of its
+        own, compiled again in every run whose total_timesteps is not a multiple of
+        log_interval (SMAX 3m VDN, 2e5 env steps: 97 iterations, chunks of 10 and one of 7).
+        Otherwise the host drives them: XLA's CPU backend runs convolution gradients nested
+        in a loop or conditional about ten times slower than at top level (measured here: two
+        updates 2.1 s inside lax.scan, 0.2 s outside), so there the rollout and each update
+        are separate jitted calls, the same update the distributed learner calls. Without
+        convolutions (SMAX, matrix games) the loop is faster on CPU too (SMAX 3m VDN: 3.4k
+        against 2.8k env steps/s, docs/benchmarks.md).
         """
         if n in self._chunks:
             return self._chunks[n]
         if self.scans():
-            self._chunks[n] = jax.jit(lambda s: jax.lax.scan(lambda x, _: self.iteration(x), s, None, length=n),
-                                      donate_argnums=0)
-            return self._chunks[n]
+            program = self._loop_program(max(n, self.chunk_iters))
+            first_n = self._first_rows(n, max(n, self.chunk_iters))
+
+            def chunk(state):
+                state, metrics = program(state, jnp.int32(n))
+                return state, first_n(metrics)
+
+            chunk.lower = lambda state: program.lower(state, jnp.int32(n))  # as a jitted chunk's (benchmarks)
+            self._chunks[n] = chunk
+            return chunk
         collect, learn_step = self._collect_jit, self._learn_step_jit
         epochs = self.cfg.train.num_epochs
         zeros = None
@@ -233,6 +247,30 @@ class FusedTrainer:
 
         self._chunks[n] = chunk
         return chunk
+
+    def _loop_program(self, capacity: int):
+        """(state, n) -> (state after n <= capacity iterations, metrics [capacity, ...] whose
+        first n rows are theirs), the state donated; one per capacity."""
+        key = ("loop", capacity)
+        if key not in self._chunks:
+            def run(state, n):
+                shapes = jax.eval_shape(self.iteration, state)[1]
+                rows = jax.tree_util.tree_map(lambda x: jnp.zeros((capacity, *x.shape), x.dtype), shapes)
+
+                def body(i, carry):
+                    state, rows = carry
+                    state, m = self.iteration(state)
+                    return state, jax.tree_util.tree_map(lambda r, x: r.at[i].set(x), rows, m)
+
+                return jax.lax.fori_loop(0, n, body, (state, rows))
+
+            self._chunks[key] = jax.jit(run, donate_argnums=0)
+        return self._chunks[key]
+
+    def _first_rows(self, n: int, capacity: int):
+        if n == capacity:
+            return lambda rows: rows
+        return jax.jit(lambda rows: jax.tree_util.tree_map(lambda r: r[:n], rows))
 
     def train(self, run=None, progress: bool | None = None, on_row=None, on_chunk=None, on_stall=None,
               on_beat=None, resume=None):
@@ -282,7 +320,7 @@ class FusedTrainer:
                              f"(got {len(runs)} and {len(hooks)})")
         cfg, t = self.cfg, self.cfg.train
         progress = cfg.run.progress_bar if progress is None else progress
-        chunk_iters = max(1, min(t.log_interval // self.steps_per_iteration, self.total_iterations))
+        chunk_iters = self.chunk_iters
         beat("initialising (compiles the init program)")
         state, next_test = (self.init(), 0) if resume is None else resume
         self._latest, self._next_test = None, next_test
@@ -313,8 +351,7 @@ class FusedTrainer:
                 test()
                 next_test += t.test_interval
             # The last chunk runs only what is left, so the run stops at total_timesteps (whole
-            # log chunks overshot it: 48,000 env steps for 40,000); a program of its own,
-            # compiled only when total_timesteps is not a multiple of log_interval.
+            # log chunks overshot it: 48,000 env steps for 40,000), in the same program.
             n = min(chunk_iters, self.total_iterations - done_iters)
             state, metrics = self.make_chunk(n)(state)
             done_iters += n

@@ -1,7 +1,10 @@
 """A fused run stops at total_timesteps: it ran whole log chunks, 48,000 env steps for a
-40,000-step dpomdp preset, so ε reached its floor earlier than the schedule said."""
+40,000-step dpomdp preset, so ε reached its floor earlier than the schedule said. Its last,
+shorter chunk runs in the program of the others, and computes what one scan would."""
 from __future__ import annotations
 
+import jax
+import numpy as np
 import pytest
 
 from decadqn_core import config as C
@@ -23,3 +26,15 @@ def test_the_last_chunk_runs_only_what_is_left():
     assert seen == [(r["env_steps"], r["grad_steps"]) for r in out["rows"]]
     learning = sum(trainer.learns_after(i) for i in range(7))
     assert out["summary"]["env_steps"] == 896 and out["summary"]["grad_steps"] == learning * cfg.train.num_epochs
+    # Chunks of 3, 3 and 1 iterations: one loop program, compiled once (a scan of length 1
+    # was a second one).
+    assert trainer.chunk_iters == 3 and trainer._loop_program(3)._cache_size() == 1
+    assert sorted(k for k in trainer._chunks if isinstance(k, int)) == [1, 3]
+    # Bit for bit the state that the 7 iterations make as one lax.scan.
+    def seven(s):
+        return jax.lax.scan(lambda x, _: trainer.iteration(x), s, None, length=7)[0]
+
+    ref = jax.jit(seven)(trainer.init())
+    got = trainer.resume_point()[0]
+    for (path, a), b in zip(jax.tree_util.tree_leaves_with_path(ref), jax.tree_util.tree_leaves(got)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b), err_msg=jax.tree_util.keystr(path))
