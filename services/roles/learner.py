@@ -3,8 +3,9 @@
 LearnerCore holds what is pure JAX (networks, TrainState, RNG, the jitted update, its
 checkpoints), so the equivalence with the fused trainer is tested without any service.
 It applies `learner.update` in groups of `num_epochs` batches exactly as the fused trainer
-does per iteration: on CPU one top-level jitted call per batch (XLA:CPU runs gradients
-nested in a loop several times slower), on accelerators one `lax.scan` over the group.
+does per iteration: one `lax.scan` over the group where the fused trainer loops
+(`decadqn_core.fused.scans`), else one top-level jitted call per batch (XLA:CPU runs
+convolution gradients nested in a loop several times slower).
 Either way both modes run the same program on the same batches, so they give the same
 numbers bit for bit. Target networks follow inside `update` (every target_update_interval
 * num_epochs gradient steps).
