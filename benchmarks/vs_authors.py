@@ -179,8 +179,10 @@ def report(results: dict, args, command: str) -> str:
         _, rets = at_common_steps(results, smax_map, args.sides, "test_return")
         if not steps:
             continue
-        lines += [f"## {smax_map}", "", "Each side's last test (theirs at 291,840 env steps for 300k: their tests "
-                  "fall on multiples of the test interval in updates).", "",
+        theirs = results.get(f"authors:{smax_map}", {"seeds": []})["seeds"]
+        when = (f"theirs at {theirs[0]['env_steps'][-1]:,} env steps for {args.steps:,}: their tests fall on "
+                "multiples of the test interval in updates" if theirs else "the authors' side not run yet")
+        lines += [f"## {smax_map}", "", f"Each side's last test ({when}).", "",
                   "| side | wall | final win rate IQM [95% CI] | final return IQM [95% CI] | "
                   "per seed (win) |", "|---|---|---|---|---|"]
         present = [x for x in args.sides if f"{x}:{smax_map}" in results]
