@@ -253,13 +253,17 @@ class FusedTrainer:
         first n rows are theirs), the state donated; one per capacity."""
         key = ("loop", capacity)
         if key not in self._chunks:
+            # Jitted so that the loop body reuses the trace that gave the rows' shapes: traced
+            # twice, SMAX's iteration cost a second or more of Python per program.
+            iteration = jax.jit(self.iteration)
+
             def run(state, n):
-                shapes = jax.eval_shape(self.iteration, state)[1]
+                shapes = jax.eval_shape(iteration, state)[1]
                 rows = jax.tree_util.tree_map(lambda x: jnp.zeros((capacity, *x.shape), x.dtype), shapes)
 
                 def body(i, carry):
                     state, rows = carry
-                    state, m = self.iteration(state)
+                    state, m = iteration(state)
                     return state, jax.tree_util.tree_map(lambda r, x: r.at[i].set(x), rows, m)
 
                 return jax.lax.fori_loop(0, n, body, (state, rows))
