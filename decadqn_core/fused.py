@@ -100,7 +100,8 @@ class FusedTrainer:
         self._collect_jit = jax.jit(self._per_seed(self._collect), donate_argnums=0)
         self._learn_step_jit = jax.jit(self._per_seed(self._learn_step), donate_argnums=0)
         self._epoch_keys = jax.jit(self._per_seed(lambda k: jax.random.split(k, t.num_epochs)))
-        self._chunks: dict = {}
+        self._chunks: dict = {}  # n -> the function running n iterations (make_chunk)
+        self._loops: dict = {}  # capacity -> the loop program the chunks of up to that many run in
 
     def _per_seed(self, f):
         """f over the seed axis of a vmapped run; f itself with one seed."""
@@ -206,8 +207,8 @@ class FusedTrainer:
         if n in self._chunks:
             return self._chunks[n]
         if self.scans():
-            program = self._loop_program(max(n, self.chunk_iters))
-            first_n = self._first_rows(n, max(n, self.chunk_iters))
+            capacity = max(n, self.chunk_iters)
+            program, first_n = self._loop_program(capacity), self._first_rows(n, capacity)
 
             def chunk(state):
                 state, metrics = program(state, jnp.int32(n))
@@ -251,8 +252,7 @@ class FusedTrainer:
     def _loop_program(self, capacity: int):
         """(state, n) -> (state after n <= capacity iterations, metrics [capacity, ...] whose
         first n rows are theirs), the state donated; one per capacity."""
-        key = ("loop", capacity)
-        if key not in self._chunks:
+        if capacity not in self._loops:
             # Jitted so that the loop body reuses the trace that gave the rows' shapes: traced
             # twice, SMAX's iteration cost a second or more of Python per program.
             iteration = jax.jit(self.iteration)
@@ -268,8 +268,8 @@ class FusedTrainer:
 
                 return jax.lax.fori_loop(0, n, body, (state, rows))
 
-            self._chunks[key] = jax.jit(run, donate_argnums=0)
-        return self._chunks[key]
+            self._loops[capacity] = jax.jit(run, donate_argnums=0)
+        return self._loops[capacity]
 
     def _first_rows(self, n: int, capacity: int):
         if n == capacity:
@@ -324,7 +324,6 @@ class FusedTrainer:
                              f"(got {len(runs)} and {len(hooks)})")
         cfg, t = self.cfg, self.cfg.train
         progress = cfg.run.progress_bar if progress is None else progress
-        chunk_iters = self.chunk_iters
         beat("initialising (compiles the init program)")
         state, next_test = (self.init(), 0) if resume is None else resume
         self._latest, self._next_test = None, next_test
@@ -356,7 +355,7 @@ class FusedTrainer:
                 next_test += t.test_interval
             # The last chunk runs only what is left, so the run stops at total_timesteps (whole
             # log chunks overshot it: 48,000 env steps for 40,000), in the same program.
-            n = min(chunk_iters, self.total_iterations - done_iters)
+            n = min(self.chunk_iters, self.total_iterations - done_iters)
             state, metrics = self.make_chunk(n)(state)
             done_iters += n
             m = jax.device_get(metrics)

@@ -29,7 +29,7 @@ def test_the_last_chunk_runs_only_what_is_left():
     # Chunks of 3, 3 and 1 iterations: one loop program, compiled once (a scan of length 1
     # was a second one).
     assert trainer.chunk_iters == 3 and trainer._loop_program(3)._cache_size() == 1
-    assert sorted(k for k in trainer._chunks if isinstance(k, int)) == [1, 3]
+    assert sorted(trainer._chunks) == [1, 3] and list(trainer._loops) == [3]
     # Bit for bit the state that the 7 iterations make as one lax.scan.
     def seven(s):
         return jax.lax.scan(lambda x, _: trainer.iteration(x), s, None, length=7)[0]
