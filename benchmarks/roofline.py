@@ -41,6 +41,22 @@ def timed(fn, reps: int) -> float:
     return statistics.median(times)
 
 
+def interleaved(calls: dict, reps: int) -> dict:
+    """{key: (fn, args)} -> {key: median seconds of fn(*args)}: one warm-up call each, then
+    `reps` rounds calling each in turn, so that a noisy machine slows every one alike."""
+    import jax
+
+    for fn, args in calls.values():
+        jax.block_until_ready(fn(*args))
+    times = {k: [] for k in calls}
+    for _ in range(reps):
+        for k, (fn, args) in calls.items():
+            t0 = time.perf_counter()
+            jax.block_until_ready(fn(*args))
+            times[k].append(time.perf_counter() - t0)
+    return {k: statistics.median(v) for k, v in times.items()}
+
+
 def peak_matmul(n: int = 2048):
     """(call, FLOPs) of a jitted n^3 float32 matmul: this machine's dense matmul peak."""
     import jax

@@ -12,15 +12,13 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
-import statistics
 import sys
-import time
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "benchmarks"))
 
-from roofline import fused_programs  # noqa: E402
+from roofline import fused_programs, interleaved  # noqa: E402
 
 
 def build(algo: str, smax_map: str, hidden: int, overrides: list[str]):
@@ -36,26 +34,16 @@ def main(argv=None) -> int:
     ap.add_argument("--reps", type=int, default=15)
     ap.add_argument("--variants", nargs="+", required=True)
     args = ap.parse_args(argv)
-    import jax
 
     built = [build(args.algo, args.map, args.hidden, [o for o in v.split(",") if o]) for v in args.variants]
-    times = {(i, p): [] for i in range(len(built)) for p in built[0]}
-    for fn, a in (x for b in built for x in b.values()):
-        jax.block_until_ready(fn(*a))
-    for _ in range(args.reps):
-        for i, b in enumerate(built):
-            for p, (fn, a) in b.items():
-                t0 = time.perf_counter()
-                jax.block_until_ready(fn(*a))
-                times[(i, p)].append(time.perf_counter() - t0)
+    med = interleaved({(i, p): call for i, b in enumerate(built) for p, call in b.items()}, args.reps)
     print(f"{args.algo}, SMAX {args.map}, hidden {args.hidden}, the authors' settings; median of {args.reps} "
           "interleaved calls; ratio: the first variant's time over this one's")
     print("| variant | program | ms | speed-up |")
     print("|---|---|---|---|")
     for i, v in enumerate(args.variants):
         for p in built[0]:
-            med = statistics.median(times[(i, p)])
-            print(f"| {v} | {p} | {med * 1e3:.1f} | {statistics.median(times[(0, p)]) / med:.2f}x |")
+            print(f"| {v} | {p} | {med[(i, p)] * 1e3:.1f} | {med[(0, p)] / med[(i, p)]:.2f}x |")
     return 0
 
 

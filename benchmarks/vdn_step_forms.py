@@ -19,9 +19,7 @@ from __future__ import annotations
 import argparse
 import functools
 from pathlib import Path
-import statistics
 import sys
-import time
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
@@ -92,7 +90,7 @@ def main(argv=None) -> int:
     ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="overrides of our side")
     args = ap.parse_args(argv)
     import jax
-    from roofline import fused_programs, their_config
+    from roofline import fused_programs, interleaved, their_config
 
     from decadqn_core.fused import FusedTrainer
 
@@ -113,23 +111,13 @@ def main(argv=None) -> int:
         ("JaxMARL form", epochs): (jax.jit(their_epochs).lower(state, buffer, key).compile(), (state, buffer, key)),
     }
 
-    def timed(f, a):
-        t0 = time.perf_counter()
-        jax.block_until_ready(f(*a))
-        return time.perf_counter() - t0
-
-    times = {k: [] for k in programs}
-    for f, a in programs.values():
-        timed(f, a)
-    for _ in range(args.reps):
-        for k, (f, a) in programs.items():
-            times[k].append(timed(f, a) / k[1])
+    med = interleaved(programs, args.reps)
     print(f"backend {jax.default_backend()}, jax {jax.__version__}; SMAX 3m VDN, hidden {args.hidden}, "
           f"batch {cfg.train.batch_size} x {cfg.train.num_steps} steps, {args.reps} alternating rounds (medians)")
     print("| program | ours (ms a step) | JaxMARL form (ms a step) | ours / JaxMARL form |")
     print("|---|---|---|---|")
     for steps in (1, epochs):
-        o, j = (statistics.median(times[(side, steps)]) * 1e3 for side in ("ours", "JaxMARL form"))
+        o, j = (med[(side, steps)] / steps * 1e3 for side in ("ours", "JaxMARL form"))
         what = "one step a call" if steps == 1 else f"a scan of {steps} steps a call"
         print(f"| {what} | {o:.1f} | {j:.1f} | {o / j:.2f} |")
     return 0
