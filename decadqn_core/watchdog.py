@@ -8,6 +8,9 @@ younger than `limit_s`. A stalled thread is usually blocked in native code (XLA 
 its pool), where no Python exception can reach it, so the watchdog ends the process itself
 (`os._exit(EXIT_STALLED)`) after writing its report: the caller that owns the process (the
 CLI, a sweep, the driver that restarts roles) sees a failed run, not a silent one.
+
+A process that is stopped (SIGSTOP, Ctrl-Z, a suspended Slurm job) is not stalled: the time
+that the watchdog's own thread could not run is not counted.
 """
 from __future__ import annotations
 
@@ -68,12 +71,32 @@ class Watchdog:
         self.stop()
 
     def _watch(self) -> None:
+        polled = time.monotonic()
         while not self._stop.wait(self._poll):
+            now = time.monotonic()
+            # This thread woke far later than it asked to: the process was not running (SIGSTOP, a
+            # Ctrl-Z, a suspended Slurm job, a paused container or VM), and neither was its loop.
+            # The monotonic clock went on, so without this a run stopped for longer than the limit
+            # would be killed as stalled the moment it is continued. A loop that hangs is still
+            # caught: a hung loop does not stop this thread from waking on time.
+            missed = now - polled - self._poll
+            polled = now
             with self._lock:
-                idle, what = time.monotonic() - self._last, self._what
+                if missed > max(1.0, self._poll):
+                    self._last = min(now, self._last + missed)
+                    self._not_running(missed)
+                idle, what = now - self._last, self._what
             if idle > self.limit_s:
                 self._fire(idle, what)
                 return
+
+    def _not_running(self, missed: float) -> None:
+        try:
+            sys.stderr.write(f"decadqn watchdog: {self.name} did not run for {missed:.0f} s (the process was stopped, "
+                             "or the machine did not schedule it); that time is not counted as a stall\n")
+            sys.stderr.flush()
+        except (OSError, ValueError):
+            pass
 
     def _fire(self, idle: float, what: str) -> None:
         head = (f"decadqn watchdog: {self.name} made no progress for {idle:.0f} s (limit {self.limit_s:g} s; "

@@ -2,6 +2,7 @@
 thread's stack and ends its process within the limit; one that beats is left alone."""
 import os
 from pathlib import Path
+import signal
 import subprocess
 import sys
 import textwrap
@@ -41,6 +42,72 @@ def test_zero_disables_it_and_a_negative_limit_is_refused():
     wd.stop()
     with pytest.raises(C.ConfigError, match="train.watchdog_s"):
         C.load(REPO / "configs" / "smoke" / "matrix_climb.yaml", ["train.watchdog_s=-1"])
+
+
+STOPS_ITSELF = textwrap.dedent("""
+    import os, signal, sys, threading, time
+    from decadqn_core.watchdog import Watchdog
+    wd = Watchdog(float(sys.argv[1]), "stopped", poll_s=0.05).start()
+    wd.beat("working")
+    busy = time.thread_time()
+    while time.thread_time() - busy < 0.3:  # mid-chunk: CPU work that goes on after the stop
+        pass
+    os.kill(os.getpid(), signal.SIGSTOP)  # held here until the test continues it
+    while time.thread_time() - busy < 0.6:
+        pass
+    wd.beat("the hang")
+    print("HANG", flush=True)
+    time.sleep(float(sys.argv[1]) / 2)  # half the limit of the hang has passed
+    os.kill(os.getpid(), signal.SIGSTOP)
+    print("CONTINUED", time.time(), flush=True)
+    threading.Event().wait()
+""")
+
+
+def _continue_when_stopped(proc, stop_s: float) -> float:
+    """Waits until the child has stopped itself, keeps it stopped for stop_s, continues it."""
+    deadline = time.monotonic() + 60
+    while True:
+        try:
+            state = Path(f"/proc/{proc.pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+        except FileNotFoundError:
+            state = "gone"
+        if state == "T":
+            break
+        if proc.poll() is not None or time.monotonic() > deadline:
+            out, err = proc.communicate(timeout=10) if proc.poll() is not None else ("", "")
+            proc.kill()
+            pytest.fail(f"the child ended or never stopped itself (state {state}, exit {proc.returncode})\n"
+                        f"{out}\n{err[-3000:]}")
+        time.sleep(0.02)
+    time.sleep(stop_s)
+    proc.send_signal(signal.SIGCONT)
+    return time.time()
+
+
+@pytest.mark.subprocess  # a process stopped with SIGSTOP, as Ctrl-Z or a suspended Slurm job does
+def test_a_stopped_process_is_not_a_stall_but_a_hang_after_it_still_is(tmp_path):
+    limit, stop_s = 1.5, 3.0  # each stop lasts twice the limit
+    script = tmp_path / "stops_itself.py"
+    script.write_text(STOPS_ITSELF)
+    proc = subprocess.Popen([sys.executable, str(script), str(limit)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, env=dict(os.environ, PYTHONPATH=str(REPO)), cwd=REPO)
+    try:
+        _continue_when_stopped(proc, stop_s)  # stopped mid-work: the time it was stopped is not the loop's
+        _continue_when_stopped(proc, stop_s)  # stopped in a hang, half its limit in
+        out, err = proc.communicate(timeout=60)
+    finally:
+        proc.kill()
+    ended = time.time()
+    assert proc.returncode == EXIT_STALLED, f"exit {proc.returncode}\nstdout:\n{out}\nstderr:\n{err[-3000:]}"
+    assert "HANG" in out, f"killed by the first stop:\n{err[-3000:]}"
+    assert err.count("did not run for 3 s") == 2, err[-3000:]
+    # The hang's half limit before the second stop counts, the stop does not: it fires about
+    # limit/2 after being continued, where counting the stop would have fired at once.
+    continued = float(next(line for line in out.splitlines() if line.startswith("CONTINUED")).split()[1])
+    assert limit / 4 <= ended - continued < limit + 10, ended - continued
+    fired = next(line for line in err.splitlines() if "made no progress" in line)
+    assert "last: the hang" in fired and float(fired.split("made no progress for ")[1].split()[0]) < stop_s, fired
 
 
 PLANTED = textwrap.dedent("""
