@@ -1,7 +1,7 @@
 """Our fused trainer against JaxMARL's QLearning script in one process, calls interleaved.
 
     .venv/bin/python benchmarks/vs_jaxmarl_inproc.py --jaxmarl /path/to/JaxMARL --algo vdn \
-        [--updates 40 56] [--epochs 8 1] [--reps 5]
+        [--updates 40 60] [--epochs 8 1] [--reps 5]
 
 `benchmarks/vs_jaxmarl.py` times whole processes one after the other; on a VM whose speed
 drifts by 30% within an hour, a gap of 8% between two such runs is hard to place. Here both
@@ -18,8 +18,9 @@ gradient steps) is the difference over the extra updates. Both U must be past th
 learning update, so that every marginal iteration learns: their flashbax buffer can be sampled
 once it holds BUFFER_BATCH_SIZE = 32 rollouts (its time axis is rollouts), so the first update
 is the 32nd, whatever LEARNING_STARTS (10,000 env steps, 5 rollouts) says. Ours is the run's own
-chunk program (`FusedTrainer.make_chunk`), from a state that learns in every iteration,
-timed at the same two lengths. `--epochs 8 1` times both at 8 and at 1 gradient step an
+chunk program (`FusedTrainer.make_chunk` of `log_interval`'s 10 iterations) called as a run
+calls it, its metrics fetched after each call, from a state that learns in every iteration,
+for the same two lengths. `--epochs 8 1` times both at 8 and at 1 gradient step an
 iteration, which splits an iteration into its rollout R and its gradient step G on each side.
 """
 from __future__ import annotations
@@ -89,14 +90,16 @@ def ours(algo: str, smax_map: str, hidden: int, epochs: int, lengths: list[int])
     warm = trainer.make_chunk(1)
     while not trainer.learns_after(int(holder["state"].iteration)):
         holder["state"], _ = warm(holder["state"])
+    chunk, per_call = trainer.make_chunk(trainer.chunk_iters), trainer.chunk_iters
     calls = {}
     for n in lengths:
-        chunk = trainer.make_chunk(n)
+        if n % per_call:
+            raise SystemExit(f"--updates: {n} is not a multiple of our run's chunk of {per_call} iterations")
 
-        def call(chunk=chunk):
-            holder["state"], metrics = chunk(holder["state"])
-            jax.block_until_ready(metrics)
-            assert float(jax.numpy.min(metrics["learned"])) == 1.0
+        def call(n=n):
+            for _ in range(n // per_call):  # as a run calls them, its rows fetched after each
+                holder["state"], metrics = chunk(holder["state"])
+                assert float(jax.device_get(metrics["learned"]).min()) == 1.0
 
         calls[n] = call
     return calls, trainer.steps_per_iteration
@@ -108,7 +111,7 @@ def main(argv=None) -> int:
     ap.add_argument("--algo", default="vdn", choices=["vdn", "qmix"])
     ap.add_argument("--map", default="3m")
     ap.add_argument("--hidden", type=int, default=64)
-    ap.add_argument("--updates", nargs=2, type=int, default=[40, 56], metavar=("SHORT", "LONG"),
+    ap.add_argument("--updates", nargs=2, type=int, default=[40, 60], metavar=("SHORT", "LONG"),
                     help="iterations of each timed call (theirs: whole runs of that many updates)")
     ap.add_argument("--epochs", nargs="+", type=int, default=[8], help="gradient steps an iteration")
     ap.add_argument("--reps", type=int, default=5)
@@ -136,29 +139,38 @@ def main(argv=None) -> int:
         print(f"epochs {e}: built and compiled in {time.perf_counter() - t0:.0f} s", flush=True)
     assert steps["jaxmarl"] == steps["ours"], steps
 
-    times: dict = {k: [] for k in calls}
+    wall: dict = {k: [] for k in calls}
+    cpu: dict = {k: [] for k in calls}  # the process's CPU seconds: what a slower VM does not inflate
     order = list(calls)
     for rep in range(args.reps):
         for key in (order if rep % 2 == 0 else order[::-1]):
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             calls[key]()
-            times[key].append(time.perf_counter() - t0)
-        line = ", ".join(f"{k[0]} e{k[1]} u{k[2]} {times[k][-1]:.2f}s" for k in order)
+            wall[key].append(time.perf_counter() - t0)
+            cpu[key].append(time.process_time() - c0)
+        line = ", ".join(f"{k[0]} e{k[1]} u{k[2]} {wall[k][-1]:.2f}s" for k in order)
         print(f"round {rep + 1}: {line}", flush=True)
 
+    def marginal(times, who, e):  # per round: the long call less the short one, a round's drift shared
+        return [(b - a) / (long_ - short) for a, b in zip(times[(who, e, short)], times[(who, e, long_)])]
+
     print(f"\nSMAX {args.map} {args.algo}, hidden {args.hidden}, {steps['ours']} env steps an iteration; "
-          f"median of {args.reps} interleaved rounds; {os.cpu_count()} CPUs")
+          f"{args.reps} interleaved rounds, medians; {os.cpu_count()} CPUs")
     print(f"| epochs | side | {short} iterations (s) | {long_} iterations (s) | marginal ms an iteration "
-          "| marginal env steps/s | ours / JaxMARL |")
-    print("|---|---|---|---|---|---|---|")
+          "| marginal env steps/s | ours / JaxMARL, per round: median [min, max] | the same in CPU seconds |")
+    print("|---|---|---|---|---|---|---|---|")
     per_iter = {}
     for e in args.epochs:
         for who in ("jaxmarl", "ours"):
-            a, b = (statistics.median(times[(who, e, u)]) for u in (short, long_))
-            per_iter[(who, e)] = (b - a) / (long_ - short)
-            ratio = f"**{per_iter[('jaxmarl', e)] / per_iter[(who, e)]:.3f}x**" if who == "ours" else ""
+            a, b = (statistics.median(wall[(who, e, u)]) for u in (short, long_))
+            per_iter[(who, e)] = statistics.median(marginal(wall, who, e))
+            cells = ["", ""]
+            if who == "ours":
+                for j, times in enumerate((wall, cpu)):
+                    r = [t / o for t, o in zip(marginal(times, "jaxmarl", e), marginal(times, "ours", e))]
+                    cells[j] = f"**{statistics.median(r):.2f}x** [{min(r):.2f}, {max(r):.2f}]"
             print(f"| {e} | {who} | {a:.2f} | {b:.2f} | {1e3 * per_iter[(who, e)]:.1f} "
-                  f"| {steps[who] / per_iter[(who, e)]:,.0f} | {ratio} |")
+                  f"| {steps[who] / per_iter[(who, e)]:,.0f} | {cells[0]} | {cells[1]} |")
     if len(args.epochs) >= 2:
         hi, lo = max(args.epochs), min(args.epochs)
         print(f"\nsplit from {hi} and {lo} epochs: R = rollout and the rest of an iteration, G = one gradient step")
