@@ -160,7 +160,10 @@ def test_actor_learner_and_replay_crashes(tmp_path, ray_local):
     # (test_layers.py checks the imports; this, the live process): the learner's does.
     assert not jaxlib_mapped(replay_info(run)["pid"]) and jaxlib_mapped(status(run.learner)["pid"])
 
-    assert run.claimed_env_steps() < cap, "the run reached its cap before the last check: raise total_timesteps"
+    # The actors may have run on to the hold at `cap` during the waits above (an idle machine
+    # did, in ci30): they wait there, and the run cannot finish until released. Past it, the
+    # hold leaked.
+    assert run.claimed_env_steps() <= cap, "the actors went past the hold before their release"
     run.release()
     thread.join(timeout=1200)
     assert not thread.is_alive(), "the run did not finish after its release\n" + log_tail(run_dir.path)
