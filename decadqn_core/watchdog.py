@@ -81,11 +81,13 @@ class Watchdog:
             # caught: a hung loop does not stop this thread from waking on time.
             missed = now - polled - self._poll
             polled = now
+            not_running = missed > max(1.0, self._poll)
             with self._lock:
-                if missed > max(1.0, self._poll):
+                if not_running:
                     self._last = min(now, self._last + missed)
-                    self._not_running(missed)
                 idle, what = now - self._last, self._what
+            if not_running:  # said outside the lock, which the loop's beat() takes
+                self._not_running(missed)
             if idle > self.limit_s:
                 self._fire(idle, what)
                 return

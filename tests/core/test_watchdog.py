@@ -64,7 +64,7 @@ STOPS_ITSELF = textwrap.dedent("""
 """)
 
 
-def _continue_when_stopped(proc, stop_s: float) -> float:
+def _continue_when_stopped(proc, stop_s: float) -> None:
     """Waits until the child has stopped itself, keeps it stopped for stop_s, continues it."""
     deadline = time.monotonic() + 60
     while True:
@@ -82,7 +82,6 @@ def _continue_when_stopped(proc, stop_s: float) -> float:
         time.sleep(0.02)
     time.sleep(stop_s)
     proc.send_signal(signal.SIGCONT)
-    return time.time()
 
 
 @pytest.mark.subprocess  # a process stopped with SIGSTOP, as Ctrl-Z or a suspended Slurm job does
