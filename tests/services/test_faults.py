@@ -82,9 +82,14 @@ def test_actor_learner_and_replay_crashes(tmp_path, ray_local):
     # The run can never finish while the test works on it: the actors take no rollout past
     # `cap` until released, and each crash is made while they are held where they are
     # (freeze), so how much they run while a role restarts does not depend on machine speed.
+    # Between the crashes the run is on a leash: each poll of a wait that needs it to move
+    # lets the actors claim LEAD env steps past what they hold, never past `cap`. Unheld
+    # there (hold at `cap`), an idle machine ran the actors to `cap` during those waits
+    # (ci30), and the next phase had no budget left to observe.
     per_rollout = t.num_envs * t.num_steps
     cap = t.total_timesteps - per_rollout
-    run = DistributedRun(cfg, run_dir, mode="local", namespace="decadqn-faults", hold_at_env_steps=cap)
+    lead = 2 * per_rollout  # a rollout for each of the two actors
+    run = DistributedRun(cfg, run_dir, mode="local", namespace="decadqn-faults", hold_at_env_steps=lead)
     result: dict = {}
     thread = threading.Thread(target=lambda: result.update(summary=run.train()), daemon=True)
     thread.start()
@@ -95,15 +100,22 @@ def test_actor_learner_and_replay_crashes(tmp_path, ray_local):
     def freeze():
         run.hold(run.claimed_env_steps())
 
-    def unfreeze():
-        assert run.claimed_env_steps() < cap, "the test used up the run's budget before its last check"
-        run.hold(cap)
+    def leash():
+        claimed = run.claimed_env_steps()
+        if claimed >= cap:
+            pytest.fail(f"the run claimed {claimed} env steps, its budget before the test's last check: "
+                        f"raise train.total_timesteps\n{log_tail(run_dir.path)}")
+        run.hold(min(claimed + lead, cap))
+
+    def moving(predicate):
+        """predicate, each poll of it letting the run move by one leash."""
+        return lambda: (leash(), predicate())[1]
 
     # -- an actor --------------------------------------------------------------------
     wait(lambda: len(run.actors) == 2 and run.learner is not None and run.registry is not None, 300,
          "the roles to start")
-    before = wait(lambda: (s := status(run.actors[0])).get("rollouts", 0) >= 3 and s, 600, "actor0 rollouts")
-    wait(lambda: status(run.learner).get("grad_steps", 0) >= 4, 600, "the first updates")
+    before = wait(moving(lambda: (s := status(run.actors[0])).get("rollouts", 0) >= 3 and s), 600, "actor0 rollouts")
+    wait(moving(lambda: status(run.learner).get("grad_steps", 0) >= 4), 600, "the first updates")
     # Ray renices its workers by 15; the run's roles keep the run's own priority
     # (services.role_niceness 0), so that a busy process beside the run does not starve them.
     own = os.getpriority(os.PRIO_PROCESS, 0)
@@ -115,15 +127,15 @@ def test_actor_learner_and_replay_crashes(tmp_path, ray_local):
     # Restarted, compiled and connected: waiting at the hold, like actor1.
     wait(lambda: (s := status(run.actors[0])).get("incarnation") == 2 and s.get("state") == "held", 600,
          "actor0 restarted and waiting at the hold")
-    unfreeze()
-    after = wait(lambda: (s := status(run.actors[0])).get("incarnation") == 2 and s["rollouts"] >= 2 and s, 600,
+    leash()
+    after = wait(moving(lambda: (s := status(run.actors[0])).get("incarnation") == 2 and s["rollouts"] >= 2 and s), 600,
                  "actor0 acting again after its restart")
     assert after["pid"] != before["pid"]
     assert replay_info(run)["inserts"] % t.num_envs == 0, "an insert held part of a rollout"
 
     # -- the learner -----------------------------------------------------------------
     ckpt_dir = run_dir.path / "checkpoints" / "learner"
-    wait(lambda: ckpt.list_checkpoints(ckpt_dir), 300, "a learner checkpoint")
+    wait(moving(lambda: ckpt.list_checkpoints(ckpt_dir)), 300, "a learner checkpoint")
     learner = wait(lambda: status(run.learner), 120, "the learner's status")
     freeze()
     os.kill(learner["pid"], signal.SIGKILL)
@@ -131,7 +143,7 @@ def test_actor_learner_and_replay_crashes(tmp_path, ray_local):
     kept = tmp_path / latest.name  # the restarted learner prunes old checkpoints as it saves new ones
     kept.write_bytes(latest.read_bytes())
     back = wait(lambda: (s := status(run.learner)).get("restored") and s, 600, "the learner restored")
-    unfreeze()
+    leash()
     assert back["pid"] != learner["pid"] and back["restored"]["path"] == str(latest)
     saved_steps = int(latest.name.split("-")[1].split(".")[0])
     assert back["restored"]["grad_steps"] == saved_steps and back["grad_steps"] >= saved_steps
@@ -139,7 +151,7 @@ def test_actor_learner_and_replay_crashes(tmp_path, ray_local):
     train, key, counters, _, = ckpt.load(kept, jax.device_get(template.state))
     assert back["restored"]["digest"] == ckpt.digest((train, jax.numpy.asarray(key))), \
         "the restored learner state differs from its checkpoint"
-    wait(lambda: status(run.learner).get("grad_steps", 0) > saved_steps + 2, 600, "updates after the restore")
+    wait(moving(lambda: status(run.learner).get("grad_steps", 0) > saved_steps + 2), 600, "updates after the restore")
 
     # -- the replay service ----------------------------------------------------------
     freeze()
@@ -151,18 +163,15 @@ def test_actor_learner_and_replay_crashes(tmp_path, ray_local):
     back = wait(lambda: (s := replay_info(run)).get("pid", info["pid"]) != info["pid"] and s, 600,
                 "the replay restarted")
     assert back["restored"] is not None and back["inserts"] >= meta["inserts"]
-    unfreeze()
+    leash()
     grads = status(run.learner).get("grad_steps", 0)
-    wait(lambda: replay_info(run).get("inserts", 0) > back["inserts"] + 2 * t.num_envs, 600,
+    wait(moving(lambda: replay_info(run).get("inserts", 0) > back["inserts"] + 2 * t.num_envs), 600,
          "actors inserting into the restarted replay")
-    wait(lambda: status(run.learner).get("grad_steps", 0) > grads + 2, 600, "the learner sampling again")
+    wait(moving(lambda: status(run.learner).get("grad_steps", 0) > grads + 2), 600, "the learner sampling again")
     # The restarted replay has restored, served inserts and samples, and still holds no JAX
     # (test_layers.py checks the imports; this, the live process): the learner's does.
     assert not jaxlib_mapped(replay_info(run)["pid"]) and jaxlib_mapped(status(run.learner)["pid"])
 
-    # The actors may have run on to the hold at `cap` during the waits above (an idle machine
-    # did, in ci30): they wait there, and the run cannot finish until released. Past it, the
-    # hold leaked.
     assert run.claimed_env_steps() <= cap, "the actors went past the hold before their release"
     run.release()
     thread.join(timeout=1200)
