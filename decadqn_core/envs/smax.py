@@ -146,7 +146,8 @@ def make(cfg: EnvConfig) -> EnvAdapter:
         ts = TimeStep(
             obs=jnp.where(done, obs_of(obs_re), obs_of(obs_st)),
             state=jnp.where(done, obs_re["world_state"], obs_st["world_state"]).astype(jnp.float32),
-            avail=jnp.where(done, avail_of(st_re), avail_of(st_st)),
+            # Of the state kept: one availability computation a step, not one for each branch.
+            avail=avail_of(next_st),
             first=done,
             reward=jnp.asarray(rewards[agents[0]], dtype=jnp.float32) * reward_scale,
             shaped_reward=jnp.float32(0.0),

@@ -1,4 +1,4 @@
-from envtest_utils import check_episode_boundaries, check_timestep, rollout
+from envtest_utils import check_episode_boundaries, check_timestep, random_available_actions, rollout
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -72,6 +72,40 @@ def test_random_available_rollout_terminates_or_truncates_at_max_steps():
     assert term.any() and trunc.any()
     assert not (won & ~term).any()
     assert np.abs(np.asarray(traj.reward)).sum() > 0
+
+
+@pytest.mark.slow  # a training program or long wait: make test, not make check
+def test_avail_is_that_of_the_state_the_env_goes_on_from_after_a_reset_too():
+    """Each step's avail is jaxmarl's get_avail_actions of the state it returns, on the steps
+    that ended an episode (the reset's state) as on the others: computed once a step, from
+    the state kept, it must not be the finished episode's."""
+    from jaxmarl.environments.smax import HeuristicEnemySMAX, map_name_to_scenario
+
+    env = make_env(_cfg(map="3m", max_steps=20))
+    ref = HeuristicEnemySMAX(scenario=map_name_to_scenario("3m"))
+    n = 4
+
+    def own(st):
+        avail = ref.get_avail_actions(st)
+        return jnp.stack([avail[a] for a in ref.agents]).astype(bool)
+
+    @jax.jit
+    def run(key):
+        k_reset, k_run = jax.random.split(key)
+        st, ts = jax.vmap(env.reset)(jax.random.split(k_reset, n))
+
+        def body(carry, k):
+            st, ts = carry
+            k_act, k_step = jax.random.split(k)
+            st, ts = jax.vmap(env.step)(jax.random.split(k_step, n), st, random_available_actions(k_act, ts.avail))
+            return (st, ts), (ts.avail, jax.vmap(own)(st), ts.first)
+
+        return jax.lax.scan(body, (st, ts), jax.random.split(k_run, 60))[1]
+
+    avail, expected, first = (np.asarray(x) for x in run(jax.random.PRNGKey(3)))
+    assert first.sum() >= 4, "too few episodes ended to check the steps after a reset"
+    np.testing.assert_array_equal(avail[first], expected[first])
+    np.testing.assert_array_equal(avail, expected)
 
 
 @pytest.mark.slow  # a training program or long wait: make test, not make check
