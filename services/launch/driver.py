@@ -228,12 +228,16 @@ class DistributedRun:
             self.hold(self.hold_at_env_steps)
 
     # -- hold ----------------------------------------------------------------------
-    def hold(self, env_steps: int) -> None:
+    def hold(self, env_steps: int, quiet: bool = False) -> None:
         """Let the actors take no rollout that would end past `env_steps` until release():
-        the run stays in flight at a known point (learner, evaluator and services go on)."""
-        self._held_logged = False
+        the run stays in flight at a known point (learner, evaluator and services go on).
+        quiet: a hold moved on every poll of a wait (a test's leash) logs at debug and does
+        not announce each arrival at it, which would bury the log's tail."""
+        if not quiet:
+            self._held_logged = False
         ray.get(self.registry.hold.remote(env_steps // self.cfg.train.num_steps), timeout=60)
-        log.info("hold: no rollouts past %d env steps until released (Ctrl-C stops the run there)", env_steps)
+        (log.debug if quiet else log.info)(
+            "hold: no rollouts past %d env steps until released (Ctrl-C stops the run there)", env_steps)
 
     def release(self) -> None:
         ray.get(self.registry.hold.remote(None), timeout=60)

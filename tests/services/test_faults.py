@@ -105,7 +105,7 @@ def test_actor_learner_and_replay_crashes(tmp_path, ray_local):
         if claimed >= cap:
             pytest.fail(f"the run claimed {claimed} env steps, its budget before the test's last check: "
                         f"raise train.total_timesteps\n{log_tail(run_dir.path)}")
-        run.hold(min(claimed + lead, cap))
+        run.hold(min(claimed + lead, cap), quiet=True)
 
     def moving(predicate):
         """predicate, each poll of it letting the run move by one leash."""
