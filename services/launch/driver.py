@@ -170,6 +170,11 @@ class DistributedRun:
         self._lag_sum, self._lag_n = 0.0, 0
         self._unlagged: list[dict] = []
         self._learner_progress: list = []
+        # Gradient steps whose metrics have reached the driver: a curve row's count. The
+        # learner's status counts a group of updates from its dispatch, before its metrics are
+        # drained, so a row counted from the status could claim updates whose loss came a row
+        # later (ci31: the 28672 row at 20 updates without a loss, its loss in the next row).
+        self._drained_grad_steps = 0
         _file_logger(run)
 
     # -- start ---------------------------------------------------------------------
@@ -298,14 +303,27 @@ class DistributedRun:
             if name.startswith("actor") and data:
                 self._pending["rollouts"] += data
                 self._unlagged += data
-            elif name == "learner" and data:
-                self._learner_progress += data.pop("_progress").tolist()
-                for k, v in data.items():
-                    self._pending["updates"].setdefault(k, []).append(v)
+            elif name == "learner":
+                self._take_learner(st, data)
             elif name == "evaluator" and data:
                 for row in data:
                     self._log_test(row)
         self._policy_lag()
+
+    def _take_learner(self, status: dict, data: dict | None) -> None:
+        """A learner poll: its drained update metrics wait for the next row, and the row's
+        gradient-step count moves with them (its progress trace), not with the status."""
+        if status.get("restored"):
+            # A resumed or restarted learner's rows go on from its restored count.
+            self._drained_grad_steps = max(self._drained_grad_steps, int(status["restored"]["grad_steps"]))
+        if not data:
+            return
+        progress = data.pop("_progress").tolist()
+        self._learner_progress += progress
+        if progress:
+            self._drained_grad_steps = max(self._drained_grad_steps, int(progress[-1][1]))
+        for k, v in data.items():
+            self._pending["updates"].setdefault(k, []).append(v)
 
     def _policy_lag(self) -> None:
         """Updates the learner had made when a rollout ran, beyond the version it acted
@@ -376,7 +394,7 @@ class DistributedRun:
             m.update(ups)
             m["learned"] = np.ones(len(ups["loss"]))
         ls = self.pollers["learner"].status
-        row = train_row(m, env_steps, int(ls.get("grad_steps", 0)), sps)
+        row = train_row(m, env_steps, self._drained_grad_steps, sps)
         row["param_version_mean"] = float(np.mean([r["param_version"] for r in rollouts])) if rollouts else None
         lags = [r["policy_lag"] for r in rollouts if "policy_lag" in r]
         row["policy_lag_mean"] = float(np.mean(lags)) if lags else None
@@ -524,9 +542,7 @@ class DistributedRun:
             try:
                 answer = ray.get(self.learner.stop.remote(120.0), timeout=180)
                 learner_status = answer["status"]
-                for k, v in (answer["data"] or {}).items():
-                    if k != "_progress":
-                        self._pending["updates"].setdefault(k, []).append(v)
+                self._take_learner(learner_status, answer["data"])
             except ray.exceptions.RayError as err:
                 log.warning("learner stop: %s", err)
         row = self._train_row(steps, 0.0)

@@ -200,9 +200,7 @@ def test_a_restarted_actor_gives_back_what_it_claimed_and_replay_never_stored(tm
     assert again.writer_prefix("actor0") == reg.writer_prefix("actor0") != reg.writer_prefix("actor1")
 
 
-def test_the_learners_last_updates_make_a_curve_row_without_a_rollout_pending(tmp_path):
-    """The driver's _train_row returned None when no rollout was pending, so the updates the
-    learner reported at its stop (after the last rollout's row) never reached the curves."""
+def _rows_run(tmp_path):
     from svc_helpers import REPO
 
     from decadqn_core import config as C
@@ -211,18 +209,63 @@ def test_the_learners_last_updates_make_a_curve_row_without_a_rollout_pending(tm
     from services.launch.driver import DistributedRun
 
     cfg = C.load(presets.resolve(str(REPO / "configs/smoke/matrix_climb.yaml")), [f"run.run_dir={tmp_path}"])
-    run = DistributedRun(cfg, RunDir.create(cfg, "local"), mode="local", namespace="rows-test")
+    return DistributedRun(cfg, RunDir.create(cfg, "local"), mode="local", namespace="rows-test")
+
+
+ROLLOUT = {"env_step": 0, "episodes": 2.0, "return_sum": 10.0, "shaped_return_sum": 0.0, "won_sum": 0.0,
+           "eps": 0.3, "param_version": 4}
+UPDATE = {"loss": 1.0, "loss_u": 0.5, "q_mean": 2.0, "target_mean": 2.0, "grad_norm": 0.1,
+          "loss_q": [0.25, 0.25], "residual": [0.1, 0.1]}
+
+
+def drained(grad_steps: list[int], t0: float = 100.0) -> dict:
+    """What LearnerLoop.drain() returns for updates that ended at these counts."""
+    out = {k: np.asarray([v] * len(grad_steps)) for k, v in UPDATE.items()}
+    out["_progress"] = np.asarray([(t0 + i, g) for i, g in enumerate(grad_steps)], dtype=np.float64)
+    return out
+
+
+def test_the_learners_last_updates_make_a_curve_row_without_a_rollout_pending(tmp_path):
+    """The driver's _train_row returned None when no rollout was pending, so the updates the
+    learner reported at its stop (after the last rollout's row) never reached the curves."""
+    run = _rows_run(tmp_path)
     run.pollers = {"learner": Poller("learner", None, status={"grad_steps": 12})}
-    rollout = {"env_step": 0, "episodes": 2.0, "return_sum": 10.0, "shaped_return_sum": 0.0, "won_sum": 0.0,
-               "eps": 0.3, "param_version": 4}
-    run._pending["rollouts"].append(rollout)
+    run._pending["rollouts"].append(dict(ROLLOUT))
     first = run._train_row(128, 1.0)
-    assert first["episodes"] == 2.0 and first["eps"] == 0.3
-    metrics = {"loss": 1.0, "loss_u": 0.5, "q_mean": 2.0, "target_mean": 2.0, "grad_norm": 0.1,
-               "loss_q": [0.25, 0.25], "residual": [0.1, 0.1]}
-    for k, v in metrics.items():
-        run._pending["updates"][k] = [np.asarray([v, v])]
+    assert first["episodes"] == 2.0 and first["eps"] == 0.3 and first["grad_steps"] == 0
+    run._take_learner({"grad_steps": 12}, drained([11, 12]))
     last = run._train_row(128, 0.0)
     assert last is not None, "the last updates were dropped"
     assert last["grad_steps"] == 12 and last["loss"] == 1.0 and last["episodes"] == 0.0 and last["eps"] == 0.3
     assert run._train_row(128, 0.0) is None  # nothing pending: no row
+
+
+def test_a_rows_update_count_is_that_of_the_metrics_it_carries(tmp_path):
+    """The learner counts a group of updates when it dispatches it and drains its metrics when
+    it has run, so a poll in between says 20 updates with the metrics of 18. A row counted from
+    that status claimed two updates whose loss was in the next row (ci31, a resumed local run:
+    the 28672 row at 20 updates without a loss)."""
+    run = _rows_run(tmp_path)
+    run.pollers = {"learner": Poller("learner", None, status={"grad_steps": 18})}
+    # A resumed run: rows go on from the restored count before the first update's metrics.
+    run._take_learner({"grad_steps": 16, "restored": {"grad_steps": 16}}, {})
+    run._pending["rollouts"].append(dict(ROLLOUT))
+    assert run._train_row(128, 1.0)["grad_steps"] == 16
+    run._take_learner({"grad_steps": 18, "restored": {"grad_steps": 16}}, drained([18]))
+    run._pending["rollouts"].append(dict(ROLLOUT))
+    row = run._train_row(256, 1.0)
+    assert row["grad_steps"] == 18 and row["loss"] == 1.0
+    # The next group is in flight: the status counts it, the drain has nothing yet.
+    run._take_learner({"grad_steps": 20, "restored": {"grad_steps": 16}}, {})
+    run.pollers["learner"].status = {"grad_steps": 20}
+    run._pending["rollouts"].append(dict(ROLLOUT))
+    row = run._train_row(384, 1.0)
+    assert row["grad_steps"] == 18 and "loss" not in row, row
+    run._take_learner({"grad_steps": 20, "restored": {"grad_steps": 16}}, drained([20]))
+    run._pending["rollouts"].append(dict(ROLLOUT))
+    row = run._train_row(512, 1.0)
+    assert row["grad_steps"] == 20 and row["loss"] == 1.0
+    # A learner restarted from an older checkpoint does not take the curve's count back.
+    run._take_learner({"grad_steps": 10, "restored": {"grad_steps": 10}}, {})
+    run._pending["rollouts"].append(dict(ROLLOUT))
+    assert run._train_row(640, 1.0)["grad_steps"] == 20
